@@ -1,0 +1,1 @@
+"""Robot-side packages: the SDK, the MuJoCo simulator and the experiment runner."""

@@ -1,0 +1,96 @@
+"""The `expres` command: one entry point that routes to each package's commands.
+
+Each package contributes a module with ``register(cli: CommandTree)``. Those modules import only
+argparse-level things at module scope; the handlers import torch, MuJoCo or FastAPI when they run, so
+``expres --help`` stays fast and a client-only install can still run the commands it has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+# Packages that contribute commands. A module that is missing from a partial install (for example the
+# server packages on a robot that installed only `expres-vla[client,sim]`) is skipped.
+COMMAND_MODULES = (
+    "clients.sim.cli",
+    "services.memory.cli",
+    "services.policy.cli",
+    "services.inference.cli",
+    "services.trainer.cli",
+    "clients.runner.cli",
+    "clients.up",
+)
+
+Handler = Callable[[argparse.Namespace], int | None]
+
+
+class CommandTree:
+    """Where packages hang their commands: top level, `expres serve NAME`, `expres bench NAME`."""
+
+    def __init__(self, parser: argparse.ArgumentParser) -> None:
+        self._top = parser.add_subparsers(dest="command", metavar="COMMAND")
+        self._groups: dict[str, argparse._SubParsersAction] = {}
+        for group, help_text in (
+            ("serve", "run one service in the foreground"),
+            ("bench", "benchmarks that print figures side by side"),
+        ):
+            group_parser = self._top.add_parser(group, help=help_text)
+            self._groups[group] = group_parser.add_subparsers(dest=f"{group}_target", metavar="TARGET")
+            group_parser.set_defaults(func=_usage_of(group_parser))
+
+    def command(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        parser = self._top.add_parser(name, help=help, description=help)
+        parser.set_defaults(func=handler)
+        return parser
+
+    def serve(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        return self._sub("serve", name, help, handler)
+
+    def bench(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        return self._sub("bench", name, help, handler)
+
+    def _sub(self, group: str, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        parser = self._groups[group].add_parser(name, help=help, description=help)
+        parser.set_defaults(func=handler)
+        return parser
+
+
+def _usage_of(parser: argparse.ArgumentParser) -> Handler:
+    def show(_: argparse.Namespace) -> int:
+        parser.print_help()
+        return 2
+
+    return show
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="expres", description="ExpReS-VLA service stack")
+    tree = CommandTree(parser)
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            # Only a missing package of this project (partial install) is tolerated, never a missing
+            # dependency inside one, which would hide a real bug.
+            if exc.name is not None and module_name.startswith(exc.name):
+                continue
+            raise
+        module.register(tree)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    result = args.func(args)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Server-side packages: memory service, policy, inference service and trainer worker."""
