@@ -1,0 +1,56 @@
+"""Models every service shares: the error body, health and readiness answers, pagination."""
+
+from __future__ import annotations
+
+from typing import Generic, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ItemT = TypeVar("ItemT")
+
+
+class StrictModel(BaseModel):
+    """Base of request models: unknown fields are refused so that a typo in a field name is a 422,
+    not a silently ignored value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class FieldError(BaseModel):
+    field: str = Field(description="Dotted path of the offending value, e.g. `items.3.embedding`.")
+    message: str = Field(description="What was wrong and what was expected.")
+    type: str = Field(description="Machine-readable kind of error, e.g. `missing`, `value_error`.")
+
+
+class ErrorResponse(BaseModel):
+    """The body of every error answer (4xx and 5xx)."""
+
+    detail: str = Field(description="Human-readable message; for 422 it names each offending field.")
+    errors: list[FieldError] | None = Field(default=None, description="For 422: one entry per invalid field.")
+    request_id: str | None = Field(
+        default=None, description="The request id, also in the X-Request-ID header."
+    )
+
+
+class HealthResponse(BaseModel):
+    status: str = Field(default="ok", description="Always `ok` when the process answers.")
+    service: str
+    version: str
+
+
+class ReadinessResponse(BaseModel):
+    ready: bool = Field(description="True when every check passed; the status is 503 otherwise.")
+    service: str
+    checks: dict[str, str] = Field(
+        default_factory=dict, description="Each dependency or component and its state (`ok` or why not)."
+    )
+
+
+class Page(BaseModel, Generic[ItemT]):
+    """One page of a listing. Pass `next_cursor` back as `cursor` to get the next page."""
+
+    items: list[ItemT]
+    next_cursor: str | None = Field(
+        default=None, description="Opaque cursor of the next page; null on the last."
+    )
+    total: int = Field(ge=0, description="Number of items matching the filters, over all pages.")

@@ -1,0 +1,90 @@
+"""`create_service_app`: a FastAPI app with the project's conventions wired in one place."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractAsyncContextManager
+from typing import Any
+
+from fastapi import APIRouter, Depends, FastAPI
+from fastapi.responses import JSONResponse
+
+from schemas.common import ErrorResponse, HealthResponse, ReadinessResponse
+from services.common.auth import bearer_auth
+from services.common.errors import install_error_handlers
+from services.common.metrics import HttpMetrics, metrics_endpoint
+from services.common.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
+from services.common.settings import ServiceSettings
+
+# Returns each component's state; the service is ready when every value is "ok".
+ReadinessCheck = Callable[[FastAPI], Mapping[str, str]]
+
+# Documented on every route so the OpenAPI schema shows the error body clients receive.
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse, "description": text}
+    for code, text in (
+        (401, "Missing or wrong bearer token."),
+        (413, "Request body over the configured size limit."),
+        (422, "Invalid input; `detail` and `errors` name each offending field."),
+    )
+}
+
+
+def create_service_app(
+    *,
+    service: str,
+    version: str,
+    settings: ServiceSettings,
+    routers: Sequence[APIRouter] = (),
+    lifespan: Callable[[FastAPI], AbstractAsyncContextManager[None]] | None = None,
+    readiness: ReadinessCheck | None = None,
+    description: str = "",
+    body_limit_overrides: Mapping[str, int] | None = None,
+) -> FastAPI:
+    """Builds the app: auth on every route (not /healthz, /readyz), error format, request ids, JSON
+    access logs, Prometheus `/metrics`, body-size limit, and the given routers. `app.state.settings`
+    and `app.state.metrics` are set for the routes and the lifespan."""
+    app = FastAPI(
+        title=f"ExpReS {service} service",
+        version=version,
+        description=description,
+        lifespan=lifespan,
+        dependencies=[Depends(bearer_auth(settings.api_key_value()))],
+        responses=ERROR_RESPONSES,
+    )
+    metrics = HttpMetrics.create(service)
+    app.state.settings = settings
+    app.state.metrics = metrics
+    install_error_handlers(app)
+    # Added innermost first: the request-context middleware wraps everything, 413s included.
+    app.add_middleware(
+        BodySizeLimitMiddleware, max_bytes=settings.max_request_bytes, overrides=body_limit_overrides
+    )
+    app.add_middleware(RequestContextMiddleware, service=service, metrics=metrics)
+
+    @app.get(
+        "/healthz", response_model=HealthResponse, tags=["health"], summary="Liveness: the process answers."
+    )
+    async def healthz() -> HealthResponse:
+        return HealthResponse(service=service, version=version)
+
+    @app.get(
+        "/readyz",
+        response_model=ReadinessResponse,
+        tags=["health"],
+        summary="Readiness: every component loaded and every dependency reachable (503 otherwise).",
+        responses={503: {"model": ReadinessResponse, "description": "Not ready; `checks` says why."}},
+    )
+    async def readyz() -> JSONResponse:
+        checks = dict(readiness(app)) if readiness is not None else {}
+        ready = all(state == "ok" for state in checks.values())
+        body = ReadinessResponse(ready=ready, service=service, checks=checks)
+        return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
+
+    # A regular route (not `add_route`) so the app-wide auth dependency covers it too.
+    app.add_api_route(
+        "/metrics", metrics_endpoint(metrics.registry), methods=["GET"], include_in_schema=False
+    )
+    for router in routers:
+        app.include_router(router)
+    return app

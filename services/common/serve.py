@@ -1,0 +1,47 @@
+"""What `expres serve NAME` runs. Module scope is argparse-only so CLI modules can import it cheaply."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+
+    from services.common.settings import ServiceSettings
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser, default_port: int) -> None:
+    """`--host` and `--port`; when omitted, EXPRES_HOST / EXPRES_PORT or the service's defaults apply."""
+    parser.add_argument("--host", default=None, help="interface to bind (default: EXPRES_HOST or 127.0.0.1)")
+    parser.add_argument(
+        "--port", type=int, default=None, help=f"port to listen on (default: EXPRES_PORT or {default_port})"
+    )
+
+
+def run_service(
+    service: str,
+    settings: ServiceSettings,
+    create_app: Callable[[ServiceSettings], FastAPI],
+    args: argparse.Namespace | None = None,
+) -> int:
+    """Runs the service in the foreground until SIGINT/SIGTERM; command-line host/port win over settings."""
+    import uvicorn
+
+    from services.common.logs import configure_logging
+
+    host = getattr(args, "host", None) or settings.host
+    port = getattr(args, "port", None) or settings.port
+    configure_logging(service, settings.log_level)
+    app = create_app(settings)
+    # log_config=None keeps the JSON logging configured above instead of uvicorn's own format.
+    uvicorn.run(
+        app,
+        host=host,
+        port=port,
+        log_config=None,
+        log_level=settings.log_level.lower(),
+        timeout_graceful_shutdown=10,
+    )
+    return 0

@@ -1,0 +1,41 @@
+"""The settings every service shares, read from `EXPRES_*` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+class ServiceSettings(BaseSettings):
+    """Base class of each service's settings; a service subclasses it and sets its own `port` default.
+
+    Values come from keyword arguments first, then `EXPRES_<FIELD>` environment variables, then the
+    defaults below.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="EXPRES_", extra="ignore", validate_default=True)
+
+    data_dir: Path = Field(default=Path("data"), description="Directory for the service's persistent state.")
+    api_key: SecretStr | None = Field(
+        default=None,
+        description="When set, every endpoint except /healthz and /readyz requires "
+        "`Authorization: Bearer <key>`, and services send it to each other.",
+    )
+    log_level: LogLevel = Field(default="INFO", description="Minimum level of the JSON log lines.")
+    max_request_bytes: int = Field(
+        default=32 * 1024 * 1024, ge=1024, description="Request bodies larger than this are refused with 413."
+    )
+    host: str = Field(default="127.0.0.1", description="Interface `expres serve` binds to.")
+    port: int = Field(default=8000, ge=1, le=65535, description="Port `expres serve` listens on.")
+
+    def api_key_value(self) -> str | None:
+        """The API key in clear, or None when auth is off (an empty string also means off)."""
+        if self.api_key is None:
+            return None
+        value = self.api_key.get_secret_value()
+        return value or None

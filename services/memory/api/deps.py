@@ -1,0 +1,36 @@
+"""Route dependencies: the cores the lifespan put on `app.state`."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from services.common.exceptions import UnavailableError
+from services.memory.adapters import AdapterRegistry
+from services.memory.jobs import JobQueue
+from services.memory.store import ExperienceStore
+
+
+def _state(request: Request, name: str) -> object:
+    value = getattr(request.app.state, name, None)
+    if value is None:
+        raise UnavailableError(f"the memory service is still starting ({name} not loaded)")
+    return value
+
+
+def get_store(request: Request) -> ExperienceStore:
+    return _state(request, "store")  # type: ignore[return-value]
+
+
+def get_jobs(request: Request) -> JobQueue:
+    return _state(request, "jobs")  # type: ignore[return-value]
+
+
+def get_adapters(request: Request) -> AdapterRegistry:
+    return _state(request, "adapters")  # type: ignore[return-value]
+
+
+Store = Annotated[ExperienceStore, Depends(get_store)]
+Jobs = Annotated[JobQueue, Depends(get_jobs)]
+Adapters = Annotated[AdapterRegistry, Depends(get_adapters)]

@@ -1,0 +1,105 @@
+"""The adapter registry: upload (JSON with base64 files, or multipart), list, get, download, delete,
+activate / deactivate (the active adapter survives a restart)."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, UploadFile
+from fastapi.responses import FileResponse, Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
+from services.common.exceptions import InvalidInputError
+from services.memory.api.deps import Adapters
+
+router = APIRouter(prefix="/v1/adapters", tags=["adapters"])
+
+
+@router.post(
+    "", status_code=201, response_model=Adapter, summary="Upload an adapter: metadata + base64 files."
+)
+def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
+    files: dict[str, bytes] = {}
+    for name, encoded in request.files.items():
+        try:
+            files[name] = base64.b64decode(encoded, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise InvalidInputError(f"files.{name}", "expected base64-encoded content") from exc
+    return registry.create(request.metadata, files)
+
+
+@router.post(
+    "/multipart",
+    status_code=201,
+    response_model=Adapter,
+    summary="Upload an adapter as multipart/form-data: `metadata` (JSON text) and the `files`.",
+)
+async def upload_adapter_multipart(
+    registry: Adapters,
+    metadata: Annotated[str, Form(description="AdapterMetadata as JSON")],
+    files: Annotated[
+        list[UploadFile], File(description="adapter_config.json, adapter_model.safetensors, ...")
+    ],
+) -> Adapter:
+    try:
+        parsed = AdapterMetadata.model_validate_json(metadata)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"])
+        raise InvalidInputError(f"metadata.{where}" if where else "metadata", first["msg"]) from exc
+    contents: dict[str, bytes] = {}
+    for upload in files:
+        name = upload.filename or ""
+        if name in contents:
+            raise InvalidInputError(f"files.{name}", "given twice")
+        contents[name] = await upload.read()
+    return await run_in_threadpool(registry.create, parsed, contents)
+
+
+@router.get("", response_model=list[Adapter], summary="Every adapter, newest first.")
+def list_adapters(registry: Adapters) -> list[Adapter]:
+    return registry.list()
+
+
+@router.get("/active", response_model=ActiveAdapter, summary="The active adapter (null: the base model).")
+def active_adapter(registry: Adapters) -> ActiveAdapter:
+    return registry.active()
+
+
+@router.post("/deactivate", response_model=ActiveAdapter, summary="Serve the base model (no adapter).")
+def deactivate_adapter(registry: Adapters) -> ActiveAdapter:
+    return registry.deactivate()
+
+
+@router.get("/{adapter_id}", response_model=Adapter, summary="One adapter's metadata and file list.")
+def get_adapter(adapter_id: str, registry: Adapters) -> Adapter:
+    return registry.get(adapter_id)
+
+
+@router.get(
+    "/{adapter_id}/files/{name}",
+    response_class=FileResponse,
+    summary="Download one file of an adapter.",
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def download_adapter_file(adapter_id: str, name: str, registry: Adapters) -> Response:
+    return FileResponse(
+        registry.file_path(adapter_id, name), media_type="application/octet-stream", filename=name
+    )
+
+
+@router.delete("/{adapter_id}", status_code=204, summary="Delete an adapter (409 while it is active).")
+def delete_adapter(adapter_id: str, registry: Adapters) -> Response:
+    registry.delete(adapter_id)
+    return Response(status_code=204)
+
+
+@router.post(
+    "/{adapter_id}/activate", response_model=ActiveAdapter, summary="Make this adapter the active one."
+)
+def activate_adapter(adapter_id: str, registry: Adapters) -> ActiveAdapter:
+    return registry.activate(adapter_id)

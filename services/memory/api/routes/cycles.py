@@ -1,0 +1,30 @@
+"""The adaptation cycle counter (temporal weights) and the store's statistics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from schemas.memory import AdvanceCycleRequest, CycleResponse, StatsResponse
+from services.memory.api.deps import Store
+
+router = APIRouter(prefix="/v1", tags=["cycles"])
+
+
+@router.get("/cycles", response_model=CycleResponse, summary="The current adaptation cycle.")
+def current_cycle(store: Store) -> CycleResponse:
+    return CycleResponse(cycle=store.cycle)
+
+
+@router.post(
+    "/cycles",
+    response_model=CycleResponse,
+    summary="Advance the cycle counter by one (the trainer, once per completed adaptation).",
+)
+def advance_cycle(store: Store, request: AdvanceCycleRequest | None = None) -> CycleResponse:
+    expected = request.expected_cycle if request is not None else None
+    return CycleResponse(cycle=store.advance_cycle(expected))
+
+
+@router.get("/stats", response_model=StatsResponse, tags=["stats"], summary="Counts, bytes and compression.")
+def stats(store: Store) -> StatsResponse:
+    return store.stats()

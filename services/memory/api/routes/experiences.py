@@ -1,0 +1,82 @@
+"""Experiences: batch insert, get, list with filters and pagination, delete by id or by episode.
+
+Routes are plain `def`: FastAPI runs them in its thread pool, so SQLite and numpy never block the
+event loop.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from schemas.common import Page
+from schemas.memory import (
+    DeleteResponse,
+    Experience,
+    InsertExperiencesRequest,
+    InsertExperiencesResponse,
+    Placement,
+    Source,
+)
+from services.memory.api.deps import Store
+
+router = APIRouter(prefix="/v1/experiences", tags=["experiences"])
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=InsertExperiencesResponse,
+    summary="Store a batch of experiences (durable when answered; FIFO eviction of full buffers).",
+)
+def insert_experiences(request: InsertExperiencesRequest, store: Store) -> InsertExperiencesResponse:
+    return store.insert(request.items)
+
+
+@router.get("", response_model=Page[Experience], summary="List experiences in insertion order.")
+def list_experiences(
+    store: Store,
+    task: str | None = None,
+    domain: str | None = None,
+    source: Source | None = None,
+    episode_id: str | None = None,
+    success: bool | None = None,
+    placement: Annotated[Placement | None, Query(description="success / failure buffer, or archived")] = None,
+    cycle: Annotated[int | None, Query(ge=0, description="Inserted in this cycle")] = None,
+    min_cycle: Annotated[int | None, Query(ge=0, description="Inserted in this cycle or later")] = None,
+    include_embedding: bool = False,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
+) -> Page[Experience]:
+    return store.list(
+        task=task,
+        domain=domain,
+        source=source,
+        episode_id=episode_id,
+        success=success,
+        placement=placement,
+        cycle=cycle,
+        min_cycle=min_cycle,
+        include_embedding=include_embedding,
+        limit=limit,
+        cursor=cursor,
+    )
+
+
+@router.get("/{experience_id}", response_model=Experience, summary="One experience, embedding included.")
+def get_experience(experience_id: int, store: Store, include_embedding: bool = True) -> Experience:
+    return store.get(experience_id, include_embedding=include_embedding)
+
+
+@router.delete("/{experience_id}", response_model=DeleteResponse, summary="Delete one experience.")
+def delete_experience(experience_id: int, store: Store) -> DeleteResponse:
+    store.delete(experience_id)
+    return DeleteResponse(deleted=1)
+
+
+@router.delete("", response_model=DeleteResponse, summary="Delete every experience of an episode.")
+def delete_episode(
+    store: Store, episode_id: Annotated[str, Query(min_length=1, description="The episode to delete")]
+) -> DeleteResponse:
+    return DeleteResponse(deleted=store.delete_episode(episode_id))

@@ -1,0 +1,77 @@
+"""The adaptation job queue (created by the inference service, run by trainer workers)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from schemas.common import Page
+from schemas.jobs import (
+    ClaimRequest,
+    ClaimResponse,
+    CompleteRequest,
+    FailRequest,
+    HeartbeatRequest,
+    HeartbeatResponse,
+    Job,
+    JobCreate,
+    JobState,
+)
+from services.memory.api.deps import Jobs
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+@router.post("", status_code=201, response_model=Job, summary="Queue an adaptation job.")
+def create_job(request: JobCreate, jobs: Jobs) -> Job:
+    return jobs.create(request)
+
+
+@router.get("", response_model=Page[Job], summary="Jobs, newest first.")
+def list_jobs(
+    jobs: Jobs,
+    state: JobState | None = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    cursor: str | None = None,
+) -> Page[Job]:
+    return jobs.list(state=state, limit=limit, cursor=cursor)
+
+
+@router.post(
+    "/claim",
+    response_model=ClaimResponse,
+    summary="Claim the oldest queued job with a lease (job null when the queue is empty).",
+)
+def claim_job(request: ClaimRequest, jobs: Jobs) -> ClaimResponse:
+    return ClaimResponse(job=jobs.claim(request.worker_id, request.lease_s))
+
+
+@router.get("/{job_id}", response_model=Job, summary="One job: state, progress, metrics, result.")
+def get_job(job_id: str, jobs: Jobs) -> Job:
+    return jobs.get(job_id)
+
+
+@router.post(
+    "/{job_id}/heartbeat",
+    response_model=HeartbeatResponse,
+    summary="Renew the lease and report progress; `stop: true` when the job was cancelled; "
+    "409 when this worker no longer holds the lease.",
+)
+def heartbeat(job_id: str, request: HeartbeatRequest, jobs: Jobs) -> HeartbeatResponse:
+    return jobs.heartbeat(job_id, request)
+
+
+@router.post("/{job_id}/complete", response_model=Job, summary="Mark the job succeeded with its result.")
+def complete_job(job_id: str, request: CompleteRequest, jobs: Jobs) -> Job:
+    return jobs.complete(job_id, request)
+
+
+@router.post("/{job_id}/fail", response_model=Job, summary="Mark the job failed (or re-queue it with retry).")
+def fail_job(job_id: str, request: FailRequest, jobs: Jobs) -> Job:
+    return jobs.fail(job_id, request)
+
+
+@router.post("/{job_id}/cancel", response_model=Job, summary="Cancel a queued or running job.")
+def cancel_job(job_id: str, jobs: Jobs) -> Job:
+    return jobs.cancel(job_id)

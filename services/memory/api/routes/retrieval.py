@@ -1,0 +1,29 @@
+"""Retrieval and retrieval-augmented batch construction (paper 4.3)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
+from services.memory.api.deps import Store
+from services.memory.retrieval import build_batches, retrieve
+
+router = APIRouter(prefix="/v1", tags=["retrieval"])
+
+
+@router.post(
+    "/retrieve",
+    response_model=RetrieveResponse,
+    summary="Top-k similar experiences per buffer for each query, with weights and sampling probabilities.",
+)
+def retrieve_experiences(request: RetrieveRequest, store: Store) -> RetrieveResponse:
+    return retrieve(store, request)
+
+
+@router.post(
+    "/batches",
+    response_model=BatchResponse,
+    summary="For each anchor: anchor + sample(R_s, n_success) + sample(R_f, n_failure), with full records.",
+)
+def batches(request: BatchRequest, store: Store) -> BatchResponse:
+    return build_batches(store, request)

@@ -1,0 +1,281 @@
+"""`expres bench memory`: insert throughput, retrieve latency (in-process, HTTP, numpy, FAISS flat) and
+the IVF index's latency and recall@5 against exact search, all on the same data in one run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from schemas.memory import ExperienceIn
+from services.memory.config import MemorySettings
+from services.memory.index import IvfIndex, RowFilter, RowMeta
+from services.memory.store import ExperienceStore
+
+ENCODER = "bench-encoder"
+K = 5
+_ACTIONS = np.zeros((8, 7), dtype=np.float32)
+
+
+def _percentiles(samples_s: list[float]) -> dict[str, float]:
+    values = np.asarray(samples_s) * 1000
+    return {"p50_ms": float(np.percentile(values, 50)), "p99_ms": float(np.percentile(values, 99))}
+
+
+def _time(call: Callable[[], Any], repeats: int) -> dict[str, float]:
+    call()  # warm-up
+    samples = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        call()
+        samples.append(time.perf_counter() - started)
+    return _percentiles(samples)
+
+
+def _unit(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
+    vectors = rng.standard_normal((n, dim), dtype=np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    return vectors
+
+
+def _items(vectors: np.ndarray, success: bool, offset: int) -> list[ExperienceIn]:
+    # model_construct: the benchmark feeds valid data and measures the store, not pydantic.
+    return [
+        ExperienceIn.model_construct(
+            embedding=vector,
+            encoder_id=ENCODER,
+            instruction="pick up the can",
+            instruction_tokens=[1, 2, 3],
+            task="can",
+            domain="target",
+            episode_id=f"ep{(offset + i) // 50}",
+            step_index=(offset + i) % 50,
+            action_chunk=_ACTIONS,
+            state=None,
+            success=success,
+            source="policy",
+        )
+        for i, vector in enumerate(vectors)
+    ]
+
+
+def bench_insert(dim: int, count: int, rng: np.random.Generator) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as directory:
+        settings = MemorySettings(
+            data_dir=Path(directory),
+            embedding_dim=dim,
+            success_capacity=count,
+            failure_capacity=count,
+            sqlite_synchronous="FULL",
+        )
+        store = ExperienceStore.open(settings)
+        vectors = _unit(rng, count, dim)
+        started = time.perf_counter()
+        for start in range(0, count, 64):
+            store.insert(_items(vectors[start : start + 64], bool(start % 128), start))
+        elapsed = time.perf_counter() - started
+        store.close()
+    return {"experiences": count, "batch": 64, "synchronous": "FULL", "experiences_per_s": count / elapsed}
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _serve(settings: MemorySettings, port: int) -> subprocess.Popen[bytes]:
+    env = {
+        **os.environ,
+        "EXPRES_DATA_DIR": str(settings.data_dir),
+        "EXPRES_EMBEDDING_DIM": str(settings.embedding_dim),
+        "EXPRES_SUCCESS_CAPACITY": str(settings.success_capacity),
+        "EXPRES_FAILURE_CAPACITY": str(settings.failure_capacity),
+        "EXPRES_LOG_LEVEL": "WARNING",
+    }
+    env.pop("EXPRES_API_KEY", None)
+    return subprocess.Popen(
+        [sys.executable, "-m", "clients.cli", "serve", "memory", "--port", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
+    import faiss
+    import httpx
+
+    from schemas.memory import RetrieveRequest
+    from services.memory.retrieval import retrieve
+
+    with tempfile.TemporaryDirectory() as directory:
+        settings = MemorySettings(
+            data_dir=Path(directory),
+            embedding_dim=dim,
+            success_capacity=size,
+            failure_capacity=size,
+            sqlite_synchronous="NORMAL",
+        )
+        store = ExperienceStore.open(settings)
+        matrices = {}
+        for buffer, success in (("success", True), ("failure", False)):
+            matrices[buffer] = _unit(rng, size, dim)
+            for start in range(0, size, 2000):
+                store.insert(_items(matrices[buffer][start : start + 2000], success, start))
+        query = _unit(rng, 1, dim)
+        row_filter = RowFilter()
+
+        def in_process_search() -> None:
+            for buffer in ("success", "failure"):
+                store.search(buffer, query, K, row_filter)
+
+        def numpy_brute_force() -> None:
+            for matrix in matrices.values():
+                scores = matrix @ query[0]
+                top = np.argpartition(-scores, min(K, size - 1))[:K]
+                top[np.argsort(-scores[top])]
+
+        flats = []
+        for matrix in matrices.values():
+            flat = faiss.IndexFlatIP(dim)
+            flat.add(matrix)
+            flats.append(flat)
+
+        def faiss_flat() -> None:
+            for flat in flats:
+                flat.search(query, K)
+
+        request = RetrieveRequest(queries=query.tolist(), encoder_id=ENCODER, k=K)
+        figures: dict[str, Any] = {
+            "N_per_buffer": size,
+            "in_process_search": _time(in_process_search, repeats),
+            "in_process_retrieve": _time(lambda: retrieve(store, request), repeats),
+            "numpy_brute_force": _time(numpy_brute_force, repeats),
+            "faiss_index_flat_ip": _time(faiss_flat, repeats),
+        }
+        store.close()
+        port = _free_port()
+        started = time.perf_counter()
+        process = _serve(settings, port)
+        try:
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+                while True:
+                    try:
+                        if client.get("/readyz").status_code == 200:
+                            break
+                    except httpx.HTTPError:
+                        pass
+                    if process.poll() is not None or time.perf_counter() - started > 600:
+                        raise RuntimeError("memory service did not start")
+                    time.sleep(0.05)
+                figures["service_start_s"] = time.perf_counter() - started
+                body = request.model_dump()
+                figures["http_retrieve"] = _time(
+                    lambda: client.post("/v1/retrieve", json=body).raise_for_status(), repeats
+                )
+        finally:
+            process.terminate()
+            process.wait(30)
+    search, brute = figures["in_process_search"]["p50_ms"], figures["numpy_brute_force"]["p50_ms"]
+    figures["search_over_numpy"] = search / brute
+    figures["http_over_in_process_search"] = figures["http_retrieve"]["p50_ms"] / search
+    return figures
+
+
+def bench_ivf(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
+    """Clustered data (as frames of episodes are): 1 center per 100 vectors plus noise."""
+    centers = _unit(rng, max(size // 100, 1), dim)
+    data = np.empty((size, dim), dtype=np.float32)
+    for start in range(0, size, 50_000):
+        stop = min(start + 50_000, size)
+        noisy = centers[rng.integers(0, len(centers), stop - start)] + 0.05 * rng.standard_normal(
+            (stop - start, dim), dtype=np.float32
+        )
+        data[start:stop] = noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
+    queries = centers[rng.integers(0, len(centers), repeats)] + 0.05 * rng.standard_normal(
+        (repeats, dim), dtype=np.float32
+    )
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+    exact = np.argpartition(-(queries @ data.T), K, axis=1)[:, :K]
+    nlist = int(4 * np.sqrt(size))
+    index = IvfIndex(dim, nlist=nlist, nprobe=8)
+    index.train_size = size  # train once on everything, as a restart would
+    started = time.perf_counter()
+    metas = [RowMeta("t", "d", "policy", "e", 0)] * size
+    index.add(list(range(size)), data, metas)
+    build_s = time.perf_counter() - started
+    del data
+    figures: dict[str, Any] = {"N": size, "nlist": nlist, "build_s": build_s, "by_nprobe": []}
+    for nprobe in (8, 16, 32):
+        index.nprobe = nprobe
+        samples, hits = [], 0
+        for row, query in enumerate(queries):
+            began = time.perf_counter()
+            _, ids = index.search(query[None, :], K, RowFilter())
+            samples.append(time.perf_counter() - began)
+            hits += len(set(ids[0].tolist()) & set(exact[row].tolist()))
+        figures["by_nprobe"].append(
+            {"nprobe": nprobe, "recall_at_5": hits / (K * len(queries)), **_percentiles(samples)}
+        )
+    return figures
+
+
+def _print_table(results: dict[str, Any]) -> None:
+    insert = results["insert"]
+    print(f"insert: {insert['experiences_per_s']:.0f} experiences/s (batches of 64, synchronous=FULL)")
+    print(f"\nretrieve top-{K} from both buffers, one query (ms, p50 / p99):")
+    print(
+        f"{'N/buffer':>9} {'search':>15} {'numpy':>15} {'faiss flat':>15} {'retrieve()':>15} {'HTTP':>15}"
+        f" {'search/numpy':>12} {'start s':>8}"
+    )
+    for row in results["retrieve"]:
+        cells = [
+            row[key]
+            for key in (
+                "in_process_search",
+                "numpy_brute_force",
+                "faiss_index_flat_ip",
+                "in_process_retrieve",
+                "http_retrieve",
+            )
+        ]
+        print(
+            f"{row['N_per_buffer']:>9} "
+            + " ".join(f"{c['p50_ms']:>7.3f}/{c['p99_ms']:<7.3f}" for c in cells)
+            + f" {row['search_over_numpy']:>12.2f} {row['service_start_s']:>8.1f}"
+        )
+    for ivf in results["ivf"]:
+        print(
+            f"\nIVF-Flat at N={ivf['N']} (nlist {ivf['nlist']}, built in {ivf['build_s']:.0f} s), one query:"
+        )
+        for entry in ivf["by_nprobe"]:
+            print(
+                f"  nprobe {entry['nprobe']:>3}: recall@5 {entry['recall_at_5']:.3f}, "
+                f"p50 {entry['p50_ms']:.2f} ms, p99 {entry['p99_ms']:.2f} ms"
+            )
+
+
+def run_benchmark(args: argparse.Namespace) -> int:
+    rng = np.random.default_rng(args.seed)
+    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    approx = [int(s) for s in args.approx_sizes.split(",") if s.strip()]
+    results: dict[str, Any] = {"dim": args.dim, "cpu_count": os.cpu_count()}
+    results["insert"] = bench_insert(args.dim, args.inserts, rng)
+    results["retrieve"] = [bench_retrieve(args.dim, size, args.queries, rng) for size in sizes]
+    results["ivf"] = [bench_ivf(args.dim, size, args.queries, rng) for size in approx]
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        _print_table(results)
+    return 0

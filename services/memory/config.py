@@ -1,0 +1,71 @@
+"""Settings of the memory service (`EXPRES_*` environment variables)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from schemas.memory import DEFAULT_EMBEDDING_DIM
+from services.common.settings import ServiceSettings
+
+MEMORY_PORT = 8001
+
+
+class MemorySettings(ServiceSettings):
+    port: int = Field(
+        default=MEMORY_PORT, ge=1, le=65535, description="Port `expres serve memory` listens on."
+    )
+    embedding_dim: int = Field(
+        default=DEFAULT_EMBEDDING_DIM,
+        ge=2,
+        le=65536,
+        description="Embedding dimension; fixed once a store exists.",
+    )
+    encoder_id: str | None = Field(
+        default=None, description="Accept only this encoder's embeddings; unset: the first insert fixes it."
+    )
+    embedding_dtype: Literal["float32", "float16"] = Field(
+        default="float32", description="Storage precision of embeddings in SQLite (search is always float32)."
+    )
+    success_capacity: int = Field(
+        default=50, ge=1, le=10_000_000, description="N_s, success buffer capacity (paper: 50)."
+    )
+    failure_capacity: int = Field(
+        default=50, ge=1, le=10_000_000, description="N_f, failure buffer capacity (paper: 50)."
+    )
+    decay_lambda: float = Field(
+        default=0.1, ge=0, description="lambda of w_i = exp(-lambda * dt_cycles) (paper: 0.1)."
+    )
+    archive_retention: int | None = Field(
+        default=None,
+        ge=0,
+        description="Keep at most this many archived experiences (oldest purged); unset: keep all.",
+    )
+    sqlite_synchronous: Literal["FULL", "NORMAL", "EXTRA"] = Field(
+        default="FULL",
+        description="SQLite `synchronous`; FULL makes every acknowledged write survive power loss.",
+    )
+    index_kind: Literal["exact", "ivf"] = Field(
+        default="exact",
+        description="`exact`: brute-force inner product; `ivf`: FAISS IVF-Flat for large buffers.",
+    )
+    ivf_nlist: int = Field(
+        default=1024, ge=1, description="IVF cells (trained once a buffer holds 40 per cell)."
+    )
+    ivf_nprobe: int = Field(
+        default=32, ge=1, description="IVF cells visited per query (recall/latency trade-off)."
+    )
+    max_adapter_bytes: int = Field(
+        default=512 * 1024 * 1024,
+        ge=1024,
+        description="Body-size limit of adapter uploads (other routes: max_request_bytes).",
+    )
+    job_max_attempts: int = Field(
+        default=3, ge=1, description="Claims (lease expiries) tolerated before a job fails."
+    )
+
+    @property
+    def memory_dir(self) -> Path:
+        return self.data_dir / "memory"

@@ -1,0 +1,317 @@
+"""In-memory vector indexes over one buffer: exact brute-force inner product, or FAISS IVF-Flat.
+
+Why not `faiss.IndexFlatIP` for exact search: measured on this 2-core machine, a single query over
+10^5 x 1024 took 38 ms in IndexFlatIP against 16 ms for one BLAS matrix-vector product (FAISS scans
+one query on one thread); `expres bench memory` prints both. The exact index is therefore a float32
+matrix searched with BLAS; FAISS provides the approximate index for large buffers.
+
+Rows are kept compact (a removed row is replaced by the last one), so the matrix never has holes; the
+order of rows means nothing: FIFO order is the id order kept in SQLite. These classes are not
+thread-safe: the store guards them with a readers-writer lock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SOURCE_CODES = {"demonstration": 0, "policy": 1}
+
+
+@dataclass(frozen=True)
+class RowMeta:
+    """What filters look at, kept beside each vector so filtering needs no database query."""
+
+    task: str
+    domain: str
+    source: str
+    episode_id: str
+    cycle: int
+
+
+@dataclass(frozen=True)
+class RowFilter:
+    task: str | None = None
+    domain: str | None = None
+    source: str | None = None
+    cycle: int | None = None
+    exclude_ids: frozenset[int] = field(default_factory=frozenset)
+    exclude_episode_ids: frozenset[str] = field(default_factory=frozenset)
+
+    def is_empty(self) -> bool:
+        return (
+            self.task is None
+            and self.domain is None
+            and self.source is None
+            and self.cycle is None
+            and not self.exclude_ids
+            and not self.exclude_episode_ids
+        )
+
+
+class _Interner:
+    """Strings to small ints, so a filter is one vectorised comparison."""
+
+    def __init__(self) -> None:
+        self.codes: dict[str, int] = {}
+
+    def code(self, value: str) -> int:
+        return self.codes.setdefault(value, len(self.codes))
+
+    def lookup(self, value: str) -> int:
+        return self.codes.get(value, -1)
+
+
+class RowTable:
+    """Ids and filter metadata of the rows, with id -> row lookup and compacting removal."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.ids = np.empty(0, dtype=np.int64)
+        self.cycles = np.empty(0, dtype=np.int32)
+        self.sources = np.empty(0, dtype=np.int8)
+        self.tasks = np.empty(0, dtype=np.int32)
+        self.domains = np.empty(0, dtype=np.int32)
+        self.episodes = np.empty(0, dtype=np.int32)
+        self.row_of: dict[int, int] = {}
+        self._task_codes = _Interner()
+        self._domain_codes = _Interner()
+        self._episode_codes = _Interner()
+
+    def _ensure(self, needed: int) -> None:
+        if needed <= len(self.ids):
+            return
+        size = max(needed, 2 * len(self.ids), 64)
+        for name in ("ids", "cycles", "sources", "tasks", "domains", "episodes"):
+            old = getattr(self, name)
+            grown = np.empty(size, dtype=old.dtype)
+            grown[: self.n] = old[: self.n]
+            setattr(self, name, grown)
+
+    def add(self, ids: Sequence[int], metas: Sequence[RowMeta]) -> np.ndarray:
+        """Appends the rows; returns their positions."""
+        count = len(ids)
+        self._ensure(self.n + count)
+        positions = np.arange(self.n, self.n + count)
+        for position, experience_id, meta in zip(positions, ids, metas, strict=True):
+            if experience_id in self.row_of:
+                raise ValueError(f"id {experience_id} is already in the index")
+            self.ids[position] = experience_id
+            self.cycles[position] = meta.cycle
+            self.sources[position] = SOURCE_CODES[meta.source]
+            self.tasks[position] = self._task_codes.code(meta.task)
+            self.domains[position] = self._domain_codes.code(meta.domain)
+            self.episodes[position] = self._episode_codes.code(meta.episode_id)
+            self.row_of[int(experience_id)] = int(position)
+        self.n += count
+        return positions
+
+    def remove(self, ids: Iterable[int]) -> list[tuple[int, int]]:
+        """Removes the rows of `ids` present; returns the (destination, source) row moves done to stay
+        compact, which vector storage must replay in order."""
+        moves: list[tuple[int, int]] = []
+        for experience_id in ids:
+            row = self.row_of.pop(int(experience_id), None)
+            if row is None:
+                continue
+            last = self.n - 1
+            if row != last:
+                for array in (self.ids, self.cycles, self.sources, self.tasks, self.domains, self.episodes):
+                    array[row] = array[last]
+                self.row_of[int(self.ids[row])] = row
+                moves.append((row, last))
+            self.n -= 1
+        return moves
+
+    def mask(self, row_filter: RowFilter) -> np.ndarray | None:
+        """Boolean mask of the rows passing the filter; None when the filter keeps everything."""
+        if row_filter.is_empty():
+            return None
+        keep = np.ones(self.n, dtype=bool)
+        if row_filter.task is not None:
+            keep &= self.tasks[: self.n] == self._task_codes.lookup(row_filter.task)
+        if row_filter.domain is not None:
+            keep &= self.domains[: self.n] == self._domain_codes.lookup(row_filter.domain)
+        if row_filter.source is not None:
+            keep &= self.sources[: self.n] == SOURCE_CODES[row_filter.source]
+        if row_filter.cycle is not None:
+            keep &= self.cycles[: self.n] == row_filter.cycle
+        for experience_id in row_filter.exclude_ids:
+            row = self.row_of.get(experience_id)
+            if row is not None:
+                keep[row] = False
+        if row_filter.exclude_episode_ids:
+            codes = [self._episode_codes.lookup(episode) for episode in row_filter.exclude_episode_ids]
+            keep &= ~np.isin(self.episodes[: self.n], codes)
+        return keep
+
+    def count(self, row_filter: RowFilter) -> int:
+        mask = self.mask(row_filter)
+        return self.n if mask is None else int(mask.sum())
+
+    def matching_ids(self, row_filter: RowFilter) -> np.ndarray:
+        """Ids passing the filter, in ascending order (deterministic for seeded sampling)."""
+        mask = self.mask(row_filter)
+        ids = self.ids[: self.n] if mask is None else self.ids[: self.n][mask]
+        return np.sort(ids)
+
+
+def _empty_hits(queries: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.empty((queries, 0), dtype=np.float32), np.empty((queries, 0), dtype=np.int64)
+
+
+def _top_k(similarities: np.ndarray, k: int) -> np.ndarray:
+    """Column indices of the k largest values per row, best first."""
+    if k < similarities.shape[1]:
+        part = np.argpartition(-similarities, k - 1, axis=1)[:, :k]
+    else:
+        part = np.broadcast_to(
+            np.arange(similarities.shape[1]), (similarities.shape[0], similarities.shape[1])
+        )
+    order = np.argsort(-np.take_along_axis(similarities, part, axis=1), axis=1, kind="stable")
+    return np.take_along_axis(part, order, axis=1)
+
+
+class ExactIndex:
+    """Brute-force inner product over a compact float32 matrix (exact top-k)."""
+
+    kind = "exact"
+
+    def __init__(self, dim: int) -> None:
+        self.dim = dim
+        self.rows = RowTable()
+        self._vectors = np.empty((0, dim), dtype=np.float32)
+
+    def __len__(self) -> int:
+        return self.rows.n
+
+    def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
+        positions = self.rows.add(ids, metas)
+        needed = self.rows.n
+        if needed > len(self._vectors):
+            grown = np.empty((max(needed, 2 * len(self._vectors), 64), self.dim), dtype=np.float32)
+            grown[: needed - len(ids)] = self._vectors[: needed - len(ids)]
+            self._vectors = grown
+        self._vectors[positions] = vectors
+
+    def remove(self, ids: Iterable[int]) -> None:
+        for destination, source in self.rows.remove(ids):
+            self._vectors[destination] = self._vectors[source]
+
+    def vectors_of(self, ids: Sequence[int]) -> np.ndarray:
+        return self._vectors[[self.rows.row_of[int(i)] for i in ids]]
+
+    def search(self, queries: np.ndarray, k: int, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
+        """(similarities, ids), each queries x min(k, matching rows), best first."""
+        n = self.rows.n
+        mask = self.rows.mask(row_filter)
+        candidates = n if mask is None else int(mask.sum())
+        k = min(k, candidates)
+        if k <= 0:
+            return _empty_hits(len(queries))
+        if mask is None:
+            similarities = queries @ self._vectors[:n].T
+            row_ids = self.rows.ids[:n]
+        elif candidates < n // 2:
+            # Few candidates: gathering them is cheaper than scoring every row.
+            rows = np.flatnonzero(mask)
+            similarities = queries @ self._vectors[rows].T
+            row_ids = self.rows.ids[rows]
+        else:
+            similarities = queries @ self._vectors[:n].T
+            similarities[:, ~mask] = -np.inf
+            row_ids = self.rows.ids[:n]
+        columns = _top_k(similarities, k)
+        return np.take_along_axis(similarities, columns, axis=1), row_ids[columns]
+
+
+class IvfIndex(ExactIndex):
+    """FAISS IVF-Flat (inner product) for large buffers; exact until it holds enough vectors to train.
+
+    Trained once, on the vectors present when the buffer first reaches 40 per cell; later inserts are
+    assigned to the trained cells (a store restart retrains on what is then present).
+    """
+
+    kind = "ivf"
+
+    def __init__(self, dim: int, nlist: int, nprobe: int) -> None:
+        super().__init__(dim)
+        self.nlist = nlist
+        self.nprobe = nprobe
+        self.train_size = 40 * nlist  # FAISS wants >= 39 training points per cell
+        self._ivf: object | None = None
+
+    @property
+    def trained(self) -> bool:
+        return self._ivf is not None
+
+    def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
+        if self._ivf is None:
+            super().add(ids, vectors, metas)
+            if self.rows.n >= self.train_size:
+                self._train()
+            return
+        self.rows.add(ids, metas)
+        self._ivf.add_with_ids(np.ascontiguousarray(vectors), np.asarray(ids, dtype=np.int64))  # type: ignore[attr-defined]
+
+    def _train(self) -> None:
+        import faiss
+
+        vectors = self._vectors[: self.rows.n]
+        quantizer = faiss.IndexFlatIP(self.dim)
+        ivf = faiss.IndexIVFFlat(quantizer, self.dim, self.nlist, faiss.METRIC_INNER_PRODUCT)
+        # 64 points per cell trains k-means well enough at a quarter of FAISS's default cost (256);
+        # a fixed seed keeps it repeatable.
+        sample = np.random.default_rng(0).permutation(len(vectors))[: 64 * self.nlist]
+        ivf.train(np.ascontiguousarray(vectors[np.sort(sample)]))
+        ivf.set_direct_map_type(faiss.DirectMap.Hashtable)  # type: ignore[attr-defined]  # needed to remove ids
+        ivf.add_with_ids(np.ascontiguousarray(vectors), self.rows.ids[: self.rows.n].copy())
+        self._ivf = ivf
+        self._vectors = np.empty((0, self.dim), dtype=np.float32)
+
+    def remove(self, ids: Iterable[int]) -> None:
+        if self._ivf is None:
+            super().remove(ids)
+            return
+        import faiss
+
+        present = [int(i) for i in ids if int(i) in self.rows.row_of]
+        self.rows.remove(present)
+        if present:
+            # The hashtable direct map accepts only an IDSelectorArray, which points into `doomed`.
+            doomed = np.asarray(present, dtype=np.int64)
+            self._ivf.remove_ids(faiss.IDSelectorArray(len(doomed), faiss.swig_ptr(doomed)))  # type: ignore[attr-defined]
+
+    def vectors_of(self, ids: Sequence[int]) -> np.ndarray:
+        if self._ivf is None:
+            return super().vectors_of(ids)
+        return np.stack([self._ivf.reconstruct(int(i)) for i in ids])  # type: ignore[attr-defined]
+
+    def search(self, queries: np.ndarray, k: int, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
+        if self._ivf is None:
+            return super().search(queries, k, row_filter)
+        import faiss
+
+        mask = self.rows.mask(row_filter)
+        candidates = self.rows.n if mask is None else int(mask.sum())
+        k = min(k, candidates)
+        if k <= 0:
+            return _empty_hits(len(queries))
+        params = faiss.SearchParametersIVF(nprobe=self.nprobe)  # type: ignore[call-arg]
+        # Held in a local as well: SWIG does not keep the selector alive through `params` alone.
+        selector = None if mask is None else faiss.IDSelectorBatch(self.rows.ids[: self.rows.n][mask])
+        if selector is not None:
+            params.sel = selector
+        similarities, ids = self._ivf.search(np.ascontiguousarray(queries), k, params=params)  # type: ignore[attr-defined]
+        # Fewer than k vectors in the probed cells come back as id -1; callers drop those.
+        return similarities, ids
+
+
+def make_index(kind: str, dim: int, nlist: int, nprobe: int) -> ExactIndex:
+    if kind == "exact":
+        return ExactIndex(dim)
+    if kind == "ivf":
+        return IvfIndex(dim, nlist, nprobe)
+    raise ValueError(f"index_kind: expected 'exact' or 'ivf', got {kind!r}")

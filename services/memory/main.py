@@ -1,0 +1,83 @@
+"""The memory service app: `create_app(settings)`; heavy state (SQLite, indexes) loads in `lifespan`."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Callable, Mapping
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from prometheus_client import Gauge
+from starlette.concurrency import run_in_threadpool
+
+from schemas.memory import BufferName
+from services.common.app import create_service_app
+from services.memory.adapters import AdapterRegistry
+from services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
+from services.memory.config import MemorySettings
+from services.memory.jobs import JobQueue
+from services.memory.store import BUFFERS, ExperienceStore
+
+SERVICE = "memory"
+VERSION = "0.1.0"
+
+DESCRIPTION = """
+Stores experiences (unit-norm frame embeddings of a frozen encoder, with instruction tokens, action
+chunks and the episode's outcome) in SQLite, keeps the paper's success and failure buffers (FIFO,
+archived on eviction), retrieves similar experiences and builds the retrieval-augmented batches of
+ExpReS (paper sections 4.1-4.3). It also holds the adaptation job queue and the adapter registry.
+"""
+
+
+def _open_state(app: FastAPI, settings: MemorySettings) -> None:
+    store = ExperienceStore.open(settings)
+    app.state.store = store
+    app.state.jobs = JobQueue(store.engine, default_max_attempts=settings.job_max_attempts)
+    app.state.adapters = AdapterRegistry(store.engine, settings.memory_dir / "adapters")
+
+
+def _buffer_size_reader(app: FastAPI, buffer: BufferName) -> Callable[[], float]:
+    def read() -> float:
+        store = app.state.store
+        return float(store.buffer_size(buffer)) if store is not None else 0.0
+
+    return read
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: MemorySettings = app.state.settings
+    # Rebuilding the indexes from SQLite can take seconds for large buffers: off the event loop.
+    await run_in_threadpool(_open_state, app, settings)
+    buffer_gauge = Gauge(
+        "expres_memory_buffer_experiences",
+        "Experiences in each buffer.",
+        ["buffer"],
+        registry=app.state.metrics.registry,
+    )
+    for buffer in BUFFERS:
+        buffer_gauge.labels(buffer).set_function(_buffer_size_reader(app, buffer))
+    try:
+        yield
+    finally:
+        store: ExperienceStore = app.state.store
+        app.state.store = app.state.jobs = app.state.adapters = None
+        store.close()
+
+
+def _readiness(app: FastAPI) -> Mapping[str, str]:
+    loaded = getattr(app.state, "store", None) is not None
+    return {"store": "ok" if loaded else "loading"}
+
+
+def create_app(settings: MemorySettings | None = None) -> FastAPI:
+    settings = settings or MemorySettings()
+    return create_service_app(
+        service=SERVICE,
+        version=VERSION,
+        settings=settings,
+        routers=[experiences.router, retrieval.router, cycles.router, jobs.router, adapters.router],
+        lifespan=lifespan,
+        readiness=_readiness,
+        description=DESCRIPTION,
+        body_limit_overrides={"/v1/adapters": settings.max_adapter_bytes},
+    )

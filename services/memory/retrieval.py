@@ -1,0 +1,234 @@
+"""Retrieval (paper 4.3) and retrieval-augmented batch construction over an `ExperienceStore`.
+
+Probabilities: p_i = max(sim_i, 0) * w_i / sum_j max(sim_j, 0) * w_j over the top-k of one buffer.
+A non-positive similarity means the experience points away from the query; it is not relevant context,
+so it gets probability 0. If every hit is non-positive, p_i falls back to w_i / sum_j w_j (recency
+only), so a non-empty buffer always yields samples.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.memory import (
+    AnchorBatch,
+    BatchRequest,
+    BatchResponse,
+    BufferHits,
+    BufferName,
+    Experience,
+    QueryResult,
+    RetrievalFilters,
+    RetrievedExperience,
+    RetrieveRequest,
+    RetrieveResponse,
+    SampledExperience,
+)
+from services.common.exceptions import InvalidInputError
+from services.memory.index import RowFilter
+from services.memory.store import ExperienceStore
+from services.memory.vectors import unit_embeddings
+
+
+def sampling_probabilities(similarities: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """p_i of the module docstring; `similarities` and `weights` are 1-D over one buffer's hits."""
+    if len(similarities) == 0:
+        return np.empty(0)
+    scores = np.maximum(similarities.astype(np.float64), 0.0) * weights
+    total = scores.sum()
+    if total > 0:
+        return scores / total
+    return weights / weights.sum()
+
+
+def draw(rng: np.random.Generator, probabilities: np.ndarray, n: int) -> np.ndarray:
+    """Indices of n draws by `probabilities`, without replacement while enough candidates have a
+    positive probability; beyond that each such candidate appears once and the rest are redrawn with
+    replacement, so a non-empty buffer always fills its n places."""
+    positive = int((probabilities > 0).sum())
+    if n == 0 or positive == 0:
+        return np.empty(0, dtype=np.int64)
+    if positive >= n:
+        return rng.choice(len(probabilities), size=n, replace=False, p=probabilities)
+    every = rng.permutation(np.flatnonzero(probabilities > 0))
+    extra = rng.choice(len(probabilities), size=n - positive, replace=True, p=probabilities)
+    return np.concatenate([every, extra])
+
+
+def row_filter(
+    filters: RetrievalFilters,
+    cycle: int | None = None,
+    exclude_ids: Sequence[int] = (),
+    exclude_episode_ids: Sequence[str] = (),
+) -> RowFilter:
+    return RowFilter(
+        task=filters.task,
+        domain=filters.domain,
+        source=filters.source,
+        cycle=cycle,
+        exclude_ids=frozenset(filters.exclude_ids) | frozenset(int(i) for i in exclude_ids),
+        exclude_episode_ids=frozenset(filters.exclude_episode_ids) | frozenset(exclude_episode_ids),
+    )
+
+
+def retrieve(store: ExperienceStore, request: RetrieveRequest) -> RetrieveResponse:
+    queries = store.query_vectors(request.queries, request.encoder_id, "queries.{index}")
+    filters = row_filter(request.filters)
+    per_buffer: dict[BufferName, list[BufferHits]] = {}
+    for buffer in dict.fromkeys(request.buffers):
+        found = store.search(buffer, queries, request.k, filters)
+        hits_per_query = []
+        for query in range(len(queries)):
+            keep = found.ids[query] >= 0
+            ids, similarities = found.ids[query][keep], found.similarities[query][keep]
+            weights = store.weights(found.cycles[query][keep])
+            probabilities = sampling_probabilities(similarities, weights)
+            hits_per_query.append((ids, similarities, weights, probabilities))
+        records = (
+            _records(store, [i for ids, *_ in hits_per_query for i in ids]) if request.include_records else {}
+        )
+        summaries = records or _records(
+            store, [i for ids, *_ in hits_per_query for i in ids], embeddings=False
+        )
+        per_buffer[buffer] = [
+            BufferHits(
+                k=found.k,
+                size=found.size,
+                hits=[
+                    RetrievedExperience(
+                        id=int(i),
+                        similarity=float(similarity),
+                        weight=float(weight),
+                        probability=float(probability),
+                        task=summaries[int(i)].task,
+                        domain=summaries[int(i)].domain,
+                        episode_id=summaries[int(i)].episode_id,
+                        step_index=summaries[int(i)].step_index,
+                        record=records.get(int(i)),
+                    )
+                    for i, similarity, weight, probability in zip(*hits, strict=True)
+                ],
+            )
+            for hits in hits_per_query
+        ]
+    results = [
+        QueryResult(**{buffer: hits[query] for buffer, hits in per_buffer.items()})
+        for query in range(len(queries))
+    ]
+    return RetrieveResponse(results=results, cycle=store.cycle)
+
+
+def _records(store: ExperienceStore, ids: Sequence[int], embeddings: bool = True) -> dict[int, Experience]:
+    unique = sorted({int(i) for i in ids})
+    return {record.id: record for record in store.get_many(unique, include_embedding=embeddings)}
+
+
+@dataclass
+class _Anchor:
+    vector: np.ndarray
+    record: Experience | None
+    episode_id: str
+
+
+@dataclass
+class _Draw:
+    experience_id: int
+    similarity: float | None
+    weight: float
+    probability: float
+
+
+def _anchors(store: ExperienceStore, request: BatchRequest) -> list[_Anchor]:
+    if not request.anchor_ids and not request.anchors:
+        raise InvalidInputError("anchor_ids", "give at least one anchor (anchor_ids or anchors)")
+    store.check_encoder([request.encoder_id], "encoder_id")
+    stored = store.get_many(request.anchor_ids, include_embedding=True, field="anchor_ids")
+    for position, record in enumerate(stored):
+        if record.encoder_id != request.encoder_id:
+            raise InvalidInputError(f"anchor_ids.{position}", f"encoded by {record.encoder_id!r}")
+    anchors = [_Anchor(np.asarray(r.embedding, dtype=np.float32), r, r.episode_id) for r in stored]
+    if request.anchors:
+        vectors = unit_embeddings(
+            [a.embedding for a in request.anchors], store.dim, "anchors.{index}.embedding"
+        )
+        anchors += [_Anchor(vectors[i], None, a.episode_id) for i, a in enumerate(request.anchors)]
+    return anchors
+
+
+def _draws_for(
+    store: ExperienceStore,
+    request: BatchRequest,
+    buffer: BufferName,
+    n: int,
+    anchor: _Anchor,
+    rng: np.random.Generator,
+    cycle: int | None,
+) -> list[_Draw]:
+    if n == 0:
+        return []
+    filters = row_filter(
+        request.filters,
+        cycle=cycle,
+        exclude_ids=[anchor.record.id] if anchor.record is not None else [],
+        exclude_episode_ids=[anchor.episode_id] if request.exclude_same_episode else [],
+    )
+    if request.retrieval:
+        found = store.search(buffer, anchor.vector[None, :], request.k, filters)
+        keep = found.ids[0] >= 0
+        ids, similarities = found.ids[0][keep], found.similarities[0][keep]
+        weights = store.weights(found.cycles[0][keep])
+        probabilities = sampling_probabilities(similarities, weights)
+        return [
+            _Draw(int(ids[j]), float(similarities[j]), float(weights[j]), float(probabilities[j]))
+            for j in draw(rng, probabilities, n)
+        ]
+    # Ablation -R: uniform over the whole (filtered) buffer, no similarity, no recency weighting.
+    ids, cycles = store.candidates(buffer, filters)
+    if len(ids) == 0:
+        return []
+    weights = store.weights(cycles)
+    uniform = np.full(len(ids), 1.0 / len(ids))
+    return [_Draw(int(ids[j]), None, float(weights[j]), float(uniform[j])) for j in draw(rng, uniform, n)]
+
+
+def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchResponse:
+    """For each anchor: itself + sample(R_s, n_success) + sample(R_f, n_failure) (paper 4.3)."""
+    anchors = _anchors(store, request)
+    seed = request.seed if request.seed is not None else secrets.randbelow(2**31)
+    # Ablation -E: only what was inserted in one cycle (the current one by default) is drawn.
+    cycle = (
+        None
+        if request.replay
+        else (request.replay_cycle if request.replay_cycle is not None else store.cycle)
+    )
+    drawn: list[tuple[list[_Draw], list[_Draw]]] = []
+    for position, anchor in enumerate(anchors):
+        rng = np.random.default_rng([seed, position])  # per anchor: adding anchors never reshuffles others
+        drawn.append(
+            (
+                _draws_for(store, request, "success", request.n_success, anchor, rng, cycle),
+                _draws_for(store, request, "failure", request.n_failure, anchor, rng, cycle),
+            )
+        )
+    records = _records(store, [d.experience_id for pair in drawn for group in pair for d in group])
+
+    def sampled(group: list[_Draw]) -> list[SampledExperience]:
+        return [
+            SampledExperience(
+                record=records[d.experience_id],
+                similarity=d.similarity,
+                weight=d.weight,
+                probability=d.probability,
+            )
+            for d in group
+        ]
+
+    batches = [
+        AnchorBatch(anchor=anchor.record, successes=sampled(successes), failures=sampled(failures))
+        for anchor, (successes, failures) in zip(anchors, drawn, strict=True)
+    ]
+    return BatchResponse(batches=batches, cycle=store.cycle, seed=seed)

@@ -1,0 +1,90 @@
+"""The adapter registry: PEFT files validated and stored, metadata, activation persisted."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import pytest
+
+from schemas.jobs import AdapterMetadata
+from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from services.memory.adapters import AdapterRegistry
+from services.memory.db import create_store_engine
+
+
+def safetensors_bytes() -> bytes:
+    header = json.dumps({"w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}).encode()
+    return struct.pack("<Q", len(header)) + header + struct.pack("<2f", 1.0, 2.0)
+
+
+def peft_files() -> dict[str, bytes]:
+    config = {"peft_type": "LORA", "r": 32, "target_modules": ["q_proj", "v_proj"]}
+    return {
+        "adapter_config.json": json.dumps(config).encode(),
+        "adapter_model.safetensors": safetensors_bytes(),
+    }
+
+
+METADATA = AdapterMetadata(job_id="job1", base_checkpoint_id="base-v1", encoder_id="enc", metrics={"bc": 0.2})
+
+
+@pytest.fixture
+def registry(tmp_path) -> AdapterRegistry:
+    return AdapterRegistry(create_store_engine(tmp_path / "db.sqlite3"), tmp_path / "adapters")
+
+
+def test_upload_lists_and_reads_back_files(registry):
+    adapter = registry.create(METADATA, peft_files())
+    assert adapter.base_checkpoint_id == "base-v1" and adapter.active is False
+    assert {f.name for f in adapter.files} == {"adapter_config.json", "adapter_model.safetensors"}
+    assert registry.file_path(adapter.id, "adapter_model.safetensors").read_bytes() == safetensors_bytes()
+    assert [a.id for a in registry.list()] == [adapter.id]
+    with pytest.raises(NotFoundError):
+        registry.file_path(adapter.id, "other.bin")
+
+
+@pytest.mark.parametrize(
+    ("files", "field"),
+    [
+        ({"adapter_config.json": b"{}"}, "files.adapter_model.safetensors"),
+        ({**peft_files(), "adapter_config.json": b"not json"}, "files.adapter_config.json"),
+        ({**peft_files(), "adapter_config.json": b"[1]"}, "files.adapter_config.json"),
+        ({**peft_files(), "adapter_model.safetensors": b"\x00" * 4}, "files.adapter_model.safetensors"),
+        (
+            {**peft_files(), "adapter_model.safetensors": struct.pack("<Q", 999) + b"{}"},
+            "files.adapter_model.safetensors",
+        ),
+        ({**peft_files(), "../escape": b"x"}, "files.../escape"),
+    ],
+)
+def test_invalid_uploads_name_the_file(registry, files, field):
+    with pytest.raises(InvalidInputError) as raised:
+        registry.create(METADATA, files)
+    assert raised.value.field == field
+    assert registry.list() == []
+
+
+def test_activation_is_persisted_across_restarts(tmp_path):
+    engine = create_store_engine(tmp_path / "db.sqlite3")
+    registry = AdapterRegistry(engine, tmp_path / "adapters")
+    adapter = registry.create(METADATA, peft_files())
+    assert registry.active().adapter is None
+    assert registry.activate(adapter.id).adapter.id == adapter.id
+    engine.dispose()
+    restarted = AdapterRegistry(create_store_engine(tmp_path / "db.sqlite3"), tmp_path / "adapters")
+    active = restarted.active()
+    assert active.adapter.id == adapter.id and active.adapter.active and active.activated_at is not None
+    with pytest.raises(ConflictError, match="active"):
+        restarted.delete(adapter.id)
+    assert restarted.deactivate().adapter is None
+    restarted.delete(adapter.id)
+    assert not (tmp_path / "adapters" / adapter.id).exists()
+    with pytest.raises(NotFoundError):
+        restarted.activate(adapter.id)
+
+
+def test_orphan_directories_are_removed_at_start(tmp_path):
+    (tmp_path / "adapters" / ".staging-dead").mkdir(parents=True)
+    AdapterRegistry(create_store_engine(tmp_path / "db.sqlite3"), tmp_path / "adapters")
+    assert list((tmp_path / "adapters").iterdir()) == []

@@ -1,0 +1,194 @@
+"""Sampling probabilities, the sampling distribution, batch construction and its ablation switches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schemas.memory import BatchRequest, RetrieveRequest
+from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from services.memory.retrieval import build_batches, draw, retrieve, sampling_probabilities
+from tests.memory.conftest import DIM, ENCODER, basis
+
+
+def test_probabilities_follow_similarity_times_weight():
+    p = sampling_probabilities(np.asarray([0.9, 0.5, 0.2]), np.asarray([1.0, 1.0, 0.5]))
+    expected = np.asarray([0.9, 0.5, 0.1]) / 1.5
+    assert p == pytest.approx(expected)
+
+
+def test_non_positive_similarities_get_zero_and_all_non_positive_fall_back_to_weights():
+    p = sampling_probabilities(np.asarray([0.5, -0.3, 0.0]), np.ones(3))
+    assert p.tolist() == [1.0, 0.0, 0.0]
+    fallback = sampling_probabilities(np.asarray([-0.5, -0.1]), np.asarray([1.0, 3.0]))
+    assert fallback == pytest.approx([0.25, 0.75])
+
+
+def test_draw_frequencies_match_probabilities():
+    # A chi-square goodness-of-fit test at a fixed seed: 20,000 single draws from 4 candidates.
+    p = np.asarray([0.5, 0.3, 0.15, 0.05])
+    rng = np.random.default_rng(7)
+    counts = np.bincount([draw(rng, p, 1)[0] for _ in range(20_000)], minlength=4)
+    expected = p * 20_000
+    chi_square = float(((counts - expected) ** 2 / expected).sum())
+    assert chi_square < 16.27  # 99.9% quantile with 3 degrees of freedom
+
+
+def test_draw_without_replacement_then_fills_with_replacement():
+    rng = np.random.default_rng(0)
+    assert sorted(draw(rng, np.asarray([0.2, 0.3, 0.5]), 3).tolist()) == [0, 1, 2]
+    short = draw(rng, np.asarray([0.6, 0.4, 0.0]), 3)
+    assert len(short) == 3 and set(short.tolist()) == {0, 1}  # the zero-probability one never drawn
+    assert draw(rng, np.empty(0), 3).size == 0
+
+
+def _fill(store, make_item, successes=20, failures=20, **labels):
+    rng = np.random.default_rng(11)
+    s = store.insert(
+        [make_item(rng.normal(size=DIM).tolist(), success=True, **labels) for _ in range(successes)]
+    )
+    f = store.insert(
+        [make_item(rng.normal(size=DIM).tolist(), success=False, **labels) for _ in range(failures)]
+    )
+    return s.ids, f.ids
+
+
+def test_retrieve_returns_k_hits_per_buffer_with_probabilities(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    _fill(store, make_item)
+    response = retrieve(store, RetrieveRequest(queries=[basis(0), basis(1)], encoder_id=ENCODER))
+    assert len(response.results) == 2
+    hits = response.results[0].success
+    assert hits.k == 2 and hits.size == 20  # min(5, 20 // 10)
+    assert [h.similarity for h in hits.hits] == sorted((h.similarity for h in hits.hits), reverse=True)
+    assert sum(h.probability for h in hits.hits) == pytest.approx(1.0)
+    only_failures = retrieve(
+        store,
+        RetrieveRequest(
+            queries=[basis(0)], encoder_id=ENCODER, buffers=["failure"], k=3, include_records=True
+        ),
+    )
+    assert only_failures.results[0].success is None
+    assert all(h.record is not None and not h.record.success for h in only_failures.results[0].failure.hits)
+
+
+def test_retrieve_refuses_another_encoder_and_bad_queries(make_store, make_item):
+    store = make_store()
+    _fill(store, make_item, 2, 2)
+    with pytest.raises(ConflictError):
+        retrieve(store, RetrieveRequest(queries=[basis(0)], encoder_id="other"))
+    with pytest.raises(InvalidInputError) as raised:
+        retrieve(store, RetrieveRequest(queries=[basis(0), [0.0] * DIM], encoder_id=ENCODER))
+    assert raised.value.field == "queries.1"
+
+
+def test_batches_hold_anchor_three_successes_two_failures(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    successes, _ = _fill(store, make_item)
+    response = build_batches(store, BatchRequest(encoder_id=ENCODER, anchor_ids=successes[:2], k=5, seed=3))
+    assert len(response.batches) == 2
+    batch = response.batches[0]
+    assert batch.anchor.id == successes[0]
+    assert len(batch.successes) == 3 and len(batch.failures) == 2
+    assert all(s.record.success for s in batch.successes) and not any(
+        f.record.success for f in batch.failures
+    )
+    assert successes[0] not in [s.record.id for s in batch.successes]  # never its own neighbour
+    assert len({s.record.id for s in batch.successes}) == 3  # k >= n: without replacement
+    assert batch.successes[0].record.embedding is not None and batch.successes[0].record.action_chunk
+
+
+def test_batches_are_deterministic_given_a_seed(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    successes, _ = _fill(store, make_item)
+
+    def ids(seed):
+        response = build_batches(
+            store, BatchRequest(encoder_id=ENCODER, anchor_ids=successes[:4], k=8, seed=seed)
+        )
+        return [[s.record.id for s in b.successes + b.failures] for b in response.batches]
+
+    assert ids(5) == ids(5)
+    assert any(ids(5) != ids(seed) for seed in range(6, 12))
+
+
+def test_retrieval_draws_only_from_the_top_k(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    _fill(store, make_item)
+    anchor = {
+        "embedding": basis(0),
+        "instruction": "x",
+        "instruction_tokens": [],
+        "task": "mug",
+        "domain": "target",
+        "episode_id": "new",
+        "step_index": 0,
+        "action_chunk": [[0.0] * 7],
+        "success": True,
+    }
+    top = retrieve(store, RetrieveRequest(queries=[basis(0)], encoder_id=ENCODER, k=4, buffers=["success"]))
+    allowed = {h.id for h in top.results[0].success.hits}
+    for seed in range(20):
+        batch = build_batches(
+            store, BatchRequest(encoder_id=ENCODER, anchors=[anchor], k=4, seed=seed)
+        ).batches[0]
+        assert batch.anchor is None
+        assert {s.record.id for s in batch.successes} <= allowed
+
+
+def test_retrieval_off_samples_uniformly_from_the_whole_buffer(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    successes, _ = _fill(store, make_item)
+    seen = set()
+    for seed in range(60):
+        request = BatchRequest(encoder_id=ENCODER, anchor_ids=[successes[0]], k=2, retrieval=False, seed=seed)
+        batch = build_batches(store, request).batches[0]
+        assert all(s.similarity is None and s.probability == pytest.approx(1 / 19) for s in batch.successes)
+        seen |= {s.record.id for s in batch.successes}
+    assert len(seen) > 15  # far beyond the top-2 that retrieval would allow
+
+
+def test_replay_off_draws_only_the_current_cycle(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    old_successes, _ = _fill(store, make_item)
+    store.advance_cycle()
+    new_successes, new_failures = _fill(store, make_item, 6, 6)
+    for seed in range(10):
+        request = BatchRequest(
+            encoder_id=ENCODER, anchor_ids=[new_successes[0]], replay=False, k=5, seed=seed
+        )
+        batch = build_batches(store, request).batches[0]
+        assert {s.record.id for s in batch.successes} <= set(new_successes)
+        assert {f.record.id for f in batch.failures} <= set(new_failures)
+        assert all(s.record.cycle == 1 for s in batch.successes + batch.failures)
+    older = BatchRequest(
+        encoder_id=ENCODER, anchor_ids=[new_successes[0]], replay=False, replay_cycle=0, k=5, seed=0
+    )
+    assert {s.record.id for s in build_batches(store, older).batches[0].successes} <= set(old_successes)
+
+
+def test_exclude_same_episode(make_store, make_item):
+    store = make_store(success_capacity=50)
+    first = store.insert([make_item(basis(0), episode_id="a"), make_item(basis(0), episode_id="a")]).ids
+    store.insert([make_item(basis(1), episode_id="b")])
+    request = BatchRequest(
+        encoder_id=ENCODER, anchor_ids=[first[0]], n_failure=0, exclude_same_episode=True, seed=0
+    )
+    batch = build_batches(store, request).batches[0]
+    assert {s.record.episode_id for s in batch.successes} == {"b"}
+
+
+def test_batch_errors_name_the_field(make_store, make_item):
+    store = make_store()
+    _fill(store, make_item, 2, 2)
+    with pytest.raises(InvalidInputError, match="anchor_ids"):
+        build_batches(store, BatchRequest(encoder_id=ENCODER))
+    with pytest.raises(NotFoundError, match="anchor_ids"):
+        build_batches(store, BatchRequest(encoder_id=ENCODER, anchor_ids=[999]))
+
+
+def test_empty_buffer_gives_empty_samples(make_store, make_item):
+    store = make_store()
+    ids = store.insert([make_item(success=True)]).ids
+    batch = build_batches(store, BatchRequest(encoder_id=ENCODER, anchor_ids=ids, seed=0)).batches[0]
+    assert batch.successes == [] and batch.failures == []
