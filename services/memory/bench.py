@@ -24,7 +24,7 @@ from services.memory.store import ExperienceStore
 
 ENCODER = "bench-encoder"
 K = 5
-_ACTIONS = np.zeros((8, 7), dtype=np.float32)
+_ACTIONS: list[list[float]] = [[0.0] * 7 for _ in range(8)]
 
 
 def _percentiles(samples_s: list[float]) -> dict[str, float]:

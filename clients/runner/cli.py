@@ -1,0 +1,97 @@
+"""`expres experiment`: argparse only at import; the handler imports the simulator and SDK when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+DEFAULT_INFERENCE_URL = "http://127.0.0.1:8000"
+DEFAULT_MEMORY_URL = "http://127.0.0.1:8001"
+
+
+def register(tree: Any) -> None:
+    parser = tree.command(
+        "experiment",
+        "reproduce the paper's tables through the services: base vs each adaptation method, "
+        "in-distribution, OOD and source (reports/<run-id>/)",
+        _run,
+    )
+    scale = parser.add_argument_group("scale")
+    scale.add_argument("--quick", action="store_true", help="one seed, fewer episodes (<= 15 min on 2 CPU cores)")
+    scale.add_argument("--seeds", type=int, default=None, help="experiment seeds (default 3; quick: 1; paper: 5)")
+    scale.add_argument("--sweep", choices=("beta", "k"), default=None, help="sensitivity sweep of `full` instead of the ablations")
+    scale.add_argument("--tasks", default=None, help="comma-separated subset of the five tasks")
+    scale.add_argument("--methods", default=None, help="comma-separated subset of naive,no_replay,no_retrieval,no_contrastive,full")
+    for flag, name in (("--source-demos", "source_demos_per_task"), ("--demos", "target_demos"),
+                       ("--attempts", "attempts_per_task"), ("--eval-in", "eval_in_distribution"),
+                       ("--eval-ood", "eval_ood"), ("--eval-source", "eval_source"),
+                       ("--probes", "retrieval_probes_per_task")):
+        scale.add_argument(flag, dest=name, type=int, default=None, help=f"override the preset's {name}")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
+                        help='adaptation hyper-parameter for every job, e.g. --override epochs=1 (repeatable)')
+    parser.add_argument("--replan-every", type=int, default=4, help="receding horizon: re-query every r steps")
+    parser.add_argument("--run-id", default=None, help="reports/<run-id>/; an existing run with this id is resumed")
+    parser.add_argument("--reports-dir", type=Path, default=Path("reports"))
+    parser.add_argument("--state-dir", type=Path, default=Path("runs"), help="service state of a stack started for the run")
+    parser.add_argument("--inference-url", default=os.environ.get("EXPRES_INFERENCE_URL", DEFAULT_INFERENCE_URL))
+    parser.add_argument("--memory-url", default=os.environ.get("EXPRES_MEMORY_URL", DEFAULT_MEMORY_URL))
+    parser.add_argument("--api-key", default=os.environ.get("EXPRES_API_KEY"), help="bearer token (EXPRES_API_KEY)")
+    parser.add_argument("--services", choices=("auto", "never", "always"), default="auto",
+                        help="auto: use running services, else start them for the run; never: only running ones; "
+                        "always: start a private stack (free ports)")
+    parser.add_argument("--videos", type=int, default=None, help="rollout videos per evaluated model (first tasks)")
+    parser.add_argument("--adaptation-timeout", type=float, default=900.0, help="seconds to wait for one adaptation")
+    parser.add_argument("--report-only", action="store_true", help="rewrite results.md and figures from results.json")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _overrides(pairs: list[str]) -> dict[str, Any]:
+    values: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, raw = pair.partition("=")
+        if not sep or not name:
+            raise SystemExit(f"--override expects KEY=VALUE, got {pair!r}")
+        try:
+            values[name] = json.loads(raw)
+        except json.JSONDecodeError:
+            values[name] = raw
+    return values
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    import dataclasses
+
+    from clients.runner.config import preset
+
+    changes: dict[str, Any] = {"replan_every": args.replan_every, "adaptation_timeout_s": args.adaptation_timeout,
+                               "overrides": _overrides(args.override), "sweep": args.sweep}
+    if args.seeds is not None:
+        changes["seeds"] = args.seeds
+    if args.tasks:
+        changes["tasks"] = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if args.methods:
+        changes["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if args.videos is not None:
+        changes["videos"] = args.videos
+    config = preset("quick" if args.quick else "full", **changes)
+    counts = {f.name: getattr(args, f.name) for f in dataclasses.fields(config.counts) if getattr(args, f.name) is not None}
+    if counts:
+        config = dataclasses.replace(config, counts=dataclasses.replace(config.counts, **counts))
+    return config
+
+
+def _run(args: argparse.Namespace) -> int:
+    from clients.runner.run import report_only, run_experiment
+
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        raise SystemExit(f"expres experiment: {exc}") from exc
+    if args.report_only:
+        if not args.run_id:
+            raise SystemExit("--report-only needs --run-id")
+        return report_only(args.reports_dir / args.run_id)
+    return run_experiment(config, args)

@@ -1,0 +1,180 @@
+"""What an experiment run does: tasks, domains, episode counts, methods, sweeps; the quick and full presets.
+
+The episode counts are the knobs that decide both the statistical power and the duration. `quick` is
+sized so that one seed finishes in <= 15 minutes on a 2-core CPU machine, service start-up included;
+`full` follows the paper's protocol in form (12 demonstrations, in-distribution and OOD trials per task)
+at counts a CPU run can afford. See `docs` in `results.md`: the counts are printed with every report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+TASKS: tuple[str, ...] = (
+    "place_mug_in_bowl",
+    "stack_bowls",
+    "push_bowl_to_glass",
+    "knock_over_can",
+    "move_can_next_to_can",
+)
+# Paper Table 3: each task's out-of-distribution variant of the deployment environment.
+OOD_DOMAIN: dict[str, str] = {
+    "place_mug_in_bowl": "ood_background",
+    "stack_bowls": "ood_objects",
+    "push_bowl_to_glass": "ood_reflective",
+    "knock_over_can": "ood_size",
+    "move_can_next_to_can": "ood_appearance",
+}
+TASK_LABELS: dict[str, tuple[str, str]] = {  # (in-distribution row, OOD row) of the paper's table
+    "place_mug_in_bowl": ("Place white mug in bowl", "Place mug (new bg)"),
+    "stack_bowls": ("Stack all bowls", "Stack bowls (unseen)"),
+    "push_bowl_to_glass": ("Push bowl near glass", "Push bowl (new bg)"),
+    "knock_over_can": ("Knock pringles can", "Knock can (diff size)"),
+    "move_can_next_to_can": ("Move 7UP next to Pepsi", "Move Diet 7UP"),
+}
+SOURCE_DOMAIN = "source"
+TARGET_DOMAIN = "target"
+
+Split = Literal["in_distribution", "ood", "source"]
+SPLITS: tuple[Split, ...] = ("in_distribution", "ood", "source")
+BASE = "base"
+# Ablations first, the full method last, as in the paper's tables.
+METHODS: tuple[str, ...] = ("naive", "no_replay", "no_retrieval", "no_contrastive", "full")
+METHOD_LABELS: dict[str, str] = {
+    "base": "Base (no adaptation)",
+    "naive": "Naive LoRA FT (-CRE)",
+    "no_replay": "ExpReS (-E)",
+    "no_retrieval": "ExpReS (-R)",
+    "no_contrastive": "ExpReS (-C)",
+    "full": "ExpReS (full)",
+}
+SweepName = Literal["beta", "k"]
+# Paper Table 2 grids, and the adaptation setting each one overrides.
+SWEEP_VALUES: dict[str, tuple[float, ...]] = {"beta": (0.5, 0.75, 1.0, 1.25, 1.5), "k": (1, 3, 5, 7, 10)}
+SWEEP_OVERRIDE: dict[str, str] = {"beta": "threshold", "k": "k"}
+
+
+@dataclass(frozen=True)
+class EpisodeCounts:
+    source_demos_per_task: int  # step 0: the replay buffer's prior tasks (source domain)
+    target_demos: int  # step 2: expert demonstrations in the target domain, spread over the tasks
+    attempts_per_task: int  # step 2: the base robot's own tries in target, reported as outcomes
+    eval_in_distribution: int  # per task, target domain
+    eval_ood: int  # per task, its paired OOD domain
+    eval_source: int  # per task, source domain (forgetting)
+    retrieval_probes_per_task: int  # OOD episodes stored briefly to measure retrieval quality
+
+
+QUICK_COUNTS = EpisodeCounts(
+    source_demos_per_task=2, target_demos=12, attempts_per_task=2,
+    eval_in_distribution=4, eval_ood=2, eval_source=2, retrieval_probes_per_task=1,
+)
+FULL_COUNTS = EpisodeCounts(
+    source_demos_per_task=4, target_demos=12, attempts_per_task=4,
+    eval_in_distribution=20, eval_ood=10, eval_source=6, retrieval_probes_per_task=2,
+)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    counts: EpisodeCounts = FULL_COUNTS
+    seeds: int = 3
+    tasks: tuple[str, ...] = TASKS
+    methods: tuple[str, ...] = METHODS
+    sweep: SweepName | None = None
+    replan_every: int = 4
+    image_size: int = 224
+    demo_frame_every: int = 4  # demonstration frames posted at the runtime's query cadence
+    overrides: dict[str, Any] = field(default_factory=dict)  # adaptation hyper-parameters for every job
+    adaptation_timeout_s: float = 900.0
+    videos: int = 2  # rollout videos per evaluated model (first in-distribution episodes)
+    preset: str = "full"
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.tasks) - set(TASKS))
+        if unknown or not self.tasks:
+            raise ValueError(f"tasks must be some of {list(TASKS)}, got {list(self.tasks)}")
+        bad = sorted(set(self.methods) - set(METHODS))
+        if bad:
+            raise ValueError(f"methods must be some of {list(METHODS)}, got {bad}")
+        if self.seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if self.sweep is not None and self.sweep not in SWEEP_VALUES:
+            raise ValueError(f"sweep must be one of {list(SWEEP_VALUES)}, got {self.sweep!r}")
+        if self.replan_every < 1:
+            raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
+        for name, value in dataclasses.asdict(self.counts).items():
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if self.counts.eval_in_distribution < 1:
+            raise ValueError("eval_in_distribution must be >= 1")
+
+    @property
+    def models(self) -> tuple[str, ...]:
+        """Everything evaluated: the base policy, then one adapted model per method or sweep value."""
+        return (BASE, *self.adapted_models)
+
+    @property
+    def adapted_models(self) -> tuple[str, ...]:
+        if self.sweep is None:
+            return self.methods
+        return tuple(sweep_model(self.sweep, value) for value in SWEEP_VALUES[self.sweep])
+
+    def adaptation_of(self, model: str) -> tuple[str, dict[str, Any]]:
+        """(method, overrides) of an adapted model."""
+        if "=" in model:
+            name, value = model.split("=", 1)
+            number = float(value)
+            typed: float | int = int(number) if name == "k" else number
+            return "full", {**self.overrides, SWEEP_OVERRIDE[name]: typed}
+        return model, dict(self.overrides)
+
+    def eval_splits(self, model: str) -> tuple[Split, ...]:
+        """Sweeps measure in-distribution and OOD only (the paper's sensitivity table)."""
+        return ("in_distribution", "ood") if self.sweep is not None and model != BASE else SPLITS
+
+    def eval_count(self, split: Split) -> int:
+        return {
+            "in_distribution": self.counts.eval_in_distribution,
+            "ood": self.counts.eval_ood,
+            "source": self.counts.eval_source,
+        }[split]
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["tasks"] = list(self.tasks)
+        data["methods"] = list(self.methods)
+        return data
+
+    def fingerprint(self) -> str:
+        """Identifies what the recorded units mean: a resumed run must have the same one."""
+        data = self.to_dict()
+        data.pop("adaptation_timeout_s")
+        data.pop("videos")
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def sweep_model(sweep: str, value: float) -> str:
+    return f"{sweep}={value:g}"
+
+
+def domain_of(task: str, split: Split) -> str:
+    if split == "in_distribution":
+        return TARGET_DOMAIN
+    if split == "ood":
+        return OOD_DOMAIN[task]
+    return SOURCE_DOMAIN
+
+
+def preset(name: Literal["quick", "full"], **changes: Any) -> ExperimentConfig:
+    if name not in ("quick", "full"):
+        raise ValueError(f"preset must be 'quick' or 'full', got {name!r}")
+    values: dict[str, Any] = (
+        {"counts": QUICK_COUNTS, "seeds": 1, "videos": 1} if name == "quick" else {"counts": FULL_COUNTS}
+    )
+    values.update(changes)
+    return ExperimentConfig(preset=name, **values)

@@ -1,0 +1,108 @@
+"""Episodes of an experiment: expert demonstrations posted to the service, and policy rollouts through
+the robot runtime. Environments are kept per (task, domain) for the whole run (a domain switch that
+changes the scene's structure recompiles the model, so reusing them saves a compile per episode)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.runtime import EpisodeRecord, RobotRuntime, client_act, client_report, subsample_steps
+
+DEMO_RETRIES = 3  # expert seeds tried (i, i + 100, i + 200) before a demonstration is given up
+RETRY_STRIDE = 100
+
+
+class EnvPool:
+    """One simulator env per (task, domain), created on first use and closed together."""
+
+    def __init__(self, image_size: int) -> None:
+        self.image_size = image_size
+        self._envs: dict[tuple[str, str], Any] = {}
+
+    def get(self, task: str, domain: str) -> Any:
+        key = (task, domain)
+        if key not in self._envs:
+            from clients.sim import make_env
+
+            self._envs[key] = make_env(task=task, domain=domain, image_size=self.image_size)
+        return self._envs[key]
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+@dataclass
+class DemoResult:
+    episode_id: str
+    task: str
+    domain: str
+    env_seed: int
+    success: bool
+    steps: int
+    experiences: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def post_demonstration(
+    client: Any, pool: EnvPool, task: str, domain: str, env_seed: int, episode_id: str, frame_every: int
+) -> DemoResult:
+    """Runs the scripted expert from `env_seed` (retrying a failed one on the next seeds of its block)
+    and posts the successful demonstration: frames and states every `frame_every` steps, every action."""
+    from clients.sim import run_expert_episode
+
+    env = pool.get(task, domain)
+    demo: dict[str, Any] = {}
+    seed = env_seed
+    for attempt in range(DEMO_RETRIES):
+        seed = env_seed + attempt * RETRY_STRIDE
+        demo = run_expert_episode(task, domain, seed, image_size=pool.image_size, env=env)
+        if demo["success"]:
+            break
+    steps = len(demo["actions"])
+    if not demo["success"]:
+        return DemoResult(episode_id, task, domain, seed, False, steps, 0)
+    indices = list(subsample_steps(steps, frame_every))
+    answer = client.post_demonstration(
+        instruction=demo["instruction"],
+        task=task,
+        domain=domain,
+        frames=[demo["images"][i] for i in indices],
+        actions=np.asarray(demo["actions"], dtype=np.float32),
+        step_indices=indices,
+        states=np.asarray(demo["states"], dtype=np.float32)[indices],
+        episode_id=episode_id,
+    )
+    return DemoResult(episode_id, task, domain, seed, True, steps, len(answer.experience_ids))
+
+
+def rollout(
+    client: Any,
+    pool: EnvPool,
+    task: str,
+    domain: str,
+    env_seed: int,
+    episode_id: str,
+    replan_every: int,
+    store: bool,
+    record_frames: bool = False,
+) -> EpisodeRecord:
+    """One policy episode through the inference service; `store` reports its outcome (memory write)."""
+    runtime = RobotRuntime(client_act(client), replan_every=replan_every)
+    return runtime.run_episode(
+        pool.get(task, domain), episode_id, seed=env_seed, report=client_report(client) if store else None,
+        store=store, record_frames=record_frames,
+    )
+
+
+def save_video(frames: list[np.ndarray], path: Path) -> Path:
+    from clients.sim import write_video
+
+    return Path(write_video(frames, path))

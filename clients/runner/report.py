@@ -1,0 +1,233 @@
+"""results.md from a results dict: the paper's tables in form, from what was measured.
+
+`render_markdown(results)` is a pure function; `write_report(results, out_dir)` writes results.md and
+the figures (`clients.runner.figures`) next to it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from clients.runner import stats
+from clients.runner.config import METHOD_LABELS, OOD_DOMAIN, SPLITS, TASK_LABELS
+
+SPLIT_TITLES = {
+    "in_distribution": "In-Distribution Tasks (target domain)",
+    "ood": "Out-of-Distribution Tasks (paired OOD domain)",
+    "source": "Source domain (forgetting: the pre-training environment)",
+}
+SPLIT_SHORT = {"in_distribution": "In-dist", "ood": "OOD", "source": "Source"}
+
+
+def label(model: str) -> str:
+    return METHOD_LABELS.get(model, model)
+
+
+def _task_row_label(task: str, split: str) -> str:
+    names = TASK_LABELS.get(task)
+    if names is None:
+        return task
+    if split == "in_distribution":
+        return names[0]
+    if split == "ood":
+        return names[1]
+    return f"{names[0]} (source)"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
+
+
+def _bold_best(cells: list[str], rates: list[float | None]) -> list[str]:
+    known = [r for r in rates if r is not None]
+    if not known:
+        return cells
+    best = max(known)
+    return [f"**{c}**" if r is not None and r == best else c for c, r in zip(cells, rates, strict=True)]
+
+
+def counts_table(results: Mapping[str, Any], split: str) -> list[str]:
+    """Paper Table 3 in form: per task x/N for every model (summed over seeds), total and rate."""
+    rollouts = [r for r in results.get("rollouts", []) if r["split"] == split]
+    models = [m for m in stats.models_of(results) if stats.select(rollouts, model=m)]
+    if not models:
+        return []
+    header = ["Task", "Trials", *(label(m) for m in models)]
+    rows: list[list[str]] = []
+    for task in stats.tasks_of(results):
+        per_model = [stats.count(stats.select(rollouts, model=m, task=task)) for m in models]
+        if not any(c.trials for c in per_model):
+            continue
+        trials = max(c.trials for c in per_model)
+        cells = _bold_best([c.fraction() for c in per_model], [c.rate for c in per_model])
+        rows.append([_task_row_label(task, split), str(trials), *cells])
+    totals = [stats.count(stats.select(rollouts, model=m)) for m in models]
+    rates = [c.rate for c in totals]
+    rows.append(["**Total**", str(max(c.trials for c in totals)), *_bold_best([c.fraction() for c in totals], rates)])
+    rate_cells = ["—" if r is None else f"{100 * r:.1f}%" for r in rates]
+    rows.append(["**Success rate**", "", *_bold_best(rate_cells, rates)])
+    return [f"**{SPLIT_TITLES[split]}**", "", *_table(header, rows), ""]
+
+
+def summary_table(results: Mapping[str, Any]) -> list[str]:
+    """The LIBERO-style summary: per model, success rate (%) per split, mean ± SE over seeds."""
+    models = stats.models_of(results)
+    splits = [s for s in SPLITS if any(r["split"] == s for r in results.get("rollouts", []))]
+    header = ["Method", *(SPLIT_SHORT[s] for s in splits), "Avg."]
+    summaries = {m: [stats.split_summary(results, m, s) for s in splits] for m in models}
+    averages = {m: stats.average_summary(results, m, splits) for m in models}
+    columns: list[list[str]] = []
+    for index in range(len(splits)):
+        cells = [summaries[m][index].percent() for m in models]
+        columns.append(_bold_best(cells, [summaries[m][index].mean for m in models]))
+    average_cells = _bold_best([averages[m].percent() for m in models], [averages[m].mean for m in models])
+    rows = [[label(m), *(col[i] for col in columns), average_cells[i]] for i, m in enumerate(models)]
+    return _table(header, rows) + [""]
+
+
+def sweep_table(results: Mapping[str, Any]) -> list[str]:
+    sweep = results.get("config", {}).get("sweep")
+    if not sweep:
+        return []
+    models = [m for m in stats.models_of(results) if m.startswith(f"{sweep}=")]
+    rows = []
+    for model in models:
+        value = model.split("=", 1)[1]
+        cells = [stats.split_summary(results, model, s).percent() for s in ("in_distribution", "ood")]
+        average = stats.average_summary(results, model, ("in_distribution", "ood")).percent()
+        rows.append([value, *cells, average])
+    symbol = "β (THCL threshold)" if sweep == "beta" else "k (retrieved per buffer)"
+    return _table([symbol, "In-dist", "OOD", "Avg."], rows) + [""]
+
+
+def adaptation_table(results: Mapping[str, Any]) -> list[str]:
+    adaptations = results.get("adaptations", [])
+    if not adaptations:
+        return []
+    models = [m for m in stats.models_of(results) if any(a["model"] == m for a in adaptations)]
+    rows = []
+    for model in models:
+        own = [a for a in adaptations if a["model"] == model]
+        gates = [a.get("gate_passed") for a in own]
+        passed = sum(g is True for g in gates)
+        rows.append([
+            label(model),
+            stats.adaptation_summary(results, model, "wall_time_s").plain(1, " s"),
+            stats.adaptation_summary(results, model, "client_wall_time_s").plain(1, " s"),
+            stats.adaptation_summary(results, model, "triplet_fraction").percent(),
+            stats.adaptation_summary(results, model, "train_examples").plain(0),
+            f"{passed}/{len(gates)}",
+        ])
+    header = ["Method", "Training wall time", "Queued → done", "Triplet-branch batches", "Training anchors", "Gate passed"]
+    return _table(header, rows) + [""]
+
+
+def retrieval_table(results: Mapping[str, Any]) -> list[str]:
+    if not results.get("retrieval"):
+        return []
+    rows = []
+    for split in ("in_distribution", "ood"):
+        if not any(r["split"] == split for r in results["retrieval"]):
+            continue
+        rows.append([
+            SPLIT_SHORT[split],
+            stats.retrieval_summary(results, split, "mean_topk_similarity").plain(3),
+            stats.retrieval_summary(results, split, "random_similarity").plain(3),
+            stats.retrieval_summary(results, split, "same_task_fraction").percent(),
+            str(sum(int(r.get("queries", 0)) for r in results["retrieval"] if r["split"] == split)),
+        ])
+    header = ["Queries", "Mean top-5 similarity", "Random sampling", "Same task (top-5)", "Query frames"]
+    return _table(header, rows) + [""]
+
+
+def storage_table(results: Mapping[str, Any]) -> list[str]:
+    if not results.get("memory"):
+        return []
+    stored = stats.memory_summary(results, "bytes_per_experience")
+    raw = stats.memory_summary(results, "raw_bytes_per_experience")
+    ratio = stats.memory_summary(results, "compression_ratio")
+    embedding_ratio = stats.memory_summary(results, "embedding_compression_ratio")
+    rows = [[stored.plain(0, " B"), raw.plain(0, " B"), ratio.plain(1, ":1"), embedding_ratio.plain(1, ":1")]]
+    return _table(["Stored per experience", "Raw image + actions", "Ratio", "Image vs embedding"], rows) + [""]
+
+
+def protocol_section(results: Mapping[str, Any]) -> list[str]:
+    config = results.get("config", {})
+    counts = config.get("counts", {})
+    seeds = config.get("seeds", len(stats.seeds_of(results)))
+    pairing = ", ".join(f"{task} → {domain}" for task, domain in OOD_DOMAIN.items() if task in config.get("tasks", OOD_DOMAIN))
+    lines = [
+        "## Protocol",
+        "",
+        f"- Command: `{results.get('command', '?')}`",
+        f"- Machine: {results.get('machine', {}).get('description', '?')}",
+        f"- Duration: {_duration(results.get('duration_s'))} (preset `{config.get('preset', '?')}`, {seeds} seed(s))",
+        f"- Step 0, memory: {counts.get('source_demos_per_task', '?')} source-domain expert demonstrations per task.",
+        f"- Step 2, data: {counts.get('target_demos', '?')} target-domain expert demonstrations over the tasks, "
+        f"and {counts.get('attempts_per_task', '?')} base-policy attempts per task reported as outcomes.",
+        f"- Evaluation per task and seed: {counts.get('eval_in_distribution', '?')} in-distribution (target), "
+        f"{counts.get('eval_ood', '?')} OOD, {counts.get('eval_source', '?')} source episodes; OOD pairing: {pairing}.",
+        f"- Receding horizon: re-query every {config.get('replan_every', '?')} steps; t_max = 100 control steps.",
+        "- Evaluations go through the inference service without an episode id, so they leave the memory "
+        "untouched: every method adapts from the same memory. Evaluation seeds are disjoint from "
+        "demonstration, attempt and probe seeds (`clients/runner/seeds.py`).",
+    ]
+    overrides = config.get("overrides") or {}
+    if overrides:
+        lines.append(f"- Adaptation overrides for every job: `{overrides}`")
+    return lines + [""]
+
+
+def _duration(seconds: Any) -> str:
+    if not isinstance(seconds, int | float):
+        return "?"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes} min {secs:02d} s"
+
+
+def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
+    lines = [f"# ExpReS experiment `{results.get('run_id', '?')}`", ""]
+    lines += ["Success counts and rates as measured in the MuJoCo Franka tabletop, through the running "
+              "services over HTTP. Counts are summed over seeds; rates in the summary are means over "
+              "seeds ± standard error.", ""]
+    lines += ["## Physical-robot-style table (paper Table 3 form)", ""]
+    for split in SPLITS:
+        lines += counts_table(results, split)
+    lines += ["## Per-method summary (LIBERO-table form, % success, mean ± SE over seeds)", ""]
+    lines += summary_table(results)
+    sweep = sweep_table(results)
+    if sweep:
+        lines += ["## Sensitivity (paper Table 2 form)", "", *sweep]
+    for title, part in (
+        ("## Adaptation", adaptation_table(results)),
+        ("## Retrieval quality", retrieval_table(results)),
+        ("## Storage", storage_table(results)),
+    ):
+        if part:
+            lines += [title, "", *part]
+    if figures:
+        lines += ["## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
+    videos = results.get("videos", [])
+    if videos:
+        lines += ["Rollout videos (not in git): " + ", ".join(f"`{v}`" for v in videos), ""]
+    notes = results.get("notes", [])
+    if notes:
+        lines += ["## Notes", "", *(f"- {n}" for n in notes), ""]
+    lines += protocol_section(results)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def write_report(results: Mapping[str, Any], out_dir: Path) -> list[Path]:
+    """results.md and the figures in `out_dir`; returns the paths written."""
+    from clients.runner.figures import write_figures
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = write_figures(results, out_dir)
+    markdown = render_markdown(results, [f.name for f in figures])
+    target = out_dir / "results.md"
+    target.write_text(markdown, encoding="utf-8")
+    return [target, *figures]

@@ -1,0 +1,86 @@
+"""results.json from the ledger: flat lists the report writer aggregates (see `clients.runner.stats`)."""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+from clients.runner.config import ExperimentConfig
+from clients.runner.ledger import Ledger
+from clients.runner.seeds import OFFSETS, SEED_STRIDE, SPLIT_STRIDE, TASK_STRIDE
+
+
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or "unknown CPU"
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "cpu": cpu,
+        "cores": cores,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "description": f"{cores} cores of {cpu}, no GPU used, {platform.system()} {platform.release()}",
+    }
+
+
+def seed_plan_doc() -> dict[str, Any]:
+    return {
+        "formula": "offset + experiment_seed * seed_stride + task_index * task_stride + episode "
+        "(+ split_index * split_stride for eval; source demos use experiment_seed 0)",
+        "offsets": dict(OFFSETS),
+        "seed_stride": SEED_STRIDE,
+        "task_stride": TASK_STRIDE,
+        "split_stride": SPLIT_STRIDE,
+    }
+
+
+def build_results(
+    ledger: Ledger, config: ExperimentConfig, run_id: str, command: str, notes: list[str]
+) -> dict[str, Any]:
+    rollouts, adaptations, retrieval, memory, demos, attempts, invocations = [], [], [], [], [], [], []
+    videos: list[str] = []
+    for key, data in ledger.items():
+        kind = key.split("/")[1] if "/" in key else key
+        if kind == "eval":
+            rollouts.append(data)
+            if data.get("video"):
+                videos.append(data["video"])
+        elif kind == "adapt":
+            adaptations.append(data)
+        elif kind == "retrieval":
+            retrieval.extend(data["measurements"])
+        elif kind == "memory":
+            memory.append(data)
+        elif key.startswith("source/") or kind == "demo":
+            demos.append({"key": key, **data})
+        elif kind == "attempt":
+            attempts.append(data)
+        elif key.startswith("run/invocation/"):
+            invocations.append(data)
+    recorded_notes = [n for _, d in ledger.items("run/invocation/") for n in d.get("notes", [])]
+    return {
+        "run_id": run_id,
+        "command": command,
+        "machine": machine(),
+        "config": config.to_dict(),
+        "fingerprint": config.fingerprint(),
+        "models": list(config.models),
+        "seed_plan": seed_plan_doc(),
+        "duration_s": round(sum(float(i.get("duration_s", 0)) for i in invocations), 1),
+        "invocations": invocations,
+        "rollouts": rollouts,
+        "adaptations": adaptations,
+        "retrieval": retrieval,
+        "memory": memory,
+        "demonstrations": demos,
+        "attempts": attempts,
+        "videos": videos,
+        "notes": list(dict.fromkeys(recorded_notes + notes)),
+    }

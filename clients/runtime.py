@@ -1,0 +1,271 @@
+"""The robot runtime: any gymnasium-style env driven by the inference service, with a receding horizon.
+
+    from clients.runtime import RobotRuntime, client_act
+    runtime = RobotRuntime(client_act(client), replan_every=4)
+    record = runtime.run_episode(env, episode_id="ep-1", seed=7, report=client_report(client))
+
+At control step t the runtime holds a chunk of H actions computed from the frame observed at step q
+(the last query). It executes actions q, q+1, ... and asks for a new chunk once `replan_every` of them
+(or the whole chunk, if shorter) have run, or the episode has ended. Each query carries the episode id
+and the index, in the executed-action sequence, of the first action its chunk will produce, which is
+how the service labels that frame when the outcome arrives (paper 4.1: a frame is labelled with the
+actions that followed it). The outcome is the env's success label plus every action executed (T x 7).
+
+The runtime knows nothing of HTTP: it takes an `act` callable, so its bookkeeping is testable with a
+fake env and a fake policy; `client_act` and `client_report` bind it to an SDK client.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+ACTION_DIM = 7
+DEFAULT_REPLAN_EVERY = 4  # paper section 6 suggests re-querying every 3-5 steps
+
+
+@dataclass(frozen=True)
+class ActQuery:
+    """What the runtime asks the policy at a query step."""
+
+    instruction: str
+    image: np.ndarray  # uint8 (H, W, 3)
+    state: np.ndarray | None
+    episode_id: str | None  # None: a one-off query the service keeps nothing of
+    step_index: int
+
+
+@dataclass(frozen=True)
+class ActionChunk:
+    """The policy's answer: H x 7 actions, and which adapter computed them (None: the base model)."""
+
+    actions: np.ndarray
+    adapter_id: str | None = None
+    latency_ms: float | None = None
+
+
+ActFn = Callable[[ActQuery], ActionChunk]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What the runtime reports when an episode ends."""
+
+    episode_id: str
+    success: bool
+    executed_actions: np.ndarray  # float32 (T, 7)
+    task: str
+    domain: str | None
+
+
+ReportFn = Callable[[Outcome], Any]
+
+
+class StepEnv(Protocol):
+    """The gymnasium calls the runtime uses."""
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]: ...
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]: ...
+
+
+@dataclass
+class EpisodeRecord:
+    """Everything an episode produced, for reports, videos and demonstrations."""
+
+    episode_id: str
+    task: str
+    domain: str | None
+    instruction: str
+    seed: int | None
+    success: bool = False
+    steps: int = 0
+    executed_actions: np.ndarray = field(default_factory=lambda: np.zeros((0, ACTION_DIM), np.float32))
+    query_steps: list[int] = field(default_factory=list)  # step index of every query, in order
+    adapter_ids: list[str | None] = field(default_factory=list)  # the adapter behind each query's chunk
+    expert_actions: np.ndarray | None = None  # (T, 7) info["expert_action"] at each executed step
+    frames: list[np.ndarray] | None = None  # every observed frame, the final one included
+    query_frames: list[np.ndarray] | None = None  # the frames that were sent, one per query
+    act_latency_ms: list[float] = field(default_factory=list)
+    wall_time_s: float = 0.0
+    report: Any = None  # what the report callable returned (e.g. the service's OutcomeResponse)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready facts of the episode (no arrays)."""
+        latencies = self.act_latency_ms
+        return {
+            "episode_id": self.episode_id,
+            "task": self.task,
+            "domain": self.domain,
+            "seed": self.seed,
+            "success": self.success,
+            "steps": self.steps,
+            "queries": len(self.query_steps),
+            "adapter_ids": sorted({a for a in self.adapter_ids if a is not None}),
+            "mean_act_ms": float(np.mean(latencies)) if latencies else None,
+            "wall_time_s": round(self.wall_time_s, 4),
+        }
+
+
+class RobotRuntime:
+    """Runs episodes: query, execute `replan_every` actions of the chunk, re-query, report the outcome.
+
+    `replan_every=None` executes each chunk whole (open loop over H, the OpenVLA-style behaviour).
+    `send_state` passes the env's proprio `state` observation with each query.
+    """
+
+    def __init__(
+        self,
+        act: ActFn,
+        replan_every: int | None = DEFAULT_REPLAN_EVERY,
+        send_state: bool = True,
+        max_steps: int | None = None,
+    ) -> None:
+        if replan_every is not None and (not isinstance(replan_every, int) or replan_every < 1):
+            raise ValueError(f"replan_every must be an integer >= 1 or None, got {replan_every!r}")
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None, got {max_steps!r}")
+        self.act = act
+        self.replan_every = replan_every
+        self.send_state = send_state
+        self.max_steps = max_steps
+
+    def run_episode(
+        self,
+        env: StepEnv,
+        episode_id: str,
+        seed: int | None = None,
+        *,
+        report: ReportFn | None = None,
+        store: bool = True,
+        record_expert: bool = False,
+        record_frames: bool = False,
+        options: dict[str, Any] | None = None,
+    ) -> EpisodeRecord:
+        """One episode from `env.reset(seed=seed)` until it terminates or is truncated (or `max_steps`).
+
+        `store=False` sends the queries without the episode id (the service keeps nothing) and skips
+        the report: an evaluation that must leave the memory untouched.
+        """
+        started = time.perf_counter()
+        obs, info = env.reset(seed=seed, options=options)
+        instruction = str(info["instruction"])
+        task = str(info.get("task", "unknown"))
+        domain = info.get("domain")
+        record = EpisodeRecord(episode_id, task, None if domain is None else str(domain), instruction, seed)
+        frames: list[np.ndarray] | None = [] if record_frames else None
+        query_frames: list[np.ndarray] | None = [] if record_frames else None
+        executed: list[np.ndarray] = []
+        expert: list[np.ndarray] = []
+        chunk = np.zeros((0, ACTION_DIM), np.float32)
+        cursor = 0  # next action of `chunk` to execute
+        while True:
+            if frames is not None:
+                frames.append(_image_of(obs))
+            if cursor >= self._budget(chunk):
+                chunk = self._query(obs, instruction, episode_id if store else None, len(executed), record)
+                cursor = 0
+                if query_frames is not None:
+                    query_frames.append(_image_of(obs))
+            action = chunk[cursor]
+            cursor += 1
+            if record_expert:
+                expert.append(np.asarray(info["expert_action"], dtype=np.float32).reshape(ACTION_DIM))
+            obs, _, terminated, truncated, info = env.step(action)
+            executed.append(action)
+            if terminated or truncated or (self.max_steps is not None and len(executed) >= self.max_steps):
+                if frames is not None:
+                    frames.append(_image_of(obs))
+                break
+        record.success = bool(info.get("success", terminated))
+        record.steps = len(executed)
+        record.executed_actions = np.stack(executed).astype(np.float32)
+        record.expert_actions = np.stack(expert).astype(np.float32) if record_expert else None
+        record.frames = frames
+        record.query_frames = query_frames
+        if report is not None and store:
+            outcome = Outcome(episode_id, record.success, record.executed_actions, task, record.domain)
+            record.report = report(outcome)
+        record.wall_time_s = time.perf_counter() - started
+        return record
+
+    def _budget(self, chunk: np.ndarray) -> int:
+        """Actions of the current chunk to execute before re-querying."""
+        length = int(chunk.shape[0])
+        return length if self.replan_every is None else min(self.replan_every, length)
+
+    def _query(
+        self, obs: Any, instruction: str, episode_id: str | None, step_index: int, record: EpisodeRecord
+    ) -> np.ndarray:
+        state = None
+        if self.send_state and isinstance(obs, dict) and obs.get("state") is not None:
+            state = np.asarray(obs["state"], dtype=np.float32)
+        answer = self.act(ActQuery(instruction, _image_of(obs), state, episode_id, step_index))
+        actions = np.asarray(answer.actions, dtype=np.float32)
+        if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != ACTION_DIM:
+            raise ValueError(f"the policy answered an action chunk of shape {actions.shape}; expected (H >= 1, 7)")
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("the policy answered non-finite actions")
+        record.query_steps.append(step_index)
+        record.adapter_ids.append(answer.adapter_id)
+        if answer.latency_ms is not None:
+            record.act_latency_ms.append(answer.latency_ms)
+        return actions
+
+
+def _image_of(obs: Any) -> np.ndarray:
+    image = obs["image"] if isinstance(obs, dict) else obs
+    return np.asarray(image)
+
+
+# --- binding to the SDK ----------------------------------------------------------------------------------
+class ActClient(Protocol):
+    def act(self, *args: Any, **kwargs: Any) -> Any: ...
+
+
+class OutcomeClient(Protocol):
+    def report_outcome(self, *args: Any, **kwargs: Any) -> Any: ...
+
+
+def client_act(client: ActClient) -> ActFn:
+    """An `ActFn` that asks the inference service (`POST /v1/act`) through an `ExpresClient`."""
+
+    def act(query: ActQuery) -> ActionChunk:
+        started = time.perf_counter()
+        answer = client.act(
+            instruction=query.instruction,
+            image=query.image,
+            state=None if query.state is None else query.state.tolist(),
+            episode_id=query.episode_id,
+            step_index=query.step_index if query.episode_id is not None else None,
+        )
+        latency_ms = (time.perf_counter() - started) * 1000.0
+        return ActionChunk(np.asarray(answer.actions, dtype=np.float32), answer.adapter_id, latency_ms)
+
+    return act
+
+
+def client_report(client: OutcomeClient) -> ReportFn:
+    """A `ReportFn` that posts the outcome (`POST /v1/episodes/{id}/outcome`) through an `ExpresClient`."""
+
+    def report(outcome: Outcome) -> Any:
+        return client.report_outcome(
+            outcome.episode_id,
+            success=outcome.success,
+            executed_actions=outcome.executed_actions.tolist(),
+            task=outcome.task,
+            domain=outcome.domain,
+        )
+
+    return report
+
+
+def subsample_steps(length: int, every: int) -> Sequence[int]:
+    """Frame indices 0, every, 2*every, ... below `length`: the query steps of a demonstration."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    return range(0, length, every)

@@ -1,0 +1,231 @@
+"""`ExpresClient` and `AsyncExpresClient`: every public endpoint of the inference service (port 8000),
+the one a robot talks to: actions, outcomes, demonstrations, adaptations and adapters."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Any
+
+import numpy as np
+from typing_extensions import Unpack
+
+from clients.sdk import inference_api, transport
+from clients.sdk.errors import WaitTimeout
+from clients.sdk.images import Frame, WireFormat
+from clients.sdk.inference_api import Array, Demonstration, Vector
+from clients.sdk.transport import AsyncClientBase, SyncClientBase
+from schemas.common import HealthResponse, ReadinessResponse
+from schemas.inference import (
+    ActivationResponse,
+    ActResponse,
+    AdaptationJob,
+    AdaptationList,
+    AdaptationRequest,
+    AdapterList,
+    DemonstrationResponse,
+    OutcomeResponse,
+    TriggerState,
+)
+from schemas.jobs import FINISHED_JOB_STATES
+
+INFERENCE_URL = "http://127.0.0.1:8000"
+DEFAULT_POLL_S = 1.0
+
+
+def _waited_too_long(job_id: str, timeout_s: float, job: AdaptationJob) -> WaitTimeout:
+    progress = f"{job.progress.step}/{job.progress.total}" if job.progress.total else "unknown progress"
+    return WaitTimeout(f"adaptation {job_id} still {job.state} ({progress}) after {timeout_s:g} s", last=job)
+
+
+class ExpresClient(SyncClientBase):
+    """Sync client of the inference service. `ExpresClient(base_url, api_key=..., timeout=10.0,
+    retries=3, wire_format="png")`; frames given as numpy uint8 (H, W, 3) arrays travel as base64 PNG
+    (raw pixels when Pillow is missing or `wire_format="raw"`)."""
+
+    DEFAULT_BASE_URL = INFERENCE_URL
+
+    def __init__(
+        self, base_url: str | None = None, *, wire_format: WireFormat = "png", **options: Any
+    ) -> None:
+        super().__init__(base_url, **options)
+        self.wire_format: WireFormat = wire_format
+
+    def act(
+        self,
+        instruction: str,
+        image: Frame,
+        *,
+        state: Vector | None = None,
+        episode_id: str | None = None,
+        step_index: int | None = None,
+    ) -> ActResponse:
+        """The action chunk for this frame; with `episode_id` and `step_index` the service keeps the
+        frame's embedding for the episode's outcome report."""
+        call = inference_api.act(
+            instruction,
+            image,
+            state=state,
+            episode_id=episode_id,
+            step_index=step_index,
+            wire_format=self.wire_format,
+        )
+        return self._send(call)
+
+    def act_openvla(
+        self, image: np.ndarray, instruction: str, unnorm_key: str | None = None, double_encode: bool = False
+    ) -> np.ndarray:
+        """OpenVLA `deploy.py` contract: one 7-D action (float32)."""
+        return self._send(inference_api.act_openvla(image, instruction, unnorm_key, double_encode))
+
+    def report_outcome(
+        self, episode_id: str, *, success: bool, executed_actions: Array, task: str, domain: str | None = None
+    ) -> OutcomeResponse:
+        """How the episode ended and every action executed (T x 7); never retried (409 on a repeat)."""
+        call = inference_api.report_outcome(
+            episode_id, success=success, executed_actions=executed_actions, task=task, domain=domain
+        )
+        return self._send(call)
+
+    def post_demonstration(self, **demo: Unpack[Demonstration]) -> DemonstrationResponse:
+        """An expert demonstration: `instruction`, `task`, `frames`, `actions` (T x 7), optional
+        `step_indices` (default 0, 1, ...), `states`, `domain`, `episode_id`; never retried."""
+        return self._send(inference_api.post_demonstration(demo, self.wire_format))
+
+    def create_adaptation(self, request: AdaptationRequest | None = None, **fields: Any) -> AdaptationJob:
+        """Queues an adaptation (202); `method`, `overrides`, `episode_ids`, `activate`, `exclusive`."""
+        return self._send(inference_api.create_adaptation(request, **fields))
+
+    def get_adaptation(self, job_id: str) -> AdaptationJob:
+        return self._send(inference_api.get_adaptation(job_id))
+
+    def list_adaptations(self, limit: int | None = None) -> AdaptationList:
+        return self._send(inference_api.list_adaptations(limit))
+
+    def wait_for_adaptation(
+        self, job_id: str, timeout: float = 600.0, poll_s: float = DEFAULT_POLL_S
+    ) -> AdaptationJob:
+        """Polls until the job is succeeded, failed or cancelled and returns it (check `state`);
+        WaitTimeout (with the last state) when `timeout` seconds pass first."""
+        deadline = time.monotonic() + timeout
+        while True:
+            job = self.get_adaptation(job_id)
+            if job.state in FINISHED_JOB_STATES:
+                return job
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise _waited_too_long(job_id, timeout, job)
+            time.sleep(min(poll_s, remaining))
+
+    def cancel_adaptation(self, job_id: str) -> AdaptationJob:
+        return self._send(inference_api.cancel_adaptation(job_id))
+
+    def adaptation_trigger(self) -> TriggerState:
+        return self._send(inference_api.adaptation_trigger())
+
+    def list_adapters(self) -> AdapterList:
+        return self._send(inference_api.list_adapters())
+
+    def activate_adapter(self, adapter_id: str) -> ActivationResponse:
+        return self._send(inference_api.activate_adapter(adapter_id))
+
+    def deactivate_adapter(self) -> ActivationResponse:
+        return self._send(inference_api.deactivate_adapter())
+
+    def healthz(self) -> HealthResponse:
+        return self._send(transport.healthz())
+
+    def readyz(self) -> ReadinessResponse:
+        return self._send(transport.readyz())
+
+
+class AsyncExpresClient(AsyncClientBase):
+    """Async mirror of `ExpresClient`: the same methods, awaited."""
+
+    DEFAULT_BASE_URL = INFERENCE_URL
+
+    def __init__(
+        self, base_url: str | None = None, *, wire_format: WireFormat = "png", **options: Any
+    ) -> None:
+        super().__init__(base_url, **options)
+        self.wire_format: WireFormat = wire_format
+
+    async def act(
+        self,
+        instruction: str,
+        image: Frame,
+        *,
+        state: Vector | None = None,
+        episode_id: str | None = None,
+        step_index: int | None = None,
+    ) -> ActResponse:
+        call = inference_api.act(
+            instruction,
+            image,
+            state=state,
+            episode_id=episode_id,
+            step_index=step_index,
+            wire_format=self.wire_format,
+        )
+        return await self._send(call)
+
+    async def act_openvla(
+        self, image: np.ndarray, instruction: str, unnorm_key: str | None = None, double_encode: bool = False
+    ) -> np.ndarray:
+        return await self._send(inference_api.act_openvla(image, instruction, unnorm_key, double_encode))
+
+    async def report_outcome(
+        self, episode_id: str, *, success: bool, executed_actions: Array, task: str, domain: str | None = None
+    ) -> OutcomeResponse:
+        call = inference_api.report_outcome(
+            episode_id, success=success, executed_actions=executed_actions, task=task, domain=domain
+        )
+        return await self._send(call)
+
+    async def post_demonstration(self, **demo: Unpack[Demonstration]) -> DemonstrationResponse:
+        return await self._send(inference_api.post_demonstration(demo, self.wire_format))
+
+    async def create_adaptation(
+        self, request: AdaptationRequest | None = None, **fields: Any
+    ) -> AdaptationJob:
+        return await self._send(inference_api.create_adaptation(request, **fields))
+
+    async def get_adaptation(self, job_id: str) -> AdaptationJob:
+        return await self._send(inference_api.get_adaptation(job_id))
+
+    async def list_adaptations(self, limit: int | None = None) -> AdaptationList:
+        return await self._send(inference_api.list_adaptations(limit))
+
+    async def wait_for_adaptation(
+        self, job_id: str, timeout: float = 600.0, poll_s: float = DEFAULT_POLL_S
+    ) -> AdaptationJob:
+        deadline = time.monotonic() + timeout
+        while True:
+            job = await self.get_adaptation(job_id)
+            if job.state in FINISHED_JOB_STATES:
+                return job
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise _waited_too_long(job_id, timeout, job)
+            await asyncio.sleep(min(poll_s, remaining))
+
+    async def cancel_adaptation(self, job_id: str) -> AdaptationJob:
+        return await self._send(inference_api.cancel_adaptation(job_id))
+
+    async def adaptation_trigger(self) -> TriggerState:
+        return await self._send(inference_api.adaptation_trigger())
+
+    async def list_adapters(self) -> AdapterList:
+        return await self._send(inference_api.list_adapters())
+
+    async def activate_adapter(self, adapter_id: str) -> ActivationResponse:
+        return await self._send(inference_api.activate_adapter(adapter_id))
+
+    async def deactivate_adapter(self) -> ActivationResponse:
+        return await self._send(inference_api.deactivate_adapter())
+
+    async def healthz(self) -> HealthResponse:
+        return await self._send(transport.healthz())
+
+    async def readyz(self) -> ReadinessResponse:
+        return await self._send(transport.readyz())

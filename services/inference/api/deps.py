@@ -1,0 +1,21 @@
+"""Route dependencies: the service core the lifespan put on `app.state`."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from services.common import UnavailableError
+from services.inference.service import InferenceService
+
+
+def get_service(request: Request) -> InferenceService:
+    service = getattr(request.app.state, "service", None)
+    if service is None:
+        raise UnavailableError("the inference service is still loading its policy")
+    assert isinstance(service, InferenceService)
+    return service
+
+
+Service = Annotated[InferenceService, Depends(get_service)]

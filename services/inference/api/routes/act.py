@@ -1,0 +1,79 @@
+"""`POST /v1/act` (this project's contract) and `POST /act` (OpenVLA's deploy.py contract)."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import json_numpy
+import numpy as np
+from fastapi import APIRouter, Request
+from fastapi.responses import Response
+
+from schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
+from services.common import InvalidInputError
+from services.inference.api.deps import Service
+from services.inference.images import check_pixels
+
+router = APIRouter(tags=["act"])
+
+
+@router.post(
+    "/v1/act",
+    response_model=ActResponse,
+    summary="The action chunk (H x 7) for a frame and an instruction, with the adapter that computed it.",
+)
+async def act(request: ActRequest, service: Service) -> Response:
+    answer: ActResponse = await service.act(request)
+    # Serialised directly: FastAPI would validate the model it was just built from a second time.
+    return Response(content=answer.model_dump_json(), media_type="application/json")
+
+
+@router.post(
+    "/act",
+    summary="OpenVLA deploy.py contract: json_numpy {image, instruction} -> one 7-D action.",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": OpenVLAActRequest.model_json_schema()}},
+        }
+    },
+    response_description='json_numpy array {"__numpy__": ..., "dtype": "<f4", "shape": [7]} (a JSON '
+    "string of it when the request was double-encoded).",
+)
+async def act_openvla(request: Request, service: Service) -> Response:
+    payload, double_encoded = _openvla_payload(await request.body())
+    limit = service.settings.max_image_pixels
+    pixels = check_pixels(payload["image"], "image", limit)
+    chunk = await service.act_pixels(pixels, payload["instruction"])
+    action = np.asarray(chunk[0], dtype=np.float32)
+    encoded = json_numpy.dumps(action)
+    content = json.dumps(encoded) if double_encoded else encoded
+    return Response(content=content, media_type="application/json")
+
+
+def _openvla_payload(body: bytes) -> tuple[dict[str, Any], bool]:
+    try:
+        payload = json_numpy.loads(body)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise InvalidInputError("body", f"not a JSON (json_numpy) object: {exc}") from exc
+    if not isinstance(payload, dict):
+        raise InvalidInputError("body", f"expected an object with image and instruction, got {type(payload).__name__}")
+    double_encoded = "encoded" in payload
+    if double_encoded:
+        if len(payload) != 1:
+            raise InvalidInputError("body", "an `encoded` payload must have no other fields")
+        if not isinstance(payload["encoded"], str):
+            raise InvalidInputError("encoded", "expected the json_numpy payload as a string")
+        try:
+            payload = json_numpy.loads(payload["encoded"])
+        except (ValueError, TypeError, KeyError) as exc:
+            raise InvalidInputError("encoded", f"not a json_numpy object: {exc}") from exc
+        if not isinstance(payload, dict):
+            raise InvalidInputError("encoded", "expected an object with image and instruction")
+    for field in ("image", "instruction"):
+        if field not in payload:
+            raise InvalidInputError(field, "field required")
+    if not isinstance(payload["instruction"], str):
+        raise InvalidInputError("instruction", "expected a string")
+    return payload, double_encoded

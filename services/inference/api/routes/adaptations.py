@@ -1,0 +1,59 @@
+"""Adaptation jobs (Algorithm 1), proxied to the job queue in the memory service, and the trigger."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query
+
+from schemas.common import ErrorResponse
+from schemas.inference import AdaptationJob, AdaptationList, AdaptationRequest, TriggerState
+from services.inference.api.deps import Service
+
+router = APIRouter(tags=["adaptations"])
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "description": "Unknown job id."}}
+
+
+@router.post(
+    "/v1/adaptations",
+    status_code=202,
+    response_model=AdaptationJob,
+    summary="Queue an adaptation; a trainer worker runs it. Poll GET /v1/adaptations/{id}.",
+    responses={409: {"model": ErrorResponse, "description": "`exclusive` and another job is queued or running."}},
+)
+async def create_adaptation(request: AdaptationRequest, service: Service) -> AdaptationJob:
+    return await service.create_adaptation(request)
+
+
+@router.get("/v1/adaptations", response_model=AdaptationList, summary="Adaptation jobs, newest first.")
+async def list_adaptations(service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> AdaptationList:
+    return await service.adaptations(limit)
+
+
+@router.get(
+    "/v1/adaptation-trigger",
+    response_model=TriggerState,
+    summary="The automatic trigger: rolling success rate over the last N_w outcomes against theta_adapt.",
+)
+async def trigger_state(service: Service) -> TriggerState:
+    return service.trigger.state()
+
+
+@router.get(
+    "/v1/adaptations/{job_id}",
+    response_model=AdaptationJob,
+    summary="State, progress, metrics and resulting adapter of a job.",
+    responses=NOT_FOUND,
+)
+async def get_adaptation(job_id: str, service: Service) -> AdaptationJob:
+    return await service.adaptation(job_id)
+
+
+@router.delete(
+    "/v1/adaptations/{job_id}",
+    response_model=AdaptationJob,
+    summary="Cancel a queued or running job (a running worker stops at its next heartbeat).",
+    responses={**NOT_FOUND, 409: {"model": ErrorResponse, "description": "The job already finished."}},
+)
+async def cancel_adaptation(job_id: str, service: Service) -> AdaptationJob:
+    return await service.cancel_adaptation(job_id)

@@ -1,0 +1,153 @@
+"""`expres bench inference`: `/v1/act` over loopback against the in-process forward pass, same inputs,
+same run. Figures: in-process and HTTP latency (1 client, p50/p99, measured in alternation) and their ratio
+(the server's overhead), and the request rate of 1 client against 8 concurrent clients (the gain of
+batching).
+
+The memory and inference services run as child processes; request bodies are encoded before the
+clock starts, so the figures are the service's, not the benchmark client's PNG encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from services.inference.images import encode_png, resize
+from services.inference.local_stack import LocalStack
+
+INSTRUCTION = "put the red cube in the bowl"
+FRAMES = 16
+SERVING_SIZE = 224  # the service's EXPRES_IMAGE_SIZE default: the in-process path resizes the same way
+
+
+def _frames(size: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [rng.integers(0, 256, size=(size, size, 3), dtype=np.uint8) for _ in range(FRAMES)]
+
+
+def _body(frame: np.ndarray, encoding: str) -> bytes:
+    if encoding == "raw":
+        image: Any = {"format": "raw", "data": base64.b64encode(frame.tobytes()).decode(), "shape": list(frame.shape)}
+    else:
+        image = base64.b64encode(encode_png(frame)).decode()
+    return json.dumps({"instruction": INSTRUCTION, "image": image}).encode()
+
+
+def _percentiles(samples: list[float]) -> dict[str, float]:
+    ordered = np.asarray(samples) * 1000
+    return {"p50_ms": float(np.percentile(ordered, 50)), "p99_ms": float(np.percentile(ordered, 99)), "mean_ms": float(ordered.mean())}
+
+
+def one_client(checkpoint: str | None, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int) -> tuple[dict[str, float], dict[str, float]]:
+    """In-process forward pass and one HTTP client, request by request in alternation, so that both
+    see the same machine (other load on a shared 2-core box hits both alike)."""
+    from services.policy import load_policy
+
+    policy = load_policy(checkpoint)
+    local: list[float] = []
+    remote: list[float] = []
+    with httpx.Client(base_url=url, timeout=60) as client:
+        for index in range(requests + 10):
+            frame = frames[index % len(frames)]
+            started = time.perf_counter()
+            pixels = resize(frame, SERVING_SIZE)[None]
+            policy.act_from_embedding(policy.embed(pixels), [INSTRUCTION], None)
+            middle = time.perf_counter()
+            answer = client.post("/v1/act", content=bodies[index % len(bodies)], headers={"content-type": "application/json"})
+            answer.raise_for_status()
+            finished = time.perf_counter()
+            if index >= 10:  # warm-up excluded
+                local.append(middle - started)
+                remote.append(finished - middle)
+    http = _percentiles(remote)
+    http["requests_per_s"] = len(remote) / sum(remote)
+    return _percentiles(local), http
+
+
+def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) -> dict[str, float]:
+    done: list[int] = []
+    batch_sizes: list[int] = []
+    errors: list[str] = []
+    start_gate = threading.Barrier(clients + 1)
+    stop_at = [0.0]
+
+    def run(offset: int) -> None:
+        count = 0
+        with httpx.Client(base_url=url, timeout=60) as client:
+            start_gate.wait()
+            index = offset
+            while time.perf_counter() < stop_at[0]:
+                answer = client.post("/v1/act", content=bodies[index % len(bodies)], headers={"content-type": "application/json"})
+                if answer.status_code != 200:
+                    errors.append(answer.text[:200])
+                else:
+                    batch_sizes.append(answer.json()["batch_size"])
+                    count += 1
+                index += 1
+        done.append(count)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    stop_at[0] = time.perf_counter() + seconds
+    started = time.perf_counter()
+    start_gate.wait()
+    for thread in threads:
+        thread.join()
+    elapsed = time.perf_counter() - started
+    return {
+        "requests_per_s": sum(done) / elapsed,
+        "mean_batch_size": statistics.fmean(batch_sizes) if batch_sizes else 0.0,
+        "errors": float(len(errors)),
+    }
+
+
+def run_benchmark(args: argparse.Namespace) -> int:
+    frames = _frames(args.image_size)
+    bodies = [_body(frame, args.encoding) for frame in frames]
+    import torch
+
+    torch.set_num_threads(args.threads)  # the in-process baseline runs as the service does
+    env = {"EXPRES_TORCH_THREADS": str(args.threads)}
+    if args.checkpoint:
+        env["EXPRES_CHECKPOINT"] = args.checkpoint
+    with tempfile.TemporaryDirectory(prefix="expres-bench-inference-") as root, LocalStack(Path(root), env) as stack:
+        stack.memory.start(wait_for="/readyz")
+        inference = stack.service("inference").start(wait_for="/readyz")
+        local, http_one = one_client(args.checkpoint, inference.url, frames, bodies, args.requests)
+        http_many = many_clients(inference.url, bodies, args.clients, args.seconds)
+    figures = {
+        "image": f"{args.image_size}x{args.image_size} {args.encoding}",
+        "torch_threads": args.threads,
+        "in_process": local,
+        "http_1_client": http_one,
+        f"http_{args.clients}_clients": http_many,
+        "http_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
+        "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
+        "targets": {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"},
+    }
+    if args.json:
+        print(json.dumps(figures, indent=2))
+        return 0
+    print(
+        f"/v1/act, {figures['image']} frames, {args.requests} requests, {args.clients} clients for "
+        f"{args.seconds:g} s, {args.threads} torch thread(s)"
+    )
+    print(f"{'':24s}{'p50 ms':>10s}{'p99 ms':>10s}{'req/s':>10s}")
+    print(f"{'in-process forward':24s}{local['p50_ms']:10.2f}{local['p99_ms']:10.2f}{1000 / local['mean_ms']:10.1f}")
+    print(f"{'HTTP, 1 client':24s}{http_one['p50_ms']:10.2f}{http_one['p99_ms']:10.2f}{http_one['requests_per_s']:10.1f}")
+    print(f"{f'HTTP, {args.clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
+          f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})")
+    print(f"HTTP p50 / in-process p50 = {figures['http_over_in_process_p50']:.2f} (target <= 1.3)")
+    print(f"{args.clients}-client / 1-client rate = {figures['throughput_gain']:.2f} (target >= 2.0)")
+    return 0

@@ -1,0 +1,68 @@
+"""Settings of the inference service (`EXPRES_*` environment variables)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from schemas.jobs import AdaptationMethod
+from services.common.settings import ServiceSettings
+
+INFERENCE_PORT = 8000
+
+
+class InferenceSettings(ServiceSettings):
+    port: int = Field(INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve inference` listens on.")
+    memory_url: str = Field("http://127.0.0.1:8001", description="Base URL of the memory service.")
+    memory_timeout_s: float = Field(10.0, gt=0, description="Timeout of each call to the memory service.")
+    checkpoint: Path | None = Field(None, description="Base checkpoint directory; unset: the shipped default.")
+    device: str = Field("cpu", description="Torch device of the policy (`cpu`, `cuda`, `cuda:1`, ...).")
+    torch_threads: int | None = Field(
+        1,
+        ge=1,
+        le=1024,
+        description="Torch intra-op CPU threads of `expres serve inference`; null: torch's default (all "
+        "cores). 1 by default: on a small box shared with the memory service and a trainer, one thread "
+        "beats two whose spinning barriers fight for the cores (`expres bench inference` shows it).",
+    )
+
+    max_batch_size: int = Field(8, ge=1, le=256, description="Most requests sharing one forward pass.")
+    max_batch_wait_ms: float = Field(
+        5.0,
+        ge=0,
+        le=1000,
+        description="Longest a request waits for others to join its batch (only while more are on their way).",
+    )
+    image_size: int = Field(224, ge=8, le=4096, description="Frames of another size are resized to this square.")
+    max_image_pixels: int = Field(
+        4096 * 4096, ge=64, description="Frames with more pixels are refused (decompression bombs)."
+    )
+
+    episode_cache_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024, description="Memory bound of the frame-embedding cache of running episodes."
+    )
+    episode_ttl_s: float = Field(
+        3600.0, gt=0, description="An episode idle for longer is forgotten (its outcome then answers 404)."
+    )
+    default_domain: str = Field("deployment", min_length=1, description="Domain of experiences that name none.")
+
+    auto_adapt: bool = Field(True, description="Queue adaptations automatically (paper 4.5 trigger).")
+    adapt_window: int = Field(10, ge=1, le=10_000, description="N_w, outcomes in the rolling window (paper: 10).")
+    adapt_threshold: float = Field(
+        0.8, ge=0, le=1, description="theta_adapt: adapt when the window's success rate is below it (paper: 0.8)."
+    )
+    auto_adapt_method: AdaptationMethod = Field("full", description="Method of automatically queued jobs.")
+    auto_adapt_overrides: dict[str, Any] = Field(
+        default_factory=dict, description="Hyper-parameter overrides of automatically queued jobs (JSON)."
+    )
+
+    adapter_poll_s: float = Field(
+        2.0, gt=0, description="How often the registry is checked for new or re-activated adapters."
+    )
+    memory_retry_after_s: int = Field(5, ge=1, description="Retry-After of 503 answers while memory is down.")
+
+    @property
+    def inference_dir(self) -> Path:
+        return self.data_dir / "inference"

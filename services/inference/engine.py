@@ -1,0 +1,143 @@
+"""The serving policy behind the dynamic batcher: batched forward passes, embeddings, adapter swaps.
+
+Every use of the policy goes through the batcher's single worker thread, so torch never runs on the
+event loop, forward passes never overlap, and an adapter swap lands between two batches: each batch,
+and so each request, runs wholly on one adapter, and the adapter id it reports is the one it used.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
+from services.policy import Policy
+
+EMBED_CHUNK = 32  # frames per encoder pass when embedding a demonstration
+
+
+@dataclass(frozen=True)
+class ActItem:
+    pixels: np.ndarray  # uint8 (S, S, 3)
+    instruction: str
+    state: np.ndarray | None  # float32 (state_dim,)
+
+
+@dataclass(frozen=True)
+class ActResult:
+    chunk: np.ndarray  # float32 (H, 7)
+    embedding: np.ndarray  # float32 (D,)
+    adapter_id: str | None
+
+
+class PolicyEngine:
+    def __init__(self, policy: Policy, max_batch: int, max_wait_s: float) -> None:
+        self.policy = policy
+        self.batcher: DynamicBatcher[ActItem, ActResult] = DynamicBatcher(
+            self._run_batch, max_batch, max_wait_s, name="policy-batcher"
+        )
+        self.active_adapter_id: str | None = None  # written only on the batcher thread
+        self._names: dict[str, str] = {}  # adapter id -> name inside the policy
+
+    @property
+    def state_dim(self) -> int:
+        return int(getattr(self.policy, "state_dim", 0) or 0)
+
+    @property
+    def execute_steps(self) -> int:
+        return int(getattr(self.policy, "execute_steps", self.policy.chunk_size))
+
+    def start(self) -> None:
+        self.batcher.start()
+
+    def stop(self) -> None:
+        self.batcher.stop()
+
+    # --- on the event loop -----------------------------------------------------------------------------
+    def expect(self) -> Ticket:
+        return self.batcher.expect()
+
+    async def act(self, item: ActItem, ticket: Ticket | None = None) -> tuple[ActResult, BatchInfo]:
+        return await self.batcher.infer(item, ticket)
+
+    async def embed(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 (N, S, S, 3) -> float32 (N, D), in encoder passes of at most EMBED_CHUNK frames that
+        interleave with serving batches (a long demonstration does not stall `/v1/act`)."""
+        parts = []
+        for start in range(0, len(frames), EMBED_CHUNK):
+            parts.append(await self.batcher.call(partial(self.policy.embed, frames[start : start + EMBED_CHUNK])))
+        return np.concatenate(parts).astype(np.float32, copy=False)
+
+    async def tokenize(self, instruction: str) -> list[int]:
+        return await self.batcher.call(lambda: self.policy.tokenize(instruction))
+
+    def is_loaded(self, adapter_id: str) -> bool:
+        return adapter_id in self._names
+
+    @property
+    def loaded_adapter_ids(self) -> list[str]:
+        return list(self._names)
+
+    async def load_adapter(self, adapter_id: str, directory: Path) -> None:
+        await self.batcher.call(lambda: self._load(adapter_id, directory))
+
+    async def unload_adapter(self, adapter_id: str) -> None:
+        await self.batcher.call(lambda: self._unload(adapter_id))
+
+    async def swap(self, adapter_id: str | None) -> float:
+        """Make `adapter_id` (None: the base) serve from the next batch on; returns the swap's seconds."""
+        return await self.batcher.call(lambda: self._swap(adapter_id))
+
+    # --- on the batcher thread -------------------------------------------------------------------------
+    def _run_batch(self, items: Sequence[ActItem]) -> list[ActResult]:
+        embeddings = self.policy.embed(np.stack([item.pixels for item in items]))
+        chunks: list[np.ndarray | None] = [None] * len(items)
+        # The trunk takes a state for all rows or for none: rows with and without one run apart.
+        with_state = [i for i, item in enumerate(items) if item.state is not None]
+        without_state = [i for i, item in enumerate(items) if item.state is None]
+        for rows in (with_state, without_state):
+            if rows:
+                states = np.stack([items[i].state for i in rows]) if rows is with_state else None  # type: ignore[misc]
+                out = self.policy.act_from_embedding(embeddings[rows], [items[i].instruction for i in rows], states)
+                for row, chunk in zip(rows, out, strict=True):
+                    chunks[row] = chunk
+        adapter_id = self.active_adapter_id
+        results = []
+        for i, chunk in enumerate(chunks):
+            assert chunk is not None  # every row is in exactly one of the two groups
+            results.append(ActResult(np.asarray(chunk, dtype=np.float32), embeddings[i], adapter_id))
+        return results
+
+    def _load(self, adapter_id: str, directory: Path) -> None:
+        if adapter_id in self._names:
+            return
+        name = _policy_name(adapter_id)
+        self.policy.load_adapter(name, directory)
+        self._names[adapter_id] = name
+
+    def _unload(self, adapter_id: str) -> None:
+        name = self._names.pop(adapter_id, None)
+        if name is None:
+            return
+        if self.active_adapter_id == adapter_id:
+            self._swap(None)
+        self.policy.delete_adapter(name)
+
+    def _swap(self, adapter_id: str | None) -> float:
+        started = time.perf_counter()
+        if adapter_id is not None and adapter_id not in self._names:
+            raise KeyError(f"adapter {adapter_id!r} is not loaded")
+        self.policy.set_adapter(None if adapter_id is None else self._names[adapter_id])
+        self.active_adapter_id = adapter_id
+        return time.perf_counter() - started
+
+
+def _policy_name(adapter_id: str) -> str:
+    # PEFT adapter names become module attribute names: keep them to identifier characters.
+    return "adapter_" + re.sub(r"[^A-Za-z0-9_]", "_", adapter_id)

@@ -1,0 +1,154 @@
+"""Frame embeddings of running episodes, kept so an outcome report needs no pixels.
+
+Bounded two ways: an episode idle for longer than the time-to-live is dropped, and when the total
+exceeds the byte budget the least recently used episodes go first. Finished episodes are remembered
+(ids only, bounded) so that a second outcome for the same episode is told apart from an unknown one.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common import ConflictError, NotFoundError
+
+# Rough fixed cost of one step besides its arrays (dict slot, dataclass, instruction reference).
+_STEP_OVERHEAD_BYTES = 200
+
+
+@dataclass(frozen=True)
+class CachedStep:
+    step_index: int
+    embedding: np.ndarray  # float32 (D,), unit norm
+    instruction: str
+    state: np.ndarray | None
+
+    @property
+    def nbytes(self) -> int:
+        state_bytes = 0 if self.state is None else self.state.nbytes
+        return self.embedding.nbytes + state_bytes + len(self.instruction) + _STEP_OVERHEAD_BYTES
+
+
+@dataclass
+class Episode:
+    episode_id: str
+    steps: dict[int, CachedStep] = field(default_factory=dict)
+    last_seen: float = 0.0
+    nbytes: int = 0
+
+
+class EpisodeCache:
+    def __init__(
+        self,
+        max_bytes: int,
+        ttl_s: float,
+        finished_memory: int = 100_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.max_bytes = max_bytes
+        self.ttl_s = ttl_s
+        self._finished_memory = finished_memory
+        self._clock = clock
+        self._episodes: OrderedDict[str, Episode] = OrderedDict()  # least recently used first
+        self._finished: OrderedDict[str, None] = OrderedDict()
+        self._in_progress: set[str] = set()  # outcomes being written right now
+        self._nbytes = 0
+        self._lock = threading.Lock()
+        self.evicted_episodes = 0
+
+    @property
+    def nbytes(self) -> int:
+        return self._nbytes
+
+    def __len__(self) -> int:
+        return len(self._episodes)
+
+    def add(self, episode_id: str, step: CachedStep) -> None:
+        """Keep a step's embedding; a repeated step index replaces the earlier one (a retried query)."""
+        with self._lock:
+            if episode_id in self._finished:
+                raise ConflictError(f"episode {episode_id!r} already reported its outcome; use a new episode id")
+            now = self._clock()
+            self._expire(now)
+            episode = self._episodes.pop(episode_id, None) or Episode(episode_id)
+            previous = episode.steps.get(step.step_index)
+            if previous is not None:
+                episode.nbytes -= previous.nbytes
+                self._nbytes -= previous.nbytes
+            episode.steps[step.step_index] = step
+            episode.nbytes += step.nbytes
+            self._nbytes += step.nbytes
+            episode.last_seen = now
+            self._episodes[episode_id] = episode
+            self._enforce_budget(keep=episode_id)
+
+    def check_open(self, episode_id: str) -> None:
+        """409 when the episode already reported its outcome (its id must not be reused)."""
+        with self._lock:
+            if episode_id in self._finished or episode_id in self._in_progress:
+                raise ConflictError(f"episode {episode_id!r} already reported its outcome; use a new episode id")
+
+    def begin_outcome(self, episode_id: str) -> list[CachedStep]:
+        """The episode's steps in order, reserved for one outcome writer (409 for a second one)."""
+        with self._lock:
+            self._expire(self._clock())
+            if episode_id in self._finished or episode_id in self._in_progress:
+                raise ConflictError(f"episode {episode_id!r} already reported its outcome")
+            episode = self._episodes.get(episode_id)
+            if episode is None:
+                raise NotFoundError(
+                    f"unknown episode {episode_id!r}: no /v1/act call named it, or it expired "
+                    f"(idle for more than {self.ttl_s:g} s, or evicted by the cache's memory bound)"
+                )
+            self._in_progress.add(episode_id)
+            return [episode.steps[index] for index in sorted(episode.steps)]
+
+    def finish_outcome(self, episode_id: str) -> None:
+        """The outcome is stored: forget the frames, remember the id."""
+        with self._lock:
+            self._in_progress.discard(episode_id)
+            episode = self._episodes.pop(episode_id, None)
+            if episode is not None:
+                self._nbytes -= episode.nbytes
+            self._finished[episode_id] = None
+            while len(self._finished) > self._finished_memory:
+                self._finished.popitem(last=False)
+
+    def abort_outcome(self, episode_id: str) -> None:
+        """Storing failed: the episode stays, so the robot can retry the same report."""
+        with self._lock:
+            self._in_progress.discard(episode_id)
+            episode = self._episodes.get(episode_id)
+            if episode is not None:
+                episode.last_seen = self._clock()
+
+    def sweep(self) -> int:
+        with self._lock:
+            return self._expire(self._clock())
+
+    def _expire(self, now: float) -> int:
+        expired = [
+            episode_id
+            for episode_id, episode in self._episodes.items()
+            if now - episode.last_seen > self.ttl_s and episode_id not in self._in_progress
+        ]
+        for episode_id in expired:
+            self._drop(episode_id)
+        return len(expired)
+
+    def _enforce_budget(self, keep: str) -> None:
+        for episode_id in list(self._episodes):
+            if self._nbytes <= self.max_bytes:
+                return
+            if episode_id != keep and episode_id not in self._in_progress:
+                self._drop(episode_id)
+
+    def _drop(self, episode_id: str) -> None:
+        episode = self._episodes.pop(episode_id)
+        self._nbytes -= episode.nbytes
+        self.evicted_episodes += 1

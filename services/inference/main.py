@@ -1,0 +1,147 @@
+"""The inference service app: `create_app(settings)`; the policy loads in `lifespan`, never at import."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Mapping
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from prometheus_client import Gauge
+from starlette.concurrency import run_in_threadpool
+
+from clients.sdk import AsyncMemoryClient, RetryPolicy
+from services.common import ServiceError, create_service_app
+from services.common.logs import current_request_id
+from services.inference.adapters import AdapterManager
+from services.inference.api.routes import act, adaptations, adapters, episodes
+from services.inference.config import InferenceSettings
+from services.inference.engine import PolicyEngine
+from services.inference.episodes import EpisodeCache
+from services.inference.memory_link import MemoryLink
+from services.inference.service import InferenceService
+from services.inference.trigger import AdaptationTrigger
+from services.policy import Policy
+
+SERVICE = "inference"
+VERSION = "0.1.0"
+logger = logging.getLogger("expres.inference")
+
+DESCRIPTION = """
+Serves action chunks of the embedded VLA (or its active LoRA adapter) with dynamic batching, keeps the
+frame embeddings of running episodes, turns episode outcomes and demonstrations into experiences in the
+memory service, queues adaptations (automatically when the rolling success rate drops below
+theta_adapt, paper 4.5) and hot-swaps the adapters trainer workers publish. `POST /act` speaks OpenVLA's
+deploy.py contract. While the memory service is down `/v1/act` keeps serving and writes answer 503.
+"""
+
+# The serving path fails fast while memory is down (one quick retry), rather than holding a request.
+MEMORY_RETRY = RetryPolicy(max_retries=1, backoff_s=0.1, max_backoff_s=0.5, max_retry_after_s=1.0)
+
+
+def _load_policy(settings: InferenceSettings) -> Policy:
+    from services.policy import load_policy
+
+    return load_policy(settings.checkpoint, device=settings.device)
+
+
+def _memory_client(settings: InferenceSettings) -> AsyncMemoryClient:
+    return AsyncMemoryClient(
+        settings.memory_url,
+        api_key=settings.api_key_value(),
+        timeout=settings.memory_timeout_s,
+        retry=MEMORY_RETRY,
+        request_id=current_request_id,
+    )
+
+
+async def _background(app: FastAPI, service: InferenceService) -> None:
+    """Follow the registry and the pending job, notice memory coming back, drop expired episodes."""
+    interval = service.settings.adapter_poll_s
+    while True:
+        await asyncio.sleep(interval)
+        service.episodes.sweep()
+        try:
+            await service.adapters.poll()
+            await service.follow_pending_job()
+            await service.maybe_adapt()
+        except ServiceError as exc:
+            logger.debug("background poll failed: %s", exc.detail)
+        except Exception:  # the loop must outlive any one failure
+            logger.exception("background poll crashed")
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: InferenceSettings = app.state.settings
+    policy: Policy = app.state.policy or await run_in_threadpool(_load_policy, settings)
+    client: AsyncMemoryClient = getattr(app.state, "memory_client", None) or _memory_client(settings)
+    engine = PolicyEngine(policy, settings.max_batch_size, settings.max_batch_wait_ms / 1000)
+    engine.start()
+    memory = MemoryLink(client, settings.memory_retry_after_s)
+    trigger = AdaptationTrigger(settings.adapt_window, settings.adapt_threshold, settings.auto_adapt)
+    adapter_manager = AdapterManager(engine, memory, settings.inference_dir / "adapters", trigger)
+    episode_cache = EpisodeCache(settings.episode_cache_bytes, settings.episode_ttl_s)
+    service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)
+    await adapter_manager.restore()
+    _register_gauges(app, service)
+    app.state.service = service
+    task = asyncio.create_task(_background(app, service), name="inference-background")
+    try:
+        yield
+    finally:
+        app.state.service = None
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await run_in_threadpool(engine.stop)
+        await client.aclose()
+
+
+def _register_gauges(app: FastAPI, service: InferenceService) -> None:
+    registry = app.state.metrics.registry
+    for name, text, read in (
+        ("expres_inference_episode_cache_bytes", "Bytes held by the episode embedding cache.", lambda: service.episodes.nbytes),
+        ("expres_inference_episodes_cached", "Running episodes with cached embeddings.", lambda: len(service.episodes)),
+        ("expres_inference_batches", "Forward passes run by the batcher.", lambda: service.engine.batcher.batches_run),
+        ("expres_inference_batched_requests", "Requests served by the batcher.", lambda: service.engine.batcher.items_run),
+    ):
+        Gauge(name, text, registry=registry).set_function(read)
+
+
+def _readiness(app: FastAPI) -> Mapping[str, str]:
+    service: InferenceService | None = getattr(app.state, "service", None)
+    if service is None:
+        return {"policy": "loading"}
+    memory = service.memory.state
+    if memory != "ok":
+        memory = f"degraded: {memory}; /v1/act serves, writes answer 503"
+    return {
+        "policy": "ok",
+        "batcher": "ok" if service.engine.batcher.alive else "stopped",
+        "memory": memory,
+    }
+
+
+def create_app(
+    settings: InferenceSettings | None = None,
+    *,
+    policy: Policy | None = None,
+    memory_client: AsyncMemoryClient | None = None,
+) -> FastAPI:
+    """The app; tests may hand in a loaded `policy` and a `memory_client` (e.g. over an ASGI transport)."""
+    settings = settings or InferenceSettings.model_validate({})
+    app = create_service_app(
+        service=SERVICE,
+        version=VERSION,
+        settings=settings,
+        routers=[act.router, episodes.router, adaptations.router, adapters.router],
+        lifespan=lifespan,
+        readiness=_readiness,
+        description=DESCRIPTION,
+    )
+    app.state.policy = policy
+    app.state.memory_client = memory_client
+    return app

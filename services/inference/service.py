@@ -1,0 +1,305 @@
+"""The inference service's core, free of HTTP: act, record outcomes and demonstrations, queue and
+follow adaptations. Errors are `services.common` exceptions, which the app turns into HTTP answers."""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections.abc import Sequence
+
+import numpy as np
+from starlette.concurrency import run_in_threadpool
+
+from schemas.inference import (
+    ActRequest,
+    ActResponse,
+    AdaptationJob,
+    AdaptationList,
+    AdaptationProgress,
+    AdaptationRequest,
+    DemonstrationRequest,
+    DemonstrationResponse,
+    ImageField,
+    OutcomeRequest,
+    OutcomeResponse,
+    StageTimings,
+)
+from schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, Job, JobCreate
+from schemas.memory import ExperienceIn, Source
+from services.common import ConflictError, InvalidInputError, ServiceError
+from services.inference.adapters import AdapterManager
+from services.inference.config import InferenceSettings
+from services.inference.engine import ActItem, PolicyEngine
+from services.inference.episodes import CachedStep, EpisodeCache
+from services.inference.images import decode_image, resize
+from services.inference.labels import chunk_label
+from services.inference.memory_link import MemoryLink
+from services.inference.trigger import AdaptationTrigger
+from services.trainer.job_config import job_config
+
+logger = logging.getLogger("expres.inference")
+# Payloads up to this many base64 characters (a 256x256 frame even as raw pixels or noisy PNG) are
+# decoded on the event loop; larger ones, whose decoding can take long, in the thread pool.
+INLINE_DECODE_CHARS = 300_000
+
+
+class InferenceService:
+    def __init__(
+        self,
+        settings: InferenceSettings,
+        engine: PolicyEngine,
+        memory: MemoryLink,
+        episodes: EpisodeCache,
+        trigger: AdaptationTrigger,
+        adapters: AdapterManager,
+    ) -> None:
+        self.settings = settings
+        self.engine = engine
+        self.memory = memory
+        self.episodes = episodes
+        self.trigger = trigger
+        self.adapters = adapters
+        self._tokens: dict[str, list[int]] = {}
+
+    # --- acting ----------------------------------------------------------------------------------------
+    async def act(self, request: ActRequest) -> ActResponse:
+        started = time.perf_counter()
+        instruction = _instruction(request.instruction, "instruction")
+        state = self._state(request.state, "state")
+        if request.episode_id is not None:
+            self.episodes.check_open(request.episode_id)
+        with self.engine.expect() as ticket:
+            pixels = await self._decode(request.image, "image")
+            decoded = time.perf_counter()
+            result, info = await self.engine.act(ActItem(pixels, instruction, state), ticket)
+        if request.episode_id is not None and request.step_index is not None:
+            self.episodes.add(
+                request.episode_id, CachedStep(request.step_index, result.embedding, instruction, state)
+            )
+        finished = time.perf_counter()
+        return ActResponse(
+            actions=result.chunk.tolist(),
+            chunk_size=int(result.chunk.shape[0]),
+            execute_steps=self.engine.execute_steps,
+            adapter_id=result.adapter_id,
+            checkpoint_id=self.engine.policy.checkpoint_id,
+            episode_id=request.episode_id,
+            step_index=request.step_index,
+            batch_size=info.size,
+            timing=StageTimings(
+                decode_ms=(decoded - started) * 1000,
+                queue_ms=info.queue_s * 1000,
+                infer_ms=info.run_s * 1000,
+                total_ms=(finished - started) * 1000,
+            ),
+        )
+
+    async def act_pixels(self, pixels: np.ndarray, instruction: str) -> np.ndarray:
+        """The OpenVLA route: an already decoded frame -> the chunk."""
+        instruction = _instruction(instruction, "instruction")
+        with self.engine.expect() as ticket:
+            frame = await run_in_threadpool(resize, pixels, self.settings.image_size)
+            result, _ = await self.engine.act(ActItem(frame, instruction, None), ticket)
+        return result.chunk
+
+    # --- outcomes and demonstrations -------------------------------------------------------------------
+    async def outcome(self, episode_id: str, request: OutcomeRequest) -> OutcomeResponse:
+        steps = self.episodes.begin_outcome(episode_id)
+        try:
+            actions = np.asarray(request.executed_actions, dtype=np.float32)
+            stored = [step for step in steps if step.step_index < len(actions)]
+            skipped = [step.step_index for step in steps if step.step_index >= len(actions)]
+            if not stored:
+                raise InvalidInputError(
+                    "executed_actions",
+                    f"{len(actions)} actions, but the episode's first query was at step {steps[0].step_index}: "
+                    "no query step can be labelled",
+                )
+            items = [
+                await self._experience(
+                    step.embedding, step.instruction, step.state, actions, step.step_index,
+                    request.task, request.domain, episode_id, request.success, "policy",
+                )
+                for step in stored
+            ]
+            answer = await self.memory.call("store the episode's experiences", self.memory.client.insert_experiences(items))
+        except BaseException:
+            self.episodes.abort_outcome(episode_id)
+            raise
+        self.episodes.finish_outcome(episode_id)
+        self.trigger.record_outcome(request.success)
+        self.trigger.record_experiences(len(answer.ids))
+        job_id = await self.maybe_adapt()
+        return OutcomeResponse(
+            episode_id=episode_id,
+            buffer="success" if request.success else "failure",
+            experience_ids=answer.ids,
+            skipped_steps=skipped,
+            adaptation_job_id=job_id,
+            trigger=self.trigger.state(),
+        )
+
+    async def demonstration(self, request: DemonstrationRequest) -> DemonstrationResponse:
+        instruction = _instruction(request.instruction, "instruction")
+        episode_id = request.episode_id or f"demo-{uuid.uuid4().hex}"
+        if request.episode_id is not None:
+            existing = await self.memory.call(
+                "check the episode id", self.memory.client.list_experiences(episode_id=episode_id, limit=1)
+            )
+            if existing.total:
+                raise ConflictError(f"episode {episode_id!r} is already stored; use a new episode id")
+        states = [self._state(s, f"states.{i}") for i, s in enumerate(request.states)] if request.states else None
+        frames = np.stack([await self._decode(frame, f"frames.{i}") for i, frame in enumerate(request.frames)])
+        embeddings = await self.engine.embed(frames)
+        actions = np.asarray(request.actions, dtype=np.float32)
+        steps = request.step_indices or list(range(len(frames)))
+        items = [
+            await self._experience(
+                embeddings[i], instruction, None if states is None else states[i], actions, step,
+                request.task, request.domain, episode_id, True, "demonstration",
+            )
+            for i, step in enumerate(steps)
+        ]
+        answer = await self.memory.call("store the demonstration", self.memory.client.insert_experiences(items))
+        self.trigger.record_experiences(len(answer.ids))
+        job_id = await self.maybe_adapt()
+        return DemonstrationResponse(episode_id=episode_id, experience_ids=answer.ids, adaptation_job_id=job_id)
+
+    # --- adaptations -----------------------------------------------------------------------------------
+    async def maybe_adapt(self) -> str | None:
+        """Queue an automatic adaptation when the trigger says so; never fails the calling request
+        (its data is stored already): a refusal or an unreachable queue is logged and retried later."""
+        if not self.trigger.should_adapt():
+            return None
+        spec = AdaptationSpec(method=self.settings.auto_adapt_method, overrides=self.settings.auto_adapt_overrides)
+        try:
+            job = await self.memory.call("queue an adaptation", self.memory.client.create_job(JobCreate(spec=spec, exclusive=True)))
+        except ServiceError as exc:
+            logger.warning("automatic adaptation not queued: %s", exc.detail)
+            return None
+        self.trigger.job_queued(job.id)
+        logger.info("automatic adaptation queued", extra={"job_id": job.id, "trigger": self.trigger.state().model_dump()})
+        return job.id
+
+    async def create_adaptation(self, request: AdaptationRequest) -> AdaptationJob:
+        spec = AdaptationSpec(
+            method=request.method,
+            overrides=request.overrides,
+            episode_ids=request.episode_ids,
+            base_checkpoint_id=self.engine.policy.checkpoint_id,
+            activate=request.activate,
+        )
+        try:
+            job_config(spec)
+        except ValueError as exc:
+            raise InvalidInputError("overrides", str(exc)) from exc
+        job = await self.memory.call(
+            "queue the adaptation", self.memory.client.create_job(JobCreate(spec=spec, exclusive=request.exclusive))
+        )
+        self.trigger.job_queued(job.id)
+        return adaptation_view(job)
+
+    async def adaptation(self, job_id: str) -> AdaptationJob:
+        return adaptation_view(await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id)))
+
+    async def cancel_adaptation(self, job_id: str) -> AdaptationJob:
+        job = await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id))
+        if job.state in FINISHED_JOB_STATES:
+            raise ConflictError(f"job {job_id} already finished ({job.state}); nothing to cancel")
+        return adaptation_view(await self.memory.call(f"cancel job {job_id}", self.memory.client.cancel_job(job_id)))
+
+    async def adaptations(self, limit: int) -> AdaptationList:
+        page = await self.memory.call("list jobs", self.memory.client.list_jobs(limit=limit))
+        return AdaptationList(items=[adaptation_view(job) for job in page.items])
+
+    async def follow_pending_job(self) -> None:
+        job_id = self.trigger.pending_job_id
+        if job_id is None:
+            return
+        job = await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id))
+        if job.state in FINISHED_JOB_STATES:
+            self.trigger.job_finished(job_id)
+
+    # --- helpers ---------------------------------------------------------------------------------------
+    async def _decode(self, image: ImageField, field: str) -> np.ndarray:
+        settings = self.settings
+        encoded = image if isinstance(image, str) else image.data
+        if len(encoded) <= INLINE_DECODE_CHARS:
+            # A camera frame decodes in about a millisecond: cheaper here than a hop to a worker thread.
+            return decode_image(image, field, settings.max_image_pixels, settings.image_size)
+        return await run_in_threadpool(decode_image, image, field, settings.max_image_pixels, settings.image_size)
+
+    def _state(self, state: Sequence[float] | None, field: str) -> np.ndarray | None:
+        if state is None:
+            return None
+        expected = self.engine.state_dim
+        if expected and len(state) != expected:
+            raise InvalidInputError(field, f"expected {expected} values (the policy's proprio state), got {len(state)}")
+        return np.asarray(state, dtype=np.float32)
+
+    async def _experience(
+        self,
+        embedding: np.ndarray,
+        instruction: str,
+        state: np.ndarray | None,
+        actions: np.ndarray,
+        step_index: int,
+        task: str,
+        domain: str | None,
+        episode_id: str,
+        success: bool,
+        source: Source,
+    ) -> ExperienceIn:
+        tokens = self._tokens.get(instruction)
+        if tokens is None:
+            tokens = self._tokens[instruction] = await self.engine.tokenize(instruction)
+        policy = self.engine.policy
+        return ExperienceIn(
+            embedding=embedding.tolist(),
+            encoder_id=policy.encoder_id,
+            instruction=instruction,
+            instruction_tokens=tokens,
+            task=task,
+            domain=domain or self.settings.default_domain,
+            episode_id=episode_id,
+            step_index=step_index,
+            action_chunk=chunk_label(actions, step_index, policy.chunk_size).tolist(),
+            state=None if state is None else state.tolist(),
+            success=success,
+            source=source,
+        )
+
+
+def adaptation_view(job: Job) -> AdaptationJob:
+    progress = job.progress
+    result = job.result or {}
+    gate = result.get("gate", job.metrics.get("gate"))
+    return AdaptationJob(
+        id=job.id,
+        state=job.state,
+        method=job.spec.method,
+        overrides=job.spec.overrides,
+        episode_ids=job.spec.episode_ids,
+        activate=job.spec.activate,
+        progress=AdaptationProgress(
+            step=progress.step,
+            total=progress.total,
+            fraction=progress.step / progress.total if progress.total else None,
+            message=progress.message,
+        ),
+        metrics=job.metrics,
+        adapter_id=result.get("adapter_id"),
+        gate=gate if isinstance(gate, dict) else None,
+        error=job.error,
+        attempts=job.attempts,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+    )
+
+
+def _instruction(instruction: str, field: str) -> str:
+    if not isinstance(instruction, str) or not instruction.strip():
+        raise InvalidInputError(field, "expected a non-empty instruction")
+    return instruction

@@ -1,0 +1,83 @@
+"""The automatic adaptation trigger (paper 4.5): adapt when the success rate over the last N_w outcomes
+falls below theta_adapt, there is data the current policy has not been adapted on, and no adaptation
+is already queued or running.
+
+The window must be full: the paper's point is to adapt on consistent degradation, not on one failure.
+Queuing a job empties the window, so each decision rests on N_w outcomes observed after the previous
+one; so does activating a new adapter, whose own performance is what counts from then on.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+from schemas.inference import TriggerState
+
+
+class AdaptationTrigger:
+    def __init__(self, window: int = 10, threshold: float = 0.8, enabled: bool = True) -> None:
+        if window < 1 or not 0.0 <= threshold <= 1.0:
+            raise ValueError("window must be >= 1 and threshold in [0, 1]")
+        self.window = window
+        self.threshold = threshold
+        self.enabled = enabled
+        self._outcomes: deque[bool] = deque(maxlen=window)
+        self._new_experiences = 0
+        self.pending_job_id: str | None = None
+        self.last_job_id: str | None = None
+        self._lock = threading.Lock()
+
+    def record_outcome(self, success: bool) -> None:
+        with self._lock:
+            self._outcomes.append(success)
+
+    def record_experiences(self, count: int) -> None:
+        with self._lock:
+            self._new_experiences += count
+
+    @property
+    def success_rate(self) -> float | None:
+        with self._lock:
+            return sum(self._outcomes) / len(self._outcomes) if self._outcomes else None
+
+    def should_adapt(self) -> bool:
+        with self._lock:
+            return (
+                self.enabled
+                and self.pending_job_id is None
+                and len(self._outcomes) == self.window
+                and sum(self._outcomes) / self.window < self.threshold
+                and self._new_experiences > 0
+            )
+
+    def job_queued(self, job_id: str) -> None:
+        """A job (automatic or requested) now covers the data seen so far."""
+        with self._lock:
+            self.pending_job_id = job_id
+            self.last_job_id = job_id
+            self._new_experiences = 0
+            self._outcomes.clear()
+
+    def job_finished(self, job_id: str) -> None:
+        with self._lock:
+            if self.pending_job_id == job_id:
+                self.pending_job_id = None
+
+    def adapter_changed(self) -> None:
+        with self._lock:
+            self._outcomes.clear()
+
+    def state(self) -> TriggerState:
+        with self._lock:
+            count = len(self._outcomes)
+            return TriggerState(
+                enabled=self.enabled,
+                window=self.window,
+                threshold=self.threshold,
+                outcomes_in_window=count,
+                success_rate=sum(self._outcomes) / count if count else None,
+                new_experiences=self._new_experiences,
+                pending_job_id=self.pending_job_id,
+                last_job_id=self.last_job_id,
+            )

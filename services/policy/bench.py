@@ -1,0 +1,93 @@
+"""`expres bench policy`: latency of embed + act_from_embedding at batch 1 and throughput at 8 and 32."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+LATENCY_TARGET_MS = 15.0  # issue 4: batch-1 image -> chunk p50 on the 2-core machine
+INSTRUCTION = "put the mug in the bowl"
+
+
+def _timings(call: Callable[[], Any], iterations: int, warmup: int = 5) -> np.ndarray:
+    for _ in range(warmup):
+        call()
+    out = np.empty(iterations)
+    for i in range(iterations):
+        start = time.perf_counter()
+        call()
+        out[i] = time.perf_counter() - start
+    return out * 1000.0
+
+
+def run_policy_benchmark(
+    checkpoint: Path | None, iterations: int = 100, image_size: int = 224, seed: int = 0
+) -> dict[str, Any]:
+    import torch
+
+    from services.policy.embedded import load_policy
+
+    policy = load_policy(checkpoint)
+    rng = np.random.default_rng(seed)
+    state_dim = policy.state_dim
+
+    def inputs(batch: int) -> tuple[np.ndarray, list[str], np.ndarray | None]:
+        images = rng.integers(0, 256, size=(batch, image_size, image_size, 3), dtype=np.uint8)
+        states = rng.normal(size=(batch, state_dim)).astype(np.float32) if state_dim else None
+        return images, [INSTRUCTION] * batch, states
+
+    images, instructions, states = inputs(1)
+    embedding = policy.embed(images)
+    embed_ms = _timings(lambda: policy.embed(images), iterations)
+    act_ms = _timings(lambda: policy.act_from_embedding(embedding, instructions, states), iterations)
+    both_ms = _timings(lambda: policy.act_from_embedding(policy.embed(images), instructions, states), iterations)
+    throughput: dict[str, float] = {}
+    for batch in (8, 32):
+        b_images, b_instructions, b_states = inputs(batch)
+        ms = _timings(
+            lambda: policy.act_from_embedding(policy.embed(b_images), b_instructions, b_states),  # noqa: B023
+            max(10, iterations // batch * 4),
+            warmup=2,
+        )
+        throughput[f"batch_{batch}_samples_per_s"] = float(batch / (np.median(ms) / 1000.0))
+    p50 = float(np.median(both_ms))
+    return {
+        "checkpoint_id": policy.checkpoint_id,
+        "torch_threads": torch.get_num_threads(),
+        "image_size": image_size,
+        "iterations": iterations,
+        "embed_p50_ms": float(np.median(embed_ms)),
+        "act_from_embedding_p50_ms": float(np.median(act_ms)),
+        "image_to_chunk_p50_ms": p50,
+        "image_to_chunk_p99_ms": float(np.percentile(both_ms, 99)),
+        "batch_1_samples_per_s": float(1000.0 / p50),
+        **throughput,
+        "target_p50_ms": LATENCY_TARGET_MS,
+        "meets_target": p50 <= LATENCY_TARGET_MS,
+    }
+
+
+def format_policy_benchmark(result: dict[str, Any]) -> str:
+    rows = [
+        ("embed (batch 1) p50", f"{result['embed_p50_ms']:.2f} ms"),
+        ("act_from_embedding (batch 1) p50", f"{result['act_from_embedding_p50_ms']:.2f} ms"),
+        ("image -> chunk (batch 1) p50", f"{result['image_to_chunk_p50_ms']:.2f} ms"),
+        ("image -> chunk (batch 1) p99", f"{result['image_to_chunk_p99_ms']:.2f} ms"),
+        ("throughput batch 1", f"{result['batch_1_samples_per_s']:.0f} samples/s"),
+        ("throughput batch 8", f"{result['batch_8_samples_per_s']:.0f} samples/s"),
+        ("throughput batch 32", f"{result['batch_32_samples_per_s']:.0f} samples/s"),
+        ("batch 8 / batch 1", f"{result['batch_8_samples_per_s'] / result['batch_1_samples_per_s']:.2f}x"),
+        ("batch 32 / batch 1", f"{result['batch_32_samples_per_s'] / result['batch_1_samples_per_s']:.2f}x"),
+        (
+            f"target p50 <= {result['target_p50_ms']:.0f} ms",
+            f"{'met' if result['meets_target'] else 'MISSED'} "
+            f"({result['image_to_chunk_p50_ms'] / result['target_p50_ms']:.2f}x of target)",
+        ),
+    ]
+    width = max(len(name) for name, _ in rows)
+    header = f"policy {result['checkpoint_id']} | {result['image_size']}px input | {result['torch_threads']} torch threads"
+    return "\n".join([header, *(f"  {name:<{width}}  {value}" for name, value in rows)])

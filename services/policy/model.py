@@ -1,0 +1,51 @@
+"""The whole network (encoder + trunk) and the statistics that turn its bins into robot actions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.policy.action_tokenizer import ActionTokenizer
+from services.policy.config import PolicyConfig
+from services.policy.encoder import FusedVisionEncoder
+from services.policy.normalization import ActionNormalizer, StateNormalizer
+from services.policy.trunk import ActionTrunk
+
+
+class VLAModel(nn.Module):
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config.validate()
+        self.encoder = FusedVisionEncoder(config.encoder)
+        self.trunk = ActionTrunk(config.trunk, config.action, config.encoder.embed_dim)
+
+
+@dataclass(frozen=True)
+class ActionSpace:
+    """Everything needed to go between raw action chunks and the head's bins."""
+
+    normalizer: ActionNormalizer
+    tokenizer: ActionTokenizer
+    state_normalizer: StateNormalizer | None
+
+    def target_bins(self, action_chunks: np.ndarray) -> np.ndarray:
+        """Raw (..., H, A) -> int64 bins (..., H, A)."""
+        return self.tokenizer.encode(self.normalizer.normalize(action_chunks))
+
+    def decode_logits(self, logits: torch.Tensor) -> np.ndarray:
+        """(B, H, A, bins) -> raw float32 (B, H, A): the most likely bin's centre, de-normalised."""
+        bins = logits.argmax(-1).cpu().numpy()
+        return self.normalizer.denormalize(self.tokenizer.decode(bins))
+
+    def normalized_states(self, states: np.ndarray | None, batch: int) -> np.ndarray | None:
+        if states is None or self.state_normalizer is None:
+            return None
+        states = np.asarray(states, dtype=np.float32)
+        if states.shape != (batch, self.state_normalizer.dim):
+            raise ValueError(
+                f"states must have shape ({batch}, {self.state_normalizer.dim}), got {states.shape}"
+            )
+        return self.state_normalizer.normalize(states)

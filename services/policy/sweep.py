@@ -1,0 +1,105 @@
+"""Which LoRA targets and learning rate suit the embedded default: a small, rerunnable measurement.
+
+    python -m services.policy.sweep --demos-per-task 6 --episodes 10 --out runs/adapt_sweep
+
+Collects expert demonstrations in the deployment domain (seeds 200000+, disjoint from pre-training and
+evaluation), embeds them with the frozen encoder, trains one fresh LoRA adapter per setting on those
+embeddings alone (anchor-only batches, `naive` method: this isolates the adapter's capacity from the
+retrieval and contrastive parts, which the trainer's ablations measure), and evaluates every adapter
+closed-loop on the deployment domain and on the source domain (forgetting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEMO_SEED = 200_000
+
+
+def demonstration_records(policy: Any, tasks: list[str], domain: str, per_task: int, workers: int) -> list[Any]:
+    from services.policy.pretrain.data import EpisodeJob, collect
+    from services.policy.records import TrainingRecord
+
+    jobs = [EpisodeJob(task, domain, DEMO_SEED + i) for task in tasks for i in range(per_task)]
+    config = policy.checkpoint.config
+    data = collect(jobs, tasks, config.encoder.image_size, config.action.chunk_size, workers=workers)
+    embeddings = np.concatenate(
+        [policy.embed(data.frames[i : i + 256].transpose(0, 2, 3, 1)) for i in range(0, len(data), 256)]
+    )
+    return [
+        TrainingRecord(
+            embedding=embeddings[i],
+            instruction=data.instructions[data.task_index[i]],
+            action_chunk=data.chunks[i],
+            success=True,
+            state=data.states[i],
+        )
+        for i in range(len(data))
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    parser.add_argument("--domain", default="target")
+    parser.add_argument("--demos-per-task", type=int, default=6)
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and domain")
+    parser.add_argument("--learning-rates", default="2e-5,1e-3")
+    parser.add_argument("--targets", default="q_proj+v_proj,embed_proj", help="comma-separated; '+' joins modules")
+    parser.add_argument("--epochs", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)
+    from clients.sim.tasks import task_names
+    from services.policy.adaptation import AdaptationConfig, adapt
+    from services.policy.embedded import load_policy
+    from services.policy.evaluation import evaluate
+    from services.policy.records import TrainingBatch
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = Path(args.checkpoint) if args.checkpoint else None
+    policy = load_policy(checkpoint)
+    tasks = list(task_names())
+    records = demonstration_records(policy, tasks, args.domain, args.demos_per_task, args.workers)
+    batches = [TrainingBatch(anchor=r) for r in records]
+
+    def measure(adapter: Path | None) -> dict[str, float]:
+        row = {}
+        for domain in (args.domain, "source"):
+            summary = evaluate(tasks, domain, args.episodes, checkpoint=checkpoint, adapter=adapter, workers=args.workers)
+            row[domain] = summary["overall"]["success_rate"]
+            row[f"{domain}_per_task"] = {t: v["success_rate"] for t, v in summary["results"].items()}
+        return row
+
+    rows: list[dict[str, Any]] = [{"setting": "base", **measure(None)}]
+    print(json.dumps(rows[-1]), file=sys.stderr)
+    for lr, targets in itertools.product(args.learning_rates.split(","), args.targets.split(",")):
+        config = AdaptationConfig(
+            method="naive", learning_rate=float(lr), epochs=args.epochs, target_modules=tuple(targets.split("+"))
+        )
+        name = f"lr{lr}-{targets}"
+        result = adapt(policy, batches, config, output_dir=out / name)
+        rows.append({"setting": name, "final_loss": result.metrics["final_loss"], "adapt_wall_s": result.metrics["wall_time_s"], **measure(result.adapter_dir)})
+        print(json.dumps(rows[-1]), file=sys.stderr)
+    report = {"domain": args.domain, "demonstrations": len(records), "episodes_per_task": args.episodes, "rows": rows}
+    (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(f"{'setting':<28} {args.domain:>8} {'source':>8}")
+    for row in rows:
+        print(f"{row['setting']:<28} {100 * row[args.domain]:7.0f}% {100 * row['source']:7.0f}%")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

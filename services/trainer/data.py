@@ -1,0 +1,121 @@
+"""The training data of one job, from the memory service: anchors, the held-out successes of the
+forgetting gate, and the retrieval-augmented batches (paper 4.3) turned into `TrainingBatch`es.
+
+Only stored embeddings travel: no pixels, no encoder pass (paper 4.1).
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+from clients.sdk import MemoryClient
+from schemas.jobs import AdaptationSpec
+from schemas.memory import BatchRequest, Experience, RetrievalFilters
+from services.policy.records import TrainingBatch, TrainingRecord
+from services.trainer.job_config import JobConfig
+
+MAX_ANCHORS_PER_REQUEST = 512
+
+
+class NoTrainingData(ValueError):
+    """The job's selection holds no experience to learn from."""
+
+
+@dataclass(frozen=True)
+class JobData:
+    anchors: list[Experience]
+    held_out: list[Experience]  # successes of this cycle's episodes kept out of training
+    earlier: list[Experience]  # successes from earlier cycles (tasks, domains): the forgetting set
+
+
+def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle: int) -> JobData:
+    """Anchors (the spec's episodes, or everything inserted during `cycle`), minus held-out episodes."""
+    if spec.episode_ids:
+        selected = [e for episode in spec.episode_ids for e in memory.iter_experiences(episode_id=episode, include_embedding=True)]
+    else:
+        selected = list(memory.iter_experiences(cycle=cycle, include_embedding=True))
+    if not selected:
+        where = f"episodes {spec.episode_ids}" if spec.episode_ids else f"cycle {cycle}"
+        raise NoTrainingData(f"no experiences to adapt on in {where}")
+    knobs = config.knobs
+    success_episodes = sorted({e.episode_id for e in selected if e.success})
+    held_episodes: set[str] = set()
+    if len(success_episodes) >= knobs.holdout_min_episodes and knobs.holdout_fraction > 0:
+        count = max(1, round(knobs.holdout_fraction * len(success_episodes)))
+        held_episodes = set(random.Random(config.adaptation.seed).sample(success_episodes, count))
+    anchors = [e for e in selected if e.episode_id not in held_episodes][: knobs.max_anchors]
+    held_out = [e for e in selected if e.episode_id in held_episodes]
+    trained_episodes = {e.episode_id for e in selected}
+    earlier = _sample(
+        (
+            e
+            for e in memory.iter_experiences(success=True, include_embedding=True)
+            if e.cycle < cycle and e.episode_id not in trained_episodes
+        ),
+        knobs.max_gate_records,
+        config.adaptation.seed,
+    )
+    return JobData(anchors, held_out, earlier)
+
+
+def training_batches(memory: MemoryClient, data: JobData, config: JobConfig, encoder_id: str, cycle: int) -> list[TrainingBatch]:
+    if not config.uses_memory:
+        # naive: plain behaviour cloning on the new successes, nothing retrieved.
+        return [TrainingBatch(anchor=record(e)) for e in data.anchors if e.success]
+    knobs = config.knobs
+    held = sorted({e.episode_id for e in data.held_out})
+    batches: list[TrainingBatch] = []
+    for start in range(0, len(data.anchors), MAX_ANCHORS_PER_REQUEST):
+        chunk = data.anchors[start : start + MAX_ANCHORS_PER_REQUEST]
+        answer = memory.batches(
+            BatchRequest(
+                encoder_id=encoder_id,
+                anchor_ids=[e.id for e in chunk],
+                n_success=knobs.n_success,
+                n_failure=knobs.n_failure,
+                k=knobs.k,
+                retrieval=config.retrieval,
+                replay=config.replay,
+                replay_cycle=cycle,
+                exclude_same_episode=knobs.exclude_same_episode,
+                filters=RetrievalFilters(exclude_episode_ids=held),
+                seed=config.adaptation.seed + start,
+            )
+        )
+        for batch in answer.batches:
+            assert batch.anchor is not None  # stored anchors always come back with their record
+            batches.append(
+                TrainingBatch(
+                    anchor=record(batch.anchor),
+                    successes=[record(s.record) for s in batch.successes],
+                    failures=[record(s.record) for s in batch.failures],
+                )
+            )
+    # A failure anchor that retrieved no success has nothing to imitate (failures never enter L_BC).
+    return [b for b in batches if any(r.success for r in b.records)]
+
+
+def record(experience: Experience) -> TrainingRecord:
+    if experience.embedding is None:
+        raise ValueError(f"experience {experience.id} came without its embedding")
+    return TrainingRecord.from_mapping(experience.model_dump())
+
+
+def records(experiences: Sequence[Experience]) -> list[TrainingRecord]:
+    return [record(e) for e in experiences]
+
+
+def _sample(items: Iterable[Experience], size: int, seed: int) -> list[Experience]:
+    """A uniform sample of at most `size` items in one pass (reservoir sampling)."""
+    rng = random.Random(seed)
+    chosen: list[Experience] = []
+    for index, item in enumerate(items):
+        if index < size:
+            chosen.append(item)
+        else:
+            slot = rng.randint(0, index)
+            if slot < size:
+                chosen[slot] = item
+    return chosen

@@ -1,0 +1,98 @@
+"""What one adaptation job runs with: the policy's `AdaptationConfig` plus the trainer's own knobs
+(batch construction and the forgetting gate), each overridable per job and per deployment.
+
+Methods map to the paper's ablations as follows (the loss switches live in `AdaptationConfig`, the
+data switches in the memory service's batch request):
+
+  full            retrieval-augmented batches (3 successes + 2 failures by p_i), L_BC + 0.3 L_THCL
+  no_contrastive  -C: lambda = 0; batches as in `full`
+  no_retrieval    -R: `retrieval: false`, the buffers sampled uniformly instead of by similarity
+  no_replay       -E: `replay: false`, samples only from the current cycle's data
+  naive           plain LoRA behaviour cloning on the new data: anchors only, no memory, no THCL
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from schemas.jobs import AdaptationSpec
+from services.policy.adaptation import AdaptationConfig
+
+
+@dataclass(frozen=True)
+class TrainerKnobs:
+    n_success: int = 3  # retrieved successes per anchor (paper: 3)
+    n_failure: int = 2  # retrieved failures per anchor (paper: 2)
+    k: int | None = None  # top-k per buffer; None: the paper's min(5, |B|/10)
+    exclude_same_episode: bool = True  # an anchor's own episode never serves as its positive
+    gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
+    holdout_fraction: float = 0.2  # share of the new success episodes held out of training for the gate
+    holdout_min_episodes: int = 5  # fewer new success episodes than this: none held out
+    max_gate_records: int = 512  # earlier-cycle successes scored by the gate (a random sample beyond)
+    max_anchors: int = 100_000
+
+    def __post_init__(self) -> None:
+        for name in ("n_success", "n_failure"):
+            if not 0 <= getattr(self, name) <= 100:
+                raise ValueError(f"{name} must be in [0, 100], got {getattr(self, name)!r}")
+        if self.k is not None and not 1 <= self.k <= 1000:
+            raise ValueError(f"k must be in [1, 1000] or null, got {self.k!r}")
+        if not self.gate_epsilon >= 0:
+            raise ValueError(f"gate_epsilon must be >= 0, got {self.gate_epsilon!r}")
+        if not 0 <= self.holdout_fraction < 1:
+            raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction!r}")
+        for name in ("holdout_min_episodes", "max_gate_records", "max_anchors"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class JobConfig:
+    adaptation: AdaptationConfig
+    knobs: TrainerKnobs
+
+    @property
+    def method(self) -> str:
+        return self.adaptation.method
+
+    @property
+    def retrieval(self) -> bool:
+        return self.method != "no_retrieval"
+
+    @property
+    def replay(self) -> bool:
+        return self.method != "no_replay"
+
+    @property
+    def uses_memory(self) -> bool:
+        return self.method != "naive"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"adaptation": self.adaptation.to_dict(), "trainer": dataclasses.asdict(self.knobs)}
+
+
+ADAPTATION_FIELDS = frozenset(f.name for f in dataclasses.fields(AdaptationConfig)) - {"method"}
+KNOB_FIELDS = frozenset(f.name for f in dataclasses.fields(TrainerKnobs))
+
+
+def job_config(spec: AdaptationSpec, deployment: Mapping[str, Any] | None = None) -> JobConfig:
+    """The config of a job: defaults, then the deployment's overrides, then the job's. Raises
+    ValueError naming an unknown or invalid setting."""
+    merged = {**(deployment or {}), **spec.overrides}
+    unknown = sorted(set(merged) - ADAPTATION_FIELDS - KNOB_FIELDS)
+    if unknown:
+        raise ValueError(
+            f"unknown setting(s) {unknown}; valid: {sorted(ADAPTATION_FIELDS | KNOB_FIELDS)} "
+            "(the method is the job's `method`, not an override)"
+        )
+    try:
+        adaptation = AdaptationConfig(method=spec.method).with_overrides(
+            {key: value for key, value in merged.items() if key in ADAPTATION_FIELDS}
+        )
+        knobs = TrainerKnobs(**{key: value for key, value in merged.items() if key in KNOB_FIELDS})
+    except TypeError as exc:
+        raise ValueError(f"invalid setting: {exc}") from exc
+    return JobConfig(adaptation, knobs)

@@ -1,0 +1,120 @@
+"""One adaptation job from claim to published adapter (Algorithm 1 plus the gate), free of threads.
+
+Stages: read the cycle, collect the data, build the batches, train (`services.policy.adaptation.adapt`),
+gate against the serving adapter, publish to the registry, advance the memory's cycle counter. The job
+reports each stage and every training step through `Reporter`; `Reporter.should_stop` is honoured
+between batches and before anything is published.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from clients.sdk import Conflict, MemoryClient
+from schemas.jobs import AdapterMetadata, Job
+from services.policy.adaptation import AdaptationCancelled, adapt
+from services.policy.embedded import EmbeddedPolicy
+from services.trainer import data, gate
+from services.trainer.job_config import job_config
+
+logger = logging.getLogger("expres.trainer")
+# Per-batch lists are kept in the adapter's metadata file; the job gets the summary and the curve.
+_PER_BATCH_METRICS = ("loss", "bc_loss", "thcl_loss", "branches")
+
+
+class Reporter(Protocol):
+    def stage(self, message: str, step: int = 0, total: int = 0) -> None: ...
+
+    def metrics(self, values: dict[str, Any], urgent: bool = False) -> None: ...
+
+    def should_stop(self) -> bool: ...
+
+
+@dataclass
+class JobOutcome:
+    result: dict[str, Any]
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def run_job(
+    policy: EmbeddedPolicy,
+    memory: MemoryClient,
+    job: Job,
+    reporter: Reporter,
+    work_dir: Path,
+    deployment_overrides: dict[str, Any] | None = None,
+) -> JobOutcome:
+    started = time.perf_counter()
+    spec = job.spec
+    config = job_config(spec, deployment_overrides)
+    if spec.base_checkpoint_id and spec.base_checkpoint_id != policy.checkpoint_id:
+        raise ValueError(
+            f"job adapts checkpoint {spec.base_checkpoint_id}, this worker holds {policy.checkpoint_id}"
+        )
+    # A job re-run after a lost lease keeps the cycle its first attempt saw (the counter may have moved).
+    cycle = int(job.metrics["cycle"]) if "cycle" in job.metrics else memory.stats().cycle
+    reporter.metrics({"cycle": cycle, "config": config.to_dict()}, urgent=True)
+    reporter.stage("collecting experiences")
+    job_data = data.collect(memory, spec, config, cycle)
+    reporter.stage("building retrieval-augmented batches")
+    batches = data.training_batches(memory, job_data, config, policy.encoder_id, cycle)
+    if not batches:
+        raise data.NoTrainingData("no success to imitate: the selection and the success buffer hold failures only")
+    reporter.metrics({"anchors": len(job_data.anchors), "held_out": len(job_data.held_out), "earlier": len(job_data.earlier)})
+    output = work_dir / job.id
+    shutil.rmtree(output, ignore_errors=True)
+    total = len(batches) * config.adaptation.epochs
+    reporter.stage("training", 0, total)
+    result = adapt(
+        policy,
+        batches,
+        config.adaptation,
+        progress=lambda done, count: reporter.stage("training", done, count),
+        should_stop=reporter.should_stop,
+        output_dir=output,
+    )
+    summary = {k: v for k, v in result.metrics.items() if k not in _PER_BATCH_METRICS}
+    reporter.metrics(summary)
+    reporter.stage("gating against the serving adapter", total, total)
+    verdict = _gate(policy, memory, result.adapter_dir, job_data, config.knobs.gate_epsilon)
+    if reporter.should_stop():
+        raise AdaptationCancelled("stopped before publishing")
+    reporter.stage("publishing", total, total)
+    adapter = memory.upload_adapter(
+        result.adapter_dir,
+        AdapterMetadata(
+            job_id=job.id,
+            base_checkpoint_id=policy.checkpoint_id,
+            encoder_id=policy.encoder_id,
+            method=spec.method,
+            metrics={**summary, "gate": verdict, "activate": spec.activate, "cycle": cycle},
+            description=f"{spec.method} adaptation on {len(job_data.anchors)} anchors of cycle {cycle}",
+        ),
+    )
+    try:
+        new_cycle = memory.advance_cycle(expected_cycle=cycle).cycle
+    except Conflict:
+        new_cycle = memory.stats().cycle  # already advanced (by this job's earlier attempt)
+    shutil.rmtree(output, ignore_errors=True)
+    metrics = {**summary, "gate": verdict, "total_wall_time_s": time.perf_counter() - started}
+    logger.info("adaptation published", extra={"job_id": job.id, "adapter_id": adapter.id, "gate": verdict["passed"]})
+    return JobOutcome(
+        result={"adapter_id": adapter.id, "gate": verdict, "cycle": cycle, "new_cycle": new_cycle, "activate": spec.activate},
+        metrics=metrics,
+    )
+
+
+def _gate(policy: EmbeddedPolicy, memory: MemoryClient, candidate: Path, job_data: data.JobData, epsilon: float) -> dict[str, Any]:
+    active = memory.active_adapter().adapter
+    compatible = active is not None and active.base_checkpoint_id == policy.checkpoint_id and active.encoder_id == policy.encoder_id
+    held_out, earlier = data.records(job_data.held_out), data.records(job_data.earlier)
+    with tempfile.TemporaryDirectory(prefix="expres-current-") as scratch:
+        current_id = active.id if active is not None and compatible else None
+        current_dir = memory.download_adapter(current_id, Path(scratch) / current_id) if current_id else None
+        return gate.evaluate(policy, candidate, current_dir, current_id, held_out, earlier, epsilon)

@@ -1,0 +1,142 @@
+"""The plain-Python parts: dynamic batcher, episode cache, chunk labels, trigger."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.common import ConflictError, NotFoundError
+from services.inference.batcher import BatcherStopped, DynamicBatcher
+from services.inference.episodes import CachedStep, EpisodeCache
+from services.inference.labels import chunk_label
+from services.inference.trigger import AdaptationTrigger
+
+
+def test_batcher_groups_concurrent_items_and_runs_controls_between_batches():
+    seen: list[list[int]] = []
+    gate = threading.Event()
+
+    def run(items):
+        gate.wait(5)
+        seen.append(list(items))
+        return [item * 10 for item in items]
+
+    batcher: DynamicBatcher[int, int] = DynamicBatcher(run, max_batch=3, max_wait_s=1.0)
+    batcher.start()
+    try:
+        first = batcher.submit(0)  # runs alone and blocks on the gate while the others queue up
+        time.sleep(0.05)
+        tickets = [batcher.expect() for _ in range(4)]
+        futures = [batcher.submit(i, tickets[i - 1]) for i in (1, 2, 3)]
+        control = batcher.call_future(lambda: list(map(len, seen)))
+        last = batcher.submit(4, tickets[3])
+        gate.set()
+        assert first.result(5)[0] == 0
+        results = [future.result(5) for future in futures]
+        assert [value for value, _ in results] == [10, 20, 30]
+        assert {info.size for _, info in results} == {3}
+        # The control call ran after the batch [1, 2, 3] and before item 4.
+        assert control.result(5) == [1, 3]
+        assert last.result(5)[1].size == 1
+    finally:
+        batcher.stop()
+    with pytest.raises(BatcherStopped):
+        batcher.submit(5)
+
+
+def test_batcher_does_not_wait_when_nobody_else_is_coming():
+    batcher: DynamicBatcher[int, int] = DynamicBatcher(lambda items: list(items), max_batch=8, max_wait_s=5.0)
+    batcher.start()
+    try:
+        started = time.perf_counter()
+        value, info = batcher.submit(7).result(5)
+        assert value == 7 and info.size == 1 and time.perf_counter() - started < 1.0
+    finally:
+        batcher.stop()
+
+
+def test_batcher_failure_reaches_every_request_of_the_batch():
+    def run(items):
+        raise ValueError("boom")
+
+    batcher: DynamicBatcher[int, int] = DynamicBatcher(run, max_batch=4, max_wait_s=0.0)
+    batcher.start()
+    try:
+        with pytest.raises(ValueError, match="boom"):
+            batcher.submit(1).result(5)
+        assert batcher.alive  # the worker survives
+    finally:
+        batcher.stop()
+
+
+def step(index: int, dim: int = 256) -> CachedStep:
+    return CachedStep(index, np.zeros(dim, np.float32), "do it", None)
+
+
+def test_episode_cache_lifecycle():
+    cache = EpisodeCache(max_bytes=1 << 20, ttl_s=60)
+    cache.add("a", step(4))
+    cache.add("a", step(0))
+    cache.add("a", step(4))  # a retried query replaces its step
+    assert [s.step_index for s in cache.begin_outcome("a")] == [0, 4]
+    with pytest.raises(ConflictError):
+        cache.begin_outcome("a")  # an outcome is being written
+    cache.abort_outcome("a")
+    assert len(cache.begin_outcome("a")) == 2
+    cache.finish_outcome("a")
+    assert cache.nbytes == 0 and len(cache) == 0
+    with pytest.raises(ConflictError):
+        cache.begin_outcome("a")
+    with pytest.raises(ConflictError):
+        cache.add("a", step(8))
+    with pytest.raises(NotFoundError):
+        cache.begin_outcome("b")
+
+
+def test_episode_cache_ttl_and_memory_bound():
+    now = [0.0]
+    one = step(0).nbytes
+    cache = EpisodeCache(max_bytes=3 * one, ttl_s=10, clock=lambda: now[0])
+    cache.add("old", step(0))
+    now[0] = 5
+    cache.add("mid", step(0))
+    cache.add("mid", step(1))
+    cache.add("old", step(1))  # "old" is now the most recently used; the budget (3 steps) is exceeded
+    assert len(cache) == 1 and cache.nbytes == 2 * one
+    with pytest.raises(NotFoundError):
+        cache.begin_outcome("mid")
+    now[0] = 16  # "old" last seen at 5: idle 11 s > 10 s
+    assert cache.sweep() == 1 and cache.nbytes == 0
+
+
+def test_chunk_label_pads_with_the_last_action():
+    rows = np.arange(5 * 7, dtype=np.float32).reshape(5, 7)
+    np.testing.assert_array_equal(chunk_label(rows, 1, 3), rows[1:4])
+    np.testing.assert_array_equal(chunk_label(rows, 3, 4), rows[[3, 4, 4, 4]])
+    with pytest.raises(ValueError):
+        chunk_label(rows, 5, 2)
+
+
+def test_trigger_rule():
+    trigger = AdaptationTrigger(window=10, threshold=0.8)
+    for success in [True] * 8 + [False]:
+        trigger.record_outcome(success)
+    trigger.record_experiences(5)
+    assert not trigger.should_adapt()  # 9 outcomes: not a full window
+    trigger.record_outcome(True)
+    assert trigger.success_rate == 0.9 and not trigger.should_adapt()
+    trigger.record_outcome(False)
+    trigger.record_outcome(False)  # last 10: 7 successes = 0.7 < 0.8
+    assert trigger.should_adapt()
+    trigger.job_queued("job-1")
+    assert not trigger.should_adapt() and trigger.state().pending_job_id == "job-1"
+    for _ in range(10):
+        trigger.record_outcome(False)
+    assert not trigger.should_adapt()  # one job at a time
+    trigger.job_finished("job-1")
+    assert not trigger.should_adapt()  # ... and only with data not adapted on yet
+    trigger.record_experiences(1)
+    assert trigger.should_adapt()

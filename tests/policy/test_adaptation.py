@@ -1,0 +1,129 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from services.policy.adaptation import AdaptationCancelled, AdaptationConfig, adapt, score_bc
+from services.policy.embedded import EmbeddedPolicy
+from services.policy.records import TrainingBatch, TrainingRecord
+
+from .conftest import random_batches, random_record
+
+
+def serving_logits(policy: EmbeddedPolicy) -> np.ndarray:
+    e = np.eye(policy.embed_dim, dtype=np.float32)[:2]
+    with torch.inference_mode():
+        out, _ = policy.trunk_forward(policy.checkpoint.model.trunk, e, ["stack the bowls"] * 2, None)
+    return out.numpy()
+
+
+def test_adaptation_lowers_bc_loss_and_saves_a_peft_adapter(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    batches = random_batches(tiny_policy, 6)
+    held = [b.anchor for b in batches]
+    before_serving = serving_logits(tiny_policy)
+    config = AdaptationConfig(learning_rate=2e-2, epochs=8, grad_accumulation=2, lora_rank=4, bf16_autocast=False)
+    seen: list[tuple[int, int]] = []
+    result = adapt(tiny_policy, batches, config, progress=lambda d, t: seen.append((d, t)), output_dir=tmp_path / "ad")
+    assert (result.adapter_dir / "adapter_config.json").is_file()
+    assert (result.adapter_dir / "adapter_model.safetensors").is_file()
+    peft_config = json.loads((result.adapter_dir / "adapter_config.json").read_text())
+    assert peft_config["r"] == 4 and sorted(peft_config["target_modules"]) == ["q_proj", "v_proj"]
+    metadata = json.loads((result.adapter_dir / "expres_adapter.json").read_text())
+    assert metadata["base_checkpoint_id"] == tiny_policy.checkpoint_id
+    assert seen[-1] == (48, 48) and len(seen) == 48
+    m = result.metrics
+    assert m["batches"] == 48 and m["optimizer_steps"] == 24
+    assert m["triplet_batches"] + m["infonce_batches"] == 48
+    assert m["triplet_fraction"] == pytest.approx(m["triplet_batches"] / 48)
+    assert m["wall_time_s"] > 0
+    assert score_bc(tiny_policy, held, result.adapter_dir) < score_bc(tiny_policy, held) - 0.1
+    assert np.array_equal(serving_logits(tiny_policy), before_serving)  # serving trunk untouched
+
+
+def test_lora_parameters_only_are_trained(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    result = adapt(tiny_policy, random_batches(tiny_policy, 2), AdaptationConfig(lora_rank=2), output_dir=tmp_path / "a")
+    config = tiny_policy.checkpoint.config.trunk
+    per_layer = 2 * (2 * config.d_model * 2)  # q and v, each A (r x d) and B (d x r)
+    assert result.metrics["trainable_parameters"] == per_layer * config.n_layers
+
+
+def test_no_contrastive_and_naive_switch_off_thcl(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    batches = random_batches(tiny_policy, 3)
+    for method in ("no_contrastive", "naive"):
+        m = adapt(tiny_policy, batches, AdaptationConfig(method=method, epochs=1), output_dir=tmp_path / method).metrics
+        assert m["contrastive_batches"] == 0 and m["triplet_fraction"] is None and m["thcl_loss"] == []
+
+
+def test_naive_trains_on_the_anchor_only(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    batches = random_batches(tiny_policy, 2)
+    anchors_only = [TrainingBatch(anchor=b.anchor) for b in batches]
+    naive = AdaptationConfig(method="naive", epochs=1, bf16_autocast=False, learning_rate=1e-2)
+    a = adapt(tiny_policy, batches, naive, output_dir=tmp_path / "a").metrics["loss"]
+    b = adapt(tiny_policy, anchors_only, naive, output_dir=tmp_path / "b").metrics["loss"]
+    assert a == pytest.approx(b)
+    full = adapt(tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "c")
+    assert full.metrics["bc_loss"] != pytest.approx(a)  # retrieved successes enter L_BC in full
+
+
+def test_failure_anchor_gets_no_bc_and_no_contrastive(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    rng = np.random.default_rng(0)
+    batch = TrainingBatch(
+        anchor=random_record(tiny_policy, rng, False),
+        successes=[random_record(tiny_policy, rng, True)],
+        failures=[random_record(tiny_policy, rng, False)],
+    )
+    m = adapt(tiny_policy, [batch], AdaptationConfig(epochs=1), output_dir=tmp_path / "a").metrics
+    assert m["branches"] == ["none"]
+
+
+def test_cancellation_raises_and_writes_nothing(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    calls = iter([False, False, True])
+    with pytest.raises(AdaptationCancelled, match="after 2 of"):
+        adapt(tiny_policy, random_batches(tiny_policy, 4), should_stop=lambda: next(calls), output_dir=tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+
+
+def test_invalid_batches_and_configs_are_rejected(tiny_policy: EmbeddedPolicy):
+    rng = np.random.default_rng(0)
+    good = random_record(tiny_policy, rng, True)
+    bad_shape = TrainingRecord(good.embedding[:5], good.instruction, good.action_chunk, True)
+    with pytest.raises(ValueError, match=r"batches\[0\].anchor.embedding must have shape"):
+        adapt(tiny_policy, [TrainingBatch(anchor=bad_shape)])
+    with pytest.raises(ValueError, match=r"batches\[0\].failures holds a record with success=True"):
+        adapt(tiny_policy, [TrainingBatch(anchor=good, failures=[good])])
+    with pytest.raises(ValueError, match="at least one"):
+        adapt(tiny_policy, [])
+    with pytest.raises(ValueError, match="method must be one of"):
+        AdaptationConfig(method="magic")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"unknown adaptation setting\(s\) \['lr'\]"):
+        AdaptationConfig().with_overrides({"lr": 1.0})
+    with pytest.raises(ValueError, match="not Linear layers"):
+        adapt(tiny_policy, [TrainingBatch(anchor=good)], AdaptationConfig(target_modules=("nope",)))
+
+
+def test_record_from_mapping_validates_fields():
+    record = TrainingRecord.from_mapping(
+        {"embedding": [0.0] * 4, "instruction": "a", "action_chunk": [[0.0] * 7], "success": True, "state": [1.0]}
+    )
+    assert record.embedding.shape == (4,) and record.state is not None
+    with pytest.raises(ValueError, match="missing field 'success'"):
+        TrainingRecord.from_mapping({"embedding": [0.0], "instruction": "a", "action_chunk": [[0.0]]})
+    with pytest.raises(ValueError, match="record.success must be a boolean"):
+        TrainingRecord.from_mapping({"embedding": [0.0], "instruction": "a", "action_chunk": [[0.0]], "success": 1})
+
+
+def test_score_bc_needs_successes(tiny_policy: EmbeddedPolicy):
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="at least one success"):
+        score_bc(tiny_policy, [random_record(tiny_policy, rng, False)])
+
+
+def test_bf16_autocast_runs_with_fp32_gradients(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    result = adapt(tiny_policy, random_batches(tiny_policy, 2), AdaptationConfig(epochs=1, bf16_autocast=True), output_dir=tmp_path / "a")
+    assert all(np.isfinite(result.metrics["loss"]))
+    from safetensors.torch import load_file
+
+    saved = load_file(str(result.adapter_dir / "adapter_model.safetensors"))
+    assert all(t.dtype == torch.float32 for t in saved.values())

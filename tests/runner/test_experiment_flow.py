@@ -1,0 +1,173 @@
+"""The experiment's orchestration with in-memory stand-ins for the two service clients and the episodes
+(the runtime and the report writer have their own tests; the live path is test_experiment_e2e)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from clients.runner import experiment as experiment_module
+from clients.runner.config import EpisodeCounts, preset
+from clients.runner.episodes import DemoResult
+from clients.runner.experiment import Experiment, ExperimentError
+from clients.runner.ledger import Ledger
+from clients.runtime import EpisodeRecord
+
+COUNTS = EpisodeCounts(source_demos_per_task=1, target_demos=3, attempts_per_task=1, eval_in_distribution=2,
+                       eval_ood=1, eval_source=1, retrieval_probes_per_task=1)
+
+
+@dataclass
+class FakeInference:
+    active: str | None = None
+    jobs: list[dict[str, Any]] = field(default_factory=list)
+    activations: list[str | None] = field(default_factory=list)
+
+    def deactivate_adapter(self) -> None:
+        self.active = None
+        self.activations.append(None)
+
+    def activate_adapter(self, adapter_id: str) -> None:
+        self.active = adapter_id
+        self.activations.append(adapter_id)
+
+    def create_adaptation(self, **fields: Any) -> Any:
+        self.jobs.append(fields)
+        return SimpleNamespace(id=f"job-{len(self.jobs)}")
+
+    def wait_for_adaptation(self, job_id: str, timeout: float) -> Any:
+        number = job_id.split("-")[1]
+        return SimpleNamespace(id=job_id, state="succeeded", adapter_id=f"adapter-{number}", error=None,
+                               metrics={"wall_time_s": 3.0, "triplet_fraction": 0.75, "losses": [1, 2]},
+                               gate={"passed": True})
+
+
+@dataclass
+class FakeMemory:
+    episodes: dict[str, int] = field(default_factory=dict)  # episode id -> experiences
+    deleted: list[str] = field(default_factory=list)
+
+    def stats(self) -> Any:
+        buffers = {"success": SimpleNamespace(count=1, capacity=10_000), "failure": SimpleNamespace(count=0, capacity=10_000)}
+        return SimpleNamespace(total=sum(self.episodes.values()), archived=0, cycle=0, buffers=buffers,
+                               bytes_per_experience=4400.0, raw_bytes_per_experience=150_000.0, compression_ratio=34.0,
+                               embedding_compression_ratio=36.75, embedding_dim=1024, embedding_dtype="float32",
+                               encoder_id="enc")
+
+    def delete_episode(self, episode_id: str) -> Any:
+        self.deleted.append(episode_id)
+        return SimpleNamespace(deleted=self.episodes.pop(episode_id, 0))
+
+
+@pytest.fixture
+def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
+    inference, memory = FakeInference(), FakeMemory()
+    calls: dict[str, list[Any]] = {"rollouts": [], "demos": []}
+
+    def fake_demo(client: Any, pool: Any, task: str, domain: str, env_seed: int, episode_id: str, every: int) -> DemoResult:
+        calls["demos"].append((task, domain, env_seed))
+        memory.episodes[episode_id] = 5
+        return DemoResult(episode_id, task, domain, env_seed, True, 20, 5)
+
+    def fake_rollout(client: Any, pool: Any, task: str, domain: str, env_seed: int, episode_id: str,
+                     replan_every: int, store: bool, record_frames: bool = False) -> EpisodeRecord:
+        calls["rollouts"].append({"task": task, "domain": domain, "env_seed": env_seed, "store": store, "adapter": inference.active})
+        record = EpisodeRecord(episode_id, task, domain, "do it", env_seed, success=env_seed % 2 == 0, steps=10,
+                               executed_actions=np.zeros((10, 7), np.float32), query_steps=[0, 4, 8],
+                               adapter_ids=[inference.active] * 3)
+        if store:
+            memory.episodes[episode_id] = 3
+            record.report = SimpleNamespace(adaptation_job_id=None, experience_ids=[1, 2, 3])
+        return record
+
+    monkeypatch.setattr(experiment_module, "post_demonstration", fake_demo)
+    monkeypatch.setattr(experiment_module, "rollout", fake_rollout)
+    monkeypatch.setattr(experiment_module, "buffer_contents", lambda memory: [])
+    monkeypatch.setattr(experiment_module, "measure", lambda *a, **k: {"queries": 1, "k": 5, "mean_topk_similarity": 0.9,
+                                                                       "random_similarity": 0.5, "same_task_fraction": 1.0})
+    return {"inference": inference, "memory": memory, "calls": calls}
+
+
+def _experiment(tmp_path: Path, fakes: dict[str, Any], **changes: Any) -> Experiment:
+    config = preset("quick", counts=COUNTS, tasks=("stack_bowls", "knock_over_can"), methods=("naive", "full"), videos=0, **changes)
+    ledger = Ledger(tmp_path / "units.jsonl")
+    return Experiment(config, "t", tmp_path, fakes["inference"], fakes["memory"], ledger)
+
+
+def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapter(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    experiment = _experiment(tmp_path, fakes)
+    experiment.run()
+    inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
+    assert [job["method"] for job in inference.jobs] == ["naive", "full"]
+    assert inference.jobs[0]["episode_ids"] == inference.jobs[1]["episode_ids"]
+    assert len(inference.jobs[0]["episode_ids"]) == 3 + 2  # 3 demonstrations, 1 attempt per task
+    assert all(job["activate"] is False for job in inference.jobs)
+    evals = [r for r in calls["rollouts"] if not r["store"]]
+    per_adapter = {a: [r for r in evals if r["adapter"] == a] for a in (None, "adapter-1", "adapter-2")}
+    # base, naive and full each: 2 tasks x (2 in-distribution + 1 OOD + 1 source)
+    assert [len(v) for v in per_adapter.values()] == [8, 8, 8]
+    # the same evaluation layouts for every model, none of them a data layout
+    layouts = [sorted((r["task"], r["domain"], r["env_seed"]) for r in v) for v in per_adapter.values()]
+    assert layouts[0] == layouts[1] == layouts[2]
+    data_seeds = {seed for _, _, seed in calls["demos"]} | {r["env_seed"] for r in calls["rollouts"] if r["store"]}
+    assert not data_seeds & {r["env_seed"] for r in evals}
+    # stored rollouts (attempts, probes) ran on the base model only; the seed's data was deleted after
+    assert all(r["adapter"] is None for r in calls["rollouts"] if r["store"])
+    assert sorted(memory.episodes) == sorted(f"t-source.{task}.0" for task in ("stack_bowls", "knock_over_can"))
+    adaptations = [d for k, d in experiment.ledger.items("s0/adapt/")]
+    assert [a["triplet_fraction"] for a in adaptations] == [0.75, 0.75]
+    assert "losses" not in adaptations[0]["metrics"]
+
+
+def test_memory_that_changed_between_methods_stops_the_run(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    inference = fakes["inference"]
+    original = inference.wait_for_adaptation
+
+    def leaky_wait(job_id: str, timeout: float) -> Any:
+        fakes["memory"].episodes["stray"] = 1  # something wrote to the memory during the first method
+        return original(job_id, timeout)
+
+    inference.wait_for_adaptation = leaky_wait
+    with pytest.raises(ExperimentError, match="same memory"):
+        _experiment(tmp_path, fakes).run()
+
+
+def test_rerun_resumes_without_redoing_units(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    first = _experiment(tmp_path, fakes)
+    first.run()
+    first.ledger.close()
+    rollouts, jobs = len(fakes["calls"]["rollouts"]), len(fakes["inference"].jobs)
+    second = _experiment(tmp_path, fakes)
+    second.run()
+    assert len(fakes["calls"]["rollouts"]) == rollouts and len(fakes["inference"].jobs) == jobs
+
+
+def test_interrupted_stored_unit_is_cleaned_and_retried_under_a_new_id(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    experiment = _experiment(tmp_path, fakes)
+    key = "s0/attempt/stack_bowls/0"
+    stale = experiment.episode_id(key)
+    experiment.ledger.start(key, episode_id=stale, attempt=0)
+    fakes["memory"].episodes[stale] = 2  # half-written before the crash
+    data = experiment._stored_rollout(key, 0, "stack_bowls", "target", 3_000_000)
+    assert stale in fakes["memory"].deleted and stale not in fakes["memory"].episodes
+    assert data["episode_id"] == stale + "-r1"
+
+
+def test_an_evaluation_served_by_the_wrong_adapter_stops_the_run(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    experiment = _experiment(tmp_path, fakes)
+    fakes["inference"].active = "someone-elses-adapter"
+    with pytest.raises(ExperimentError, match="expected every chunk from adapter None"):
+        experiment.evaluate(0, "base", adapter_id=None)
+
+
+def test_total_units_matches_the_units_run(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    experiment = _experiment(tmp_path, fakes)
+    seen: list[str] = []
+    experiment.progress = seen.append
+    experiment.run()
+    assert len(seen) == experiment.total_units()

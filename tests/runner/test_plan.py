@@ -1,0 +1,141 @@
+"""The seed plan, the ledger and the experiment configuration."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import pytest
+
+from clients.runner.config import (
+    FULL_COUNTS,
+    METHODS,
+    OOD_DOMAIN,
+    QUICK_COUNTS,
+    SPLITS,
+    TASKS,
+    ExperimentConfig,
+    domain_of,
+    preset,
+)
+from clients.runner.ledger import Ledger
+from clients.runner.seeds import MAX_EXPERIMENT_SEEDS, SeedPlan, demo_assignment
+
+
+def _all_seeds(seeds: int, counts=FULL_COUNTS, per: int = 50) -> dict[str, set[int]]:
+    """Every env seed of a run with `seeds` experiment seeds, grouped by purpose (`per` episodes each,
+    beyond any preset's counts)."""
+    groups: dict[str, set[int]] = {"source_demo": set(), "target_demo": set(), "attempt": set(), "probe": set(), "eval": set()}
+    for experiment_seed in range(seeds):
+        plan = SeedPlan(experiment_seed)
+        for task_index, episode in itertools.product(range(len(TASKS)), range(per)):
+            groups["source_demo"].add(plan.source_demo(task_index, episode))
+            groups["target_demo"].add(plan.target_demo(task_index, episode))
+            groups["attempt"].add(plan.attempt(task_index, episode))
+            groups["probe"].add(plan.probe(task_index, episode))
+            for split in SPLITS:
+                groups["eval"].add(plan.evaluation(split, task_index, episode))
+    return groups
+
+
+def test_evaluation_seeds_never_overlap_data_seeds() -> None:
+    groups = _all_seeds(MAX_EXPERIMENT_SEEDS)
+    data = groups["source_demo"] | groups["target_demo"] | groups["attempt"] | groups["probe"]
+    assert not groups["eval"] & data
+    for a, b in itertools.combinations(groups, 2):
+        assert not groups[a] & groups[b], (a, b)
+
+
+def test_every_episode_of_a_run_has_its_own_seed() -> None:
+    plan_seeds = []
+    for experiment_seed in range(5):
+        plan = SeedPlan(experiment_seed)
+        for task_index, episode in itertools.product(range(len(TASKS)), range(30)):
+            plan_seeds += [plan.target_demo(task_index, episode), plan.attempt(task_index, episode)]
+            plan_seeds += [plan.evaluation(s, task_index, episode) for s in SPLITS]
+    assert len(plan_seeds) == len(set(plan_seeds))
+
+
+def test_models_of_one_seed_share_evaluation_layouts_and_seeds_differ() -> None:
+    assert SeedPlan(0).evaluation("ood", 2, 3) == SeedPlan(0).evaluation("ood", 2, 3)
+    assert SeedPlan(0).evaluation("ood", 2, 3) != SeedPlan(1).evaluation("ood", 2, 3)
+    # the memory's prior tasks are the same for every experiment seed
+    assert SeedPlan(0).source_demo(1, 0) == SeedPlan(4).source_demo(1, 0)
+
+
+@pytest.mark.parametrize(("args", "match"), [((MAX_EXPERIMENT_SEEDS,), "experiment seed"), ((-1,), "experiment seed")])
+def test_seed_plan_refuses_out_of_range_experiment_seeds(args: tuple[int], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        SeedPlan(*args)
+
+
+def test_seed_plan_refuses_indices_that_would_collide() -> None:
+    with pytest.raises(ValueError, match="episode index"):
+        SeedPlan(0).attempt(0, 1000)
+    with pytest.raises(ValueError, match="split"):
+        SeedPlan(0).seed("eval", 0, 0)
+
+
+def test_twelve_demonstrations_cover_the_five_tasks() -> None:
+    plan = demo_assignment(12, 5)
+    per_task = [sum(1 for t, _ in plan if t == task) for task in range(5)]
+    assert per_task == [3, 3, 2, 2, 2]
+    assert len(set(plan)) == 12
+
+
+def test_presets_and_pairing() -> None:
+    quick = preset("quick")
+    assert quick.seeds == 1 and quick.counts == QUICK_COUNTS and quick.preset == "quick"
+    assert preset("quick", seeds=2).seeds == 2
+    assert preset("full").seeds == 3 and preset("full", seeds=5).seeds == 5
+    assert quick.models == ("base", *METHODS)
+    assert domain_of("stack_bowls", "ood") == "ood_objects" == OOD_DOMAIN["stack_bowls"]
+    assert domain_of("stack_bowls", "in_distribution") == "target"
+    assert domain_of("stack_bowls", "source") == "source"
+
+
+def test_sweep_models_map_to_full_with_the_override() -> None:
+    config = preset("quick", sweep="beta", overrides={"epochs": 1})
+    assert config.adapted_models == ("beta=0.5", "beta=0.75", "beta=1", "beta=1.25", "beta=1.5")
+    assert config.adaptation_of("beta=0.75") == ("full", {"epochs": 1, "threshold": 0.75})
+    k_config = preset("quick", sweep="k")
+    method, overrides = k_config.adaptation_of("k=7")
+    assert method == "full" and overrides == {"k": 7} and isinstance(overrides["k"], int)
+    assert config.eval_splits("beta=1") == ("in_distribution", "ood")
+    assert config.eval_splits("base") == SPLITS
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [({"tasks": ("fly",)}, "tasks"), ({"methods": ("magic",)}, "methods"), ({"seeds": 0}, "seeds"),
+     ({"sweep": "lr"}, "sweep"), ({"replan_every": 0}, "replan_every")],
+)
+def test_config_refuses_bad_values(changes: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ExperimentConfig(**changes)
+
+
+def test_fingerprint_ignores_presentation_but_not_protocol() -> None:
+    base = preset("quick")
+    assert base.fingerprint() == preset("quick", videos=5).fingerprint()
+    assert base.fingerprint() != preset("quick", replan_every=3).fingerprint()
+
+
+def test_ledger_resumes_done_units_and_reports_interrupted_ones(tmp_path: Path) -> None:
+    path = tmp_path / "units.jsonl"
+    with Ledger(path) as ledger:
+        ledger.start("a", episode_id="ep-a")
+        ledger.finish("a", {"success": True})
+        ledger.start("b", episode_id="ep-b")
+    with path.open("a") as handle:
+        handle.write('{"key": "c", "state": "do')  # torn last line
+    with Ledger(path) as resumed:
+        assert "a" in resumed and resumed.get("a") == {"success": True}
+        assert "b" not in resumed and resumed.interrupted("b") == {"episode_id": "ep-b"}
+        assert resumed.interrupted("a") is None
+        assert "c" not in resumed
+        resumed.finish("b", {"success": False})
+        assert [key for key, _ in resumed.items()] == ["a", "b"]
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
+    assert lines[-1] == {"key": "b", "state": "done", "data": {"success": False}}

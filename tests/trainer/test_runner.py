@@ -1,0 +1,117 @@
+"""One adaptation job run by `run_job` against the real memory app: data, ablation switches, training,
+gate, publication and cycle."""
+
+from __future__ import annotations
+
+import pytest
+
+from schemas.jobs import JobCreate
+from services.policy.adaptation import AdaptationCancelled
+from services.trainer.data import NoTrainingData
+from services.trainer.runner import run_job
+from tests.trainer.conftest import FAST, RecordingReporter, store_episodes
+
+
+def queued(memory, method="full", **overrides):
+    job = memory.create_job(JobCreate.model_validate({"spec": {"method": method, "overrides": {**FAST, **overrides}}}))
+    claimed = memory.claim_job("w", lease_s=60)
+    assert claimed is not None and claimed.id == job.id
+    return claimed
+
+
+def test_full_adaptation_publishes_a_gated_adapter_and_advances_the_cycle(memory, policy, reporter, tmp_path):
+    store_episodes(memory, policy, successes=6, failures=3)
+    job = queued(memory)
+    outcome = run_job(policy, memory, job, reporter, tmp_path)
+    result = outcome.result
+    adapter = memory.get_adapter(result["adapter_id"])
+    assert adapter.job_id == job.id and adapter.method == "full"
+    assert adapter.base_checkpoint_id == policy.checkpoint_id and adapter.encoder_id == policy.encoder_id
+    assert {f.name for f in adapter.files} >= {"adapter_config.json", "adapter_model.safetensors"}
+    # 6 success episodes >= holdout_min_episodes: 1 held out (3 experiences), 24 anchors left.
+    assert reporter.values["held_out"] == 3 and reporter.values["anchors"] == 24
+    gate = result["gate"]
+    assert gate["passed"] and gate["sets"]["held_out"]["records"] == 3 and gate["current_adapter_id"] is None
+    assert adapter.metrics["gate"] == gate and adapter.metrics["activate"] is True
+    metrics = outcome.metrics
+    assert metrics["batches"] == 24 and metrics["optimizer_steps"] == 12
+    assert metrics["contrastive_batches"] > 0 and metrics["triplet_fraction"] is not None
+    assert result["cycle"] == 0 and result["new_cycle"] == 1 and memory.stats().cycle == 1
+    training = [s for s in reporter.stages if s[0] == "training"]
+    assert training[-1] == ("training", 24, 24)
+    assert reporter.stages[-1][0] == "publishing"
+
+
+class SpyMemory:
+    """The memory client, recording the batch requests the trainer makes."""
+
+    def __init__(self, memory):
+        self._memory = memory
+        self.batch_requests = []
+
+    def batches(self, request):
+        self.batch_requests.append(request)
+        return self._memory.batches(request)
+
+    def __getattr__(self, name):
+        return getattr(self._memory, name)
+
+
+@pytest.mark.parametrize(
+    ("method", "retrieval", "replay", "contrastive"),
+    [
+        ("full", True, True, True),
+        ("no_contrastive", True, True, False),
+        ("no_retrieval", False, True, True),
+        ("no_replay", True, False, True),
+        ("naive", None, None, False),
+    ],
+)
+def test_ablation_switches(memory, policy, reporter, tmp_path, method, retrieval, replay, contrastive):
+    store_episodes(memory, policy, successes=3, failures=2)
+    spy = SpyMemory(memory)
+    outcome = run_job(policy, spy, queued(memory, method), reporter, tmp_path)
+    if retrieval is None:
+        assert spy.batch_requests == []  # naive: no memory, anchors only
+    else:
+        (request,) = spy.batch_requests
+        assert (request.retrieval, request.replay, request.replay_cycle) == (retrieval, replay, 0)
+        assert (request.n_success, request.n_failure) == (3, 2)
+    assert (outcome.metrics["contrastive_batches"] > 0) == contrastive
+    assert outcome.metrics["method"] == method
+
+
+def test_training_uses_only_the_selected_episodes(memory, policy, reporter, tmp_path):
+    episodes = store_episodes(memory, policy, successes=2, failures=1)
+    job = memory.create_job(JobCreate.model_validate({"spec": {"episode_ids": episodes[:1], "overrides": FAST}}))
+    claimed = memory.claim_job("w")
+    run_job(policy, memory, claimed, reporter, tmp_path)
+    assert reporter.values["anchors"] == 3 and job.id == claimed.id
+
+
+def test_earlier_cycles_form_the_forgetting_set(memory, policy, reporter, tmp_path):
+    store_episodes(memory, policy, successes=2, failures=1, seed=1, task="old")
+    memory.advance_cycle()
+    store_episodes(memory, policy, successes=2, failures=1, seed=2)
+    outcome = run_job(policy, memory, queued(memory), reporter, tmp_path)
+    gate = outcome.result["gate"]
+    assert reporter.values["anchors"] == 9 and gate["sets"]["earlier"]["records"] == 6
+    assert outcome.result["cycle"] == 1 and memory.stats().cycle == 2
+
+
+def test_no_data_and_cancellation(memory, policy, tmp_path):
+    with pytest.raises(NoTrainingData):
+        run_job(policy, memory, queued(memory), RecordingReporter(), tmp_path)
+    store_episodes(memory, policy, successes=2, failures=1)
+    with pytest.raises(AdaptationCancelled):
+        run_job(policy, memory, queued(memory), RecordingReporter(stop_after=2), tmp_path)
+    assert memory.list_adapters() == [] and memory.stats().cycle == 0  # nothing published or advanced
+
+
+def test_bad_overrides_and_another_checkpoint_are_refused(memory, policy, reporter, tmp_path):
+    store_episodes(memory, policy, successes=1, failures=0)
+    with pytest.raises(ValueError, match="unknown setting"):
+        run_job(policy, memory, queued(memory, lr=1.0), reporter, tmp_path)
+    job = memory.create_job(JobCreate.model_validate({"spec": {"base_checkpoint_id": "other"}}))
+    with pytest.raises(ValueError, match="adapts checkpoint other"):
+        run_job(policy, memory, memory.claim_job("w2") or job, reporter, tmp_path)
