@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 # server packages on a robot that installed only `expres-vla[client,sim]`) is skipped.
 COMMAND_MODULES = (
     "clients.sim.cli",
+    "services.common.cli",
     "services.memory.cli",
     "services.policy.cli",
     "services.inference.cli",

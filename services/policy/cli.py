@@ -58,6 +58,9 @@ def _pretrain(args: argparse.Namespace) -> int:
             "clean_episodes_per_task": args.clean_episodes,
             "noisy_episodes_per_task": args.noisy_episodes,
             "dagger_rounds": args.dagger_rounds,
+            "dagger_episodes_per_task": args.dagger_episodes,
+            "dagger_minutes": args.dagger_minutes,
+            "learning_rate": args.learning_rate,
             "eval_episodes": args.eval_episodes,
             "stage_a_minutes": args.stage_a_minutes,
             "stage_b_minutes": args.stage_b_minutes,
@@ -70,7 +73,8 @@ def _pretrain(args: argparse.Namespace) -> int:
     }
     config = tiny_pretrain_config(**overrides) if args.tiny else PretrainConfig(**overrides)
     demonstrations = Path(args.demonstrations) if args.demonstrations else None
-    report = Pretrainer(config, Path(args.out), progress=_Bars()).run(demonstrations)
+    init = Path(args.init) if args.init else None
+    report = Pretrainer(config, Path(args.out), progress=_Bars()).run(demonstrations, init)
     best = report["best"]
     print(f"checkpoint: {report['checkpoint']} (from {best['label']}, {100 * best['success_rate']:.0f}% source success "
           f"at {config.eval_episodes} episodes/task)")
@@ -125,6 +129,10 @@ def register(tree: CommandTree) -> None:
     pretrain.add_argument("--clean-episodes", type=int, help="clean expert episodes per task")
     pretrain.add_argument("--noisy-episodes", type=int, help="noise-injected (DART) expert episodes per task")
     pretrain.add_argument("--dagger-rounds", type=int, help="rounds of policy rollouts labelled by the expert")
+    pretrain.add_argument("--dagger-episodes", type=int, help="policy-driven episodes per task and round")
+    pretrain.add_argument("--dagger-minutes", type=float, help="wall-time budget of each DAgger round's training")
+    pretrain.add_argument("--learning-rate", type=float, help="peak learning rate of the end-to-end stages")
+    pretrain.add_argument("--init", help="start from this checkpoint (weights and statistics) instead of scratch")
     pretrain.add_argument("--eval-episodes", type=int, help="episodes per task at each evaluation point")
     pretrain.add_argument("--stage-a-minutes", type=float, help="wall-time budget of stage A (cosine over it)")
     pretrain.add_argument("--stage-b-minutes", type=float, help="wall-time budget of stage B")

@@ -5,7 +5,8 @@
 Collects expert demonstrations in the deployment domain (seeds 200000+, disjoint from pre-training and
 evaluation), embeds them with the frozen encoder, trains one fresh LoRA adapter per setting on those
 embeddings alone (anchor-only batches, `naive` method: this isolates the adapter's capacity from the
-retrieval and contrastive parts, which the trainer's ablations measure), and evaluates every adapter
+retrieval and contrastive parts, which the trainer's ablations measure; `--replay` adds uniformly
+sampled source successes to every batch), and evaluates every adapter
 closed-loop on the deployment domain and on the source domain (forgetting).
 """
 
@@ -25,11 +26,16 @@ DEMO_SEED = 200_000
 
 def demonstration_records(policy: Any, tasks: list[str], domain: str, per_task: int, workers: int) -> list[Any]:
     from services.policy.pretrain.data import EpisodeJob, collect
-    from services.policy.records import TrainingRecord
 
     jobs = [EpisodeJob(task, domain, DEMO_SEED + i) for task in tasks for i in range(per_task)]
     config = policy.checkpoint.config
-    data = collect(jobs, tasks, config.encoder.image_size, config.action.chunk_size, workers=workers)
+    return dataset_records(policy, collect(jobs, tasks, config.encoder.image_size, config.action.chunk_size, workers=workers))
+
+
+def dataset_records(policy: Any, data: Any) -> list[Any]:
+    """Embed a FrameDataset's frames (already at encoder size, so `embed` resizes nothing) into records."""
+    from services.policy.records import TrainingRecord
+
     embeddings = np.concatenate(
         [policy.embed(data.frames[i : i + 256].transpose(0, 2, 3, 1)) for i in range(0, len(data), 256)]
     )
@@ -55,6 +61,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--targets", default="q_proj+v_proj,embed_proj", help="comma-separated; '+' joins modules")
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--replay",
+        help="demonstrations.npz of the source domain: each batch then adds --replay-per-batch uniformly "
+        "sampled source successes (replay without retrieval, the paper's -R), so L_BC guards the old skill",
+    )
+    parser.add_argument("--replay-per-batch", type=int, default=3)
+    parser.add_argument("--replay-frames", type=int, default=3000, help="source frames embedded for replay")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
 
@@ -62,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from clients.sim.tasks import task_names
-    from services.policy.adaptation import AdaptationConfig, adapt
+    from services.policy.adaptation import AdaptationConfig, Method, adapt
     from services.policy.embedded import load_policy
     from services.policy.evaluation import evaluate
     from services.policy.records import TrainingBatch
@@ -73,7 +86,26 @@ def main(argv: list[str] | None = None) -> int:
     policy = load_policy(checkpoint)
     tasks = list(task_names())
     records = demonstration_records(policy, tasks, args.domain, args.demos_per_task, args.workers)
-    batches = [TrainingBatch(anchor=r) for r in records]
+    method: Method = "naive"
+    if args.replay:
+        from services.policy.pretrain.data import FrameDataset
+
+        source = FrameDataset.load(Path(args.replay))
+        rng = np.random.default_rng(0)
+        keep = rng.choice(len(source), size=min(args.replay_frames, len(source)), replace=False)
+        source = FrameDataset(
+            source.frames[keep], source.states[keep], source.chunks[keep], source.objects[keep],
+            source.object_mask[keep], source.task_index[keep], source.episode_index[keep],
+            source.tasks, source.instructions, source.episodes,
+        )
+        replay = dataset_records(policy, source)
+        batches = [
+            TrainingBatch(anchor=r, successes=[replay[j] for j in rng.choice(len(replay), args.replay_per_batch)])
+            for r in records
+        ]
+        method = "no_retrieval"
+    else:
+        batches = [TrainingBatch(anchor=r) for r in records]
 
     def measure(adapter: Path | None) -> dict[str, float]:
         row = {}
@@ -87,13 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(rows[-1]), file=sys.stderr)
     for lr, targets in itertools.product(args.learning_rates.split(","), args.targets.split(",")):
         config = AdaptationConfig(
-            method="naive", learning_rate=float(lr), epochs=args.epochs, target_modules=tuple(targets.split("+"))
+            method=method, learning_rate=float(lr), epochs=args.epochs, target_modules=tuple(targets.split("+"))
         )
         name = f"lr{lr}-{targets}"
         result = adapt(policy, batches, config, output_dir=out / name)
         rows.append({"setting": name, "final_loss": result.metrics["final_loss"], "adapt_wall_s": result.metrics["wall_time_s"], **measure(result.adapter_dir)})
         print(json.dumps(rows[-1]), file=sys.stderr)
-    report = {"domain": args.domain, "demonstrations": len(records), "episodes_per_task": args.episodes, "rows": rows}
+    report = {"method": method, "replay": args.replay, "domain": args.domain, "demonstrations": len(records), "episodes_per_task": args.episodes, "rows": rows}
     (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"{'setting':<28} {args.domain:>8} {'source':>8}")
     for row in rows:

@@ -24,7 +24,12 @@ class TrainerSettings(ServiceSettings):
     memory_timeout_s: float = Field(30.0, gt=0, description="Timeout of each call to the memory service.")
     checkpoint: Path | None = Field(None, description="Base checkpoint directory; unset: the shipped default.")
     device: str = Field("cpu", description="Torch device adaptation runs on.")
-    worker_id: str = Field(default_factory=_default_worker_id, min_length=1, max_length=200)
+    worker_id: str = Field(
+        default_factory=_default_worker_id,
+        min_length=1,
+        max_length=200,
+        description="Name of this worker in job leases; default: hostname and process id.",
+    )
     lease_s: float = Field(60.0, gt=0, le=3600, description="Job lease; renewed by every heartbeat.")
     heartbeat_s: float = Field(10.0, gt=0, description="Heartbeat interval; must be well under the lease.")
     poll_s: float = Field(2.0, gt=0, description="Wait between claims while the queue is empty.")

@@ -37,7 +37,8 @@ class PretrainConfig:
     # DAgger: roll out the policy, label the visited states with the expert, train on them too.
     dagger_rounds: int = 0
     dagger_episodes_per_task: int = 20
-    dagger_steps: int = 800
+    dagger_steps: int = 20000  # an upper bound: each round's training also ends after dagger_minutes
+    dagger_minutes: float | None = 8.0
     execute_steps: int = 4
     eval_episodes: int = 4  # per task at every evaluation point of the success-vs-time curve
     midpoint_eval: bool = True  # an extra evaluation point halfway through stage A (the curve's middle)
@@ -90,6 +91,7 @@ def tiny_pretrain_config(**overrides: Any) -> PretrainConfig:
         "midpoint_eval": False,
         "dagger_episodes_per_task": 2,
         "dagger_steps": 10,
+        "dagger_minutes": None,
         "stage_a_minutes": None,
         "stage_b_minutes": None,
         "workers": 1,

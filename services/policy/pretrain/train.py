@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.checkpoint import save_checkpoint
+from services.policy.checkpoint import load_checkpoint, save_checkpoint
 from services.policy.config import PolicyConfig, TrunkConfig
 from services.policy.encoder import to_unit_float
 from services.policy.language import shared_instruction_encoder
@@ -124,8 +124,9 @@ class Pretrainer:
         self.best: dict[str, Any] | None = None
 
     # --- pipeline ------------------------------------------------------------------------------------
-    def run(self, demonstrations: Path | None = None) -> dict[str, Any]:
-        """The whole pipeline; `demonstrations` reuses a dataset saved by an earlier run."""
+    def run(self, demonstrations: Path | None = None, init: Path | None = None) -> dict[str, Any]:
+        """The whole pipeline; `demonstrations` reuses a dataset saved by an earlier run, `init` starts
+        from an earlier checkpoint (its weights and statistics) instead of from scratch."""
         from clients.sim.tasks import task_names
 
         torch.manual_seed(self.config.seed)
@@ -146,16 +147,25 @@ class Pretrainer:
             self.log.notes.append(
                 f"collected {len(dataset.episodes)} episodes, {len(dataset)} frames in {self.log.wall():.0f} s"
             )
-        architecture = _with_state_dim(self.config.architecture, dataset.states.shape[1])
-        data = prepare(dataset, architecture)
-        model = VLAModel(architecture)
+        if init is not None:
+            start = load_checkpoint(init)
+            model, architecture = start.model, start.config
+            model.requires_grad_(True)
+            data = prepare(dataset, architecture, start.action_space)
+            self.log.notes.append(f"initialised from {init} ({start.checkpoint_id})")
+        else:
+            architecture = _with_state_dim(self.config.architecture, dataset.states.shape[1])
+            model = VLAModel(architecture)
+            data = prepare(dataset, architecture)
         aux = ObjectPositionHead(architecture.encoder.embed_dim, dataset.objects.shape[1])
         self.train_end_to_end(model, aux, data, self.config.steps, "stage_a", minutes=self.config.stage_a_minutes)
         self.train_frozen(model, data, "stage_b", minutes=self.config.stage_b_minutes)
         for round_index in range(self.config.dagger_rounds):
             dagger = self._dagger_data(round_index)
             data = prepare(FrameDataset.concatenate([data.dataset, dagger]), architecture, data.action_space)
-            self.train_end_to_end(model, aux, data, self.config.dagger_steps, f"dagger_{round_index + 1}")
+            self.train_end_to_end(
+                model, aux, data, self.config.dagger_steps, f"dagger_{round_index + 1}", minutes=self.config.dagger_minutes
+            )
             self.train_frozen(model, data, f"dagger_{round_index + 1}_frozen", minutes=self.config.stage_b_minutes)
         return self._finish()
 

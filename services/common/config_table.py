@@ -1,0 +1,72 @@
+"""The README's configuration table, generated from the settings classes so the two cannot drift."""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+from pydantic_core import PydanticUndefined
+
+# (service, settings class) in the order the README lists them.
+SETTINGS_CLASSES = (
+    ("memory", "services.memory.config:MemorySettings"),
+    ("inference", "services.inference.config:InferenceSettings"),
+    ("trainer", "services.trainer.config:TrainerSettings"),
+)
+
+
+def _load(path: str) -> type:
+    module_name, class_name = path.split(":")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def _default_text(field) -> str:
+    if field.default is PydanticUndefined or field.default is None:
+        if field.default_factory is None:
+            return "unset"
+        value = field.default_factory()
+        # A factory that builds a container is a fixed default; anything else (an id) is per process.
+        return json.dumps(value) if isinstance(value, (dict, list)) else "generated"
+    value = field.default
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (dict, list)):
+        return json.dumps(value)
+    return str(value)
+
+
+def configuration_rows() -> list[tuple[str, str, str, str]]:
+    """(variable, services, default, description) per setting; a setting shared by several services
+    is one row, with each service's default where they differ."""
+    from services.common.settings import ServiceSettings
+
+    shared_descriptions = {name: field.description for name, field in ServiceSettings.model_fields.items()}
+    defaults: dict[str, dict[str, str]] = {}
+    descriptions: dict[str, str] = {}
+    for service, path in SETTINGS_CLASSES:
+        settings_class = _load(path)
+        prefix = settings_class.model_config.get("env_prefix", "")
+        for name, field in settings_class.model_fields.items():
+            variable = f"{prefix}{name}".upper()
+            defaults.setdefault(variable, {})[service] = _default_text(field)
+            description = descriptions.setdefault(variable, field.description or "")
+            if description != (field.description or ""):
+                descriptions[variable] = shared_descriptions.get(name) or description
+    rows = []
+    for variable, per_service in defaults.items():
+        values = set(per_service.values())
+        default = (
+            f"`{values.pop()}`"
+            if len(values) == 1
+            else ", ".join(f"{service}: `{value}`" for service, value in per_service.items())
+        )
+        description = descriptions[variable].replace("|", "\\|").replace("\n", " ")
+        rows.append((variable, ", ".join(per_service), default, description))
+    return rows
+
+
+def configuration_markdown() -> str:
+    lines = ["| variable | services | default | meaning |", "| --- | --- | --- | --- |"]
+    for variable, services, default, description in configuration_rows():
+        lines.append(f"| `{variable}` | {services} | {default} | {description} |")
+    return "\n".join(lines)

@@ -1,0 +1,25 @@
+"""The README promises things that can drift: its configuration table and its two commands."""
+
+from pathlib import Path
+
+from services.common.config_table import configuration_markdown
+
+ROOT = Path(__file__).resolve().parents[2]
+README = (ROOT / "README.md").read_text()
+
+
+def test_configuration_table_matches_the_settings_classes():
+    # Regenerate with `expres config` when a setting changes.
+    assert configuration_markdown() in README
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text()
+    command = "./scripts/setup.sh && ./scripts/test.sh"
+    assert command in README
+    assert command in ci
+
+
+def test_main_command_is_documented_and_exists():
+    assert "./scripts/quickstart.sh" in README
+    assert (ROOT / "scripts" / "quickstart.sh").stat().st_mode & 0o111
