@@ -153,7 +153,8 @@ def adapt(
             if should_stop is not None and should_stop():
                 raise AdaptationCancelled(f"adaptation stopped after {done} of {total_batches} batches")
             loss = _batch_loss(policy, model, batches[index], config, thcl_config, log)
-            (loss / config.grad_accumulation).backward()
+            if loss.requires_grad:  # a batch of failures alone (no BC row, no THCL) teaches nothing
+                (loss / config.grad_accumulation).backward()
             pending.append(float(loss.item()))
             done += 1
             if len(pending) == config.grad_accumulation or done == total_batches:

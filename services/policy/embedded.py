@@ -161,7 +161,9 @@ def _check_images(images: Any) -> np.ndarray:
         raise ValueError(f"images must have shape (B, H >= 8, W >= 8, 3), got {images.shape}")
     if not 1 <= images.shape[0] <= MAX_BATCH:
         raise ValueError(f"image batch size must be in [1, {MAX_BATCH}], got {images.shape[0]}")
-    return np.ascontiguousarray(images)
+    images = np.ascontiguousarray(images)
+    # torch.from_numpy needs a writable buffer (decoded frames are often read-only views).
+    return images if images.flags.writeable else images.copy()
 
 
 def _check_embeddings(embeddings: Any, dim: int) -> np.ndarray:

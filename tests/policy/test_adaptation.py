@@ -127,3 +127,11 @@ def test_bf16_autocast_runs_with_fp32_gradients(tiny_policy: EmbeddedPolicy, tmp
 
     saved = load_file(str(result.adapter_dir / "adapter_model.safetensors"))
     assert all(t.dtype == torch.float32 for t in saved.values())
+
+
+def test_a_batch_without_any_success_trains_nothing_and_does_not_crash(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    rng = np.random.default_rng(1)
+    failures_only = TrainingBatch(anchor=random_record(tiny_policy, rng, False), failures=[random_record(tiny_policy, rng, False)])
+    batches = [failures_only, *random_batches(tiny_policy, 1)]
+    m = adapt(tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "a").metrics
+    assert "none" in m["branches"]  # the failures-only batch took no contrastive branch
