@@ -36,14 +36,20 @@ class ChildService:
 
 
 def register(cli) -> None:
-    parser = cli.command("up", "start memory, inference and trainer; stop all on Ctrl-C or when one dies", run_up)
+    parser = cli.command(
+        "up", "start memory, inference and trainer; stop all on Ctrl-C or when one dies", run_up
+    )
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--memory-port", type=int, default=DEFAULT_PORTS["memory"])
     parser.add_argument("--inference-port", type=int, default=DEFAULT_PORTS["inference"])
     parser.add_argument("--trainer-port", type=int, default=DEFAULT_PORTS["trainer"])
     parser.add_argument("--data-dir", type=Path, default=None, help="memory data directory (EXPRES_DATA_DIR)")
-    parser.add_argument("--checkpoint", type=Path, default=None, help="base checkpoint (default: the shipped one)")
-    parser.add_argument("--startup-timeout", type=float, default=120.0, help="seconds to wait for each /healthz")
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None, help="base checkpoint (default: the shipped one)"
+    )
+    parser.add_argument(
+        "--startup-timeout", type=float, default=120.0, help="seconds to wait for each /healthz"
+    )
 
 
 def run_up(args: argparse.Namespace) -> int:
@@ -94,8 +100,17 @@ class Stack:
         return 0
 
     def _start(self, service: ChildService) -> None:
-        command = [sys.executable, "-m", "clients.cli", "serve", service.name,
-                   "--host", service.host, "--port", str(service.port)]
+        command = [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "serve",
+            service.name,
+            "--host",
+            service.host,
+            "--port",
+            str(service.port),
+        ]
         service.process = subprocess.Popen(
             command, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
         )
@@ -107,7 +122,10 @@ class Stack:
         assert service.process is not None
         while time.monotonic() < deadline and not self._stop.is_set():
             if service.process.poll() is not None:
-                print(f"[up] {service.name} exited during start-up (code {service.process.returncode})", flush=True)
+                print(
+                    f"[up] {service.name} exited during start-up (code {service.process.returncode})",
+                    flush=True,
+                )
                 return False
             if is_healthy(service.url):
                 return True

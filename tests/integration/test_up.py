@@ -41,12 +41,23 @@ class UpProcess:
     def __init__(self, tmp_path: Path) -> None:
         self.ports = {name: free_port() for name in ("memory", "inference", "trainer")}
         command = [
-            sys.executable, "-m", "clients.cli", "up", "--data-dir", str(tmp_path / "data"),
-            "--memory-port", str(self.ports["memory"]), "--inference-port", str(self.ports["inference"]),
-            "--trainer-port", str(self.ports["trainer"]),
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "up",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--memory-port",
+            str(self.ports["memory"]),
+            "--inference-port",
+            str(self.ports["inference"]),
+            "--trainer-port",
+            str(self.ports["trainer"]),
         ]
         env = {**os.environ, "EXPRES_AUTO_ADAPT": "false", "PYTHONUNBUFFERED": "1"}
-        self.process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.process = subprocess.Popen(
+            command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
