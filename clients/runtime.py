@@ -68,7 +68,9 @@ ReportFn = Callable[[Outcome], Any]
 class StepEnv(Protocol):
     """The gymnasium calls the runtime uses."""
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]: ...
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]: ...
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]: ...
 
@@ -207,7 +209,9 @@ class RobotRuntime:
         answer = self.act(ActQuery(instruction, _image_of(obs), state, episode_id, step_index))
         actions = np.asarray(answer.actions, dtype=np.float32)
         if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != ACTION_DIM:
-            raise ValueError(f"the policy answered an action chunk of shape {actions.shape}; expected (H >= 1, 7)")
+            raise ValueError(
+                f"the policy answered an action chunk of shape {actions.shape}; expected (H >= 1, 7)"
+            )
         if not np.all(np.isfinite(actions)):
             raise ValueError("the policy answered non-finite actions")
         record.query_steps.append(step_index)

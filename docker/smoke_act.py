@@ -31,10 +31,17 @@ def png_bytes(width: int, height: int) -> bytes:
     )
 
     def chunk(kind: bytes, payload: bytes) -> bytes:
-        return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+        return (
+            struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+        )
 
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
 
 
 def post(url: str, body: dict | None, api_key: str | None) -> tuple[int, dict]:
@@ -43,7 +50,9 @@ def post(url: str, body: dict | None, api_key: str | None) -> tuple[int, dict]:
     if api_key:
         headers["Authorization"] = f"Bearer {api_key}"
     data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(url, data=data, headers=headers, method="GET" if body is None else "POST")
+    request = urllib.request.Request(
+        url, data=data, headers=headers, method="GET" if body is None else "POST"
+    )
     try:
         with urllib.request.urlopen(request, timeout=120) as response:
             return response.status, json.loads(response.read())
@@ -101,7 +110,9 @@ def report_episode(base_url: str, api_key: str, body: dict) -> int:
     if status != 201 or not answer.get("experience_ids"):
         print(f"outcome: expected HTTP 201 with experience ids, got {status}: {answer}", file=sys.stderr)
         return 1
-    print(f"outcome: HTTP 201, experiences {answer['experience_ids']} stored in the {answer['buffer']} buffer")
+    print(
+        f"outcome: HTTP 201, experiences {answer['experience_ids']} stored in the {answer['buffer']} buffer"
+    )
     return 0
 
 

@@ -20,31 +20,74 @@ def register(tree: Any) -> None:
         _run,
     )
     scale = parser.add_argument_group("scale")
-    scale.add_argument("--quick", action="store_true", help="one seed, fewer episodes (<= 15 min on 2 CPU cores)")
-    scale.add_argument("--seeds", type=int, default=None, help="experiment seeds (default 3; quick: 1; paper: 5)")
-    scale.add_argument("--sweep", choices=("beta", "k"), default=None, help="sensitivity sweep of `full` instead of the ablations")
+    scale.add_argument(
+        "--quick", action="store_true", help="one seed, fewer episodes (<= 15 min on 2 CPU cores)"
+    )
+    scale.add_argument(
+        "--seeds", type=int, default=None, help="experiment seeds (default 3; quick: 1; paper: 5)"
+    )
+    scale.add_argument(
+        "--sweep",
+        choices=("beta", "k"),
+        default=None,
+        help="sensitivity sweep of `full` instead of the ablations",
+    )
     scale.add_argument("--tasks", default=None, help="comma-separated subset of the five tasks")
-    scale.add_argument("--methods", default=None, help="comma-separated subset of naive,no_replay,no_retrieval,no_contrastive,full")
-    for flag, name in (("--source-demos", "source_demos_per_task"), ("--demos", "target_demos"),
-                       ("--attempts", "attempts_per_task"), ("--eval-in", "eval_in_distribution"),
-                       ("--eval-ood", "eval_ood"), ("--eval-source", "eval_source"),
-                       ("--probes", "retrieval_probes_per_task")):
+    scale.add_argument(
+        "--methods",
+        default=None,
+        help="comma-separated subset of naive,no_replay,no_retrieval,no_contrastive,full",
+    )
+    for flag, name in (
+        ("--source-demos", "source_demos_per_task"),
+        ("--demos", "target_demos"),
+        ("--attempts", "attempts_per_task"),
+        ("--eval-in", "eval_in_distribution"),
+        ("--eval-ood", "eval_ood"),
+        ("--eval-source", "eval_source"),
+        ("--probes", "retrieval_probes_per_task"),
+    ):
         scale.add_argument(flag, dest=name, type=int, default=None, help=f"override the preset's {name}")
-    parser.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
-                        help='adaptation hyper-parameter for every job, e.g. --override epochs=1 (repeatable)')
-    parser.add_argument("--replan-every", type=int, default=4, help="receding horizon: re-query every r steps")
-    parser.add_argument("--run-id", default=None, help="reports/<run-id>/; an existing run with this id is resumed")
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="adaptation hyper-parameter for every job, e.g. --override epochs=1 (repeatable)",
+    )
+    parser.add_argument(
+        "--replan-every", type=int, default=4, help="receding horizon: re-query every r steps"
+    )
+    parser.add_argument(
+        "--run-id", default=None, help="reports/<run-id>/; an existing run with this id is resumed"
+    )
     parser.add_argument("--reports-dir", type=Path, default=Path("reports"))
-    parser.add_argument("--state-dir", type=Path, default=Path("runs"), help="service state of a stack started for the run")
-    parser.add_argument("--inference-url", default=os.environ.get("EXPRES_INFERENCE_URL", DEFAULT_INFERENCE_URL))
+    parser.add_argument(
+        "--state-dir", type=Path, default=Path("runs"), help="service state of a stack started for the run"
+    )
+    parser.add_argument(
+        "--inference-url", default=os.environ.get("EXPRES_INFERENCE_URL", DEFAULT_INFERENCE_URL)
+    )
     parser.add_argument("--memory-url", default=os.environ.get("EXPRES_MEMORY_URL", DEFAULT_MEMORY_URL))
-    parser.add_argument("--api-key", default=os.environ.get("EXPRES_API_KEY"), help="bearer token (EXPRES_API_KEY)")
-    parser.add_argument("--services", choices=("auto", "never", "always"), default="auto",
-                        help="auto: use running services, else start them for the run; never: only running ones; "
-                        "always: start a private stack (free ports)")
-    parser.add_argument("--videos", type=int, default=None, help="rollout videos per evaluated model (first tasks)")
-    parser.add_argument("--adaptation-timeout", type=float, default=900.0, help="seconds to wait for one adaptation")
-    parser.add_argument("--report-only", action="store_true", help="rewrite results.md and figures from results.json")
+    parser.add_argument(
+        "--api-key", default=os.environ.get("EXPRES_API_KEY"), help="bearer token (EXPRES_API_KEY)"
+    )
+    parser.add_argument(
+        "--services",
+        choices=("auto", "never", "always"),
+        default="auto",
+        help="auto: use running services, else start them for the run; never: only running ones; "
+        "always: start a private stack (free ports)",
+    )
+    parser.add_argument(
+        "--videos", type=int, default=None, help="rollout videos per evaluated model (first tasks)"
+    )
+    parser.add_argument(
+        "--adaptation-timeout", type=float, default=900.0, help="seconds to wait for one adaptation"
+    )
+    parser.add_argument(
+        "--report-only", action="store_true", help="rewrite results.md and figures from results.json"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -66,8 +109,12 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
     from clients.runner.config import preset
 
-    changes: dict[str, Any] = {"replan_every": args.replan_every, "adaptation_timeout_s": args.adaptation_timeout,
-                               "overrides": _overrides(args.override), "sweep": args.sweep}
+    changes: dict[str, Any] = {
+        "replan_every": args.replan_every,
+        "adaptation_timeout_s": args.adaptation_timeout,
+        "overrides": _overrides(args.override),
+        "sweep": args.sweep,
+    }
     if args.seeds is not None:
         changes["seeds"] = args.seeds
     if args.tasks:
@@ -77,7 +124,11 @@ def config_from_args(args: argparse.Namespace) -> Any:
     if args.videos is not None:
         changes["videos"] = args.videos
     config = preset("quick" if args.quick else "full", **changes)
-    counts = {f.name: getattr(args, f.name) for f in dataclasses.fields(config.counts) if getattr(args, f.name) is not None}
+    counts = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(config.counts)
+        if getattr(args, f.name) is not None
+    }
     if counts:
         config = dataclasses.replace(config, counts=dataclasses.replace(config.counts, **counts))
     return config

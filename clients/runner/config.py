@@ -70,12 +70,22 @@ class EpisodeCounts:
 
 
 QUICK_COUNTS = EpisodeCounts(
-    source_demos_per_task=2, target_demos=12, attempts_per_task=2,
-    eval_in_distribution=4, eval_ood=2, eval_source=2, retrieval_probes_per_task=1,
+    source_demos_per_task=2,
+    target_demos=12,
+    attempts_per_task=2,
+    eval_in_distribution=4,
+    eval_ood=2,
+    eval_source=2,
+    retrieval_probes_per_task=1,
 )
 FULL_COUNTS = EpisodeCounts(
-    source_demos_per_task=4, target_demos=12, attempts_per_task=4,
-    eval_in_distribution=20, eval_ood=10, eval_source=6, retrieval_probes_per_task=2,
+    source_demos_per_task=4,
+    target_demos=12,
+    attempts_per_task=4,
+    eval_in_distribution=20,
+    eval_ood=10,
+    eval_source=6,
+    retrieval_probes_per_task=2,
 )
 
 

@@ -97,8 +97,12 @@ def rollout(
     """One policy episode through the inference service; `store` reports its outcome (memory write)."""
     runtime = RobotRuntime(client_act(client), replan_every=replan_every)
     return runtime.run_episode(
-        pool.get(task, domain), episode_id, seed=env_seed, report=client_report(client) if store else None,
-        store=store, record_frames=record_frames,
+        pool.get(task, domain),
+        episode_id,
+        seed=env_seed,
+        report=client_report(client) if store else None,
+        store=store,
+        record_frames=record_frames,
     )
 
 

@@ -55,7 +55,9 @@ class Experiment:
     def total_units(self) -> int:
         c, counts = self.config, self.config.counts
         tasks = len(c.tasks)
-        per_seed = counts.target_demos + tasks * counts.attempts_per_task + tasks * counts.retrieval_probes_per_task
+        per_seed = (
+            counts.target_demos + tasks * counts.attempts_per_task + tasks * counts.retrieval_probes_per_task
+        )
         for model in c.models:
             per_seed += sum(tasks * c.eval_count(split) for split in c.eval_splits(model))
         per_seed += len(c.adapted_models) + 2  # adaptations, retrieval measurement, cleanup
@@ -115,10 +117,27 @@ class Experiment:
             for episode in range(self.config.eval_count(split)):
                 for task_index, task in enumerate(self.config.tasks):
                     key = f"s{seed}/eval/{model}/{split}/{task}/{episode}"
-                    self._evaluate_one(key, seed, model, adapter_id, split, task, episode, plan.evaluation(split, task_index, episode))
+                    self._evaluate_one(
+                        key,
+                        seed,
+                        model,
+                        adapter_id,
+                        split,
+                        task,
+                        episode,
+                        plan.evaluation(split, task_index, episode),
+                    )
 
     def _evaluate_one(
-        self, key: str, seed: int, model: str, adapter_id: str | None, split: Split, task: str, episode: int, env_seed: int
+        self,
+        key: str,
+        seed: int,
+        model: str,
+        adapter_id: str | None,
+        split: Split,
+        task: str,
+        episode: int,
+        env_seed: int,
     ) -> None:
         if key in self.ledger:
             self.progress(f"skip {key}")
@@ -126,28 +145,56 @@ class Experiment:
         domain = domain_of(task, split)
         video_path = self._video_path(seed, model, split, task, episode)
         record = rollout(
-            self.inference, self.pool, task, domain, env_seed, self.episode_id(key), self.config.replan_every,
-            store=False, record_frames=video_path is not None,
+            self.inference,
+            self.pool,
+            task,
+            domain,
+            env_seed,
+            self.episode_id(key),
+            self.config.replan_every,
+            store=False,
+            record_frames=video_path is not None,
         )
         served = {a for a in record.adapter_ids}
         if served != {adapter_id}:
-            raise ExperimentError(f"{key}: expected every chunk from adapter {adapter_id}, the service answered with {sorted(map(str, served))}")
+            raise ExperimentError(
+                f"{key}: expected every chunk from adapter {adapter_id}, the service answered with {sorted(map(str, served))}"
+            )
         video = None
         if video_path is not None and record.frames:
             video = str(save_video(record.frames, video_path).relative_to(self.run_dir))
         summary = record.summary()
-        self.ledger.finish(key, {
-            "seed": seed, "model": model, "split": split, "task": task, "domain": domain, "env_seed": env_seed,
-            "episode": episode, "success": summary["success"], "steps": summary["steps"],
-            "queries": summary["queries"], "mean_act_ms": summary["mean_act_ms"], "wall_time_s": summary["wall_time_s"],
-            "adapter_id": adapter_id, "video": video,
-        })
+        self.ledger.finish(
+            key,
+            {
+                "seed": seed,
+                "model": model,
+                "split": split,
+                "task": task,
+                "domain": domain,
+                "env_seed": env_seed,
+                "episode": episode,
+                "success": summary["success"],
+                "steps": summary["steps"],
+                "queries": summary["queries"],
+                "mean_act_ms": summary["mean_act_ms"],
+                "wall_time_s": summary["wall_time_s"],
+                "adapter_id": adapter_id,
+                "video": video,
+            },
+        )
         self.progress(f"{model} {split} {task}: {'success' if record.success else 'failure'}")
 
     def _video_path(self, seed: int, model: str, split: Split, task: str, episode: int) -> Path | None:
         wanted_models = {BASE, self.config.adapted_models[-1]} if self.config.adapted_models else {BASE}
         wanted_tasks = self.config.tasks[: self.config.videos]
-        if seed != 0 or episode != 0 or split != "in_distribution" or model not in wanted_models or task not in wanted_tasks:
+        if (
+            seed != 0
+            or episode != 0
+            or split != "in_distribution"
+            or model not in wanted_models
+            or task not in wanted_tasks
+        ):
             return None
         return self.run_dir / "videos" / f"s{seed}-{model.replace('=', '-')}-{task}.mp4"
 
@@ -157,12 +204,20 @@ class Experiment:
         ids: list[str] = []
         for task_index, episode in demo_assignment(self.config.counts.target_demos, len(self.config.tasks)):
             task = self.config.tasks[task_index]
-            data = self._demo(f"s{seed}/demo/{task}/{episode}", task, TARGET_DOMAIN, plan.target_demo(task_index, episode))
+            data = self._demo(
+                f"s{seed}/demo/{task}/{episode}", task, TARGET_DOMAIN, plan.target_demo(task_index, episode)
+            )
             if data["success"]:
                 ids.append(data["episode_id"])
         for episode in range(self.config.counts.attempts_per_task):
             for task_index, task in enumerate(self.config.tasks):
-                data = self._stored_rollout(f"s{seed}/attempt/{task}/{episode}", seed, task, TARGET_DOMAIN, plan.attempt(task_index, episode))
+                data = self._stored_rollout(
+                    f"s{seed}/attempt/{task}/{episode}",
+                    seed,
+                    task,
+                    TARGET_DOMAIN,
+                    plan.attempt(task_index, episode),
+                )
                 ids.append(data["episode_id"])
         return ids
 
@@ -172,9 +227,13 @@ class Experiment:
             self.progress(f"skip {key}")
             return done
         episode_id = self._begin(key)
-        result = post_demonstration(self.inference, self.pool, task, domain, env_seed, episode_id, self.config.demo_frame_every)
+        result = post_demonstration(
+            self.inference, self.pool, task, domain, env_seed, episode_id, self.config.demo_frame_every
+        )
         if not result.success:
-            self.notes.append(f"{key}: the scripted expert failed on {DEMO_RETRIES} seeds; demonstration skipped")
+            self.notes.append(
+                f"{key}: the scripted expert failed on {DEMO_RETRIES} seeds; demonstration skipped"
+            )
         self.progress(f"demonstration {domain} {task}")
         return self.ledger.finish(key, result.to_dict())
 
@@ -184,18 +243,37 @@ class Experiment:
             self.progress(f"skip {key}")
             return done
         episode_id = self._begin(key)
-        record = rollout(self.inference, self.pool, task, domain, env_seed, episode_id, self.config.replan_every, store=True)
+        record = rollout(
+            self.inference,
+            self.pool,
+            task,
+            domain,
+            env_seed,
+            episode_id,
+            self.config.replan_every,
+            store=True,
+        )
         answer = record.report
         if answer is not None and answer.adaptation_job_id is not None:
             # Only a service started elsewhere adapts on its own; the runner decides every adaptation.
             self.inference.cancel_adaptation(answer.adaptation_job_id)
-            self.notes.append(f"{key}: cancelled automatic adaptation {answer.adaptation_job_id} (trigger is on)")
+            self.notes.append(
+                f"{key}: cancelled automatic adaptation {answer.adaptation_job_id} (trigger is on)"
+            )
         self.progress(f"attempt {domain} {task}: {'success' if record.success else 'failure'}")
-        return self.ledger.finish(key, {
-            "seed": seed, "task": task, "domain": domain, "env_seed": env_seed, "episode_id": episode_id,
-            "success": record.success, "steps": record.steps,
-            "experiences": len(answer.experience_ids) if answer is not None else 0,
-        })
+        return self.ledger.finish(
+            key,
+            {
+                "seed": seed,
+                "task": task,
+                "domain": domain,
+                "env_seed": env_seed,
+                "episode_id": episode_id,
+                "success": record.success,
+                "steps": record.steps,
+                "experiences": len(answer.experience_ids) if answer is not None else 0,
+            },
+        )
 
     def _begin(self, key: str) -> str:
         """A fresh episode id for a unit with side effects; what an interrupted try stored is deleted."""
@@ -234,13 +312,21 @@ class Experiment:
         metrics = job.metrics or {}
         gate = job.gate or {}
         result = {
-            "seed": seed, "model": model, "method": method, "overrides": overrides, "job_id": job.id,
-            "state": job.state, "adapter_id": job.adapter_id if job.state == "succeeded" else None,
-            "error": job.error, "wall_time_s": _number(metrics.get("wall_time_s")),
+            "seed": seed,
+            "model": model,
+            "method": method,
+            "overrides": overrides,
+            "job_id": job.id,
+            "state": job.state,
+            "adapter_id": job.adapter_id if job.state == "succeeded" else None,
+            "error": job.error,
+            "wall_time_s": _number(metrics.get("wall_time_s")),
             "client_wall_time_s": round(time.monotonic() - started, 3),
             "triplet_fraction": _number(metrics.get("triplet_fraction")),
             "train_examples": _number(metrics.get("anchors", metrics.get("train_examples"))),
-            "gate_passed": gate.get("passed"), "gate": _scalars(gate), "metrics": _scalars(metrics),
+            "gate_passed": gate.get("passed"),
+            "gate": _scalars(gate),
+            "metrics": _scalars(metrics),
             "episodes": len(episode_ids),
         }
         if result["adapter_id"] is None:
@@ -269,14 +355,24 @@ class Experiment:
         probe_ids = []
         for task_index, task in enumerate(self.config.tasks):
             for episode in range(self.config.counts.retrieval_probes_per_task):
-                data = self._stored_rollout(f"s{seed}/probe/{task}/{episode}", seed, task, domain_of(task, "ood"), plan.probe(task_index, episode))
+                data = self._stored_rollout(
+                    f"s{seed}/probe/{task}/{episode}",
+                    seed,
+                    task,
+                    domain_of(task, "ood"),
+                    plan.probe(task_index, episode),
+                )
                 probe_ids.append(data["episode_id"])
         encoder_id = self.memory.stats().encoder_id
         contents = [c for c in buffer_contents(self.memory) if c.episode_id not in set(probe_ids)]
         attempt_ids = [data["episode_id"] for _, data in self.ledger.items(f"s{seed}/attempt/")]
         rng = np.random.default_rng(seed)
         measured = [
-            {"seed": seed, "split": "in_distribution", **measure(self.memory, encoder_id, attempt_ids, contents, rng)},
+            {
+                "seed": seed,
+                "split": "in_distribution",
+                **measure(self.memory, encoder_id, attempt_ids, contents, rng),
+            },
             {"seed": seed, "split": "ood", **measure(self.memory, encoder_id, probe_ids, contents, rng)},
         ]
         self.progress("retrieval quality measured")
@@ -298,14 +394,17 @@ class Experiment:
     def _memory_facts(self) -> dict[str, Any]:
         stats = self.memory.stats()
         return {
-            "total": stats.total, "archived": stats.archived, "cycle": stats.cycle,
+            "total": stats.total,
+            "archived": stats.archived,
+            "cycle": stats.cycle,
             "buffers": {name: b.count for name, b in stats.buffers.items()},
             "capacity": {name: b.capacity for name, b in stats.buffers.items()},
             "bytes_per_experience": stats.bytes_per_experience,
             "raw_bytes_per_experience": stats.raw_bytes_per_experience,
             "compression_ratio": stats.compression_ratio,
             "embedding_compression_ratio": stats.embedding_compression_ratio,
-            "embedding_dim": stats.embedding_dim, "embedding_dtype": stats.embedding_dtype,
+            "embedding_dim": stats.embedding_dim,
+            "embedding_dtype": stats.embedding_dtype,
         }
 
     def _timed(self, name: str) -> _Timer:

@@ -65,7 +65,14 @@ def success_bars(results: Mapping[str, Any], path: Path) -> Path | None:
         summaries = [stats.split_summary(results, m, split) for m in models]
         means = [100 * (s.mean or 0.0) for s in summaries]
         errors = [100 * (s.se or 0.0) for s in summaries]
-        ax.bar(x + (index - (len(splits) - 1) / 2) * width, means, width, yerr=errors, capsize=3, label=SPLIT_SHORT[split])
+        ax.bar(
+            x + (index - (len(splits) - 1) / 2) * width,
+            means,
+            width,
+            yerr=errors,
+            capsize=3,
+            label=SPLIT_SHORT[split],
+        )
     ax.set_xticks(x, [label(m) for m in models], rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("Success rate (%)")
     ax.set_ylim(0, 105)
@@ -99,8 +106,13 @@ def secondary(results: Mapping[str, Any], path: Path) -> Path | None:
     ax = axes[0, 1]
     measured = [(label(m), stats.adaptation_summary(results, m, "triplet_fraction")) for m in models]
     measured = [(name, f) for name, f in measured if f.mean is not None]  # methods without THCL have none
-    ax.bar([n for n, _ in measured], [100 * (f.mean or 0) for _, f in measured],
-           yerr=[100 * (f.se or 0) for _, f in measured], capsize=3, color="tab:purple")
+    ax.bar(
+        [n for n, _ in measured],
+        [100 * (f.mean or 0) for _, f in measured],
+        yerr=[100 * (f.se or 0) for _, f in measured],
+        capsize=3,
+        color="tab:purple",
+    )
     ax.axhline(78, color="gray", linestyle="--", linewidth=1, label="paper: 78%")
     ax.set_ylim(0, 100)
     ax.set_ylabel("% of batches")
@@ -114,11 +126,22 @@ def secondary(results: Mapping[str, Any], path: Path) -> Path | None:
     x = np.arange(len(splits))
     for offset, (field, name) in zip(
         (-0.27, 0.0, 0.27),
-        (("mean_topk_similarity", "top-5 similarity"), ("random_similarity", "random sampling"), ("same_task_fraction", "same task (top-5)")),
+        (
+            ("mean_topk_similarity", "top-5 similarity"),
+            ("random_similarity", "random sampling"),
+            ("same_task_fraction", "same task (top-5)"),
+        ),
         strict=True,
     ):
         values = [stats.retrieval_summary(results, s, field) for s in splits]
-        ax.bar(x + offset, [v.mean or 0 for v in values], 0.27, yerr=[v.se or 0 for v in values], capsize=3, label=name)
+        ax.bar(
+            x + offset,
+            [v.mean or 0 for v in values],
+            0.27,
+            yerr=[v.se or 0 for v in values],
+            capsize=3,
+            label=name,
+        )
     ax.set_xticks(x, [SPLIT_SHORT[s] for s in splits])
     ax.set_ylim(min(0.0, *(r.get("random_similarity", 0) or 0 for r in retrieval)) if retrieval else 0, 1.05)
     ax.set_title("Retrieval quality (paper: 0.91 vs 0.53; 89% / 85%)")
@@ -151,7 +174,14 @@ def sweep_plot(results: Mapping[str, Any], path: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for split in ("in_distribution", "ood"):
         summaries = [stats.split_summary(results, m, split) for m in models]
-        ax.errorbar(values, [100 * (s.mean or 0) for s in summaries], yerr=[100 * (s.se or 0) for s in summaries], marker="o", capsize=3, label=SPLIT_SHORT[split])
+        ax.errorbar(
+            values,
+            [100 * (s.mean or 0) for s in summaries],
+            yerr=[100 * (s.se or 0) for s in summaries],
+            marker="o",
+            capsize=3,
+            label=SPLIT_SHORT[split],
+        )
     ax.set_xlabel("β" if sweep == "beta" else "k")
     ax.set_ylabel("Success rate (%)")
     ax.set_ylim(0, 105)

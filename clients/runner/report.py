@@ -67,7 +67,9 @@ def counts_table(results: Mapping[str, Any], split: str) -> list[str]:
         rows.append([_task_row_label(task, split), str(trials), *cells])
     totals = [stats.count(stats.select(rollouts, model=m)) for m in models]
     rates = [c.rate for c in totals]
-    rows.append(["**Total**", str(max(c.trials for c in totals)), *_bold_best([c.fraction() for c in totals], rates)])
+    rows.append(
+        ["**Total**", str(max(c.trials for c in totals)), *_bold_best([c.fraction() for c in totals], rates)]
+    )
     rate_cells = ["—" if r is None else f"{100 * r:.1f}%" for r in rates]
     rows.append(["**Success rate**", "", *_bold_best(rate_cells, rates)])
     return [f"**{SPLIT_TITLES[split]}**", "", *_table(header, rows), ""]
@@ -114,15 +116,24 @@ def adaptation_table(results: Mapping[str, Any]) -> list[str]:
         own = [a for a in adaptations if a["model"] == model]
         gates = [a.get("gate_passed") for a in own]
         passed = sum(g is True for g in gates)
-        rows.append([
-            label(model),
-            stats.adaptation_summary(results, model, "wall_time_s").plain(1, " s"),
-            stats.adaptation_summary(results, model, "client_wall_time_s").plain(1, " s"),
-            stats.adaptation_summary(results, model, "triplet_fraction").percent(),
-            stats.adaptation_summary(results, model, "train_examples").plain(0),
-            f"{passed}/{len(gates)}",
-        ])
-    header = ["Method", "Training wall time", "Queued → done", "Triplet-branch batches", "Training anchors", "Gate passed"]
+        rows.append(
+            [
+                label(model),
+                stats.adaptation_summary(results, model, "wall_time_s").plain(1, " s"),
+                stats.adaptation_summary(results, model, "client_wall_time_s").plain(1, " s"),
+                stats.adaptation_summary(results, model, "triplet_fraction").percent(),
+                stats.adaptation_summary(results, model, "train_examples").plain(0),
+                f"{passed}/{len(gates)}",
+            ]
+        )
+    header = [
+        "Method",
+        "Training wall time",
+        "Queued → done",
+        "Triplet-branch batches",
+        "Training anchors",
+        "Gate passed",
+    ]
     return _table(header, rows) + [""]
 
 
@@ -133,13 +144,15 @@ def retrieval_table(results: Mapping[str, Any]) -> list[str]:
     for split in ("in_distribution", "ood"):
         if not any(r["split"] == split for r in results["retrieval"]):
             continue
-        rows.append([
-            SPLIT_SHORT[split],
-            stats.retrieval_summary(results, split, "mean_topk_similarity").plain(3),
-            stats.retrieval_summary(results, split, "random_similarity").plain(3),
-            stats.retrieval_summary(results, split, "same_task_fraction").percent(),
-            str(sum(int(r.get("queries", 0)) for r in results["retrieval"] if r["split"] == split)),
-        ])
+        rows.append(
+            [
+                SPLIT_SHORT[split],
+                stats.retrieval_summary(results, split, "mean_topk_similarity").plain(3),
+                stats.retrieval_summary(results, split, "random_similarity").plain(3),
+                stats.retrieval_summary(results, split, "same_task_fraction").percent(),
+                str(sum(int(r.get("queries", 0)) for r in results["retrieval"] if r["split"] == split)),
+            ]
+        )
     header = ["Queries", "Mean top-5 similarity", "Random sampling", "Same task (top-5)", "Query frames"]
     return _table(header, rows) + [""]
 
@@ -152,14 +165,18 @@ def storage_table(results: Mapping[str, Any]) -> list[str]:
     ratio = stats.memory_summary(results, "compression_ratio")
     embedding_ratio = stats.memory_summary(results, "embedding_compression_ratio")
     rows = [[stored.plain(0, " B"), raw.plain(0, " B"), ratio.plain(1, ":1"), embedding_ratio.plain(1, ":1")]]
-    return _table(["Stored per experience", "Raw image + actions", "Ratio", "Image vs embedding"], rows) + [""]
+    return _table(["Stored per experience", "Raw image + actions", "Ratio", "Image vs embedding"], rows) + [
+        ""
+    ]
 
 
 def protocol_section(results: Mapping[str, Any]) -> list[str]:
     config = results.get("config", {})
     counts = config.get("counts", {})
     seeds = config.get("seeds", len(stats.seeds_of(results)))
-    pairing = ", ".join(f"{task} → {domain}" for task, domain in OOD_DOMAIN.items() if task in config.get("tasks", OOD_DOMAIN))
+    pairing = ", ".join(
+        f"{task} → {domain}" for task, domain in OOD_DOMAIN.items() if task in config.get("tasks", OOD_DOMAIN)
+    )
     lines = [
         "## Protocol",
         "",
@@ -191,9 +208,12 @@ def _duration(seconds: Any) -> str:
 
 def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
     lines = [f"# ExpReS experiment `{results.get('run_id', '?')}`", ""]
-    lines += ["Success counts and rates as measured in the MuJoCo Franka tabletop, through the running "
-              "services over HTTP. Counts are summed over seeds; rates in the summary are means over "
-              "seeds ± standard error.", ""]
+    lines += [
+        "Success counts and rates as measured in the MuJoCo Franka tabletop, through the running "
+        "services over HTTP. Counts are summed over seeds; rates in the summary are means over "
+        "seeds ± standard error.",
+        "",
+    ]
     lines += ["## Physical-robot-style table (paper Table 3 form)", ""]
     for split in SPLITS:
         lines += counts_table(results, split)

@@ -65,7 +65,9 @@ def measure(
             filters={"exclude_episode_ids": [episode_id]},
         )
         for query, result in zip(queries, answer.results, strict=True):
-            hits = [h for buffer in (result.success, result.failure) if buffer is not None for h in buffer.hits]
+            hits = [
+                h for buffer in (result.success, result.failure) if buffer is not None for h in buffer.hits
+            ]
             hits = sorted(hits, key=lambda h: h.similarity, reverse=True)[:k]
             if not hits:
                 continue

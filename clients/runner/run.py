@@ -37,7 +37,9 @@ def prepare_run_dir(run_dir: Path, config: ExperimentConfig) -> bool:
             )
         return True
     run_dir.mkdir(parents=True, exist_ok=True)
-    config_path.write_text(json.dumps({"fingerprint": config.fingerprint(), "config": config.to_dict()}, indent=1))
+    config_path.write_text(
+        json.dumps({"fingerprint": config.fingerprint(), "config": config.to_dict()}, indent=1)
+    )
     return False
 
 
@@ -45,14 +47,25 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
     run_id = args.run_id or default_run_id(config)
     run_dir = args.reports_dir / run_id
     resuming = prepare_run_dir(run_dir, config)
-    command = shlex.join(["expres", *sys.argv[1:]]) if sys.argv[1:2] == ["experiment"] else "expres experiment"
+    command = (
+        shlex.join(["expres", *sys.argv[1:]]) if sys.argv[1:2] == ["experiment"] else "expres experiment"
+    )
     started = time.monotonic()
     started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
     ledger = Ledger(run_dir / "units.jsonl")
     invocation = sum(1 for _ in ledger.items("run/invocation/"))
-    print(f"[experiment] run {run_id} in {run_dir}" + (" (resuming)" if resuming else ""), file=sys.stderr, flush=True)
-    stack = RunStack(args.inference_url, args.memory_url, args.state_dir / run_id / "services", start=args.services,
-                     extra_env={"EXPRES_API_KEY": args.api_key} if args.api_key else None)
+    print(
+        f"[experiment] run {run_id} in {run_dir}" + (" (resuming)" if resuming else ""),
+        file=sys.stderr,
+        flush=True,
+    )
+    stack = RunStack(
+        args.inference_url,
+        args.memory_url,
+        args.state_dir / run_id / "services",
+        start=args.services,
+        extra_env={"EXPRES_API_KEY": args.api_key} if args.api_key else None,
+    )
     experiment: Experiment | None = None
     owned = False
     status = 1
@@ -69,15 +82,26 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
     except (ExperimentError, ServiceError) as exc:
         print(f"[experiment] stopped: {exc}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
-        print("[experiment] interrupted; rerun with --run-id " + run_id + " to resume", file=sys.stderr, flush=True)
+        print(
+            "[experiment] interrupted; rerun with --run-id " + run_id + " to resume",
+            file=sys.stderr,
+            flush=True,
+        )
         status = 130
     finally:
         notes = experiment.notes if experiment else []
         timings = experiment.timings if experiment else {}
-        ledger.finish(f"run/invocation/{invocation}", {
-            "started_at": started_at, "duration_s": round(time.monotonic() - started, 1), "status": status,
-            "services_owned": owned, "timings": timings, "notes": notes,
-        })
+        ledger.finish(
+            f"run/invocation/{invocation}",
+            {
+                "started_at": started_at,
+                "duration_s": round(time.monotonic() - started, 1),
+                "status": status,
+                "services_owned": owned,
+                "timings": timings,
+                "notes": notes,
+            },
+        )
         results = build_results(ledger, config, run_id, command, notes)
         ledger.close()
         (run_dir / "results.json").write_text(json.dumps(results, indent=1))
@@ -111,7 +135,9 @@ class _clients:
 
         # Adaptations and PNG-encoded frame batches take longer than the SDK's default 10 s.
         # Raw pixels: on loopback, PNG compression would cost more CPU than the bytes it saves.
-        self.inference = ExpresClient(endpoints.inference_url, api_key=api_key, timeout=120.0, wire_format="raw")
+        self.inference = ExpresClient(
+            endpoints.inference_url, api_key=api_key, timeout=120.0, wire_format="raw"
+        )
         self.memory = MemoryClient(endpoints.memory_url, api_key=api_key, timeout=60.0)
 
     def __enter__(self) -> tuple[Any, Any]:

@@ -39,7 +39,9 @@ class SeedPlan:
 
     def __post_init__(self) -> None:
         if not 0 <= self.experiment_seed < MAX_EXPERIMENT_SEEDS:
-            raise ValueError(f"experiment seed must be in [0, {MAX_EXPERIMENT_SEEDS}), got {self.experiment_seed}")
+            raise ValueError(
+                f"experiment seed must be in [0, {MAX_EXPERIMENT_SEEDS}), got {self.experiment_seed}"
+            )
 
     def seed(self, purpose: Purpose, task_index: int, episode: int, split: Split | None = None) -> int:
         if not 0 <= episode < TASK_STRIDE:

@@ -88,14 +88,16 @@ class RunStack:
         by_name = {s.name: s for s in services}
         self.state_dir.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ)
-        env.update({
-            "EXPRES_DATA_DIR": str(self.state_dir),
-            "EXPRES_MEMORY_URL": by_name["memory"].url,
-            "EXPRES_AUTO_ADAPT": "false",
-            "EXPRES_SUCCESS_CAPACITY": str(RUN_BUFFER_CAPACITY),
-            "EXPRES_FAILURE_CAPACITY": str(RUN_BUFFER_CAPACITY),
-            "EXPRES_LOG_LEVEL": QUIET_LOG_LEVEL,
-        })
+        env.update(
+            {
+                "EXPRES_DATA_DIR": str(self.state_dir),
+                "EXPRES_MEMORY_URL": by_name["memory"].url,
+                "EXPRES_AUTO_ADAPT": "false",
+                "EXPRES_SUCCESS_CAPACITY": str(RUN_BUFFER_CAPACITY),
+                "EXPRES_FAILURE_CAPACITY": str(RUN_BUFFER_CAPACITY),
+                "EXPRES_LOG_LEVEL": QUIET_LOG_LEVEL,
+            }
+        )
         env.update(self.extra_env)
         self._stack = Stack(services, env, self.startup_timeout_s)
         self._thread = threading.Thread(target=self._stack.run, name="expres-stack", daemon=True)
@@ -107,8 +109,12 @@ class RunStack:
                 raise ServiceError("the services did not all become healthy; see their output above")
             time.sleep(0.5)
         self.startup_s = time.monotonic() - started
-        print(f"[experiment] services started in {self.startup_s:.1f} s: "
-              + ", ".join(f"{s.name} {s.url}" for s in services), file=sys.stderr, flush=True)
+        print(
+            f"[experiment] services started in {self.startup_s:.1f} s: "
+            + ", ".join(f"{s.name} {s.url}" for s in services),
+            file=sys.stderr,
+            flush=True,
+        )
         return Endpoints(by_name["inference"].url, by_name["memory"].url, owned=True)
 
     def __exit__(

@@ -6,6 +6,7 @@ import importlib
 import json
 
 from pydantic_core import PydanticUndefined
+from pydantic_settings import BaseSettings
 
 # (service, settings class) in the order the README lists them.
 SETTINGS_CLASSES = (
@@ -15,7 +16,7 @@ SETTINGS_CLASSES = (
 )
 
 
-def _load(path: str) -> type:
+def _load(path: str) -> type[BaseSettings]:
     module_name, class_name = path.split(":")
     return getattr(importlib.import_module(module_name), class_name)
 

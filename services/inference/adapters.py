@@ -41,7 +41,9 @@ def wants_activation(adapter: Adapter) -> bool:
 
 
 class AdapterManager:
-    def __init__(self, engine: PolicyEngine, memory: MemoryLink, directory: Path, trigger: AdaptationTrigger) -> None:
+    def __init__(
+        self, engine: PolicyEngine, memory: MemoryLink, directory: Path, trigger: AdaptationTrigger
+    ) -> None:
         self.engine = engine
         self.memory = memory
         self.directory = directory
@@ -64,7 +66,9 @@ class AdapterManager:
 
     async def activate(self, adapter_id: str) -> ActivationResponse:
         async with self._lock:
-            adapter = await self.memory.call(f"find adapter {adapter_id}", self.memory.client.get_adapter(adapter_id))
+            adapter = await self.memory.call(
+                f"find adapter {adapter_id}", self.memory.client.get_adapter(adapter_id)
+            )
             return await self._activate(adapter)
 
     async def deactivate(self) -> ActivationResponse:
@@ -127,7 +131,9 @@ class AdapterManager:
             except ValueError as exc:
                 raise ConflictError(f"adapter {adapter.id} cannot be loaded into this policy: {exc}") from exc
         if persist:
-            await self.memory.call(f"activate adapter {adapter.id}", self.memory.client.activate_adapter(adapter.id))
+            await self.memory.call(
+                f"activate adapter {adapter.id}", self.memory.client.activate_adapter(adapter.id)
+            )
         return await self._serve(adapter.id)
 
     async def _serve(self, adapter_id: str | None) -> ActivationResponse:
@@ -138,7 +144,9 @@ class AdapterManager:
         if previous != adapter_id:
             self.trigger.adapter_changed()
             logger.info("serving adapter changed", extra={"previous": previous, "active": adapter_id})
-        return ActivationResponse(active_adapter_id=adapter_id, previous_adapter_id=previous, swap_ms=swap_s * 1000)
+        return ActivationResponse(
+            active_adapter_id=adapter_id, previous_adapter_id=previous, swap_ms=swap_s * 1000
+        )
 
     async def _download(self, adapter_id: str, directory: Path) -> None:
         staging = self.directory / f".download-{adapter_id}"

@@ -190,7 +190,9 @@ class DynamicBatcher(Generic[ItemT, ResultT]):
         self.batches_run += 1
         self.items_run += len(batch)
         for entry, result in zip(batch, results, strict=True):
-            entry.future.set_result((result, BatchInfo(len(batch), started - entry.submitted, finished - started)))
+            entry.future.set_result(
+                (result, BatchInfo(len(batch), started - entry.submitted, finished - started))
+            )
 
     def _drain(self) -> None:
         while True:

@@ -37,7 +37,11 @@ def _frames(size: int) -> list[np.ndarray]:
 
 def _body(frame: np.ndarray, encoding: str) -> bytes:
     if encoding == "raw":
-        image: Any = {"format": "raw", "data": base64.b64encode(frame.tobytes()).decode(), "shape": list(frame.shape)}
+        image: Any = {
+            "format": "raw",
+            "data": base64.b64encode(frame.tobytes()).decode(),
+            "shape": list(frame.shape),
+        }
     else:
         image = base64.b64encode(encode_png(frame)).decode()
     return json.dumps({"instruction": INSTRUCTION, "image": image}).encode()
@@ -45,10 +49,16 @@ def _body(frame: np.ndarray, encoding: str) -> bytes:
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
     ordered = np.asarray(samples) * 1000
-    return {"p50_ms": float(np.percentile(ordered, 50)), "p99_ms": float(np.percentile(ordered, 99)), "mean_ms": float(ordered.mean())}
+    return {
+        "p50_ms": float(np.percentile(ordered, 50)),
+        "p99_ms": float(np.percentile(ordered, 99)),
+        "mean_ms": float(ordered.mean()),
+    }
 
 
-def one_client(checkpoint: str | None, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int) -> tuple[dict[str, float], dict[str, float]]:
+def one_client(
+    checkpoint: str | None, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int
+) -> tuple[dict[str, float], dict[str, float]]:
     """In-process forward pass and one HTTP client, request by request in alternation, so that both
     see the same machine (other load on a shared 2-core box hits both alike)."""
     from services.policy import load_policy
@@ -63,7 +73,9 @@ def one_client(checkpoint: str | None, url: str, frames: list[np.ndarray], bodie
             pixels = resize(frame, SERVING_SIZE)[None]
             policy.act_from_embedding(policy.embed(pixels), [INSTRUCTION], None)
             middle = time.perf_counter()
-            answer = client.post("/v1/act", content=bodies[index % len(bodies)], headers={"content-type": "application/json"})
+            answer = client.post(
+                "/v1/act", content=bodies[index % len(bodies)], headers={"content-type": "application/json"}
+            )
             answer.raise_for_status()
             finished = time.perf_counter()
             if index >= 10:  # warm-up excluded
@@ -87,7 +99,11 @@ def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) ->
             start_gate.wait()
             index = offset
             while time.perf_counter() < stop_at[0]:
-                answer = client.post("/v1/act", content=bodies[index % len(bodies)], headers={"content-type": "application/json"})
+                answer = client.post(
+                    "/v1/act",
+                    content=bodies[index % len(bodies)],
+                    headers={"content-type": "application/json"},
+                )
                 if answer.status_code != 200:
                     errors.append(answer.text[:200])
                 else:
@@ -121,7 +137,10 @@ def run_benchmark(args: argparse.Namespace) -> int:
     env = {"EXPRES_TORCH_THREADS": str(args.threads)}
     if args.checkpoint:
         env["EXPRES_CHECKPOINT"] = args.checkpoint
-    with tempfile.TemporaryDirectory(prefix="expres-bench-inference-") as root, LocalStack(Path(root), env) as stack:
+    with (
+        tempfile.TemporaryDirectory(prefix="expres-bench-inference-") as root,
+        LocalStack(Path(root), env) as stack,
+    ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
         local, http_one = one_client(args.checkpoint, inference.url, frames, bodies, args.requests)
@@ -144,10 +163,16 @@ def run_benchmark(args: argparse.Namespace) -> int:
         f"{args.seconds:g} s, {args.threads} torch thread(s)"
     )
     print(f"{'':24s}{'p50 ms':>10s}{'p99 ms':>10s}{'req/s':>10s}")
-    print(f"{'in-process forward':24s}{local['p50_ms']:10.2f}{local['p99_ms']:10.2f}{1000 / local['mean_ms']:10.1f}")
-    print(f"{'HTTP, 1 client':24s}{http_one['p50_ms']:10.2f}{http_one['p99_ms']:10.2f}{http_one['requests_per_s']:10.1f}")
-    print(f"{f'HTTP, {args.clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
-          f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})")
+    print(
+        f"{'in-process forward':24s}{local['p50_ms']:10.2f}{local['p99_ms']:10.2f}{1000 / local['mean_ms']:10.1f}"
+    )
+    print(
+        f"{'HTTP, 1 client':24s}{http_one['p50_ms']:10.2f}{http_one['p99_ms']:10.2f}{http_one['requests_per_s']:10.1f}"
+    )
+    print(
+        f"{f'HTTP, {args.clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
+        f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})"
+    )
     print(f"HTTP p50 / in-process p50 = {figures['http_over_in_process_p50']:.2f} (target <= 1.3)")
     print(f"{args.clients}-client / 1-client rate = {figures['throughput_gain']:.2f} (target >= 2.0)")
     return 0

@@ -33,11 +33,15 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def register(tree: CommandTree) -> None:
-    serve = tree.serve("inference", "the inference service (actions, outcomes, adaptations, adapters)", _serve)
+    serve = tree.serve(
+        "inference", "the inference service (actions, outcomes, adaptations, adapters)", _serve
+    )
     add_serve_arguments(serve, INFERENCE_PORT)
 
     bench = tree.bench(
-        "inference", "/v1/act latency (1 client) and throughput (8 clients) over loopback vs in-process", _bench
+        "inference",
+        "/v1/act latency (1 client) and throughput (8 clients) over loopback vs in-process",
+        _bench,
     )
     bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")

@@ -17,7 +17,9 @@ class InferenceSettings(ServiceSettings):
     port: int = Field(INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve inference` listens on.")
     memory_url: str = Field("http://127.0.0.1:8001", description="Base URL of the memory service.")
     memory_timeout_s: float = Field(10.0, gt=0, description="Timeout of each call to the memory service.")
-    checkpoint: Path | None = Field(None, description="Base checkpoint directory; unset: the shipped default.")
+    checkpoint: Path | None = Field(
+        None, description="Base checkpoint directory; unset: the shipped default."
+    )
     device: str = Field("cpu", description="Torch device of the policy (`cpu`, `cuda`, `cuda:1`, ...).")
     torch_threads: int | None = Field(
         1,
@@ -35,23 +37,34 @@ class InferenceSettings(ServiceSettings):
         le=1000,
         description="Longest a request waits for others to join its batch (only while more are on their way).",
     )
-    image_size: int = Field(224, ge=8, le=4096, description="Frames of another size are resized to this square.")
+    image_size: int = Field(
+        224, ge=8, le=4096, description="Frames of another size are resized to this square."
+    )
     max_image_pixels: int = Field(
         4096 * 4096, ge=64, description="Frames with more pixels are refused (decompression bombs)."
     )
 
     episode_cache_bytes: int = Field(
-        256 * 1024 * 1024, ge=1024, description="Memory bound of the frame-embedding cache of running episodes."
+        256 * 1024 * 1024,
+        ge=1024,
+        description="Memory bound of the frame-embedding cache of running episodes.",
     )
     episode_ttl_s: float = Field(
         3600.0, gt=0, description="An episode idle for longer is forgotten (its outcome then answers 404)."
     )
-    default_domain: str = Field("deployment", min_length=1, description="Domain of experiences that name none.")
+    default_domain: str = Field(
+        "deployment", min_length=1, description="Domain of experiences that name none."
+    )
 
     auto_adapt: bool = Field(True, description="Queue adaptations automatically (paper 4.5 trigger).")
-    adapt_window: int = Field(10, ge=1, le=10_000, description="N_w, outcomes in the rolling window (paper: 10).")
+    adapt_window: int = Field(
+        10, ge=1, le=10_000, description="N_w, outcomes in the rolling window (paper: 10)."
+    )
     adapt_threshold: float = Field(
-        0.8, ge=0, le=1, description="theta_adapt: adapt when the window's success rate is below it (paper: 0.8)."
+        0.8,
+        ge=0,
+        le=1,
+        description="theta_adapt: adapt when the window's success rate is below it (paper: 0.8).",
     )
     auto_adapt_method: AdaptationMethod = Field("full", description="Method of automatically queued jobs.")
     auto_adapt_overrides: dict[str, Any] = Field(

@@ -71,7 +71,9 @@ class PolicyEngine:
         interleave with serving batches (a long demonstration does not stall `/v1/act`)."""
         parts = []
         for start in range(0, len(frames), EMBED_CHUNK):
-            parts.append(await self.batcher.call(partial(self.policy.embed, frames[start : start + EMBED_CHUNK])))
+            parts.append(
+                await self.batcher.call(partial(self.policy.embed, frames[start : start + EMBED_CHUNK]))
+            )
         return np.concatenate(parts).astype(np.float32, copy=False)
 
     async def tokenize(self, instruction: str) -> list[int]:
@@ -104,7 +106,9 @@ class PolicyEngine:
         for rows in (with_state, without_state):
             if rows:
                 states = np.stack([items[i].state for i in rows]) if rows is with_state else None  # type: ignore[misc]
-                out = self.policy.act_from_embedding(embeddings[rows], [items[i].instruction for i in rows], states)
+                out = self.policy.act_from_embedding(
+                    embeddings[rows], [items[i].instruction for i in rows], states
+                )
                 for row, chunk in zip(rows, out, strict=True):
                     chunks[row] = chunk
         adapter_id = self.active_adapter_id

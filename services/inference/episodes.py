@@ -72,7 +72,9 @@ class EpisodeCache:
         """Keep a step's embedding; a repeated step index replaces the earlier one (a retried query)."""
         with self._lock:
             if episode_id in self._finished:
-                raise ConflictError(f"episode {episode_id!r} already reported its outcome; use a new episode id")
+                raise ConflictError(
+                    f"episode {episode_id!r} already reported its outcome; use a new episode id"
+                )
             now = self._clock()
             self._expire(now)
             episode = self._episodes.pop(episode_id, None) or Episode(episode_id)
@@ -91,7 +93,9 @@ class EpisodeCache:
         """409 when the episode already reported its outcome (its id must not be reused)."""
         with self._lock:
             if episode_id in self._finished or episode_id in self._in_progress:
-                raise ConflictError(f"episode {episode_id!r} already reported its outcome; use a new episode id")
+                raise ConflictError(
+                    f"episode {episode_id!r} already reported its outcome; use a new episode id"
+                )
 
     def begin_outcome(self, episode_id: str) -> list[CachedStep]:
         """The episode's steps in order, reserved for one outcome writer (409 for a second one)."""

@@ -49,7 +49,9 @@ def encode_png(pixels: np.ndarray) -> bytes:
 def check_pixels(pixels: np.ndarray, field: str, max_pixels: int) -> np.ndarray:
     """An array given directly (the OpenVLA contract): uint8 (H, W, 3) within the pixel limit."""
     if not isinstance(pixels, np.ndarray):
-        raise InvalidInputError(field, f"expected a json_numpy uint8 array of shape (H, W, 3), got {type(pixels).__name__}")
+        raise InvalidInputError(
+            field, f"expected a json_numpy uint8 array of shape (H, W, 3), got {type(pixels).__name__}"
+        )
     if pixels.dtype != np.uint8:
         raise InvalidInputError(field, f"expected dtype uint8, got {pixels.dtype}")
     if pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.shape[0] < 1 or pixels.shape[1] < 1:
@@ -78,7 +80,9 @@ def _raw(payload: bytes, shape: list[int], field: str, max_pixels: int) -> np.nd
 
 
 def _file(payload: bytes, declared: str, field: str, max_pixels: int) -> np.ndarray:
-    kind = "png" if payload.startswith(PNG_SIGNATURE) else "jpeg" if payload.startswith(JPEG_SIGNATURE) else None
+    kind = (
+        "png" if payload.startswith(PNG_SIGNATURE) else "jpeg" if payload.startswith(JPEG_SIGNATURE) else None
+    )
     if kind is None:
         raise InvalidInputError(
             field, "not a PNG or JPEG file; for raw pixels send format `raw` with their shape [H, W, 3]"
@@ -103,4 +107,6 @@ def _check_size(height: int, width: int, field: str, max_pixels: int) -> None:
             field, f"image of {width}x{height} pixels is over the limit of {max_pixels} pixels"
         )
     if height < 8 or width < 8:
-        raise InvalidInputError(field, f"image of {width}x{height} pixels is too small; expected at least 8x8")
+        raise InvalidInputError(
+            field, f"image of {width}x{height} pixels is too small; expected at least 8x8"
+        )

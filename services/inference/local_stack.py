@@ -54,18 +54,36 @@ class ServiceProcess:
 
     def start(self, wait_for: str = "/healthz", timeout_s: float = 180.0) -> ServiceProcess:
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        command = [sys.executable, "-m", "clients.cli", "serve", self.name, "--host", "127.0.0.1", "--port", str(self.port)]
+        command = [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "serve",
+            self.name,
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+        ]
         with open(self.log_path, "ab") as log:
             self.process = subprocess.Popen(
-                command, env={**os.environ, **self.env}, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+                command,
+                env={**os.environ, **self.env},
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
             )
         deadline = time.monotonic() + timeout_s
         while http_status(self.url + wait_for, timeout=1.0) != 200:
             if self.process.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with {self.process.returncode} during start-up:\n{self.tail()}")
+                raise RuntimeError(
+                    f"{self.name} exited with {self.process.returncode} during start-up:\n{self.tail()}"
+                )
             if time.monotonic() > deadline:
                 self.kill()
-                raise RuntimeError(f"{self.name} not answering 200 on {wait_for} after {timeout_s:.0f} s:\n{self.tail()}")
+                raise RuntimeError(
+                    f"{self.name} not answering 200 on {wait_for} after {timeout_s:.0f} s:\n{self.tail()}"
+                )
             time.sleep(0.2)
         return self
 
@@ -96,7 +114,12 @@ class LocalStack:
 
     def __init__(self, root: Path, env: dict[str, str] | None = None) -> None:
         self.root = root
-        self.env = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "EXPRES_DATA_DIR": str(root / "data"), **(env or {})}
+        self.env = {
+            "HF_HUB_OFFLINE": "1",
+            "TRANSFORMERS_OFFLINE": "1",
+            "EXPRES_DATA_DIR": str(root / "data"),
+            **(env or {}),
+        }
         self.memory = ServiceProcess("memory", dict(self.env), root / "logs")
         self.env["EXPRES_MEMORY_URL"] = self.memory.url
         self.children: list[ServiceProcess] = [self.memory]

@@ -103,10 +103,26 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 def _register_gauges(app: FastAPI, service: InferenceService) -> None:
     registry = app.state.metrics.registry
     for name, text, read in (
-        ("expres_inference_episode_cache_bytes", "Bytes held by the episode embedding cache.", lambda: service.episodes.nbytes),
-        ("expres_inference_episodes_cached", "Running episodes with cached embeddings.", lambda: len(service.episodes)),
-        ("expres_inference_batches", "Forward passes run by the batcher.", lambda: service.engine.batcher.batches_run),
-        ("expres_inference_batched_requests", "Requests served by the batcher.", lambda: service.engine.batcher.items_run),
+        (
+            "expres_inference_episode_cache_bytes",
+            "Bytes held by the episode embedding cache.",
+            lambda: service.episodes.nbytes,
+        ),
+        (
+            "expres_inference_episodes_cached",
+            "Running episodes with cached embeddings.",
+            lambda: len(service.episodes),
+        ),
+        (
+            "expres_inference_batches",
+            "Forward passes run by the batcher.",
+            lambda: service.engine.batcher.batches_run,
+        ),
+        (
+            "expres_inference_batched_requests",
+            "Requests served by the batcher.",
+            lambda: service.engine.batcher.items_run,
+        ),
     ):
         Gauge(name, text, registry=registry).set_function(read)
 

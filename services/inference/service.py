@@ -118,12 +118,22 @@ class InferenceService:
                 )
             items = [
                 await self._experience(
-                    step.embedding, step.instruction, step.state, actions, step.step_index,
-                    request.task, request.domain, episode_id, request.success, "policy",
+                    step.embedding,
+                    step.instruction,
+                    step.state,
+                    actions,
+                    step.step_index,
+                    request.task,
+                    request.domain,
+                    episode_id,
+                    request.success,
+                    "policy",
                 )
                 for step in stored
             ]
-            answer = await self.memory.call("store the episode's experiences", self.memory.client.insert_experiences(items))
+            answer = await self.memory.call(
+                "store the episode's experiences", self.memory.client.insert_experiences(items)
+            )
         except BaseException:
             self.episodes.abort_outcome(episode_id)
             raise
@@ -149,22 +159,38 @@ class InferenceService:
             )
             if existing.total:
                 raise ConflictError(f"episode {episode_id!r} is already stored; use a new episode id")
-        states = [self._state(s, f"states.{i}") for i, s in enumerate(request.states)] if request.states else None
-        frames = np.stack([await self._decode(frame, f"frames.{i}") for i, frame in enumerate(request.frames)])
+        states = (
+            [self._state(s, f"states.{i}") for i, s in enumerate(request.states)] if request.states else None
+        )
+        frames = np.stack(
+            [await self._decode(frame, f"frames.{i}") for i, frame in enumerate(request.frames)]
+        )
         embeddings = await self.engine.embed(frames)
         actions = np.asarray(request.actions, dtype=np.float32)
         steps = request.step_indices or list(range(len(frames)))
         items = [
             await self._experience(
-                embeddings[i], instruction, None if states is None else states[i], actions, step,
-                request.task, request.domain, episode_id, True, "demonstration",
+                embeddings[i],
+                instruction,
+                None if states is None else states[i],
+                actions,
+                step,
+                request.task,
+                request.domain,
+                episode_id,
+                True,
+                "demonstration",
             )
             for i, step in enumerate(steps)
         ]
-        answer = await self.memory.call("store the demonstration", self.memory.client.insert_experiences(items))
+        answer = await self.memory.call(
+            "store the demonstration", self.memory.client.insert_experiences(items)
+        )
         self.trigger.record_experiences(len(answer.ids))
         job_id = await self.maybe_adapt()
-        return DemonstrationResponse(episode_id=episode_id, experience_ids=answer.ids, adaptation_job_id=job_id)
+        return DemonstrationResponse(
+            episode_id=episode_id, experience_ids=answer.ids, adaptation_job_id=job_id
+        )
 
     # --- adaptations -----------------------------------------------------------------------------------
     async def maybe_adapt(self) -> str | None:
@@ -172,14 +198,21 @@ class InferenceService:
         (its data is stored already): a refusal or an unreachable queue is logged and retried later."""
         if not self.trigger.should_adapt():
             return None
-        spec = AdaptationSpec(method=self.settings.auto_adapt_method, overrides=self.settings.auto_adapt_overrides)
+        spec = AdaptationSpec(
+            method=self.settings.auto_adapt_method, overrides=self.settings.auto_adapt_overrides
+        )
         try:
-            job = await self.memory.call("queue an adaptation", self.memory.client.create_job(JobCreate(spec=spec, exclusive=True)))
+            job = await self.memory.call(
+                "queue an adaptation", self.memory.client.create_job(JobCreate(spec=spec, exclusive=True))
+            )
         except ServiceError as exc:
             logger.warning("automatic adaptation not queued: %s", exc.detail)
             return None
         self.trigger.job_queued(job.id)
-        logger.info("automatic adaptation queued", extra={"job_id": job.id, "trigger": self.trigger.state().model_dump()})
+        logger.info(
+            "automatic adaptation queued",
+            extra={"job_id": job.id, "trigger": self.trigger.state().model_dump()},
+        )
         return job.id
 
     async def create_adaptation(self, request: AdaptationRequest) -> AdaptationJob:
@@ -195,19 +228,24 @@ class InferenceService:
         except ValueError as exc:
             raise InvalidInputError("overrides", str(exc)) from exc
         job = await self.memory.call(
-            "queue the adaptation", self.memory.client.create_job(JobCreate(spec=spec, exclusive=request.exclusive))
+            "queue the adaptation",
+            self.memory.client.create_job(JobCreate(spec=spec, exclusive=request.exclusive)),
         )
         self.trigger.job_queued(job.id)
         return adaptation_view(job)
 
     async def adaptation(self, job_id: str) -> AdaptationJob:
-        return adaptation_view(await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id)))
+        return adaptation_view(
+            await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id))
+        )
 
     async def cancel_adaptation(self, job_id: str) -> AdaptationJob:
         job = await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id))
         if job.state in FINISHED_JOB_STATES:
             raise ConflictError(f"job {job_id} already finished ({job.state}); nothing to cancel")
-        return adaptation_view(await self.memory.call(f"cancel job {job_id}", self.memory.client.cancel_job(job_id)))
+        return adaptation_view(
+            await self.memory.call(f"cancel job {job_id}", self.memory.client.cancel_job(job_id))
+        )
 
     async def adaptations(self, limit: int) -> AdaptationList:
         page = await self.memory.call("list jobs", self.memory.client.list_jobs(limit=limit))
@@ -228,14 +266,18 @@ class InferenceService:
         if len(encoded) <= INLINE_DECODE_CHARS:
             # A camera frame decodes in about a millisecond: cheaper here than a hop to a worker thread.
             return decode_image(image, field, settings.max_image_pixels, settings.image_size)
-        return await run_in_threadpool(decode_image, image, field, settings.max_image_pixels, settings.image_size)
+        return await run_in_threadpool(
+            decode_image, image, field, settings.max_image_pixels, settings.image_size
+        )
 
     def _state(self, state: Sequence[float] | None, field: str) -> np.ndarray | None:
         if state is None:
             return None
         expected = self.engine.state_dim
         if expected and len(state) != expected:
-            raise InvalidInputError(field, f"expected {expected} values (the policy's proprio state), got {len(state)}")
+            raise InvalidInputError(
+                field, f"expected {expected} values (the policy's proprio state), got {len(state)}"
+            )
         return np.asarray(state, dtype=np.float32)
 
     async def _experience(

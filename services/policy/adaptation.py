@@ -168,14 +168,19 @@ def adapt(
             if progress is not None:
                 progress(done, total_batches)
     model.eval()
-    directory = Path(output_dir) if output_dir is not None else Path(tempfile.mkdtemp(prefix="expres-adapter-"))
+    directory = (
+        Path(output_dir) if output_dir is not None else Path(tempfile.mkdtemp(prefix="expres-adapter-"))
+    )
     metrics = _metrics(log, steps, trainable, time.perf_counter() - started, config)
     save_adapter(model, directory, policy, config, metrics)
     return AdaptationResult(directory, metrics)
 
 
 def score_bc(
-    policy: EmbeddedPolicy, records: Sequence[TrainingRecord], adapter_dir: Path | None = None, batch_size: int = 64
+    policy: EmbeddedPolicy,
+    records: Sequence[TrainingRecord],
+    adapter_dir: Path | None = None,
+    batch_size: int = 64,
 ) -> float:
     """Mean L_BC over the success records, for the base trunk or the base plus the adapter in adapter_dir.
 
@@ -221,10 +226,16 @@ def _fresh_lora_trunk(policy: EmbeddedPolicy, config: AdaptationConfig) -> Any:
     from peft import LoraConfig, get_peft_model
 
     trunk = policy.fresh_base_trunk()
-    names = {name.rsplit(".", 1)[-1] for name, module in trunk.named_modules() if isinstance(module, torch.nn.Linear)}
+    names = {
+        name.rsplit(".", 1)[-1]
+        for name, module in trunk.named_modules()
+        if isinstance(module, torch.nn.Linear)
+    }
     missing = sorted(set(config.target_modules) - names)
     if missing:
-        raise ValueError(f"target_modules {missing} are not Linear layers of the trunk; choose from {sorted(names)}")
+        raise ValueError(
+            f"target_modules {missing} are not Linear layers of the trunk; choose from {sorted(names)}"
+        )
     lora = LoraConfig(
         r=config.lora_rank,
         lora_alpha=config.lora_alpha,
@@ -273,12 +284,16 @@ def _batch_loss(
     return loss
 
 
-def _forward_records(policy: EmbeddedPolicy, trunk: Any, records: Sequence[TrainingRecord]) -> tuple[torch.Tensor, torch.Tensor]:
+def _forward_records(
+    policy: EmbeddedPolicy, trunk: Any, records: Sequence[TrainingRecord]
+) -> tuple[torch.Tensor, torch.Tensor]:
     embeddings = np.stack([r.embedding for r in records])
     present = np.array([r.state is not None for r in records])
     states = None
     if policy.state_dim and present.any():
-        states = np.stack([r.state if r.state is not None else np.zeros(policy.state_dim, np.float32) for r in records])
+        states = np.stack(
+            [r.state if r.state is not None else np.zeros(policy.state_dim, np.float32) for r in records]
+        )
     return policy.trunk_forward(trunk, embeddings, [r.instruction for r in records], states, present)
 
 
@@ -297,8 +312,14 @@ def _check_batches(policy: EmbeddedPolicy, batches: Sequence[TrainingBatch]) -> 
             for i, record in enumerate(records):
                 where = f"batches[{b}].{group}" + ("" if group == "anchor" else f"[{i}]")
                 check_record(record, policy.embed_dim, policy.chunk_size, policy.action_dim, where)
-                if policy.state_dim and record.state is not None and record.state.shape != (policy.state_dim,):
-                    raise ValueError(f"{where}.state must have shape ({policy.state_dim},), got {record.state.shape}")
+                if (
+                    policy.state_dim
+                    and record.state is not None
+                    and record.state.shape != (policy.state_dim,)
+                ):
+                    raise ValueError(
+                        f"{where}.state must have shape ({policy.state_dim},), got {record.state.shape}"
+                    )
         if any(not r.success for r in batch.successes):
             raise ValueError(f"batches[{b}].successes holds a record with success=False")
         if any(r.success for r in batch.failures):
@@ -312,7 +333,11 @@ def _set_lr(optimizer: torch.optim.Optimizer, peak: float, step: int, total: int
 
 
 def _metrics(
-    log: dict[str, list[Any]], steps: int, trainable: list[torch.nn.Parameter], wall: float, config: AdaptationConfig
+    log: dict[str, list[Any]],
+    steps: int,
+    trainable: list[torch.nn.Parameter],
+    wall: float,
+    config: AdaptationConfig,
 ) -> dict[str, Any]:
     branches = log["branch"]
     contrastive = [b for b in branches if b != "none"]

@@ -72,7 +72,9 @@ class AdapterSet:
 
     def set(self, name: str | None) -> None:
         if name is not None and name not in self._internal:
-            raise AdapterError(f"unknown adapter {name!r}; loaded adapters: {self.names} (or None for the base)")
+            raise AdapterError(
+                f"unknown adapter {name!r}; loaded adapters: {self.names} (or None for the base)"
+            )
         self._apply(name)
 
     def delete(self, name: str) -> None:
@@ -116,5 +118,7 @@ def check_adapter_directory(directory: Path, checkpoint_id: str, encoder_id: str
     for key, expected in (("base_checkpoint_id", checkpoint_id), ("encoder_id", encoder_id)):
         found = metadata.get(key)
         if found is not None and found != expected:
-            raise AdapterError(f"adapter {directory} was trained for {key} {found!r}, this policy has {expected!r}")
+            raise AdapterError(
+                f"adapter {directory} was trained for {key} {found!r}, this policy has {expected!r}"
+            )
     return dict(metadata)

@@ -44,7 +44,9 @@ def run_policy_benchmark(
     embedding = policy.embed(images)
     embed_ms = _timings(lambda: policy.embed(images), iterations)
     act_ms = _timings(lambda: policy.act_from_embedding(embedding, instructions, states), iterations)
-    both_ms = _timings(lambda: policy.act_from_embedding(policy.embed(images), instructions, states), iterations)
+    both_ms = _timings(
+        lambda: policy.act_from_embedding(policy.embed(images), instructions, states), iterations
+    )
     throughput: dict[str, float] = {}
     for batch in (8, 32):
         b_images, b_instructions, b_states = inputs(batch)

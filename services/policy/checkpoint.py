@@ -105,7 +105,9 @@ def save_checkpoint(
     statistics = _statistics(action_space)
     encoder_id = encoder_id_of(model.encoder)
     checkpoint_id = checkpoint_id_of(model, statistics)
-    tensors = {name: t.detach().to(torch.float16).contiguous().cpu() for name, t in model.state_dict().items()}
+    tensors = {
+        name: t.detach().to(torch.float16).contiguous().cpu() for name, t in model.state_dict().items()
+    }
     save_file(tensors, str(directory / WEIGHTS_FILE), metadata={"format": FORMAT})
     config = {
         "format": FORMAT,
@@ -119,7 +121,9 @@ def save_checkpoint(
         "provenance": dict(provenance),
     }
     (directory / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
-    return Checkpoint(model, action_space, encoder_id, checkpoint_id, execute_steps, state_layout, dict(provenance))
+    return Checkpoint(
+        model, action_space, encoder_id, checkpoint_id, execute_steps, state_layout, dict(provenance)
+    )
 
 
 def load_checkpoint(directory: Path | None = None, device: str = "cpu") -> Checkpoint:
@@ -200,7 +204,9 @@ def _action_space(config: Mapping[str, Any], architecture: PolicyConfig) -> Acti
     state_stats = config.get("state_stats")
     if state_dim and state_stats is None:
         raise ConfigError(f"state_stats is required: architecture.trunk.state_dim is {state_dim}")
-    state = StateNormalizer.from_dict(state_stats, state_dim) if state_dim and state_stats is not None else None
+    state = (
+        StateNormalizer.from_dict(state_stats, state_dim) if state_dim and state_stats is not None else None
+    )
     return ActionSpace(normalizer, ActionTokenizer(action.n_bins), state)
 
 

@@ -76,8 +76,10 @@ def _pretrain(args: argparse.Namespace) -> int:
     init = Path(args.init) if args.init else None
     report = Pretrainer(config, Path(args.out), progress=_Bars()).run(demonstrations, init)
     best = report["best"]
-    print(f"checkpoint: {report['checkpoint']} (from {best['label']}, {100 * best['success_rate']:.0f}% source success "
-          f"at {config.eval_episodes} episodes/task)")
+    print(
+        f"checkpoint: {report['checkpoint']} (from {best['label']}, {100 * best['success_rate']:.0f}% source success "
+        f"at {config.eval_episodes} episodes/task)"
+    )
     print(f"report: {Path(args.out) / 'report.md'}  wall time {report['wall_time_s'] / 60:.1f} min")
     for note in report["notes"]:
         print(f"note: {note}")
@@ -114,27 +116,41 @@ def _bench(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     from services.policy.bench import format_policy_benchmark, run_policy_benchmark
 
-    result = run_policy_benchmark(Path(args.checkpoint) if args.checkpoint else None, iterations=args.iterations)
+    result = run_policy_benchmark(
+        Path(args.checkpoint) if args.checkpoint else None, iterations=args.iterations
+    )
     print(json.dumps(result, indent=2) if args.json else format_policy_benchmark(result))
     return 0
 
 
 def register(tree: CommandTree) -> None:
     pretrain = tree.command("pretrain", "pre-train the embedded VLA on simulator demonstrations", _pretrain)
-    pretrain.add_argument("--out", required=True, help="output directory (checkpoint/, report.md, PNGs, data)")
-    pretrain.add_argument("--tiny", action="store_true", help="a tiny configuration that runs in about a minute")
+    pretrain.add_argument(
+        "--out", required=True, help="output directory (checkpoint/, report.md, PNGs, data)"
+    )
+    pretrain.add_argument(
+        "--tiny", action="store_true", help="a tiny configuration that runs in about a minute"
+    )
     pretrain.add_argument("--tasks", help="comma-separated task names (default: all)")
     pretrain.add_argument("--steps", type=int, help="stage-A (end-to-end) optimiser steps")
     pretrain.add_argument("--frozen-steps", type=int, help="stage-B (frozen encoder) optimiser steps")
     pretrain.add_argument("--clean-episodes", type=int, help="clean expert episodes per task")
     pretrain.add_argument("--noisy-episodes", type=int, help="noise-injected (DART) expert episodes per task")
-    pretrain.add_argument("--dagger-rounds", type=int, help="rounds of policy rollouts labelled by the expert")
+    pretrain.add_argument(
+        "--dagger-rounds", type=int, help="rounds of policy rollouts labelled by the expert"
+    )
     pretrain.add_argument("--dagger-episodes", type=int, help="policy-driven episodes per task and round")
-    pretrain.add_argument("--dagger-minutes", type=float, help="wall-time budget of each DAgger round's training")
+    pretrain.add_argument(
+        "--dagger-minutes", type=float, help="wall-time budget of each DAgger round's training"
+    )
     pretrain.add_argument("--learning-rate", type=float, help="peak learning rate of the end-to-end stages")
-    pretrain.add_argument("--init", help="start from this checkpoint (weights and statistics) instead of scratch")
+    pretrain.add_argument(
+        "--init", help="start from this checkpoint (weights and statistics) instead of scratch"
+    )
     pretrain.add_argument("--eval-episodes", type=int, help="episodes per task at each evaluation point")
-    pretrain.add_argument("--stage-a-minutes", type=float, help="wall-time budget of stage A (cosine over it)")
+    pretrain.add_argument(
+        "--stage-a-minutes", type=float, help="wall-time budget of stage A (cosine over it)"
+    )
     pretrain.add_argument("--stage-b-minutes", type=float, help="wall-time budget of stage B")
     pretrain.add_argument("--workers", type=int, help="simulator worker processes (default 2)")
     pretrain.add_argument("--max-minutes", type=float, help="stop training loops past this wall time")
@@ -152,13 +168,19 @@ def register(tree: CommandTree) -> None:
     ev.add_argument("--task", default="all", help="task name or 'all'")
     ev.add_argument("--domain", default="source", help="domain preset name or domain file")
     ev.add_argument("--episodes", type=int, default=30, help="episodes per task")
-    ev.add_argument("--seed", type=int, default=100_000, help="first layout seed (pre-training uses seeds below 100000)")
-    ev.add_argument("--execute-steps", type=int, help="actions executed per query (default: the checkpoint's)")
+    ev.add_argument(
+        "--seed", type=int, default=100_000, help="first layout seed (pre-training uses seeds below 100000)"
+    )
+    ev.add_argument(
+        "--execute-steps", type=int, help="actions executed per query (default: the checkpoint's)"
+    )
     ev.add_argument("--workers", type=int, default=2, help="simulator worker processes")
     ev.add_argument("--threads", type=int, default=None, help="torch threads in this process")
     ev.add_argument("--json", action="store_true", help="print the summary as JSON")
 
-    bench = tree.bench("policy", "embed + act_from_embedding latency (batch 1) and throughput (8, 32)", _bench)
+    bench = tree.bench(
+        "policy", "embed + act_from_embedding latency (batch 1) and throughput (8, 32)", _bench
+    )
     bench.add_argument("--checkpoint", help="checkpoint directory (default: the shipped one)")
     bench.add_argument("--iterations", type=int, default=100)
     bench.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")

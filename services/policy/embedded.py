@@ -53,7 +53,9 @@ class EmbeddedPolicy:
     def embed(self, images: np.ndarray) -> np.ndarray:
         images = _check_images(images)
         with self._lock, torch.inference_mode():
-            pixels = resize_images(torch.from_numpy(images).to(self._device), self._checkpoint.config.encoder.image_size)
+            pixels = resize_images(
+                torch.from_numpy(images).to(self._device), self._checkpoint.config.encoder.image_size
+            )
             return self._model.encoder(to_unit_float(pixels)).float().cpu().numpy()
 
     def act_from_embedding(
@@ -65,7 +67,9 @@ class EmbeddedPolicy:
 
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         if not isinstance(observation, Mapping):
-            raise ValueError(f"observation must be a mapping with 'image' and 'instruction', got {type(observation).__name__}")
+            raise ValueError(
+                f"observation must be a mapping with 'image' and 'instruction', got {type(observation).__name__}"
+            )
         for key in ("image", "instruction"):
             if key not in observation:
                 raise ValueError(f"observation is missing field {key!r}")
@@ -138,7 +142,9 @@ class EmbeddedPolicy:
         normalized = self._checkpoint.action_space.normalized_states(states, batch)
         device = self._device
         state_tensor = None if normalized is None else torch.from_numpy(normalized).to(device)
-        present = None if state_present is None else torch.from_numpy(np.asarray(state_present, bool)).to(device)
+        present = (
+            None if state_present is None else torch.from_numpy(np.asarray(state_present, bool)).to(device)
+        )
         return trunk(
             torch.from_numpy(embeddings).to(device),
             torch.from_numpy(instruction_vectors).to(device),

@@ -100,7 +100,9 @@ def resize_images(images: torch.Tensor, size: int) -> torch.Tensor:
     through it, so the encoder sees the same pixels from a 224x224 camera in both.
     """
     if images.dim() != 4 or images.shape[-1] != 3 or images.dtype != torch.uint8:
-        raise ValueError(f"images must be uint8 with shape (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+        raise ValueError(
+            f"images must be uint8 with shape (B, H, W, 3), got {images.dtype} {tuple(images.shape)}"
+        )
     x = images.permute(0, 3, 1, 2)
     if x.shape[-2:] == (size, size):
         return x.contiguous()

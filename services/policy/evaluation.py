@@ -79,7 +79,9 @@ def _run_eval_job(job: EvalJob) -> dict[str, Any]:
     steps = queries = 0
     started = time.perf_counter()
     while True:
-        chunk = policy.infer({"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]})
+        chunk = policy.infer(
+            {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
+        )
         queries += 1
         for action in chunk[:execute_steps]:
             obs, _, terminated, truncated, info = env.step(action)
@@ -110,7 +112,9 @@ def evaluate(
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     spec = EvalSpec(
-        str(checkpoint) if checkpoint is not None else None, str(adapter) if adapter is not None else None, execute_steps
+        str(checkpoint) if checkpoint is not None else None,
+        str(adapter) if adapter is not None else None,
+        execute_steps,
     )
     jobs = [EvalJob(task, domain, seed + i) for task in tasks for i in range(episodes)]
     started = time.perf_counter()
@@ -132,7 +136,12 @@ def evaluate(
 
 
 def summarise(
-    results: Sequence[dict[str, Any]], tasks: Sequence[str], domain: str, seed: int, spec: EvalSpec, wall: float
+    results: Sequence[dict[str, Any]],
+    tasks: Sequence[str],
+    domain: str,
+    seed: int,
+    spec: EvalSpec,
+    wall: float,
 ) -> dict[str, Any]:
     per_task: dict[str, Any] = {}
     for task in tasks:
@@ -157,7 +166,12 @@ def summarise(
         "seed": seed,
         "checkpoint": spec.checkpoint or "default",
         "adapter": spec.adapter,
-        "overall": {"successes": total, "episodes": count, "success_rate": total / count if count else 0.0, "ci95": [low, high]},
+        "overall": {
+            "successes": total,
+            "episodes": count,
+            "success_rate": total / count if count else 0.0,
+            "ci95": [low, high],
+        },
         "mean_task_success_rate": float(np.mean([v["success_rate"] for v in per_task.values()])),
         "episode_results": list(results),
         "wall_s": wall,
@@ -165,7 +179,9 @@ def summarise(
 
 
 def format_summary(summary: dict[str, Any]) -> str:
-    lines = [f"domain {summary['domain']} | checkpoint {summary['checkpoint']} | adapter {summary['adapter'] or '-'}"]
+    lines = [
+        f"domain {summary['domain']} | checkpoint {summary['checkpoint']} | adapter {summary['adapter'] or '-'}"
+    ]
     for task, row in summary["results"].items():
         low, high = row["ci95"]
         lines.append(

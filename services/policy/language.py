@@ -50,8 +50,10 @@ class InstructionEncoder:
             if missing:
                 for text, vector in zip(missing, self._embed(missing), strict=True):
                     self._cache[text] = vector
-            return np.stack([self._cache[s] for s in instructions]) if instructions else np.zeros(
-                (0, INSTRUCTION_DIM), np.float32
+            return (
+                np.stack([self._cache[s] for s in instructions])
+                if instructions
+                else np.zeros((0, INSTRUCTION_DIM), np.float32)
             )
 
     def _embed(self, texts: list[str]) -> np.ndarray:

@@ -36,7 +36,9 @@ class ActionNormalizer:
         if gripper_index >= 0:
             column = actions[:, gripper_index]
             gripper_open, gripper_closed = float(column.min()), float(column.max())
-        return cls(low.astype(np.float32), high.astype(np.float32), gripper_index, gripper_open, gripper_closed)
+        return cls(
+            low.astype(np.float32), high.astype(np.float32), gripper_index, gripper_open, gripper_closed
+        )
 
     @property
     def dim(self) -> int:
@@ -93,7 +95,9 @@ class ActionNormalizer:
                 float(data["gripper_closed"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
-            raise ConfigError(f"action_stats needs gripper_index, gripper_open, gripper_closed: {exc}") from exc
+            raise ConfigError(
+                f"action_stats needs gripper_index, gripper_open, gripper_closed: {exc}"
+            ) from exc
 
 
 @dataclass(frozen=True)

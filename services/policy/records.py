@@ -53,7 +53,9 @@ class TrainingBatch:
         return [self.anchor, *self.successes, *self.failures]
 
 
-def check_record(record: TrainingRecord, embed_dim: int, chunk_size: int, action_dim: int, where: str) -> None:
+def check_record(
+    record: TrainingRecord, embed_dim: int, chunk_size: int, action_dim: int, where: str
+) -> None:
     if record.embedding.shape != (embed_dim,):
         raise ValueError(f"{where}.embedding must have shape ({embed_dim},), got {record.embedding.shape}")
     if record.action_chunk.shape != (chunk_size, action_dim):

@@ -24,12 +24,16 @@ import numpy as np
 DEMO_SEED = 200_000
 
 
-def demonstration_records(policy: Any, tasks: list[str], domain: str, per_task: int, workers: int) -> list[Any]:
+def demonstration_records(
+    policy: Any, tasks: list[str], domain: str, per_task: int, workers: int
+) -> list[Any]:
     from services.policy.pretrain.data import EpisodeJob, collect
 
     jobs = [EpisodeJob(task, domain, DEMO_SEED + i) for task in tasks for i in range(per_task)]
     config = policy.checkpoint.config
-    return dataset_records(policy, collect(jobs, tasks, config.encoder.image_size, config.action.chunk_size, workers=workers))
+    return dataset_records(
+        policy, collect(jobs, tasks, config.encoder.image_size, config.action.chunk_size, workers=workers)
+    )
 
 
 def dataset_records(policy: Any, data: Any) -> list[Any]:
@@ -52,13 +56,17 @@ def dataset_records(policy: Any, data: Any) -> list[Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
     parser.add_argument("--domain", default="target")
     parser.add_argument("--demos-per-task", type=int, default=6)
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and domain")
     parser.add_argument("--learning-rates", default="2e-5,1e-3")
-    parser.add_argument("--targets", default="q_proj+v_proj,embed_proj", help="comma-separated; '+' joins modules")
+    parser.add_argument(
+        "--targets", default="q_proj+v_proj,embed_proj", help="comma-separated; '+' joins modules"
+    )
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
@@ -94,13 +102,22 @@ def main(argv: list[str] | None = None) -> int:
         rng = np.random.default_rng(0)
         keep = rng.choice(len(source), size=min(args.replay_frames, len(source)), replace=False)
         source = FrameDataset(
-            source.frames[keep], source.states[keep], source.chunks[keep], source.objects[keep],
-            source.object_mask[keep], source.task_index[keep], source.episode_index[keep],
-            source.tasks, source.instructions, source.episodes,
+            source.frames[keep],
+            source.states[keep],
+            source.chunks[keep],
+            source.objects[keep],
+            source.object_mask[keep],
+            source.task_index[keep],
+            source.episode_index[keep],
+            source.tasks,
+            source.instructions,
+            source.episodes,
         )
         replay = dataset_records(policy, source)
         batches = [
-            TrainingBatch(anchor=r, successes=[replay[j] for j in rng.choice(len(replay), args.replay_per_batch)])
+            TrainingBatch(
+                anchor=r, successes=[replay[j] for j in rng.choice(len(replay), args.replay_per_batch)]
+            )
             for r in records
         ]
         method = "no_retrieval"
@@ -110,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     def measure(adapter: Path | None) -> dict[str, float]:
         row = {}
         for domain in (args.domain, "source"):
-            summary = evaluate(tasks, domain, args.episodes, checkpoint=checkpoint, adapter=adapter, workers=args.workers)
+            summary = evaluate(
+                tasks, domain, args.episodes, checkpoint=checkpoint, adapter=adapter, workers=args.workers
+            )
             row[domain] = summary["overall"]["success_rate"]
             row[f"{domain}_per_task"] = {t: v["success_rate"] for t, v in summary["results"].items()}
         return row
@@ -119,13 +138,30 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(rows[-1]), file=sys.stderr)
     for lr, targets in itertools.product(args.learning_rates.split(","), args.targets.split(",")):
         config = AdaptationConfig(
-            method=method, learning_rate=float(lr), epochs=args.epochs, target_modules=tuple(targets.split("+"))
+            method=method,
+            learning_rate=float(lr),
+            epochs=args.epochs,
+            target_modules=tuple(targets.split("+")),
         )
         name = f"lr{lr}-{targets}"
         result = adapt(policy, batches, config, output_dir=out / name)
-        rows.append({"setting": name, "final_loss": result.metrics["final_loss"], "adapt_wall_s": result.metrics["wall_time_s"], **measure(result.adapter_dir)})
+        rows.append(
+            {
+                "setting": name,
+                "final_loss": result.metrics["final_loss"],
+                "adapt_wall_s": result.metrics["wall_time_s"],
+                **measure(result.adapter_dir),
+            }
+        )
         print(json.dumps(rows[-1]), file=sys.stderr)
-    report = {"method": method, "replay": args.replay, "domain": args.domain, "demonstrations": len(records), "episodes_per_task": args.episodes, "rows": rows}
+    report = {
+        "method": method,
+        "replay": args.replay,
+        "domain": args.domain,
+        "demonstrations": len(records),
+        "episodes_per_task": args.episodes,
+        "rows": rows,
+    }
     (out / "sweep.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"{'setting':<28} {args.domain:>8} {'source':>8}")
     for row in rows:

@@ -41,12 +41,18 @@ class THCLOutput:
     infonce: float | None  # value of L_InfoNCE when that branch was taken
 
 
-def triplet_loss(h: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float) -> torch.Tensor:
+def triplet_loss(
+    h: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor, margin: float
+) -> torch.Tensor:
     """All (D,) -> scalar max(0, ||h - h+|| - ||h - h-|| + margin)."""
-    return torch.clamp(torch.linalg.vector_norm(h - positive) - torch.linalg.vector_norm(h - negative) + margin, min=0)
+    return torch.clamp(
+        torch.linalg.vector_norm(h - positive) - torch.linalg.vector_norm(h - negative) + margin, min=0
+    )
 
 
-def infonce_loss(h: torch.Tensor, positive: torch.Tensor, negatives: torch.Tensor, temperature: float) -> torch.Tensor:
+def infonce_loss(
+    h: torch.Tensor, positive: torch.Tensor, negatives: torch.Tensor, temperature: float
+) -> torch.Tensor:
     """h (D,), positive (D,), negatives (K, D) -> scalar; stable for any logit magnitude."""
     logits = torch.cat([(h * positive).sum().view(1), negatives @ h]) / temperature
     return torch.logsumexp(logits, dim=0) - logits[0]
@@ -63,4 +69,6 @@ def thcl_loss(
     if triplet.item() <= config.threshold:
         return THCLOutput(loss=triplet, branch="triplet", triplet=float(triplet.item()), infonce=None)
     infonce = infonce_loss(h.float(), positive.float(), negatives.float(), config.temperature)
-    return THCLOutput(loss=infonce, branch="infonce", triplet=float(triplet.item()), infonce=float(infonce.item()))
+    return THCLOutput(
+        loss=infonce, branch="infonce", triplet=float(triplet.item()), infonce=float(infonce.item())
+    )

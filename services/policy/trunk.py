@@ -34,7 +34,9 @@ class SelfAttention(nn.Module):
         def heads(y: torch.Tensor) -> torch.Tensor:
             return y.view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
 
-        mixed = F.scaled_dot_product_attention(heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x)))
+        mixed = F.scaled_dot_product_attention(
+            heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x))
+        )
         return self.o_proj(mixed.transpose(1, 2).reshape(b, t, d))
 
 

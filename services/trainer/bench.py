@@ -50,9 +50,18 @@ def _post_data(api: httpx.Client, demonstrations: int, failures: int, frames: in
     for index in range(failures):
         episode = f"bench-fail-{index}"
         for step in steps:
-            body = {"instruction": INSTRUCTION, "image": _frame(rng), "episode_id": episode, "step_index": step}
+            body = {
+                "instruction": INSTRUCTION,
+                "image": _frame(rng),
+                "episode_id": episode,
+                "step_index": step,
+            }
             api.post("/v1/act", json=body).raise_for_status()
-        outcome = {"success": False, "executed_actions": _actions(rng, frames * STEPS_PER_FRAME), "task": "cube_in_bowl"}
+        outcome = {
+            "success": False,
+            "executed_actions": _actions(rng, frames * STEPS_PER_FRAME),
+            "task": "cube_in_bowl",
+        }
         api.post(f"/v1/episodes/{episode}/outcome", json=outcome).raise_for_status()
 
 
@@ -65,10 +74,18 @@ def _serving(api: httpx.Client, probe: dict[str, Any]) -> str | None:
 
 def run_benchmark(args: argparse.Namespace) -> int:
     overrides = {name: json.loads(value) for name, value in (item.split("=", 1) for item in args.override)}
-    env = {"EXPRES_ADAPTER_POLL_S": "0.2", "EXPRES_AUTO_ADAPT": "false", "EXPRES_POLL_S": "0.2", "EXPRES_HEARTBEAT_S": "1"}
+    env = {
+        "EXPRES_ADAPTER_POLL_S": "0.2",
+        "EXPRES_AUTO_ADAPT": "false",
+        "EXPRES_POLL_S": "0.2",
+        "EXPRES_HEARTBEAT_S": "1",
+    }
     if args.checkpoint:
         env["EXPRES_CHECKPOINT"] = args.checkpoint
-    with tempfile.TemporaryDirectory(prefix="expres-bench-adapt-") as root, LocalStack(Path(root), env) as stack:
+    with (
+        tempfile.TemporaryDirectory(prefix="expres-bench-adapt-") as root,
+        LocalStack(Path(root), env) as stack,
+    ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
         stack.service("trainer").start(wait_for="/readyz")
@@ -83,7 +100,9 @@ def run_benchmark(args: argparse.Namespace) -> int:
             job_id = job.json()["id"]
             deadline = queued + args.timeout
             state: dict[str, Any] = job.json()
-            while state["state"] not in ("succeeded", "failed", "cancelled") and time.perf_counter() < deadline:
+            while (
+                state["state"] not in ("succeeded", "failed", "cancelled") and time.perf_counter() < deadline
+            ):
                 time.sleep(0.1)
                 state = api.get(f"/v1/adaptations/{job_id}").json()
             finished = time.perf_counter()
@@ -117,12 +136,16 @@ def run_benchmark(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0 if activated is not None else 1
-    print(f"{args.method} adaptation on {args.demonstrations} demonstrations + {args.failures} failed episodes "
-          f"({args.frames} frames each): {state['state']}")
+    print(
+        f"{args.method} adaptation on {args.demonstrations} demonstrations + {args.failures} failed episodes "
+        f"({args.frames} frames each): {state['state']}"
+    )
     print(f"  ingest (POST demonstrations/outcomes)  {ingest_s:8.2f} s   (not counted)")
     print(f"  queued -> job finished                 {figures['queued_to_finished_s']:8.2f} s")
-    print(f"    of which training (Algorithm 1)      {figures['training_wall_s'] or 0:8.2f} s   "
-          f"({figures['batches']} batches, {figures['optimizer_steps']} optimizer steps)")
+    print(
+        f"    of which training (Algorithm 1)      {figures['training_wall_s'] or 0:8.2f} s   "
+        f"({figures['batches']} batches, {figures['optimizer_steps']} optimizer steps)"
+    )
     shown = "not activated" if activated is None else f"{figures['queued_to_activated_s']:8.2f} s"
     print(f"  queued -> activated (serving)          {shown}   (target <= 60 s)")
     if state.get("gate"):

@@ -20,9 +20,13 @@ def _default_worker_id() -> str:
 
 class TrainerSettings(ServiceSettings):
     port: int = Field(TRAINER_PORT, ge=1, le=65535, description="Port of the worker's health server.")
-    memory_url: str = Field("http://127.0.0.1:8001", description="Base URL of the memory service (queue, data).")
+    memory_url: str = Field(
+        "http://127.0.0.1:8001", description="Base URL of the memory service (queue, data)."
+    )
     memory_timeout_s: float = Field(30.0, gt=0, description="Timeout of each call to the memory service.")
-    checkpoint: Path | None = Field(None, description="Base checkpoint directory; unset: the shipped default.")
+    checkpoint: Path | None = Field(
+        None, description="Base checkpoint directory; unset: the shipped default."
+    )
     device: str = Field("cpu", description="Torch device adaptation runs on.")
     worker_id: str = Field(
         default_factory=_default_worker_id,

@@ -33,7 +33,11 @@ class JobData:
 def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle: int) -> JobData:
     """Anchors (the spec's episodes, or everything inserted during `cycle`), minus held-out episodes."""
     if spec.episode_ids:
-        selected = [e for episode in spec.episode_ids for e in memory.iter_experiences(episode_id=episode, include_embedding=True)]
+        selected = [
+            e
+            for episode in spec.episode_ids
+            for e in memory.iter_experiences(episode_id=episode, include_embedding=True)
+        ]
     else:
         selected = list(memory.iter_experiences(cycle=cycle, include_embedding=True))
     if not selected:
@@ -60,7 +64,9 @@ def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle
     return JobData(anchors, held_out, earlier)
 
 
-def training_batches(memory: MemoryClient, data: JobData, config: JobConfig, encoder_id: str, cycle: int) -> list[TrainingBatch]:
+def training_batches(
+    memory: MemoryClient, data: JobData, config: JobConfig, encoder_id: str, cycle: int
+) -> list[TrainingBatch]:
     if not config.uses_memory:
         # naive: plain behaviour cloning on the new successes, nothing retrieved.
         return [TrainingBatch(anchor=record(e)) for e in data.anchors if e.success]

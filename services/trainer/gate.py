@@ -53,4 +53,10 @@ def evaluate(
             f"mean L_BC on {worst} rose by {sets[worst]['regression']:.4f} > epsilon = {epsilon:g}: "
             "the current adapter stays"
         )
-    return {"passed": passed, "epsilon": epsilon, "current_adapter_id": current_id, "sets": sets, "reason": reason}
+    return {
+        "passed": passed,
+        "epsilon": epsilon,
+        "current_adapter_id": current_id,
+        "sets": sets,
+        "reason": reason,
+    }

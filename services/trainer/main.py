@@ -59,7 +59,9 @@ def _load_policy(settings: TrainerSettings) -> EmbeddedPolicy:
 
 
 def _memory_client(settings: TrainerSettings) -> MemoryClient:
-    return MemoryClient(settings.memory_url, api_key=settings.api_key_value(), timeout=settings.memory_timeout_s)
+    return MemoryClient(
+        settings.memory_url, api_key=settings.api_key_value(), timeout=settings.memory_timeout_s
+    )
 
 
 @asynccontextmanager

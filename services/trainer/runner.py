@@ -65,8 +65,16 @@ def run_job(
     reporter.stage("building retrieval-augmented batches")
     batches = data.training_batches(memory, job_data, config, policy.encoder_id, cycle)
     if not batches:
-        raise data.NoTrainingData("no success to imitate: the selection and the success buffer hold failures only")
-    reporter.metrics({"anchors": len(job_data.anchors), "held_out": len(job_data.held_out), "earlier": len(job_data.earlier)})
+        raise data.NoTrainingData(
+            "no success to imitate: the selection and the success buffer hold failures only"
+        )
+    reporter.metrics(
+        {
+            "anchors": len(job_data.anchors),
+            "held_out": len(job_data.held_out),
+            "earlier": len(job_data.earlier),
+        }
+    )
     output = work_dir / job.id
     shutil.rmtree(output, ignore_errors=True)
     total = len(batches) * config.adaptation.epochs
@@ -103,16 +111,30 @@ def run_job(
         new_cycle = memory.stats().cycle  # already advanced (by this job's earlier attempt)
     shutil.rmtree(output, ignore_errors=True)
     metrics = {**summary, "gate": verdict, "total_wall_time_s": time.perf_counter() - started}
-    logger.info("adaptation published", extra={"job_id": job.id, "adapter_id": adapter.id, "gate": verdict["passed"]})
+    logger.info(
+        "adaptation published", extra={"job_id": job.id, "adapter_id": adapter.id, "gate": verdict["passed"]}
+    )
     return JobOutcome(
-        result={"adapter_id": adapter.id, "gate": verdict, "cycle": cycle, "new_cycle": new_cycle, "activate": spec.activate},
+        result={
+            "adapter_id": adapter.id,
+            "gate": verdict,
+            "cycle": cycle,
+            "new_cycle": new_cycle,
+            "activate": spec.activate,
+        },
         metrics=metrics,
     )
 
 
-def _gate(policy: EmbeddedPolicy, memory: MemoryClient, candidate: Path, job_data: data.JobData, epsilon: float) -> dict[str, Any]:
+def _gate(
+    policy: EmbeddedPolicy, memory: MemoryClient, candidate: Path, job_data: data.JobData, epsilon: float
+) -> dict[str, Any]:
     active = memory.active_adapter().adapter
-    compatible = active is not None and active.base_checkpoint_id == policy.checkpoint_id and active.encoder_id == policy.encoder_id
+    compatible = (
+        active is not None
+        and active.base_checkpoint_id == policy.checkpoint_id
+        and active.encoder_id == policy.encoder_id
+    )
     held_out, earlier = data.records(job_data.held_out), data.records(job_data.earlier)
     with tempfile.TemporaryDirectory(prefix="expres-current-") as scratch:
         current_id = active.id if active is not None and compatible else None

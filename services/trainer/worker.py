@@ -78,7 +78,13 @@ class JobReporter:
 
 
 class TrainerWorker:
-    def __init__(self, settings: TrainerSettings, policy: EmbeddedPolicy, memory: MemoryClient, heartbeats: MemoryClient) -> None:
+    def __init__(
+        self,
+        settings: TrainerSettings,
+        policy: EmbeddedPolicy,
+        memory: MemoryClient,
+        heartbeats: MemoryClient,
+    ) -> None:
         self.settings = settings
         self.policy = policy
         self.memory = memory
@@ -119,13 +125,17 @@ class TrainerWorker:
     def _run(self, job: Job) -> None:
         worker_id = self.settings.worker_id
         self.status.state, self.status.job_id = "running", job.id
-        logger.info("job claimed", extra={"job_id": job.id, "attempt": job.attempts, "method": job.spec.method})
+        logger.info(
+            "job claimed", extra={"job_id": job.id, "attempt": job.attempts, "method": job.spec.method}
+        )
         reporter = JobReporter(self.status, self._shutdown)
         done = threading.Event()
         beating = threading.Thread(target=self._heartbeat, args=(job.id, reporter, done), daemon=True)
         beating.start()
         try:
-            outcome = run_job(self.policy, self.memory, job, reporter, self.work_dir, self.settings.adaptation_overrides)
+            outcome = run_job(
+                self.policy, self.memory, job, reporter, self.work_dir, self.settings.adaptation_overrides
+            )
         except AdaptationCancelled:
             self._stopped(job, reporter)
         except (NoTrainingData, ValueError) as exc:
@@ -140,7 +150,9 @@ class TrainerWorker:
             try:
                 # The last progress (step = total) goes out first: completion carries no progress.
                 self.memory.heartbeat(job.id, worker_id, progress=progress)
-                self.memory.complete_job(job.id, worker_id, result=outcome.result, metrics={**pending, **outcome.metrics})
+                self.memory.complete_job(
+                    job.id, worker_id, result=outcome.result, metrics={**pending, **outcome.metrics}
+                )
                 self.status.jobs_succeeded += 1
             except APIError as exc:  # the lease was lost meanwhile: another worker owns the job now
                 logger.warning("completion refused: %s", exc, extra={"job_id": job.id})
@@ -168,7 +180,9 @@ class TrainerWorker:
         try:
             self.memory.fail_job(job.id, self.settings.worker_id, error[:9000], retry=retry)
         except ExpresError as exc:
-            logger.warning("could not report the failure (the lease will expire): %s", exc, extra={"job_id": job.id})
+            logger.warning(
+                "could not report the failure (the lease will expire): %s", exc, extra={"job_id": job.id}
+            )
 
     def _heartbeat(self, job_id: str, reporter: JobReporter, done: threading.Event) -> None:
         interval = self.settings.heartbeat_s
@@ -179,7 +193,9 @@ class TrainerWorker:
                 return
             progress, metrics = reporter.take()
             try:
-                answer = self.heartbeats.heartbeat(job_id, self.settings.worker_id, progress=progress, metrics=metrics or None)
+                answer = self.heartbeats.heartbeat(
+                    job_id, self.settings.worker_id, progress=progress, metrics=metrics or None
+                )
             except APIError as exc:  # 404/409: no longer this worker's job
                 reporter.stop(f"lease lost: {exc.detail}")
                 return

@@ -180,9 +180,9 @@ def test_memory_url_points_at_the_memory_service():
         parts = urlsplit(interpolate(url))
         assert (parts.hostname, parts.port) == ("memory", memory_port), f"{name}: {url}"
         depends = service.get("depends_on", {})
-        assert isinstance(depends, dict) and depends.get("memory", {}).get("condition") == "service_healthy", (
-            f"{name} must wait for memory to be healthy"
-        )
+        assert (
+            isinstance(depends, dict) and depends.get("memory", {}).get("condition") == "service_healthy"
+        ), f"{name} must wait for memory to be healthy"
 
 
 def _mounts(service: dict[str, Any]) -> dict[str, str]:
@@ -231,13 +231,17 @@ def test_image_is_built_from_the_dockerfile_with_a_base_image_argument():
         assert (REPO_ROOT / build["context"] / build["dockerfile"]).resolve() == DOCKERFILE, name
         assert "BASE_IMAGE" in build.get("args", {}), name
         wheelhouse = build["args"].get("WHEELHOUSE", "build/wheelhouse")
-        assert fnmatch.fnmatch(wheelhouse, "build/wheelhouse*"), f"{name}: .dockerignore does not send {wheelhouse}"
+        assert fnmatch.fnmatch(wheelhouse, "build/wheelhouse*"), (
+            f"{name}: .dockerignore does not send {wheelhouse}"
+        )
     text = DOCKERFILE.read_text()
     assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", text, re.M)
     assert re.search(r'^ENTRYPOINT \["expres"\]$', text, re.M)
     user = re.findall(r"^USER (\S+)$", text, re.M)
     assert user and user[-1] not in ("root", "0"), "the runtime stage must run as a non-root user"
-    assert len(re.findall(r"^FROM ", text, re.M)) >= 2, "multi-stage: build tools stay out of the runtime image"
+    assert len(re.findall(r"^FROM ", text, re.M)) >= 2, (
+        "multi-stage: build tools stay out of the runtime image"
+    )
     assert "--no-index" in text or "PIP_NO_INDEX=1" in text, "the build must install from the wheelhouse only"
 
 

@@ -101,7 +101,9 @@ def write_lora_adapter(policy: EmbeddedPolicy, directory: Path, seed: int = 0, s
     return directory
 
 
-def adapter_metadata(policy: EmbeddedPolicy, gate_passed: bool | None = True, activate: bool = True) -> dict[str, Any]:
+def adapter_metadata(
+    policy: EmbeddedPolicy, gate_passed: bool | None = True, activate: bool = True
+) -> dict[str, Any]:
     metrics: dict[str, Any] = {"activate": activate}
     if gate_passed is not None:
         metrics["gate"] = {"passed": gate_passed}

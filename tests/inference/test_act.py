@@ -61,7 +61,10 @@ def test_image_encodings_and_sizes(inference, image):
         ("not base64 !!", "not valid base64"),
         (base64.b64encode(b"GIF89a....").decode(), "not a PNG or JPEG"),
         (base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40).decode(), "corrupt PNG"),
-        ({"data": base64.b64encode(b"\x00" * 10).decode(), "format": "raw", "shape": [8, 8, 3]}, "needs 192 bytes"),
+        (
+            {"data": base64.b64encode(b"\x00" * 10).decode(), "format": "raw", "shape": [8, 8, 3]},
+            "needs 192 bytes",
+        ),
         ({"data": "AAAA", "format": "raw"}, "needs its shape"),
         ({"data": "AAAA", "format": "raw", "shape": [4, 4, 4]}, "expected [H >= 1, W >= 1, 3]"),
         ({"data": png_b64(random_frame(0)), "format": "jpeg"}, "declared format 'jpeg'"),
@@ -112,7 +115,9 @@ def test_openvla_contract(inference, policy):
     assert answer.status_code == 200, answer.text
     action = json_numpy.loads(answer.text)
     assert isinstance(action, np.ndarray) and action.shape == (7,)
-    np.testing.assert_allclose(action, policy.infer({"image": frame, "instruction": INSTRUCTION})[0], atol=1e-5)
+    np.testing.assert_allclose(
+        action, policy.infer({"image": frame, "instruction": INSTRUCTION})[0], atol=1e-5
+    )
     # The double-encoded fallback is answered double-encoded.
     encoded = {"encoded": json_numpy.dumps({"image": frame, "instruction": INSTRUCTION, "unnorm_key": "x"})}
     answer = inference.post("/act", json=encoded)
@@ -125,8 +130,14 @@ def test_openvla_contract(inference, policy):
     [
         (b"{not json", "not a JSON"),
         (json_numpy.dumps({"instruction": INSTRUCTION}).encode(), "image: field required"),
-        (json_numpy.dumps({"image": np.zeros((8, 8, 3), np.float32), "instruction": "x"}).encode(), "dtype uint8"),
-        (json_numpy.dumps({"image": np.zeros((8, 8), np.uint8), "instruction": "x"}).encode(), "shape (H, W, 3)"),
+        (
+            json_numpy.dumps({"image": np.zeros((8, 8, 3), np.float32), "instruction": "x"}).encode(),
+            "dtype uint8",
+        ),
+        (
+            json_numpy.dumps({"image": np.zeros((8, 8), np.uint8), "instruction": "x"}).encode(),
+            "shape (H, W, 3)",
+        ),
         (json_numpy.dumps({"image": [1, 2], "instruction": "x"}).encode(), "json_numpy uint8 array"),
         (json.dumps({"encoded": "x", "other": 1}).encode(), "no other fields"),
         (json.dumps([1, 2]).encode(), "expected an object"),

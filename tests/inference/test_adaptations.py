@@ -7,20 +7,32 @@ from tests.inference.support import INSTRUCTION, actions, png_b64, random_frame
 
 
 def finish_episode(client, episode_id, success):
-    body = {"instruction": INSTRUCTION, "image": png_b64(random_frame(1)), "episode_id": episode_id, "step_index": 0}
+    body = {
+        "instruction": INSTRUCTION,
+        "image": png_b64(random_frame(1)),
+        "episode_id": episode_id,
+        "step_index": 0,
+    }
     assert client.post("/v1/act", json=body).status_code == 200
     answer = client.post(
-        f"/v1/episodes/{episode_id}/outcome", json={"success": success, "executed_actions": actions(4), "task": "cube"}
+        f"/v1/episodes/{episode_id}/outcome",
+        json={"success": success, "executed_actions": actions(4), "task": "cube"},
     )
     assert answer.status_code == 201, answer.text
     return answer.json()
 
 
 def test_create_follow_and_cancel(inference, registry, policy):
-    answer = inference.post("/v1/adaptations", json={"method": "no_replay", "overrides": {"epochs": 1, "n_success": 2}})
+    answer = inference.post(
+        "/v1/adaptations", json={"method": "no_replay", "overrides": {"epochs": 1, "n_success": 2}}
+    )
     assert answer.status_code == 202, answer.text
     job = answer.json()
-    assert job["state"] == "queued" and job["method"] == "no_replay" and job["overrides"] == {"epochs": 1, "n_success": 2}
+    assert (
+        job["state"] == "queued"
+        and job["method"] == "no_replay"
+        and job["overrides"] == {"epochs": 1, "n_success": 2}
+    )
     assert registry.get_job(job["id"]).spec.base_checkpoint_id == policy.checkpoint_id
     assert [item["id"] for item in inference.get("/v1/adaptations").json()["items"]] == [job["id"]]
     exclusive = inference.post("/v1/adaptations", json={"exclusive": True})
@@ -41,7 +53,9 @@ def test_progress_metrics_and_result_are_visible(inference, registry):
     assert running["state"] == "running" and running["progress"]["fraction"] == 0.25
     assert running["metrics"]["bc_loss"] == 1.5 and running["attempts"] == 1
     gate = {"passed": True, "epsilon": 0.05}
-    registry.complete_job(job_id, "worker-1", result={"adapter_id": "abc", "gate": gate}, metrics={"triplet_fraction": 0.7})
+    registry.complete_job(
+        job_id, "worker-1", result={"adapter_id": "abc", "gate": gate}, metrics={"triplet_fraction": 0.7}
+    )
     done = inference.get(f"/v1/adaptations/{job_id}").json()
     assert done["state"] == "succeeded" and done["adapter_id"] == "abc" and done["gate"] == gate
     assert done["metrics"]["triplet_fraction"] == 0.7 and done["finished_at"] is not None
@@ -73,7 +87,9 @@ def test_trigger_queues_one_job_when_the_window_drops_below_theta(make_inference
     registry.cancel_job(job_id)
     client.portal.call(client.app.state.service.follow_pending_job)
     state = client.get("/v1/adaptation-trigger").json()
-    assert state["pending_job_id"] is None and state["outcomes_in_window"] == 3 and state["success_rate"] == 0.0
+    assert (
+        state["pending_job_id"] is None and state["outcomes_in_window"] == 3 and state["success_rate"] == 0.0
+    )
     assert finish_episode(client, "h-0", False)["adaptation_job_id"] is not None
 
 

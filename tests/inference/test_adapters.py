@@ -60,9 +60,13 @@ def poll(client):
 
 
 def test_poller_activates_new_adapters_that_passed_the_gate(inference, registry, policy, tmp_path):
-    failed = publish(registry, policy, tmp_path, seed=1, metrics={"gate": {"passed": False}, "activate": True})
+    failed = publish(
+        registry, policy, tmp_path, seed=1, metrics={"gate": {"passed": False}, "activate": True}
+    )
     assert poll(inference) is None and act(inference)["adapter_id"] is None
-    unwanted = publish(registry, policy, tmp_path, seed=2, metrics={"gate": {"passed": True}, "activate": False})
+    unwanted = publish(
+        registry, policy, tmp_path, seed=2, metrics={"gate": {"passed": True}, "activate": False}
+    )
     assert poll(inference) is None
     passed = publish(registry, policy, tmp_path, seed=3)
     assert poll(inference) == passed and act(inference)["adapter_id"] == passed
@@ -85,7 +89,9 @@ def test_poller_runs_in_the_background(make_inference, registry, policy, tmp_pat
     assert act(client)["adapter_id"] == adapter_id
 
 
-def test_active_adapter_is_restored_after_restart(make_inference, registry, policy, tiny_checkpoint, tmp_path):
+def test_active_adapter_is_restored_after_restart(
+    make_inference, registry, policy, tiny_checkpoint, tmp_path
+):
     first = make_inference(data_dir=tmp_path / "inference")
     adapter_id = publish(registry, policy, tmp_path)
     assert first.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
@@ -97,7 +103,11 @@ def test_active_adapter_is_restored_after_restart(make_inference, registry, poli
     # With the memory service down it is restored from this service's own copy.
     second.__exit__(None, None, None)
     unreachable = AsyncMemoryClient("http://127.0.0.1:9", retry=RetryPolicy(max_retries=0), timeout=1.0)
-    third = make_inference(data_dir=tmp_path / "inference", inference_policy=load_policy(tiny_checkpoint), memory_client=unreachable)
+    third = make_inference(
+        data_dir=tmp_path / "inference",
+        inference_policy=load_policy(tiny_checkpoint),
+        memory_client=unreachable,
+    )
     offline = act(third)
     assert offline["adapter_id"] == adapter_id and np.allclose(offline["actions"], expected)
 

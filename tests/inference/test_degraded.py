@@ -15,7 +15,12 @@ def unreachable() -> AsyncMemoryClient:
 
 def test_memory_down_keeps_acting_and_refuses_writes(make_inference):
     client = make_inference(memory_client=unreachable(), memory_retry_after_s=7)
-    body = {"instruction": INSTRUCTION, "image": png_b64(random_frame(0)), "episode_id": "ep", "step_index": 0}
+    body = {
+        "instruction": INSTRUCTION,
+        "image": png_b64(random_frame(0)),
+        "episode_id": "ep",
+        "step_index": 0,
+    }
     assert client.post("/v1/act", json=body).status_code == 200
     outcome = {"success": True, "executed_actions": actions(4), "task": "cube"}
     answer = client.post("/v1/episodes/ep/outcome", json=outcome)
@@ -24,7 +29,12 @@ def test_memory_down_keeps_acting_and_refuses_writes(make_inference):
     # The episode is kept for the retry (not consumed by the failed write).
     again = client.post("/v1/episodes/ep/outcome", json=outcome)
     assert again.status_code == 503
-    demo = {"instruction": INSTRUCTION, "task": "cube", "frames": [png_b64(random_frame(1))], "actions": actions(2)}
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": [png_b64(random_frame(1))],
+        "actions": actions(2),
+    }
     assert client.post("/v1/demonstrations", json=demo).status_code == 503
     assert client.post("/v1/adaptations", json={}).status_code == 503
     assert client.get("/v1/adapters").status_code == 503

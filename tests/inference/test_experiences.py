@@ -13,7 +13,12 @@ from tests.inference.support import CHUNK, INSTRUCTION, STATE_DIM, actions, png_
 
 
 def query(client, episode_id, step, seed=0, state=None):
-    body = {"instruction": INSTRUCTION, "image": png_b64(random_frame(seed)), "episode_id": episode_id, "step_index": step}
+    body = {
+        "instruction": INSTRUCTION,
+        "image": png_b64(random_frame(seed)),
+        "episode_id": episode_id,
+        "step_index": step,
+    }
     if state is not None:
         body["state"] = state
     answer = client.post("/v1/act", json=body)
@@ -25,11 +30,15 @@ def test_outcome_labels_are_executed_actions_from_each_step(inference, registry,
     for step in (0, 4, 8, 12):
         query(inference, "ep-1", step, seed=step, state=[0.5] * STATE_DIM)
     executed = actions(10)
-    answer = inference.post("/v1/episodes/ep-1/outcome", json={"success": True, "executed_actions": executed, "task": "cube"})
+    answer = inference.post(
+        "/v1/episodes/ep-1/outcome", json={"success": True, "executed_actions": executed, "task": "cube"}
+    )
     assert answer.status_code == 201, answer.text
     body = answer.json()
     assert body["buffer"] == "success" and body["skipped_steps"] == [12] and len(body["experience_ids"]) == 3
-    stored = {e.step_index: e for e in registry.list_experiences(episode_id="ep-1", include_embedding=True).items}
+    stored = {
+        e.step_index: e for e in registry.list_experiences(episode_id="ep-1", include_embedding=True).items
+    }
     assert sorted(stored) == [0, 4, 8]
     rows = np.asarray(executed, dtype=np.float32)
     np.testing.assert_allclose(stored[0].action_chunk, rows[0:4], atol=1e-6)
@@ -39,7 +48,9 @@ def test_outcome_labels_are_executed_actions_from_each_step(inference, registry,
     record = stored[4]
     assert record.success and record.source == "policy" and record.placement == "success"
     assert record.task == "cube" and record.domain == "deployment" and record.state == [0.5] * STATE_DIM
-    assert record.encoder_id == policy.encoder_id and record.instruction_tokens == policy.tokenize(INSTRUCTION)
+    assert record.encoder_id == policy.encoder_id and record.instruction_tokens == policy.tokenize(
+        INSTRUCTION
+    )
     # The stored embedding is the one the served chunk was computed from.
     frame = np.asarray(Image.fromarray(random_frame(4)).resize((224, 224), Image.Resampling.BILINEAR))
     np.testing.assert_allclose(record.embedding, policy.embed(frame[None])[0], atol=1e-5)
@@ -68,7 +79,12 @@ def test_outcome_errors(inference):
     duplicate = inference.post("/v1/episodes/ep-2/outcome", json=outcome)
     assert duplicate.status_code == 409 and "already reported" in duplicate.json()["detail"]
     # A finished episode's id cannot be reused for new queries.
-    body = {"instruction": INSTRUCTION, "image": png_b64(random_frame(0)), "episode_id": "ep-2", "step_index": 5}
+    body = {
+        "instruction": INSTRUCTION,
+        "image": png_b64(random_frame(0)),
+        "episode_id": "ep-2",
+        "step_index": 5,
+    }
     assert inference.post("/v1/act", json=body).status_code == 409
 
 
@@ -77,20 +93,33 @@ def test_outcome_with_no_labelled_step_is_422_and_keeps_the_episode(inference):
     short = {"success": True, "executed_actions": actions(3), "task": "cube"}
     answer = inference.post("/v1/episodes/ep-3/outcome", json=short)
     assert answer.status_code == 422 and "first query was at step 6" in answer.json()["detail"]
-    assert inference.post("/v1/episodes/ep-3/outcome", json={**short, "executed_actions": actions(8)}).status_code == 201
+    assert (
+        inference.post(
+            "/v1/episodes/ep-3/outcome", json={**short, "executed_actions": actions(8)}
+        ).status_code
+        == 201
+    )
 
 
 def test_expired_episode_is_404(make_inference):
     client = make_inference(episode_ttl_s=0.05)
     query(client, "ep-old", 0)
     time.sleep(0.1)
-    answer = client.post("/v1/episodes/ep-old/outcome", json={"success": True, "executed_actions": actions(2), "task": "t"})
+    answer = client.post(
+        "/v1/episodes/ep-old/outcome", json={"success": True, "executed_actions": actions(2), "task": "t"}
+    )
     assert answer.status_code == 404 and "expired" in answer.json()["detail"]
 
 
 def test_demonstration_is_stored_as_successes(inference, registry, policy):
     frames = [png_b64(random_frame(i)) for i in range(3)]
-    demo = {"instruction": INSTRUCTION, "task": "cube", "frames": frames, "actions": actions(9), "step_indices": [0, 3, 6]}
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": frames,
+        "actions": actions(9),
+        "step_indices": [0, 3, 6],
+    }
     answer = inference.post("/v1/demonstrations", json=demo)
     assert answer.status_code == 201, answer.text
     body = answer.json()
@@ -117,7 +146,12 @@ def test_demonstration_is_stored_as_successes(inference, registry, policy):
     ],
 )
 def test_bad_demonstrations_are_422(inference, change, field):
-    demo = {"instruction": INSTRUCTION, "task": "cube", "frames": [png_b64(random_frame(i)) for i in range(3)], "actions": actions(3)}
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": [png_b64(random_frame(i)) for i in range(3)],
+        "actions": actions(3),
+    }
     # Sent as text: Python's json writes NaN literals, which FastAPI parses into a float('nan').
     body = json.dumps({**demo, **change})
     answer = inference.post("/v1/demonstrations", content=body, headers={"content-type": "application/json"})

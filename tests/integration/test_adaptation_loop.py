@@ -75,16 +75,31 @@ def worker(stack: LocalStack) -> ServiceProcess:
 
 def demonstrate(api: httpx.Client, episode_id: str, seed: int) -> None:
     frames = [png_b64(random_frame(seed * 10 + i)) for i in range(3)]
-    demo = {"instruction": INSTRUCTION, "task": "cube", "frames": frames, "actions": actions(12, seed), "step_indices": [0, 4, 8], "episode_id": episode_id}
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": frames,
+        "actions": actions(12, seed),
+        "step_indices": [0, 4, 8],
+        "episode_id": episode_id,
+    }
     answer = api.post("/v1/demonstrations", json=demo)
     assert answer.status_code == 201, answer.text
 
 
 def fail_episode(api: httpx.Client, episode_id: str) -> dict[str, Any]:
     for step in (0, 4):
-        body = {"instruction": INSTRUCTION, "image": png_b64(random_frame(step)), "episode_id": episode_id, "step_index": step}
+        body = {
+            "instruction": INSTRUCTION,
+            "image": png_b64(random_frame(step)),
+            "episode_id": episode_id,
+            "step_index": step,
+        }
         assert api.post("/v1/act", json=body).status_code == 200
-    answer = api.post(f"/v1/episodes/{episode_id}/outcome", json={"success": False, "executed_actions": actions(8), "task": "cube"})
+    answer = api.post(
+        f"/v1/episodes/{episode_id}/outcome",
+        json={"success": False, "executed_actions": actions(8), "task": "cube"},
+    )
     assert answer.status_code == 201, answer.text
     return answer.json()
 
@@ -95,19 +110,26 @@ def serving_adapter(api: httpx.Client) -> str | None:
     return answer.json()["adapter_id"]
 
 
-def test_outcomes_trigger_an_adaptation_that_ends_up_serving(api: httpx.Client, worker: ServiceProcess) -> None:
+def test_outcomes_trigger_an_adaptation_that_ends_up_serving(
+    api: httpx.Client, worker: ServiceProcess
+) -> None:
     for index in range(3):
         demonstrate(api, f"demo-{index}", index)
     assert fail_episode(api, "fail-0")["adaptation_job_id"] is None
     job_id = fail_episode(api, "fail-1")["adaptation_job_id"]  # window of 2, both failures: 0 < 0.8
     assert job_id is not None
-    job = wait_for(lambda: (j := api.get(f"/v1/adaptations/{job_id}").json())["state"] in {"succeeded", "failed"} and j, what="job end")
+    job = wait_for(
+        lambda: (j := api.get(f"/v1/adaptations/{job_id}").json())["state"] in {"succeeded", "failed"} and j,
+        what="job end",
+    )
     assert job["state"] == "succeeded", job
     assert job["gate"]["passed"] and job["metrics"]["batches"] > 0 and job["progress"]["fraction"] == 1.0
     adapter_id = job["adapter_id"]
     wait_for(lambda: serving_adapter(api) == adapter_id, what="activation")
     assert api.get("/v1/adapters").json()["active_adapter_id"] == adapter_id
-    wait_for(lambda: api.get("/v1/adaptation-trigger").json()["pending_job_id"] is None, what="trigger released")
+    wait_for(
+        lambda: api.get("/v1/adaptation-trigger").json()["pending_job_id"] is None, what="trigger released"
+    )
 
 
 def test_a_killed_trainer_s_job_is_finished_by_a_restarted_worker(
@@ -116,17 +138,29 @@ def test_a_killed_trainer_s_job_is_finished_by_a_restarted_worker(
     for index in range(3):
         demonstrate(api, f"kill-demo-{index}", 10 + index)
     overrides = {"epochs": 15, "grad_accumulation": 1}
-    job = api.post("/v1/adaptations", json={"episode_ids": [f"kill-demo-{i}" for i in range(3)], "overrides": overrides}).json()
-    wait_for(lambda: api.get(f"/v1/adaptations/{job['id']}").json()["progress"]["step"] > 0, what="training started")
+    job = api.post(
+        "/v1/adaptations", json={"episode_ids": [f"kill-demo-{i}" for i in range(3)], "overrides": overrides}
+    ).json()
+    wait_for(
+        lambda: api.get(f"/v1/adaptations/{job['id']}").json()["progress"]["step"] > 0,
+        what="training started",
+    )
     worker.kill()  # SIGKILL mid-job: no handler runs, the lease just stops being renewed
     second = trainer(stack, "worker-restarted")
     done = wait_for(
-        lambda: (j := api.get(f"/v1/adaptations/{job['id']}").json())["state"] in {"succeeded", "failed"} and j,
+        lambda: (
+            (j := api.get(f"/v1/adaptations/{job['id']}").json())["state"] in {"succeeded", "failed"} and j
+        ),
         timeout=300,
         what="job finished on the second worker",
     )
     assert done["state"] == "succeeded", done
     assert done["attempts"] == 2 and done["adapter_id"] is not None
     with httpx.Client(base_url=second.url) as status:
-        assert status.get("/v1/worker", headers={"Authorization": "Bearer integration-key"}).json()["jobs_succeeded"] == 1
+        assert (
+            status.get("/v1/worker", headers={"Authorization": "Bearer integration-key"}).json()[
+                "jobs_succeeded"
+            ]
+            == 1
+        )
     second.stop()

@@ -20,7 +20,9 @@ STATE_DIM = 5
 
 TINY = PolicyConfig(
     encoder=EncoderConfig(image_size=32, channels=(8, 16), semantic_dim=24, spatial_dim=8, keypoint_stage=0),
-    trunk=TrunkConfig(d_model=32, n_layers=2, n_heads=2, mlp_ratio=2, embedding_tokens=2, hidden_dim=16, state_dim=STATE_DIM),
+    trunk=TrunkConfig(
+        d_model=32, n_layers=2, n_heads=2, mlp_ratio=2, embedding_tokens=2, hidden_dim=16, state_dim=STATE_DIM
+    ),
     action=ActionConfig(chunk_size=4, action_dim=7, n_bins=32),
 )
 
@@ -30,12 +32,16 @@ def tiny_action_space(seed: int = 0) -> ActionSpace:
     actions = rng.uniform(-0.05, 0.05, size=(500, 7)).astype(np.float32)
     actions[:, 6] = np.where(rng.random(500) > 0.5, 1.0, -1.0)
     states = rng.normal(size=(200, STATE_DIM)).astype(np.float32)
-    return ActionSpace(ActionNormalizer.fit(actions, 6), ActionTokenizer(TINY.action.n_bins), StateNormalizer.fit(states))
+    return ActionSpace(
+        ActionNormalizer.fit(actions, 6), ActionTokenizer(TINY.action.n_bins), StateNormalizer.fit(states)
+    )
 
 
 def make_tiny_checkpoint(directory: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
-    save_checkpoint(directory, VLAModel(TINY), tiny_action_space(seed), {"data": "synthetic test", "seed": seed})
+    save_checkpoint(
+        directory, VLAModel(TINY), tiny_action_space(seed), {"data": "synthetic test", "seed": seed}
+    )
     return directory
 
 
@@ -49,7 +55,12 @@ def tiny_policy(tiny_checkpoint: Path) -> EmbeddedPolicy:
     return load_policy(tiny_checkpoint)
 
 
-def random_record(policy: EmbeddedPolicy, rng: np.random.Generator, success: bool, instruction: str = "put the mug in the bowl") -> TrainingRecord:
+def random_record(
+    policy: EmbeddedPolicy,
+    rng: np.random.Generator,
+    success: bool,
+    instruction: str = "put the mug in the bowl",
+) -> TrainingRecord:
     embedding = rng.normal(size=policy.embed_dim).astype(np.float32)
     chunk = rng.uniform(-0.05, 0.05, size=(policy.chunk_size, policy.action_dim)).astype(np.float32)
     chunk[:, 6] = 1.0 if rng.random() > 0.5 else -1.0

@@ -10,7 +10,13 @@ def test_bin_edges_and_centres_are_uniform_over_minus_one_one():
     assert tok.edges[0] == -1.0 and tok.edges[-1] == 1.0 and len(tok.edges) == 257
     assert np.allclose(np.diff(tok.edges), 2 / 256)
     assert tok.centers[0] == pytest.approx(-1 + 1 / 256)
-    assert tok.encode(np.array([-1.0, -1 + 2 / 256 - 1e-9, -1 + 2 / 256, 0.0, 1.0])).tolist() == [0, 0, 1, 128, 255]
+    assert tok.encode(np.array([-1.0, -1 + 2 / 256 - 1e-9, -1 + 2 / 256, 0.0, 1.0])).tolist() == [
+        0,
+        0,
+        1,
+        128,
+        255,
+    ]
     assert tok.encode(np.array([-5.0, 5.0])).tolist() == [0, 255]  # out of range clips
 
 

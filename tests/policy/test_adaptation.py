@@ -23,9 +23,13 @@ def test_adaptation_lowers_bc_loss_and_saves_a_peft_adapter(tiny_policy: Embedde
     batches = random_batches(tiny_policy, 6)
     held = [b.anchor for b in batches]
     before_serving = serving_logits(tiny_policy)
-    config = AdaptationConfig(learning_rate=2e-2, epochs=8, grad_accumulation=2, lora_rank=4, bf16_autocast=False)
+    config = AdaptationConfig(
+        learning_rate=2e-2, epochs=8, grad_accumulation=2, lora_rank=4, bf16_autocast=False
+    )
     seen: list[tuple[int, int]] = []
-    result = adapt(tiny_policy, batches, config, progress=lambda d, t: seen.append((d, t)), output_dir=tmp_path / "ad")
+    result = adapt(
+        tiny_policy, batches, config, progress=lambda d, t: seen.append((d, t)), output_dir=tmp_path / "ad"
+    )
     assert (result.adapter_dir / "adapter_config.json").is_file()
     assert (result.adapter_dir / "adapter_model.safetensors").is_file()
     peft_config = json.loads((result.adapter_dir / "adapter_config.json").read_text())
@@ -43,7 +47,9 @@ def test_adaptation_lowers_bc_loss_and_saves_a_peft_adapter(tiny_policy: Embedde
 
 
 def test_lora_parameters_only_are_trained(tiny_policy: EmbeddedPolicy, tmp_path: Path):
-    result = adapt(tiny_policy, random_batches(tiny_policy, 2), AdaptationConfig(lora_rank=2), output_dir=tmp_path / "a")
+    result = adapt(
+        tiny_policy, random_batches(tiny_policy, 2), AdaptationConfig(lora_rank=2), output_dir=tmp_path / "a"
+    )
     config = tiny_policy.checkpoint.config.trunk
     per_layer = 2 * (2 * config.d_model * 2)  # q and v, each A (r x d) and B (d x r)
     assert result.metrics["trainable_parameters"] == per_layer * config.n_layers
@@ -52,7 +58,9 @@ def test_lora_parameters_only_are_trained(tiny_policy: EmbeddedPolicy, tmp_path:
 def test_no_contrastive_and_naive_switch_off_thcl(tiny_policy: EmbeddedPolicy, tmp_path: Path):
     batches = random_batches(tiny_policy, 3)
     for method in ("no_contrastive", "naive"):
-        m = adapt(tiny_policy, batches, AdaptationConfig(method=method, epochs=1), output_dir=tmp_path / method).metrics
+        m = adapt(
+            tiny_policy, batches, AdaptationConfig(method=method, epochs=1), output_dir=tmp_path / method
+        ).metrics
         assert m["contrastive_batches"] == 0 and m["triplet_fraction"] is None and m["thcl_loss"] == []
 
 
@@ -63,7 +71,9 @@ def test_naive_trains_on_the_anchor_only(tiny_policy: EmbeddedPolicy, tmp_path: 
     a = adapt(tiny_policy, batches, naive, output_dir=tmp_path / "a").metrics["loss"]
     b = adapt(tiny_policy, anchors_only, naive, output_dir=tmp_path / "b").metrics["loss"]
     assert a == pytest.approx(b)
-    full = adapt(tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "c")
+    full = adapt(
+        tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "c"
+    )
     assert full.metrics["bc_loss"] != pytest.approx(a)  # retrieved successes enter L_BC in full
 
 
@@ -81,7 +91,12 @@ def test_failure_anchor_gets_no_bc_and_no_contrastive(tiny_policy: EmbeddedPolic
 def test_cancellation_raises_and_writes_nothing(tiny_policy: EmbeddedPolicy, tmp_path: Path):
     calls = iter([False, False, True])
     with pytest.raises(AdaptationCancelled, match="after 2 of"):
-        adapt(tiny_policy, random_batches(tiny_policy, 4), should_stop=lambda: next(calls), output_dir=tmp_path / "x")
+        adapt(
+            tiny_policy,
+            random_batches(tiny_policy, 4),
+            should_stop=lambda: next(calls),
+            output_dir=tmp_path / "x",
+        )
     assert not (tmp_path / "x").exists()
 
 
@@ -105,13 +120,21 @@ def test_invalid_batches_and_configs_are_rejected(tiny_policy: EmbeddedPolicy):
 
 def test_record_from_mapping_validates_fields():
     record = TrainingRecord.from_mapping(
-        {"embedding": [0.0] * 4, "instruction": "a", "action_chunk": [[0.0] * 7], "success": True, "state": [1.0]}
+        {
+            "embedding": [0.0] * 4,
+            "instruction": "a",
+            "action_chunk": [[0.0] * 7],
+            "success": True,
+            "state": [1.0],
+        }
     )
     assert record.embedding.shape == (4,) and record.state is not None
     with pytest.raises(ValueError, match="missing field 'success'"):
         TrainingRecord.from_mapping({"embedding": [0.0], "instruction": "a", "action_chunk": [[0.0]]})
     with pytest.raises(ValueError, match="record.success must be a boolean"):
-        TrainingRecord.from_mapping({"embedding": [0.0], "instruction": "a", "action_chunk": [[0.0]], "success": 1})
+        TrainingRecord.from_mapping(
+            {"embedding": [0.0], "instruction": "a", "action_chunk": [[0.0]], "success": 1}
+        )
 
 
 def test_score_bc_needs_successes(tiny_policy: EmbeddedPolicy):
@@ -121,7 +144,12 @@ def test_score_bc_needs_successes(tiny_policy: EmbeddedPolicy):
 
 
 def test_bf16_autocast_runs_with_fp32_gradients(tiny_policy: EmbeddedPolicy, tmp_path: Path):
-    result = adapt(tiny_policy, random_batches(tiny_policy, 2), AdaptationConfig(epochs=1, bf16_autocast=True), output_dir=tmp_path / "a")
+    result = adapt(
+        tiny_policy,
+        random_batches(tiny_policy, 2),
+        AdaptationConfig(epochs=1, bf16_autocast=True),
+        output_dir=tmp_path / "a",
+    )
     assert all(np.isfinite(result.metrics["loss"]))
     from safetensors.torch import load_file
 
@@ -129,9 +157,15 @@ def test_bf16_autocast_runs_with_fp32_gradients(tiny_policy: EmbeddedPolicy, tmp
     assert all(t.dtype == torch.float32 for t in saved.values())
 
 
-def test_a_batch_without_any_success_trains_nothing_and_does_not_crash(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+def test_a_batch_without_any_success_trains_nothing_and_does_not_crash(
+    tiny_policy: EmbeddedPolicy, tmp_path: Path
+):
     rng = np.random.default_rng(1)
-    failures_only = TrainingBatch(anchor=random_record(tiny_policy, rng, False), failures=[random_record(tiny_policy, rng, False)])
+    failures_only = TrainingBatch(
+        anchor=random_record(tiny_policy, rng, False), failures=[random_record(tiny_policy, rng, False)]
+    )
     batches = [failures_only, *random_batches(tiny_policy, 1)]
-    m = adapt(tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "a").metrics
+    m = adapt(
+        tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "a"
+    ).metrics
     assert "none" in m["branches"]  # the failures-only batch took no contrastive branch

@@ -15,8 +15,12 @@ FAST = AdaptationConfig(learning_rate=5e-2, epochs=1, grad_accumulation=2, bf16_
 
 @pytest.fixture
 def two_adapters(tiny_policy: EmbeddedPolicy, tmp_path: Path) -> tuple[Path, Path]:
-    first = adapt(tiny_policy, random_batches(tiny_policy, 4, seed=1), FAST, output_dir=tmp_path / "a").adapter_dir
-    second = adapt(tiny_policy, random_batches(tiny_policy, 4, seed=2), FAST, output_dir=tmp_path / "b").adapter_dir
+    first = adapt(
+        tiny_policy, random_batches(tiny_policy, 4, seed=1), FAST, output_dir=tmp_path / "a"
+    ).adapter_dir
+    second = adapt(
+        tiny_policy, random_batches(tiny_policy, 4, seed=2), FAST, output_dir=tmp_path / "b"
+    ).adapter_dir
     return first, second
 
 
@@ -92,7 +96,11 @@ def test_merged_and_unmerged_outputs_agree(tiny_policy: EmbeddedPolicy, two_adap
     rng = np.random.default_rng(3)
     e = rng.normal(size=(4, tiny_policy.embed_dim)).astype(np.float32)
     unmerged = PeftModel.from_pretrained(tiny_policy.fresh_base_trunk(), str(two_adapters[0])).eval()
-    merged = PeftModel.from_pretrained(tiny_policy.fresh_base_trunk(), str(two_adapters[0])).merge_and_unload().eval()
+    merged = (
+        PeftModel.from_pretrained(tiny_policy.fresh_base_trunk(), str(two_adapters[0]))
+        .merge_and_unload()
+        .eval()
+    )
     base = tiny_policy.fresh_base_trunk().eval()
     with torch.inference_mode():
         a, ha = tiny_policy.trunk_forward(unmerged, e, ["stack the bowls"] * 4, None)

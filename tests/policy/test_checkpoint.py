@@ -15,7 +15,9 @@ def test_round_trip_preserves_weights_ids_and_statistics(tiny_checkpoint: Path):
     second = load_checkpoint(tiny_checkpoint)
     assert first.config == TINY
     assert first.encoder_id == second.encoder_id and first.encoder_id.startswith("fused-cnn-")
-    for (name, a), (_, b) in zip(first.model.state_dict().items(), second.model.state_dict().items(), strict=True):
+    for (name, a), (_, b) in zip(
+        first.model.state_dict().items(), second.model.state_dict().items(), strict=True
+    ):
         assert torch.equal(a, b), name
     config = json.loads((tiny_checkpoint / "config.json").read_text())
     assert config["provenance"]["data"] == "synthetic test"

@@ -38,7 +38,9 @@ def test_act_from_embedding_shapes_and_denormalised_range(tiny_policy: EmbeddedP
     chunk = tiny_policy.act_from_embedding(e, [INSTRUCTION, "stack the bowls"], states)
     assert chunk.shape == (2, tiny_policy.chunk_size, 7) and chunk.dtype == np.float32
     normalizer = tiny_policy.checkpoint.action_space.normalizer
-    assert np.all(chunk[..., :6] >= normalizer.low[:6] - 1e-6) and np.all(chunk[..., :6] <= normalizer.high[:6] + 1e-6)
+    assert np.all(chunk[..., :6] >= normalizer.low[:6] - 1e-6) and np.all(
+        chunk[..., :6] <= normalizer.high[:6] + 1e-6
+    )
     assert set(np.unique(chunk[..., 6])) <= {normalizer.gripper_open, normalizer.gripper_closed}
     without_state = tiny_policy.act_from_embedding(e, [INSTRUCTION] * 2, None)
     assert without_state.shape == chunk.shape
@@ -83,11 +85,17 @@ def test_language_embedding_matches_sentence_transformers(tiny_policy: EmbeddedP
         (lambda p: p.embed(np.zeros((1, 32, 32, 3), np.float32)), "uint8"),
         (lambda p: p.embed(np.zeros((32, 32, 3), np.uint8)), r"\(B, H >= 8"),
         (lambda p: p.embed(np.zeros((1, 32, 32, 4), np.uint8)), r"\(B, H >= 8"),
-        (lambda p: p.act_from_embedding(np.zeros((1, 7), np.float32), ["a"], None), "embeddings must have shape"),
+        (
+            lambda p: p.act_from_embedding(np.zeros((1, 7), np.float32), ["a"], None),
+            "embeddings must have shape",
+        ),
         (lambda p: p.act_from_embedding(np.full((1, p.embed_dim), np.nan, np.float32), ["a"], None), "NaN"),
         (lambda p: p.act_from_embedding(np.zeros((2, p.embed_dim), np.float32), ["a"], None), "2 strings"),
         (lambda p: p.act_from_embedding(np.zeros((1, p.embed_dim), np.float32), [""], None), "non-empty"),
-        (lambda p: p.act_from_embedding(np.zeros((1, p.embed_dim), np.float32), ["a"], np.zeros((1, 2))), "states must"),
+        (
+            lambda p: p.act_from_embedding(np.zeros((1, p.embed_dim), np.float32), ["a"], np.zeros((1, 2))),
+            "states must",
+        ),
         (lambda p: p.infer({"image": np.zeros((8, 8, 3), np.uint8)}), "instruction"),
     ],
 )

@@ -41,7 +41,9 @@ def synthetic_dataset(n: int = 64, size: int = 32, chunk: int = 4, seed: int = 0
 
 def test_a_few_steps_of_both_stages_lower_the_loss(tmp_path: Path):
     torch.manual_seed(0)
-    config = tiny_pretrain_config(steps=80, frozen_steps=80, learning_rate=3e-3, frozen_learning_rate=3e-3, warmup_steps=5)
+    config = tiny_pretrain_config(
+        steps=80, frozen_steps=80, learning_rate=3e-3, frozen_learning_rate=3e-3, warmup_steps=5
+    )
     trainer = Pretrainer(config, tmp_path)
     dataset = synthetic_dataset()
     architecture = _with_state_dim(config.architecture, dataset.states.shape[1])

@@ -26,7 +26,9 @@ def test_shipped_checkpoint_loads_acts_and_fits_the_size_budget():
 def test_policy_commands_are_registered():
     parser = build_parser()
     assert callable(parser.parse_args(["pretrain", "--out", "x"]).func)
-    args = parser.parse_args(["eval", "--task", "all", "--domain", "target", "--episodes", "3", "--seed", "7", "--json"])
+    args = parser.parse_args(
+        ["eval", "--task", "all", "--domain", "target", "--episodes", "3", "--seed", "7", "--json"]
+    )
     assert args.episodes == 3 and args.seed == 7 and args.json
     assert callable(parser.parse_args(["bench", "policy", "--json"]).func)
 
@@ -39,7 +41,13 @@ def test_eval_rejects_an_unknown_task(capsys):
 def test_bench_policy_prints_json_figures(capsys, tiny_checkpoint: Path):
     assert main(["bench", "policy", "--checkpoint", str(tiny_checkpoint), "--iterations", "5", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    for key in ("embed_p50_ms", "act_from_embedding_p50_ms", "image_to_chunk_p50_ms", "batch_8_samples_per_s", "batch_32_samples_per_s"):
+    for key in (
+        "embed_p50_ms",
+        "act_from_embedding_p50_ms",
+        "image_to_chunk_p50_ms",
+        "batch_8_samples_per_s",
+        "batch_32_samples_per_s",
+    ):
         assert result[key] > 0
 
 

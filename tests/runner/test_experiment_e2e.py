@@ -14,7 +14,12 @@ import pytest
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-for module in ("services.memory.main", "services.inference.main", "services.trainer.cli", "clients.sim.rollout"):
+for module in (
+    "services.memory.main",
+    "services.inference.main",
+    "services.trainer.cli",
+    "clients.sim.rollout",
+):
     pytest.importorskip(module, reason=f"{module} is not importable yet")
 
 TASK = "knock_over_can"
@@ -23,14 +28,47 @@ METHODS = "naive,full"
 
 def _experiment(tmp_path: Path, run_id: str) -> subprocess.CompletedProcess[str]:
     command = [
-        sys.executable, "-m", "clients.cli", "experiment", "--quick", "--tasks", TASK, "--methods", METHODS,
-        "--source-demos", "1", "--demos", "1", "--attempts", "1", "--eval-in", "1", "--eval-ood", "1",
-        "--eval-source", "1", "--probes", "1", "--override", "epochs=1", "--videos", "1",
-        "--services", "always", "--run-id", run_id, "--reports-dir", str(tmp_path / "reports"),
-        "--state-dir", str(tmp_path / "runs"), "--no-progress",
+        sys.executable,
+        "-m",
+        "clients.cli",
+        "experiment",
+        "--quick",
+        "--tasks",
+        TASK,
+        "--methods",
+        METHODS,
+        "--source-demos",
+        "1",
+        "--demos",
+        "1",
+        "--attempts",
+        "1",
+        "--eval-in",
+        "1",
+        "--eval-ood",
+        "1",
+        "--eval-source",
+        "1",
+        "--probes",
+        "1",
+        "--override",
+        "epochs=1",
+        "--videos",
+        "1",
+        "--services",
+        "always",
+        "--run-id",
+        run_id,
+        "--reports-dir",
+        str(tmp_path / "reports"),
+        "--state-dir",
+        str(tmp_path / "runs"),
+        "--no-progress",
     ]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"}
-    return subprocess.run(command, capture_output=True, text=True, timeout=900, env=env, cwd=Path(__file__).parents[2])
+    return subprocess.run(
+        command, capture_output=True, text=True, timeout=900, env=env, cwd=Path(__file__).parents[2]
+    )
 
 
 def test_toy_experiment_through_live_services_and_resume(tmp_path: Path) -> None:
@@ -50,17 +88,23 @@ def test_toy_experiment_through_live_services_and_resume(tmp_path: Path) -> None
     assert set(adapters) == {"naive", "full"}
     for model, adaptation in adapters.items():
         assert adaptation["state"] == "succeeded" and adaptation["adapter_id"]
-        assert all(r["adapter_id"] == adaptation["adapter_id"] for r in results["rollouts"] if r["model"] == model)
+        assert all(
+            r["adapter_id"] == adaptation["adapter_id"] for r in results["rollouts"] if r["model"] == model
+        )
     assert all(r["adapter_id"] is None for r in results["rollouts"] if r["model"] == "base")
     # evaluation layouts are never data layouts
-    data_seeds = {d["env_seed"] for d in results["demonstrations"]} | {a["env_seed"] for a in results["attempts"]}
+    data_seeds = {d["env_seed"] for d in results["demonstrations"]} | {
+        a["env_seed"] for a in results["attempts"]
+    }
     assert not data_seeds & {r["env_seed"] for r in results["rollouts"]}
     # the memory was measured and returned to its step-0 contents after the seed
     assert results["memory"][0]["total"] > 0 and results["memory"][0]["archived"] == 0
     assert results["retrieval"] and results["retrieval"][0]["queries"] > 0
     ledger = [json.loads(line) for line in (run_dir / "units.jsonl").read_text().splitlines()]
     cleanup = next(e for e in ledger if e["key"] == "s0/cleanup" and e["state"] == "done")
-    source_experiences = sum(d["experiences"] for d in results["demonstrations"] if d["key"].startswith("source/"))
+    source_experiences = sum(
+        d["experiences"] for d in results["demonstrations"] if d["key"].startswith("source/")
+    )
     assert cleanup["data"]["memory_total_after"] == source_experiences
 
     markdown = (run_dir / "results.md").read_text()
@@ -74,7 +118,11 @@ def test_toy_experiment_through_live_services_and_resume(tmp_path: Path) -> None
     assert second.returncode == 0, second.stderr[-4000:]
     resumed = json.loads((run_dir / "results.json").read_text())
     assert len(resumed["rollouts"]) == len(results["rollouts"])
-    assert [a["adapter_id"] for a in resumed["adaptations"]] == [a["adapter_id"] for a in results["adaptations"]]
+    assert [a["adapter_id"] for a in resumed["adaptations"]] == [
+        a["adapter_id"] for a in results["adaptations"]
+    ]
     assert len(resumed["invocations"]) == 2
-    rerun_units = [json.loads(line) for line in (run_dir / "units.jsonl").read_text().splitlines()][len(ledger):]
+    rerun_units = [json.loads(line) for line in (run_dir / "units.jsonl").read_text().splitlines()][
+        len(ledger) :
+    ]
     assert [e["key"] for e in rerun_units] == ["run/invocation/1"]

@@ -18,8 +18,15 @@ from clients.runner.experiment import Experiment, ExperimentError
 from clients.runner.ledger import Ledger
 from clients.runtime import EpisodeRecord
 
-COUNTS = EpisodeCounts(source_demos_per_task=1, target_demos=3, attempts_per_task=1, eval_in_distribution=2,
-                       eval_ood=1, eval_source=1, retrieval_probes_per_task=1)
+COUNTS = EpisodeCounts(
+    source_demos_per_task=1,
+    target_demos=3,
+    attempts_per_task=1,
+    eval_in_distribution=2,
+    eval_ood=1,
+    eval_source=1,
+    retrieval_probes_per_task=1,
+)
 
 
 @dataclass
@@ -42,9 +49,14 @@ class FakeInference:
 
     def wait_for_adaptation(self, job_id: str, timeout: float) -> Any:
         number = job_id.split("-")[1]
-        return SimpleNamespace(id=job_id, state="succeeded", adapter_id=f"adapter-{number}", error=None,
-                               metrics={"wall_time_s": 3.0, "triplet_fraction": 0.75, "losses": [1, 2]},
-                               gate={"passed": True})
+        return SimpleNamespace(
+            id=job_id,
+            state="succeeded",
+            adapter_id=f"adapter-{number}",
+            error=None,
+            metrics={"wall_time_s": 3.0, "triplet_fraction": 0.75, "losses": [1, 2]},
+            gate={"passed": True},
+        )
 
 
 @dataclass
@@ -53,11 +65,23 @@ class FakeMemory:
     deleted: list[str] = field(default_factory=list)
 
     def stats(self) -> Any:
-        buffers = {"success": SimpleNamespace(count=1, capacity=10_000), "failure": SimpleNamespace(count=0, capacity=10_000)}
-        return SimpleNamespace(total=sum(self.episodes.values()), archived=0, cycle=0, buffers=buffers,
-                               bytes_per_experience=4400.0, raw_bytes_per_experience=150_000.0, compression_ratio=34.0,
-                               embedding_compression_ratio=36.75, embedding_dim=1024, embedding_dtype="float32",
-                               encoder_id="enc")
+        buffers = {
+            "success": SimpleNamespace(count=1, capacity=10_000),
+            "failure": SimpleNamespace(count=0, capacity=10_000),
+        }
+        return SimpleNamespace(
+            total=sum(self.episodes.values()),
+            archived=0,
+            cycle=0,
+            buffers=buffers,
+            bytes_per_experience=4400.0,
+            raw_bytes_per_experience=150_000.0,
+            compression_ratio=34.0,
+            embedding_compression_ratio=36.75,
+            embedding_dim=1024,
+            embedding_dtype="float32",
+            encoder_id="enc",
+        )
 
     def delete_episode(self, episode_id: str) -> Any:
         self.deleted.append(episode_id)
@@ -69,17 +93,45 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
     inference, memory = FakeInference(), FakeMemory()
     calls: dict[str, list[Any]] = {"rollouts": [], "demos": []}
 
-    def fake_demo(client: Any, pool: Any, task: str, domain: str, env_seed: int, episode_id: str, every: int) -> DemoResult:
+    def fake_demo(
+        client: Any, pool: Any, task: str, domain: str, env_seed: int, episode_id: str, every: int
+    ) -> DemoResult:
         calls["demos"].append((task, domain, env_seed))
         memory.episodes[episode_id] = 5
         return DemoResult(episode_id, task, domain, env_seed, True, 20, 5)
 
-    def fake_rollout(client: Any, pool: Any, task: str, domain: str, env_seed: int, episode_id: str,
-                     replan_every: int, store: bool, record_frames: bool = False) -> EpisodeRecord:
-        calls["rollouts"].append({"task": task, "domain": domain, "env_seed": env_seed, "store": store, "adapter": inference.active})
-        record = EpisodeRecord(episode_id, task, domain, "do it", env_seed, success=env_seed % 2 == 0, steps=10,
-                               executed_actions=np.zeros((10, 7), np.float32), query_steps=[0, 4, 8],
-                               adapter_ids=[inference.active] * 3)
+    def fake_rollout(
+        client: Any,
+        pool: Any,
+        task: str,
+        domain: str,
+        env_seed: int,
+        episode_id: str,
+        replan_every: int,
+        store: bool,
+        record_frames: bool = False,
+    ) -> EpisodeRecord:
+        calls["rollouts"].append(
+            {
+                "task": task,
+                "domain": domain,
+                "env_seed": env_seed,
+                "store": store,
+                "adapter": inference.active,
+            }
+        )
+        record = EpisodeRecord(
+            episode_id,
+            task,
+            domain,
+            "do it",
+            env_seed,
+            success=env_seed % 2 == 0,
+            steps=10,
+            executed_actions=np.zeros((10, 7), np.float32),
+            query_steps=[0, 4, 8],
+            adapter_ids=[inference.active] * 3,
+        )
         if store:
             memory.episodes[episode_id] = 3
             record.report = SimpleNamespace(adaptation_job_id=None, experience_ids=[1, 2, 3])
@@ -88,18 +140,36 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
     monkeypatch.setattr(experiment_module, "post_demonstration", fake_demo)
     monkeypatch.setattr(experiment_module, "rollout", fake_rollout)
     monkeypatch.setattr(experiment_module, "buffer_contents", lambda memory: [])
-    monkeypatch.setattr(experiment_module, "measure", lambda *a, **k: {"queries": 1, "k": 5, "mean_topk_similarity": 0.9,
-                                                                       "random_similarity": 0.5, "same_task_fraction": 1.0})
+    monkeypatch.setattr(
+        experiment_module,
+        "measure",
+        lambda *a, **k: {
+            "queries": 1,
+            "k": 5,
+            "mean_topk_similarity": 0.9,
+            "random_similarity": 0.5,
+            "same_task_fraction": 1.0,
+        },
+    )
     return {"inference": inference, "memory": memory, "calls": calls}
 
 
 def _experiment(tmp_path: Path, fakes: dict[str, Any], **changes: Any) -> Experiment:
-    config = preset("quick", counts=COUNTS, tasks=("stack_bowls", "knock_over_can"), methods=("naive", "full"), videos=0, **changes)
+    config = preset(
+        "quick",
+        counts=COUNTS,
+        tasks=("stack_bowls", "knock_over_can"),
+        methods=("naive", "full"),
+        videos=0,
+        **changes,
+    )
     ledger = Ledger(tmp_path / "units.jsonl")
     return Experiment(config, "t", tmp_path, fakes["inference"], fakes["memory"], ledger)
 
 
-def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapter(tmp_path: Path, fakes: dict[str, Any]) -> None:
+def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapter(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
     experiment = _experiment(tmp_path, fakes)
     experiment.run()
     inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
@@ -114,11 +184,15 @@ def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapt
     # the same evaluation layouts for every model, none of them a data layout
     layouts = [sorted((r["task"], r["domain"], r["env_seed"]) for r in v) for v in per_adapter.values()]
     assert layouts[0] == layouts[1] == layouts[2]
-    data_seeds = {seed for _, _, seed in calls["demos"]} | {r["env_seed"] for r in calls["rollouts"] if r["store"]}
+    data_seeds = {seed for _, _, seed in calls["demos"]} | {
+        r["env_seed"] for r in calls["rollouts"] if r["store"]
+    }
     assert not data_seeds & {r["env_seed"] for r in evals}
     # stored rollouts (attempts, probes) ran on the base model only; the seed's data was deleted after
     assert all(r["adapter"] is None for r in calls["rollouts"] if r["store"])
-    assert sorted(memory.episodes) == sorted(f"t-source.{task}.0" for task in ("stack_bowls", "knock_over_can"))
+    assert sorted(memory.episodes) == sorted(
+        f"t-source.{task}.0" for task in ("stack_bowls", "knock_over_can")
+    )
     adaptations = [d for k, d in experiment.ledger.items("s0/adapt/")]
     assert [a["triplet_fraction"] for a in adaptations] == [0.75, 0.75]
     assert "losses" not in adaptations[0]["metrics"]
@@ -147,7 +221,9 @@ def test_rerun_resumes_without_redoing_units(tmp_path: Path, fakes: dict[str, An
     assert len(fakes["calls"]["rollouts"]) == rollouts and len(fakes["inference"].jobs) == jobs
 
 
-def test_interrupted_stored_unit_is_cleaned_and_retried_under_a_new_id(tmp_path: Path, fakes: dict[str, Any]) -> None:
+def test_interrupted_stored_unit_is_cleaned_and_retried_under_a_new_id(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
     experiment = _experiment(tmp_path, fakes)
     key = "s0/attempt/stack_bowls/0"
     stale = experiment.episode_id(key)
@@ -158,7 +234,9 @@ def test_interrupted_stored_unit_is_cleaned_and_retried_under_a_new_id(tmp_path:
     assert data["episode_id"] == stale + "-r1"
 
 
-def test_an_evaluation_served_by_the_wrong_adapter_stops_the_run(tmp_path: Path, fakes: dict[str, Any]) -> None:
+def test_an_evaluation_served_by_the_wrong_adapter_stops_the_run(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
     experiment = _experiment(tmp_path, fakes)
     fakes["inference"].active = "someone-elses-adapter"
     with pytest.raises(ExperimentError, match="expected every chunk from adapter None"):

@@ -26,7 +26,13 @@ from clients.runner.seeds import MAX_EXPERIMENT_SEEDS, SeedPlan, demo_assignment
 def _all_seeds(seeds: int, counts=FULL_COUNTS, per: int = 50) -> dict[str, set[int]]:
     """Every env seed of a run with `seeds` experiment seeds, grouped by purpose (`per` episodes each,
     beyond any preset's counts)."""
-    groups: dict[str, set[int]] = {"source_demo": set(), "target_demo": set(), "attempt": set(), "probe": set(), "eval": set()}
+    groups: dict[str, set[int]] = {
+        "source_demo": set(),
+        "target_demo": set(),
+        "attempt": set(),
+        "probe": set(),
+        "eval": set(),
+    }
     for experiment_seed in range(seeds):
         plan = SeedPlan(experiment_seed)
         for task_index, episode in itertools.product(range(len(TASKS)), range(per)):
@@ -64,7 +70,9 @@ def test_models_of_one_seed_share_evaluation_layouts_and_seeds_differ() -> None:
     assert SeedPlan(0).source_demo(1, 0) == SeedPlan(4).source_demo(1, 0)
 
 
-@pytest.mark.parametrize(("args", "match"), [((MAX_EXPERIMENT_SEEDS,), "experiment seed"), ((-1,), "experiment seed")])
+@pytest.mark.parametrize(
+    ("args", "match"), [((MAX_EXPERIMENT_SEEDS,), "experiment seed"), ((-1,), "experiment seed")]
+)
 def test_seed_plan_refuses_out_of_range_experiment_seeds(args: tuple[int], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         SeedPlan(*args)
@@ -108,8 +116,13 @@ def test_sweep_models_map_to_full_with_the_override() -> None:
 
 @pytest.mark.parametrize(
     ("changes", "match"),
-    [({"tasks": ("fly",)}, "tasks"), ({"methods": ("magic",)}, "methods"), ({"seeds": 0}, "seeds"),
-     ({"sweep": "lr"}, "sweep"), ({"replan_every": 0}, "replan_every")],
+    [
+        ({"tasks": ("fly",)}, "tasks"),
+        ({"methods": ("magic",)}, "methods"),
+        ({"seeds": 0}, "seeds"),
+        ({"sweep": "lr"}, "sweep"),
+        ({"replan_every": 0}, "replan_every"),
+    ],
 )
 def test_config_refuses_bad_values(changes: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):

@@ -48,8 +48,15 @@ def test_summary_reports_mean_and_standard_error_over_seeds(results: dict[str, A
 
 def test_markdown_has_every_section(results: dict[str, Any]) -> None:
     text = render_markdown(results, ["learning_curve.png"])
-    for heading in ("## Physical-robot-style table", "## Per-method summary", "## Adaptation",
-                    "## Retrieval quality", "## Storage", "## Protocol", "![learning_curve](learning_curve.png)"):
+    for heading in (
+        "## Physical-robot-style table",
+        "## Per-method summary",
+        "## Adaptation",
+        "## Retrieval quality",
+        "## Storage",
+        "## Protocol",
+        "![learning_curve](learning_curve.png)",
+    ):
         assert heading in text
     assert "expres experiment --seeds 2" in text
     assert "2 min 05 s" in text
@@ -91,11 +98,15 @@ def test_report_of_empty_results_does_not_crash(tmp_path: Path) -> None:
 def test_learning_curve_is_cumulative_rate_smoothed(results: dict[str, Any]) -> None:
     mean, se = stats.learning_curve(results, "full", window=1)
     # seed 0, curve order: episode-major over tasks, in-distribution then OOD (12 rollouts)
-    seed0 = [r for r in results["rollouts"] if r["seed"] == 0 and r["model"] == "full" and r["split"] != "source"]
+    seed0 = [
+        r for r in results["rollouts"] if r["seed"] == 0 and r["model"] == "full" and r["split"] != "source"
+    ]
     ordered = [float(r["success"]) for r in stats.curve_order(seed0)]
     expected0 = np.cumsum(ordered) / np.arange(1, 13)
     assert mean.shape == (12,) and se.shape == (12,)
-    seed1 = [r for r in results["rollouts"] if r["seed"] == 1 and r["model"] == "full" and r["split"] != "source"]
+    seed1 = [
+        r for r in results["rollouts"] if r["seed"] == 1 and r["model"] == "full" and r["split"] != "source"
+    ]
     expected1 = np.cumsum([float(r["success"]) for r in stats.curve_order(seed1)]) / np.arange(1, 13)
     np.testing.assert_allclose(mean, (expected0 + expected1) / 2)
 

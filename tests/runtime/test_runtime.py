@@ -25,7 +25,10 @@ class CounterEnv:
         image = np.full((4, 4, 3), self.t, dtype=np.uint8)
         success = self.success_at is not None and self.t >= self.success_at
         info = {
-            "instruction": "count", "task": "counting", "domain": "fake", "success": success,
+            "instruction": "count",
+            "task": "counting",
+            "domain": "fake",
+            "success": success,
             "expert_action": np.full(7, self.t * 0.01, dtype=np.float32),
         }
         return {"image": image, "state": np.array([self.t], np.float32)}, info
@@ -114,7 +117,9 @@ def test_store_false_sends_no_episode_id_and_reports_nothing() -> None:
 
 def test_records_expert_labels_of_each_executed_step_and_frames() -> None:
     env, policy = CounterEnv(t_max=6), ChunkPolicy()
-    record = RobotRuntime(policy, replan_every=4).run_episode(env, "ep", record_expert=True, record_frames=True)
+    record = RobotRuntime(policy, replan_every=4).run_episode(
+        env, "ep", record_expert=True, record_frames=True
+    )
     assert record.expert_actions is not None
     np.testing.assert_allclose(record.expert_actions[:, 0], [0.0, 0.01, 0.02, 0.03, 0.04, 0.05], atol=1e-7)
     assert record.frames is not None and len(record.frames) == 7  # every observation, the final one too
@@ -136,7 +141,9 @@ def test_max_steps_cuts_the_episode() -> None:
 
 
 def test_adapter_ids_are_recorded_per_query() -> None:
-    record = RobotRuntime(ChunkPolicy(adapter_id="ad-1"), replan_every=4).run_episode(CounterEnv(t_max=8), "ep")
+    record = RobotRuntime(ChunkPolicy(adapter_id="ad-1"), replan_every=4).run_episode(
+        CounterEnv(t_max=8), "ep"
+    )
     assert record.adapter_ids == ["ad-1", "ad-1"]
     assert record.summary()["adapter_ids"] == ["ad-1"]
 

@@ -38,7 +38,13 @@ def memory(memory_test_client: TestClient) -> MemoryClient:
 
 
 def store_episodes(
-    memory: MemoryClient, policy: EmbeddedPolicy, successes: int, failures: int, steps: int = 3, seed: int = 0, task: str = "cube"
+    memory: MemoryClient,
+    policy: EmbeddedPolicy,
+    successes: int,
+    failures: int,
+    steps: int = 3,
+    seed: int = 0,
+    task: str = "cube",
 ) -> list[str]:
     """Episodes of `steps` experiences each, embeddings clustered per episode; returns their ids."""
     rng = np.random.default_rng(seed)

@@ -13,7 +13,9 @@ from tests.trainer.conftest import FAST, RecordingReporter, store_episodes
 
 
 def queued(memory, method="full", **overrides):
-    job = memory.create_job(JobCreate.model_validate({"spec": {"method": method, "overrides": {**FAST, **overrides}}}))
+    job = memory.create_job(
+        JobCreate.model_validate({"spec": {"method": method, "overrides": {**FAST, **overrides}}})
+    )
     claimed = memory.claim_job("w", lease_s=60)
     assert claimed is not None and claimed.id == job.id
     return claimed
@@ -83,7 +85,9 @@ def test_ablation_switches(memory, policy, reporter, tmp_path, method, retrieval
 
 def test_training_uses_only_the_selected_episodes(memory, policy, reporter, tmp_path):
     episodes = store_episodes(memory, policy, successes=2, failures=1)
-    job = memory.create_job(JobCreate.model_validate({"spec": {"episode_ids": episodes[:1], "overrides": FAST}}))
+    job = memory.create_job(
+        JobCreate.model_validate({"spec": {"episode_ids": episodes[:1], "overrides": FAST}})
+    )
     claimed = memory.claim_job("w")
     run_job(policy, memory, claimed, reporter, tmp_path)
     assert reporter.values["anchors"] == 3 and job.id == claimed.id

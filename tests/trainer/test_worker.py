@@ -31,7 +31,9 @@ def wait_for(condition: Callable[[], bool], timeout: float = 120.0) -> None:
 
 @pytest.fixture
 def trainer(memory_test_client, policy, tmp_path):
-    settings = TrainerSettings(data_dir=tmp_path / "trainer", worker_id="w-test", lease_s=10, heartbeat_s=0.2, poll_s=0.05)
+    settings = TrainerSettings(
+        data_dir=tmp_path / "trainer", worker_id="w-test", lease_s=10, heartbeat_s=0.2, poll_s=0.05
+    )
     app = create_app(
         settings,
         policy=policy,
@@ -58,7 +60,9 @@ def test_worker_runs_a_job_to_completion(trainer, memory, policy):
 
 def test_cancel_is_honoured_mid_job(trainer, memory, policy):
     store_episodes(memory, policy, successes=4, failures=2)
-    job = memory.create_job(JobCreate.model_validate({"spec": {"overrides": {"epochs": 200, "grad_accumulation": 1}}}))
+    job = memory.create_job(
+        JobCreate.model_validate({"spec": {"overrides": {"epochs": 200, "grad_accumulation": 1}}})
+    )
     wait_for(lambda: memory.get_job(job.id).progress.step > 0)
     memory.cancel_job(job.id)
     wait_for(lambda: trainer.get("/v1/worker").json()["state"] == "idle")

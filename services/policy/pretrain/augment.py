@@ -47,7 +47,9 @@ def _geometric(x: torch.Tensor, config: AugmentConfig, generator: torch.Generato
     scale = 1.0 + _uniform((b,), -config.scale, config.scale, generator)
     shift = _uniform((b, 2), -config.shift, config.shift, generator) * 2  # grid units span 2
     cos, sin = torch.cos(angle) / scale, torch.sin(angle) / scale
-    theta = torch.stack([torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1)
+    theta = torch.stack(
+        [torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1
+    )
     grid = F.affine_grid(theta.to(x.dtype), list(x.shape), align_corners=False)
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 

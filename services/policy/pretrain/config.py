@@ -51,7 +51,13 @@ class PretrainConfig:
         for name in ("batch_size", "frozen_batch_size", "workers", "eval_episodes", "execute_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("steps", "frozen_steps", "clean_episodes_per_task", "noisy_episodes_per_task", "dagger_rounds"):
+        for name in (
+            "steps",
+            "frozen_steps",
+            "clean_episodes_per_task",
+            "noisy_episodes_per_task",
+            "dagger_rounds",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.clean_episodes_per_task + self.noisy_episodes_per_task < 1:
@@ -71,7 +77,9 @@ def tiny_pretrain_config(**overrides: Any) -> PretrainConfig:
     from services.policy.config import ActionConfig, EncoderConfig, TrunkConfig
 
     architecture = PolicyConfig(
-        encoder=EncoderConfig(image_size=32, channels=(8, 16), semantic_dim=24, spatial_dim=8, keypoint_stage=0),
+        encoder=EncoderConfig(
+            image_size=32, channels=(8, 16), semantic_dim=24, spatial_dim=8, keypoint_stage=0
+        ),
         trunk=TrunkConfig(d_model=32, n_layers=1, n_heads=2, mlp_ratio=2, embedding_tokens=1, hidden_dim=16),
         action=ActionConfig(chunk_size=4, n_bins=32),
     )

@@ -57,7 +57,9 @@ class FrameDataset:
             object_mask=self.object_mask,
             task_index=self.task_index,
             episode_index=self.episode_index,
-            meta=np.array(repr({"tasks": self.tasks, "instructions": self.instructions, "episodes": self.episodes})),
+            meta=np.array(
+                repr({"tasks": self.tasks, "instructions": self.instructions, "episodes": self.episodes})
+            ),
         )
 
     @classmethod
@@ -130,7 +132,11 @@ def _run_job(args: tuple[EpisodeJob, int, int]) -> dict[str, Any]:
         _worker_envs[key] = make_env(task=job.task, domain=job.domain, image_size=CAMERA_SIZE)
     env = _worker_envs[key]
     driver = _receding_horizon_driver(job) if job.policy_dir else None
-    episode = run_episode(env, job.seed, noise=job.noise) if driver is None else run_episode(env, job.seed, policy=driver)
+    episode = (
+        run_episode(env, job.seed, noise=job.noise)
+        if driver is None
+        else run_episode(env, job.seed, policy=driver)
+    )
     images = np.stack(episode.images[:-1])
     with torch.inference_mode():
         frames = resize_images(torch.from_numpy(images), encoder_size).numpy()
@@ -153,7 +159,9 @@ def _run_job(args: tuple[EpisodeJob, int, int]) -> dict[str, Any]:
     }
 
 
-def _receding_horizon_driver(job: EpisodeJob) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
+def _receding_horizon_driver(
+    job: EpisodeJob,
+) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
     """A callable for run_episode that queries the policy every `execute_steps` steps."""
     from services.policy.embedded import load_policy
 
@@ -166,7 +174,9 @@ def _receding_horizon_driver(job: EpisodeJob) -> Callable[[dict[str, np.ndarray]
 
     def drive(obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         if not queue:
-            chunk = policy.infer({"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]})
+            chunk = policy.infer(
+                {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
+            )
             queue.extend(chunk[: job.execute_steps])
         return queue.pop(0)
 
@@ -219,7 +229,9 @@ def _flatten(results: Iterable[dict[str, Any]], tasks: list[str]) -> FrameDatase
         object_mask=np.concatenate(
             [_pad_objects(np.ones(r["objects"].shape[:2], dtype=bool), n_max) for r in results]
         ),
-        task_index=np.concatenate([np.full(n, tasks.index(r["meta"]["task"])) for r, n in zip(results, lengths, strict=True)]),
+        task_index=np.concatenate(
+            [np.full(n, tasks.index(r["meta"]["task"])) for r, n in zip(results, lengths, strict=True)]
+        ),
         episode_index=np.concatenate([np.full(n, i) for i, n in enumerate(lengths)]),
         tasks=tasks,
         instructions=instructions,

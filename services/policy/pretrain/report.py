@@ -55,6 +55,15 @@ def write_report(out_dir: Path, report: dict[str, Any]) -> None:
     ]
     for e in evaluations:
         cells = "".join(f" {100 * e['per_task'][t]:.0f}% |" for t in tasks)
-        lines.append(f"| {e['label']} | {e['train_wall_s'] / 60:.1f} | {100 * e['success_rate']:.0f}% |{cells}")
-    lines += ["", *[f"- {note}" for note in report["notes"]], "", "![loss](loss_curve.png)", "![success](success_vs_time.png)", ""]
+        lines.append(
+            f"| {e['label']} | {e['train_wall_s'] / 60:.1f} | {100 * e['success_rate']:.0f}% |{cells}"
+        )
+    lines += [
+        "",
+        *[f"- {note}" for note in report["notes"]],
+        "",
+        "![loss](loss_curve.png)",
+        "![success](success_vs_time.png)",
+        "",
+    ]
     (out_dir / "report.md").write_text("\n".join(lines))

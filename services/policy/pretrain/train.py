@@ -80,12 +80,15 @@ def episode_jobs(config: PretrainConfig, tasks: list[str]) -> list[EpisodeJob]:
         jobs += [EpisodeJob(task, config.domain, seed) for seed in range(config.clean_episodes_per_task)]
         start = config.clean_episodes_per_task
         jobs += [
-            EpisodeJob(task, config.domain, start + i, noise=config.noise) for i in range(config.noisy_episodes_per_task)
+            EpisodeJob(task, config.domain, start + i, noise=config.noise)
+            for i in range(config.noisy_episodes_per_task)
         ]
     return jobs
 
 
-def prepare(dataset: FrameDataset, architecture: PolicyConfig, action_space: ActionSpace | None = None) -> PreparedData:
+def prepare(
+    dataset: FrameDataset, architecture: PolicyConfig, action_space: ActionSpace | None = None
+) -> PreparedData:
     """Fit the statistics (unless given: DAgger rounds keep the first round's) and build the targets."""
     if action_space is None:
         per_step = dataset.chunks[:, 0, :]
@@ -114,7 +117,9 @@ def prepare(dataset: FrameDataset, architecture: PolicyConfig, action_space: Act
 
 
 class Pretrainer:
-    def __init__(self, config: PretrainConfig, out_dir: Path, progress: Callable[[str, int, int], None] | None = None):
+    def __init__(
+        self, config: PretrainConfig, out_dir: Path, progress: Callable[[str, int, int], None] | None = None
+    ):
         self.config = config.validate()
         self.out_dir = Path(out_dir)
         self.progress = progress or (lambda stage, done, total: None)
@@ -135,12 +140,17 @@ class Pretrainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         if demonstrations is not None:
             dataset = FrameDataset.load(demonstrations)
-            if dataset.tasks != tasks or dataset.frames.shape[-1] != self.config.architecture.encoder.image_size:
+            if (
+                dataset.tasks != tasks
+                or dataset.frames.shape[-1] != self.config.architecture.encoder.image_size
+            ):
                 raise ValueError(
                     f"{demonstrations} holds tasks {dataset.tasks} at {dataset.frames.shape[-1]} px; this run needs "
                     f"{tasks} at {self.config.architecture.encoder.image_size} px"
                 )
-            self.log.notes.append(f"reused {demonstrations}: {len(dataset.episodes)} episodes, {len(dataset)} frames")
+            self.log.notes.append(
+                f"reused {demonstrations}: {len(dataset.episodes)} episodes, {len(dataset)} frames"
+            )
         else:
             dataset = self._collect(episode_jobs(self.config, tasks), "collect")
             dataset.save(self.out_dir / "demonstrations.npz")
@@ -158,15 +168,24 @@ class Pretrainer:
             model = VLAModel(architecture)
             data = prepare(dataset, architecture)
         aux = ObjectPositionHead(architecture.encoder.embed_dim, dataset.objects.shape[1])
-        self.train_end_to_end(model, aux, data, self.config.steps, "stage_a", minutes=self.config.stage_a_minutes)
+        self.train_end_to_end(
+            model, aux, data, self.config.steps, "stage_a", minutes=self.config.stage_a_minutes
+        )
         self.train_frozen(model, data, "stage_b", minutes=self.config.stage_b_minutes)
         for round_index in range(self.config.dagger_rounds):
             dagger = self._dagger_data(round_index)
             data = prepare(FrameDataset.concatenate([data.dataset, dagger]), architecture, data.action_space)
             self.train_end_to_end(
-                model, aux, data, self.config.dagger_steps, f"dagger_{round_index + 1}", minutes=self.config.dagger_minutes
+                model,
+                aux,
+                data,
+                self.config.dagger_steps,
+                f"dagger_{round_index + 1}",
+                minutes=self.config.dagger_minutes,
             )
-            self.train_frozen(model, data, f"dagger_{round_index + 1}_frozen", minutes=self.config.stage_b_minutes)
+            self.train_frozen(
+                model, data, f"dagger_{round_index + 1}_frozen", minutes=self.config.stage_b_minutes
+            )
         return self._finish()
 
     def _collect(self, jobs: list[EpisodeJob], stage: str) -> FrameDataset:
@@ -203,7 +222,11 @@ class Pretrainer:
                 break
             _set_lr(optimizer, config.learning_rate, step, clock.fraction(step), config.warmup_steps)
             index = torch.from_numpy(self.rng.integers(0, n, size=config.batch_size))
-            pixels = augment(to_unit_float(torch.from_numpy(data.dataset.frames[index.numpy()])), config.augment, self.generator)
+            pixels = augment(
+                to_unit_float(torch.from_numpy(data.dataset.frames[index.numpy()])),
+                config.augment,
+                self.generator,
+            )
             embeddings = model.encoder(pixels)
             logits, _ = model.trunk(*self._trunk_inputs(data, index, embeddings))
             bc = bc_loss(logits, data.target_bins[index])
@@ -234,7 +257,12 @@ class Pretrainer:
 
     # --- stage B: frozen encoder, cached embeddings ----------------------------------------------------
     def train_frozen(
-        self, model: VLAModel, data: PreparedData, stage: str, evaluate: bool = True, minutes: float | None = None
+        self,
+        model: VLAModel,
+        data: PreparedData,
+        stage: str,
+        evaluate: bool = True,
+        minutes: float | None = None,
     ) -> None:
         config = self.config
         if config.frozen_steps == 0 or self._out_of_time(stage, 0):
@@ -243,7 +271,9 @@ class Pretrainer:
         cache = self._embedding_cache(model, data)
         copies = cache.shape[0] // len(data.dataset)
         trunk = model.trunk.train()
-        optimizer = torch.optim.AdamW(trunk.parameters(), lr=config.frozen_learning_rate, weight_decay=config.weight_decay)
+        optimizer = torch.optim.AdamW(
+            trunk.parameters(), lr=config.frozen_learning_rate, weight_decay=config.weight_decay
+        )
         n = len(data.dataset)
         clock = StageClock(config.frozen_steps, minutes)
         for step in range(config.frozen_steps):
@@ -287,14 +317,22 @@ class Pretrainer:
         first_seed = self.config.clean_episodes_per_task + self.config.noisy_episodes_per_task
         first_seed += round_index * self.config.dagger_episodes_per_task
         jobs = [
-            EpisodeJob(task, self.config.domain, first_seed + i, policy_dir=str(self.best["path"]), execute_steps=self.config.execute_steps)
+            EpisodeJob(
+                task,
+                self.config.domain,
+                first_seed + i,
+                policy_dir=str(self.best["path"]),
+                execute_steps=self.config.execute_steps,
+            )
             for task in self.tasks
             for i in range(self.config.dagger_episodes_per_task)
         ]
         return self._collect(jobs, f"dagger_{round_index + 1}_collect")
 
     # --- bookkeeping ---------------------------------------------------------------------------------
-    def _record(self, stage: str, step: int, loss: torch.Tensor, bc: torch.Tensor, aux: torch.Tensor | None) -> None:
+    def _record(
+        self, stage: str, step: int, loss: torch.Tensor, bc: torch.Tensor, aux: torch.Tensor | None
+    ) -> None:
         if step % 25 == 0:
             self.log.losses.append(
                 {
@@ -321,7 +359,9 @@ class Pretrainer:
         path = self.out_dir / "checkpoints" / label.replace("@", "_")
         snapshot = copy.deepcopy(model).eval()
         provenance = self._provenance(label)
-        checkpoint = save_checkpoint(path, snapshot, data.action_space, provenance, self.config.execute_steps, _state_layout())
+        checkpoint = save_checkpoint(
+            path, snapshot, data.action_space, provenance, self.config.execute_steps, _state_layout()
+        )
         model.train()
         train_wall = self.log.wall()
         summary = evaluate(

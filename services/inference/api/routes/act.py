@@ -58,7 +58,9 @@ def _openvla_payload(body: bytes) -> tuple[dict[str, Any], bool]:
     except (ValueError, TypeError, KeyError) as exc:
         raise InvalidInputError("body", f"not a JSON (json_numpy) object: {exc}") from exc
     if not isinstance(payload, dict):
-        raise InvalidInputError("body", f"expected an object with image and instruction, got {type(payload).__name__}")
+        raise InvalidInputError(
+            "body", f"expected an object with image and instruction, got {type(payload).__name__}"
+        )
     double_encoded = "encoded" in payload
     if double_encoded:
         if len(payload) != 1:

@@ -19,14 +19,18 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "des
     status_code=202,
     response_model=AdaptationJob,
     summary="Queue an adaptation; a trainer worker runs it. Poll GET /v1/adaptations/{id}.",
-    responses={409: {"model": ErrorResponse, "description": "`exclusive` and another job is queued or running."}},
+    responses={
+        409: {"model": ErrorResponse, "description": "`exclusive` and another job is queued or running."}
+    },
 )
 async def create_adaptation(request: AdaptationRequest, service: Service) -> AdaptationJob:
     return await service.create_adaptation(request)
 
 
 @router.get("/v1/adaptations", response_model=AdaptationList, summary="Adaptation jobs, newest first.")
-async def list_adaptations(service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> AdaptationList:
+async def list_adaptations(
+    service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50
+) -> AdaptationList:
     return await service.adaptations(limit)
 
 

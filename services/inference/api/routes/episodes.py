@@ -19,7 +19,10 @@ from services.inference.api.deps import Service
 router = APIRouter(tags=["experiences"])
 
 WRITE_ERRORS: dict[int | str, dict[str, object]] = {
-    503: {"model": ErrorResponse, "description": "Memory service unreachable: nothing stored, retry after Retry-After."},
+    503: {
+        "model": ErrorResponse,
+        "description": "Memory service unreachable: nothing stored, retry after Retry-After.",
+    },
 }
 
 
@@ -45,7 +48,10 @@ async def report_outcome(
     status_code=201,
     response_model=DemonstrationResponse,
     summary="An expert demonstration -> encoded and stored as successes with source `demonstration`.",
-    responses={409: {"model": ErrorResponse, "description": "The episode id is already stored."}, **WRITE_ERRORS},
+    responses={
+        409: {"model": ErrorResponse, "description": "The episode id is already stored."},
+        **WRITE_ERRORS,
+    },
 )
 async def add_demonstration(request: DemonstrationRequest, service: Service) -> DemonstrationResponse:
     return await service.demonstration(request)
