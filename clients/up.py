@@ -62,15 +62,16 @@ def run_up(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         env["EXPRES_CHECKPOINT"] = str(args.checkpoint)
     stack = Stack(services, env, args.startup_timeout)
-    previous = signal.signal(signal.SIGTERM, lambda *_: stack.request_stop())
+    # Both signals stop the stack, also where a shell started `expres up` with SIGINT ignored.
+    previous = {
+        sig: signal.signal(sig, lambda *_: stack.request_stop()) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
     try:
         return stack.run()
-    except KeyboardInterrupt:
-        print("[up] interrupted, stopping", flush=True)
-        return 0
     finally:
         stack.stop_all()
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class Stack:
@@ -97,6 +98,7 @@ class Stack:
                 if code is not None:
                     print(f"[up] {service.name} exited with code {code}; stopping the others", flush=True)
                     return code or 1
+        print("[up] stopping", flush=True)
         return 0
 
     def _start(self, service: ChildService) -> None:
@@ -130,7 +132,8 @@ class Stack:
             if is_healthy(service.url):
                 return True
             time.sleep(0.25)
-        print(f"[up] {service.name} not healthy after {self.startup_timeout:.0f} s", flush=True)
+        if not self._stop.is_set():
+            print(f"[up] {service.name} not healthy after {self.startup_timeout:.0f} s", flush=True)
         return False
 
     def stop_all(self) -> None:

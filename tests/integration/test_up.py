@@ -55,8 +55,14 @@ class UpProcess:
             str(self.ports["trainer"]),
         ]
         env = {**os.environ, "EXPRES_AUTO_ADAPT": "false", "PYTHONUNBUFFERED": "1"}
+        # A shell starts background jobs with SIGINT ignored; `expres up` must still stop on it.
         self.process = subprocess.Popen(
-            command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            command,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
         )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
