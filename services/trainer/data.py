@@ -72,6 +72,9 @@ def training_batches(
         return [TrainingBatch(anchor=record(e)) for e in data.anchors if e.success]
     knobs = config.knobs
     held = sorted({e.episode_id for e in data.held_out})
+    # -E draws only from "this cycle's data": the cycle the job's own episodes were stored in, which is
+    # not the store's counter when other adaptations ran since (every job advances it).
+    data_cycle = max((e.cycle for e in data.anchors), default=cycle)
     batches: list[TrainingBatch] = []
     for start in range(0, len(data.anchors), MAX_ANCHORS_PER_REQUEST):
         chunk = data.anchors[start : start + MAX_ANCHORS_PER_REQUEST]
@@ -84,7 +87,7 @@ def training_batches(
                 k=knobs.k,
                 retrieval=config.retrieval,
                 replay=config.replay,
-                replay_cycle=cycle,
+                replay_cycle=data_cycle,
                 exclude_same_episode=knobs.exclude_same_episode,
                 filters=RetrievalFilters(exclude_episode_ids=held),
                 seed=config.adaptation.seed + start,

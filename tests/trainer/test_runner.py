@@ -83,6 +83,24 @@ def test_ablation_switches(memory, policy, reporter, tmp_path, method, retrieval
     assert outcome.metrics["method"] == method
 
 
+def test_no_replay_draws_from_the_cycle_of_the_jobs_own_data(memory, policy, reporter, tmp_path):
+    # As in an ablation study: the data is stored once, then other adaptations advance the counter.
+    episodes = store_episodes(memory, policy, successes=3, failures=2)
+    memory.advance_cycle()
+    memory.advance_cycle()
+    spy = SpyMemory(memory)
+    job = memory.create_job(
+        JobCreate.model_validate(
+            {"spec": {"method": "no_replay", "episode_ids": episodes, "overrides": FAST}}
+        )
+    )
+    outcome = run_job(policy, spy, memory.claim_job("w"), reporter, tmp_path)
+    (request,) = spy.batch_requests
+    assert request.replay is False and request.replay_cycle == 0
+    assert outcome.metrics["contrastive_batches"] > 0, "the job's failures were retrieved"
+    assert job.id
+
+
 def test_training_uses_only_the_selected_episodes(memory, policy, reporter, tmp_path):
     episodes = store_episodes(memory, policy, successes=2, failures=1)
     job = memory.create_job(
