@@ -152,12 +152,19 @@ class Stack:
                 service.process.wait()
 
 
-def is_healthy(base_url: str, timeout: float = 1.0) -> bool:
+def http_status(url: str, timeout: float = 2.0) -> int | None:
+    """The status a GET of `url` answers, or None when nothing answers."""
     try:
-        with urllib.request.urlopen(f"{base_url}/healthz", timeout=timeout) as response:
-            return response.status == 200
+        with urllib.request.urlopen(url, timeout=timeout) as response:
+            return int(response.status)
+    except urllib.error.HTTPError as exc:
+        return int(exc.code)
     except (urllib.error.URLError, ConnectionError, TimeoutError, OSError):
-        return False
+        return None
+
+
+def is_healthy(base_url: str, timeout: float = 1.0) -> bool:
+    return http_status(f"{base_url}/healthz", timeout=timeout) == 200
 
 
 def _stream_with_prefix(service: ChildService) -> None:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from services.inference.local_stack import free_port, http_status
+from clients.up import http_status
+from services.inference.local_stack import free_port
 
 pytestmark = pytest.mark.integration
 
