@@ -6,15 +6,14 @@ before anything is decompressed, so a small file that inflates to gigabytes neve
 
 from __future__ import annotations
 
-import binascii
 import io
-from base64 import b64decode
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from schemas.inference import ImageField, ImageIn
 from services.common import InvalidInputError
+from services.common.encoding import decode_base64
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SIGNATURE = b"\xff\xd8\xff"
@@ -23,7 +22,7 @@ JPEG_SIGNATURE = b"\xff\xd8\xff"
 def decode_image(image: ImageField, field: str, max_pixels: int, size: int) -> np.ndarray:
     """The frame as uint8 (size, size, 3): decoded, converted to RGB, resized when it has another size."""
     spec = image if isinstance(image, ImageIn) else ImageIn.model_validate({"data": image})
-    payload = _base64(spec.data, field)
+    payload = decode_base64(spec.data, field, pad=True)
     if spec.format == "raw":
         assert spec.shape is not None  # ImageIn's validator guarantees it
         pixels = _raw(payload, spec.shape, field, max_pixels)
@@ -58,14 +57,6 @@ def check_pixels(pixels: np.ndarray, field: str, max_pixels: int) -> np.ndarray:
         raise InvalidInputError(field, f"expected shape (H, W, 3), got {tuple(pixels.shape)}")
     _check_size(pixels.shape[0], pixels.shape[1], field, max_pixels)
     return pixels
-
-
-def _base64(data: str, field: str) -> bytes:
-    padded = data + "=" * (-len(data) % 4)
-    try:
-        return b64decode(padded, validate=True)
-    except (binascii.Error, ValueError) as exc:
-        raise InvalidInputError(field, f"not valid base64 ({exc})") from exc
 
 
 def _raw(payload: bytes, shape: list[int], field: str, max_pixels: int) -> np.ndarray:

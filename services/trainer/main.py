@@ -6,12 +6,13 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Mapping
 from contextlib import asynccontextmanager
 
-from fastapi import APIRouter, FastAPI, Request
+from fastapi import FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
 from clients.sdk import MemoryClient
 from schemas.inference import AdaptationProgress, TrainerStatus
 from services.common import UnavailableError, create_service_app
+from services.common.routing import api_router
 from services.policy.embedded import EmbeddedPolicy
 from services.trainer.config import TrainerSettings
 from services.trainer.worker import TrainerWorker
@@ -24,7 +25,7 @@ on stored embeddings (fresh LoRA, retrieval-augmented batches, L_BC + 0.3 L_THCL
 against forgetting on held-out successes, publishes it to the adapter registry and advances the cycle.
 """
 
-router = APIRouter(tags=["worker"])
+router = api_router(tags=["worker"])
 
 
 @router.get("/v1/worker", response_model=TrainerStatus, summary="What the worker is doing.")

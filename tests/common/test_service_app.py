@@ -6,13 +6,13 @@ import json
 import logging
 
 import pytest
-from fastapi import APIRouter
 from fastapi.testclient import TestClient
 from pydantic import BaseModel, Field
 
 from services.common.app import create_service_app
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, UnavailableError
 from services.common.logs import JsonFormatter
+from services.common.routing import api_router
 from services.common.settings import ServiceSettings
 
 
@@ -21,7 +21,7 @@ class Item(BaseModel):
     values: list[float] = Field(min_length=2)
 
 
-router = APIRouter()
+router = api_router()  # the routers of every service are made this way
 
 
 @router.post("/v1/items")
@@ -67,6 +67,24 @@ def test_validation_error_names_the_field():
     assert "values" in body["detail"]
     assert body["errors"][0]["field"] == "values"
     assert body["request_id"] == response.headers["x-request-id"]
+
+
+@pytest.mark.parametrize(
+    "body",
+    [b'{"name": "a", "values": [1.0, 2.0', b"not json at all", b'{"name": "a", "values": [1, 2]} trailing'],
+)
+def test_malformed_json_is_a_422_like_fastapi_answers(body):
+    response = make_client().post("/v1/items", content=body, headers={"content-type": "application/json"})
+    assert response.status_code == 422
+    assert response.json()["errors"][0]["type"] == "json_invalid"
+
+
+def test_json_bodies_keep_the_standard_semantics():
+    client = make_client()
+    payload = '{"name": "caf\\u00e9 \\ud83e\\udd16", "values": [1e-3, -2, 1.5e300], "name": "b"}'
+    response = client.post("/v1/items", content=payload, headers={"content-type": "application/json"})
+    assert response.status_code == 200 and response.json() == {"count": 3}  # duplicate key: last wins
+    assert client.post("/v1/items", json=[1, 2]).status_code == 422  # not an object
 
 
 def test_service_errors_map_to_status_codes():

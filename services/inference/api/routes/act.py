@@ -7,15 +7,16 @@ from typing import Any
 
 import json_numpy
 import numpy as np
-from fastapi import APIRouter, Request
+from fastapi import Request
 from fastapi.responses import Response
 
 from schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
 from services.common import InvalidInputError
+from services.common.routing import api_router
 from services.inference.api.deps import Service
 from services.inference.images import check_pixels
 
-router = APIRouter(tags=["act"])
+router = api_router(tags=["act"])
 
 
 @router.post(

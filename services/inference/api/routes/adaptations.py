@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from schemas.common import ErrorResponse
 from schemas.inference import AdaptationJob, AdaptationList, AdaptationRequest, TriggerState
+from services.common.routing import api_router
 from services.inference.api.deps import Service
 
-router = APIRouter(tags=["adaptations"])
+router = api_router(tags=["adaptations"])
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "description": "Unknown job id."}}
 
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-
 from schemas.common import ErrorResponse
 from schemas.inference import ActivationResponse, AdapterList
+from services.common.routing import api_router
 from services.inference.api.deps import Service
 
-router = APIRouter(prefix="/v1/adapters", tags=["adapters"])
+router = api_router(prefix="/v1/adapters", tags=["adapters"])
 
 
 @router.get("", response_model=AdapterList, summary="Adapters in the registry, with which one serves.")

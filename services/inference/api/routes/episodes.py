@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path
+from fastapi import Path
 
 from schemas.common import ErrorResponse
 from schemas.inference import (
@@ -14,9 +14,10 @@ from schemas.inference import (
     OutcomeRequest,
     OutcomeResponse,
 )
+from services.common.routing import api_router
 from services.inference.api.deps import Service
 
-router = APIRouter(tags=["experiences"])
+router = api_router(tags=["experiences"])
 
 WRITE_ERRORS: dict[int | str, dict[str, object]] = {
     503: {

@@ -3,20 +3,20 @@ activate / deactivate (the active adapter survives a restart)."""
 
 from __future__ import annotations
 
-import base64
-import binascii
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, UploadFile
+from fastapi import File, Form, UploadFile
 from fastapi.responses import FileResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
+from services.common.encoding import decode_base64
 from services.common.exceptions import InvalidInputError
+from services.common.routing import api_router
 from services.memory.api.deps import Adapters
 
-router = APIRouter(prefix="/v1/adapters", tags=["adapters"])
+router = api_router(prefix="/v1/adapters", tags=["adapters"])
 
 
 @router.post(
@@ -25,10 +25,7 @@ router = APIRouter(prefix="/v1/adapters", tags=["adapters"])
 def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
     files: dict[str, bytes] = {}
     for name, encoded in request.files.items():
-        try:
-            files[name] = base64.b64decode(encoded, validate=True)
-        except (binascii.Error, ValueError) as exc:
-            raise InvalidInputError(f"files.{name}", "expected base64-encoded content") from exc
+        files[name] = decode_base64(encoded, f"files.{name}")
     return registry.create(request.metadata, files)
 
 

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-
 from schemas.memory import AdvanceCycleRequest, CycleResponse, StatsResponse
+from services.common.routing import api_router
 from services.memory.api.deps import Store
 
-router = APIRouter(prefix="/v1", tags=["cycles"])
+router = api_router(prefix="/v1", tags=["cycles"])
 
 
 @router.get("/cycles", response_model=CycleResponse, summary="The current adaptation cycle.")

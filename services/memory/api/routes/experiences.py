@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from schemas.common import Page
 from schemas.memory import (
@@ -19,9 +19,10 @@ from schemas.memory import (
     Placement,
     Source,
 )
+from services.common.routing import api_router
 from services.memory.api.deps import Store
 
-router = APIRouter(prefix="/v1/experiences", tags=["experiences"])
+router = api_router(prefix="/v1/experiences", tags=["experiences"])
 
 
 @router.post(

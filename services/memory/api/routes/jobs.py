@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import Query
 
 from schemas.common import Page
 from schemas.jobs import (
@@ -18,9 +18,10 @@ from schemas.jobs import (
     JobCreate,
     JobState,
 )
+from services.common.routing import api_router
 from services.memory.api.deps import Jobs
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = api_router(prefix="/v1/jobs", tags=["jobs"])
 
 
 @router.post("", status_code=201, response_model=Job, summary="Queue an adaptation job.")

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-
 from schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
+from services.common.routing import api_router
 from services.memory.api.deps import Store
 from services.memory.retrieval import build_batches, retrieve
 
-router = APIRouter(prefix="/v1", tags=["retrieval"])
+router = api_router(prefix="/v1", tags=["retrieval"])
 
 
 @router.post(
