@@ -193,8 +193,9 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
     return figures
 
 
-def bench_ivf(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
-    """Clustered data (as frames of episodes are): 1 center per 100 vectors plus noise."""
+def _clustered(dim: int, size: int, queries: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Clustered data (as frames of episodes are): 1 center per 100 vectors plus noise; queries near
+    random centers. Both unit norm, float32."""
     centers = _unit(rng, max(size // 100, 1), dim)
     data = np.empty((size, dim), dtype=np.float32)
     for start in range(0, size, 50_000):
@@ -203,14 +204,40 @@ def bench_ivf(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
             (stop - start, dim), dtype=np.float32
         )
         data[start:stop] = noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
-    queries = centers[rng.integers(0, len(centers), repeats)] + 0.05 * rng.standard_normal(
-        (repeats, dim), dtype=np.float32
+    near = centers[rng.integers(0, len(centers), queries)] + 0.05 * rng.standard_normal(
+        (queries, dim), dtype=np.float32
     )
-    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
-    exact = np.argpartition(-(queries @ data.T), K, axis=1)[:, :K]
-    nlist = int(4 * np.sqrt(size))
+    return data, near / np.linalg.norm(near, axis=1, keepdims=True)
+
+
+def _top_k(data: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    return np.argpartition(-(queries @ data.T), K, axis=1)[:, :K]
+
+
+def _recall(found: np.ndarray, exact: np.ndarray) -> float:
+    hits = sum(len(set(f.tolist()) & set(e.tolist())) for f, e in zip(found, exact, strict=True))
+    return hits / exact.size
+
+
+def bench_float16(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
+    """What `EXPRES_EMBEDDING_DTYPE=float16` costs: exact top-5 over float16-rounded embeddings against
+    the float32 top-5, on clustered data (near neighbours are what rounding could reorder)."""
+    data, queries = _clustered(dim, size, repeats, rng)
+    exact = _top_k(data, queries)
+    rounded = _top_k(data.astype(np.float16).astype(np.float32), queries)
+    return {"N": size, "recall_at_5": _recall(rounded, exact), "bytes_per_embedding": dim * 2}
+
+
+def bench_ivf(
+    dim: int, size: int, repeats: int, rng: np.random.Generator, nlist: int | None = None
+) -> dict[str, Any]:
+    """IVF-Flat latency and recall@5 against exact search on clustered data; `nlist` defaults to
+    4 sqrt(N), trained (as the store does) on a sample of 64 points per cell."""
+    data, queries = _clustered(dim, size, repeats, rng)
+    exact = _top_k(data, queries)
+    nlist = nlist or int(4 * np.sqrt(size))
     index = IvfIndex(dim, nlist=nlist, nprobe=8)
-    index.train_size = size  # train once on everything, as a restart would
+    index.train_size = size  # train once, when everything is in, as a restart would
     started = time.perf_counter()
     metas = [RowMeta("t", "d", "policy", "e", 0)] * size
     index.add(list(range(size)), data, metas)
@@ -219,14 +246,14 @@ def bench_ivf(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
     figures: dict[str, Any] = {"N": size, "nlist": nlist, "build_s": build_s, "by_nprobe": []}
     for nprobe in (8, 16, 32):
         index.nprobe = nprobe
-        samples, hits = [], 0
-        for row, query in enumerate(queries):
+        samples, found = [], []
+        for query in queries:
             began = time.perf_counter()
             _, ids = index.search(query[None, :], K, RowFilter())
             samples.append(time.perf_counter() - began)
-            hits += len(set(ids[0].tolist()) & set(exact[row].tolist()))
+            found.append(ids[0])
         figures["by_nprobe"].append(
-            {"nprobe": nprobe, "recall_at_5": hits / (K * len(queries)), **_percentiles(samples)}
+            {"nprobe": nprobe, "recall_at_5": _recall(np.stack(found), exact), **_percentiles(samples)}
         )
     return figures
 
@@ -255,6 +282,11 @@ def _print_table(results: dict[str, Any]) -> None:
             + " ".join(f"{c['p50_ms']:>7.3f}/{c['p99_ms']:<7.3f}" for c in cells)
             + f" {row['search_over_numpy']:>12.2f} {row['service_start_s']:>8.1f}"
         )
+    for row in results["float16"]:
+        print(
+            f"\nfloat16 storage at N={row['N']}: exact recall@5 {row['recall_at_5']:.4f} against float32, "
+            f"{row['bytes_per_embedding']} bytes per embedding (float32: twice that)"
+        )
     for ivf in results["ivf"]:
         print(
             f"\nIVF-Flat at N={ivf['N']} (nlist {ivf['nlist']}, built in {ivf['build_s']:.0f} s), one query:"
@@ -266,14 +298,28 @@ def _print_table(results: dict[str, Any]) -> None:
             )
 
 
+def parse_sizes(text: str, option: str) -> list[int]:
+    """ "50,10000" -> [50, 10000]; an empty string -> [] (skip); anything else is an error naming option."""
+    try:
+        sizes = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        sizes = [0]
+    if any(size < 1 for size in sizes):
+        raise SystemExit(
+            f"{option}: expected comma-separated positive integers (or '' to skip), got {text!r}"
+        )
+    return sizes
+
+
 def run_benchmark(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
-    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
-    approx = [int(s) for s in args.approx_sizes.split(",") if s.strip()]
+    sizes = parse_sizes(args.sizes, "--sizes")
+    approx = parse_sizes(args.approx_sizes, "--approx-sizes")
     results: dict[str, Any] = {"dim": args.dim, "cpu_count": os.cpu_count()}
     results["insert"] = bench_insert(args.dim, args.inserts, rng)
     results["retrieve"] = [bench_retrieve(args.dim, size, args.queries, rng) for size in sizes]
-    results["ivf"] = [bench_ivf(args.dim, size, args.queries, rng) for size in approx]
+    results["float16"] = [bench_float16(args.dim, size, args.queries, rng) for size in sizes if size >= 1000]
+    results["ivf"] = [bench_ivf(args.dim, size, args.queries, rng, args.ivf_nlist) for size in approx]
     if args.json:
         print(json.dumps(results, indent=2))
     else:

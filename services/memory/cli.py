@@ -47,6 +47,9 @@ def register(tree: CommandTree) -> None:
         default="1000000",
         help="buffer sizes for the IVF index (comma-separated; empty string skips; 10^6 takes minutes)",
     )
+    bench.add_argument(
+        "--ivf-nlist", type=int, default=None, help="IVF cells (default 4 sqrt(N), as FAISS advises)"
+    )
     bench.add_argument("--dim", type=int, default=1024, help="embedding dimension")
     bench.add_argument("--queries", type=int, default=200, help="timed queries per figure")
     bench.add_argument(

@@ -159,40 +159,73 @@ def _anchors(store: ExperienceStore, request: BatchRequest) -> list[_Anchor]:
     return anchors
 
 
-def _draws_for(
+@dataclass
+class _Pool:
+    """What one anchor may draw from in one buffer; `similarities` is None for uniform sampling (-R)."""
+
+    ids: np.ndarray
+    similarities: np.ndarray | None
+    weights: np.ndarray
+    probabilities: np.ndarray
+
+    def draws(self, rng: np.random.Generator, n: int) -> list[_Draw]:
+        return [
+            _Draw(
+                int(self.ids[j]),
+                None if self.similarities is None else float(self.similarities[j]),
+                float(self.weights[j]),
+                float(self.probabilities[j]),
+            )
+            for j in draw(rng, self.probabilities, n)
+        ]
+
+
+def _anchor_filter(request: BatchRequest, anchor: _Anchor, cycle: int | None) -> RowFilter:
+    # With same-episode exclusion a stored anchor leaves with its own episode, so its id need not be
+    # listed: the anchors of one episode then share a filter, and `_pools` one search.
+    own = [anchor.record.id] if anchor.record is not None and not request.exclude_same_episode else []
+    return row_filter(
+        request.filters,
+        cycle=cycle,
+        exclude_ids=own,
+        exclude_episode_ids=[anchor.episode_id] if request.exclude_same_episode else [],
+    )
+
+
+def _pools(
     store: ExperienceStore,
     request: BatchRequest,
     buffer: BufferName,
-    n: int,
-    anchor: _Anchor,
-    rng: np.random.Generator,
-    cycle: int | None,
-) -> list[_Draw]:
-    if n == 0:
-        return []
-    filters = row_filter(
-        request.filters,
-        cycle=cycle,
-        exclude_ids=[anchor.record.id] if anchor.record is not None else [],
-        exclude_episode_ids=[anchor.episode_id] if request.exclude_same_episode else [],
-    )
-    if request.retrieval:
-        found = store.search(buffer, anchor.vector[None, :], request.k, filters)
-        keep = found.ids[0] >= 0
-        ids, similarities = found.ids[0][keep], found.similarities[0][keep]
-        weights = store.weights(found.cycles[0][keep])
-        probabilities = sampling_probabilities(similarities, weights)
-        return [
-            _Draw(int(ids[j]), float(similarities[j]), float(weights[j]), float(probabilities[j]))
-            for j in draw(rng, probabilities, n)
-        ]
-    # Ablation -R: uniform over the whole (filtered) buffer, no similarity, no recency weighting.
-    ids, cycles = store.candidates(buffer, filters)
-    if len(ids) == 0:
-        return []
-    weights = store.weights(cycles)
-    uniform = np.full(len(ids), 1.0 / len(ids))
-    return [_Draw(int(ids[j]), None, float(weights[j]), float(uniform[j])) for j in draw(rng, uniform, n)]
+    anchors: list[_Anchor],
+    filters: list[RowFilter],
+) -> list[_Pool]:
+    """One pool per anchor; anchors with the same filter are searched together as one query matrix."""
+    groups: dict[RowFilter, list[int]] = {}
+    for position, anchor_filter in enumerate(filters):
+        groups.setdefault(anchor_filter, []).append(position)
+    pools: list[_Pool | None] = [None] * len(anchors)
+    for anchor_filter, members in groups.items():
+        if request.retrieval:
+            queries = np.stack([anchors[i].vector for i in members])
+            found = store.search(buffer, queries, request.k, anchor_filter)
+            for row, position in enumerate(members):
+                keep = found.ids[row] >= 0
+                similarities = found.similarities[row][keep]
+                weights = store.weights(found.cycles[row][keep])
+                pools[position] = _Pool(
+                    found.ids[row][keep],
+                    similarities,
+                    weights,
+                    sampling_probabilities(similarities, weights),
+                )
+        else:
+            # Ablation -R: uniform over the whole (filtered) buffer, no similarity, no recency weighting.
+            ids, cycles = store.candidates(buffer, anchor_filter)
+            uniform = np.full(len(ids), 1.0 / len(ids)) if len(ids) else np.empty(0)
+            pool = _Pool(ids, None, store.weights(cycles), uniform)
+            for position in members:
+                pools[position] = pool
+    return [pool for pool in pools if pool is not None]
 
 
 def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchResponse:
@@ -205,15 +238,18 @@ def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchRespons
         if request.replay
         else (request.replay_cycle if request.replay_cycle is not None else store.cycle)
     )
+    filters = [_anchor_filter(request, anchor, cycle) for anchor in anchors]
+    wanted = {"success": request.n_success, "failure": request.n_failure}
+    pools = {
+        buffer: _pools(store, request, buffer, anchors, filters) if n else [] for buffer, n in wanted.items()
+    }
     drawn: list[tuple[list[_Draw], list[_Draw]]] = []
-    for position, anchor in enumerate(anchors):
+    for position in range(len(anchors)):
         rng = np.random.default_rng([seed, position])  # per anchor: adding anchors never reshuffles others
-        drawn.append(
-            (
-                _draws_for(store, request, "success", request.n_success, anchor, rng, cycle),
-                _draws_for(store, request, "failure", request.n_failure, anchor, rng, cycle),
-            )
+        successes, failures = (
+            pools[buffer][position].draws(rng, n) if n else [] for buffer, n in wanted.items()
         )
+        drawn.append((successes, failures))
     records = _records(store, [d.experience_id for pair in drawn for group in pair for d in group])
 
     def sampled(group: list[_Draw]) -> list[SampledExperience]:

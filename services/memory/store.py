@@ -37,6 +37,7 @@ from services.memory.rwlock import ReadWriteLock
 from services.memory.vectors import (
     decode_actions,
     decode_embedding,
+    decode_embeddings,
     decode_floats,
     decode_tokens,
     encode_embedding,
@@ -249,13 +250,17 @@ class ExperienceStore:
             raise InvalidInputError("items", "expected at least one experience")
         vectors = unit_embeddings([item.embedding for item in items], self.dim, "items.{index}.embedding")
         dtype = self.settings.embedding_dtype
+        # The index holds what SQLite holds (float16-rounded when so stored), so retrieval gives the
+        # same answers before and after a restart rebuilds the index from the database.
+        blobs = [encode_embedding(vector, dtype) for vector in vectors]
+        vectors = decode_embeddings(blobs, self.dim)
         with self._write_lock:
             encoder_id = self.check_encoder([item.encoder_id for item in items], "items.encoder_id")
             now = time.time()
             rows = [
                 {
                     "encoder_id": encoder_id,
-                    "embedding": encode_embedding(vectors[index], dtype),
+                    "embedding": blobs[index],
                     "instruction": item.instruction,
                     "instruction_tokens": encode_tokens(item.instruction_tokens),
                     "task": item.task,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schemas.memory import BatchRequest, RetrieveRequest
+from schemas.memory import BatchRequest, RetrievalFilters, RetrieveRequest
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from services.memory.retrieval import build_batches, draw, retrieve, sampling_probabilities
 from tests.memory.conftest import DIM, ENCODER, basis
@@ -176,6 +176,47 @@ def test_exclude_same_episode(make_store, make_item):
     )
     batch = build_batches(store, request).batches[0]
     assert {s.record.episode_id for s in batch.successes} == {"b"}
+
+
+@pytest.mark.parametrize("exclude_same_episode", [True, False])
+def test_anchors_searched_together_draw_from_their_own_top_k(make_store, make_item, exclude_same_episode):
+    """Anchors sharing a filter are searched as one matrix; each must still see only its own top-k."""
+    store = make_store(success_capacity=80, failure_capacity=80)
+    rng = np.random.default_rng(3)
+    anchor_ids = []
+    for episode in ("a", "b", "c"):
+        items = [make_item(rng.normal(size=DIM).tolist(), episode_id=episode, step_index=i) for i in range(8)]
+        anchor_ids += store.insert(items).ids[:3]
+    _fill(store, make_item)
+    request = BatchRequest(
+        encoder_id=ENCODER,
+        anchor_ids=anchor_ids,
+        k=6,
+        n_success=4,
+        n_failure=0,
+        seed=1,
+        exclude_same_episode=exclude_same_episode,
+    )
+    batches = build_batches(store, request).batches
+    for anchor_id, batch in zip(anchor_ids, batches, strict=True):
+        anchor = batch.anchor
+        assert anchor is not None and anchor.id == anchor_id
+        filters = RetrievalFilters(
+            exclude_ids=[anchor_id], exclude_episode_ids=[anchor.episode_id] if exclude_same_episode else []
+        )
+        top = (
+            retrieve(
+                store,
+                RetrieveRequest(
+                    queries=[anchor.embedding], encoder_id=ENCODER, k=6, buffers=["success"], filters=filters
+                ),
+            )
+            .results[0]
+            .success.hits
+        )
+        drawn = {s.record.id for s in batch.successes}
+        assert len(batch.successes) == 4 and drawn <= {hit.id for hit in top}
+        assert anchor_id not in drawn
 
 
 def test_batch_errors_name_the_field(make_store, make_item):

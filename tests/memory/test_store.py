@@ -163,6 +163,20 @@ def test_float16_storage_keeps_retrieval(make_store, make_item):
     assert store.stats().embedding_compression_ratio == pytest.approx(224 * 224 * 3 / (DIM * 2))
 
 
+def test_float16_store_answers_the_same_before_and_after_a_restart(make_store, make_item):
+    settings = {"embedding_dtype": "float16", "success_capacity": 50}
+    store = make_store(**settings)
+    rng = np.random.default_rng(4)
+    store.insert([make_item(rng.normal(size=DIM).tolist()) for _ in range(40)])
+    queries = rng.normal(size=(6, DIM)).astype(np.float32)
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+    before = store.search("success", queries, 5, RowFilter())
+    store.close()
+    after = make_store(**settings).search("success", queries, 5, RowFilter())
+    np.testing.assert_array_equal(before.ids, after.ids)
+    np.testing.assert_allclose(before.similarities, after.similarities, rtol=0, atol=1e-6)
+
+
 def test_delete_by_id_and_episode(make_store, make_item):
     store = make_store()
     ids = store.insert([make_item(episode_id="a"), make_item(episode_id="a"), make_item(episode_id="b")]).ids

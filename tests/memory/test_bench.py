@@ -1,0 +1,29 @@
+"""`expres bench memory` pieces on tiny data: the figures are computed, the argument parsing refuses nonsense."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.memory.bench import bench_float16, bench_ivf, parse_sizes
+
+
+def test_sizes_parse_and_refuse_nonsense():
+    assert parse_sizes("50, 10000,", "--sizes") == [50, 10000]
+    assert parse_sizes("", "--approx-sizes") == []
+    for text in ("0", "-5", "1e6", "ten"):
+        with pytest.raises(SystemExit, match="--approx-sizes"):
+            parse_sizes(text, "--approx-sizes")
+
+
+def test_float16_recall_is_measured_against_float32():
+    figures = bench_float16(64, 2000, 20, np.random.default_rng(0))
+    assert figures["N"] == 2000 and figures["bytes_per_embedding"] == 128
+    assert 0.9 <= figures["recall_at_5"] <= 1.0
+
+
+def test_ivf_recall_grows_with_nprobe_and_reaches_exact():
+    figures = bench_ivf(32, 3000, 20, np.random.default_rng(0), nlist=16)
+    recalls = [entry["recall_at_5"] for entry in figures["by_nprobe"]]
+    assert figures["nlist"] == 16 and recalls == sorted(recalls)
+    assert recalls[-1] == pytest.approx(1.0)  # nprobe 32 >= nlist 16: every cell is scanned
