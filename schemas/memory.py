@@ -118,6 +118,11 @@ class Experience(ExperienceLabels):
 
 class InsertExperiencesRequest(StrictModel):
     items: list[ExperienceIn] = Field(min_length=1, max_length=10_000)
+    new_episodes: bool = Field(
+        False,
+        description="Refuse the whole insert (409) if any of its episode ids is already stored, checked "
+        "in the insert's own transaction: an episode is then written once, even by concurrent callers.",
+    )
 
 
 class InsertExperiencesResponse(BaseModel):

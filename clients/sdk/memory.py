@@ -59,9 +59,12 @@ class MemoryClient(SyncClientBase):
     DEFAULT_BASE_URL = MEMORY_URL
 
     # Experiences
-    def insert_experiences(self, items: Sequence[ExperienceItem]) -> InsertExperiencesResponse:
-        """Stores the experiences in one transaction; never retried (a retry could store them twice)."""
-        return self._send(memory_api.insert_experiences(items))
+    def insert_experiences(
+        self, items: Sequence[ExperienceItem], new_episodes: bool = False
+    ) -> InsertExperiencesResponse:
+        """Stores the experiences in one transaction; never retried (a retry could store them twice).
+        `new_episodes`: raise `Conflict` instead if one of their episode ids is stored already."""
+        return self._send(memory_api.insert_experiences(items, new_episodes))
 
     def get_experience(self, experience_id: int, include_embedding: bool = False) -> Experience:
         return self._send(memory_api.get_experience(experience_id, include_embedding))
@@ -195,8 +198,10 @@ class AsyncMemoryClient(AsyncClientBase):
 
     DEFAULT_BASE_URL = MEMORY_URL
 
-    async def insert_experiences(self, items: Sequence[ExperienceItem]) -> InsertExperiencesResponse:
-        return await self._send(memory_api.insert_experiences(items))
+    async def insert_experiences(
+        self, items: Sequence[ExperienceItem], new_episodes: bool = False
+    ) -> InsertExperiencesResponse:
+        return await self._send(memory_api.insert_experiences(items, new_episodes))
 
     async def get_experience(self, experience_id: int, include_embedding: bool = False) -> Experience:
         return await self._send(memory_api.get_experience(experience_id, include_embedding))

@@ -47,8 +47,12 @@ class ExperienceQuery(TypedDict, total=False):
     limit: int
 
 
-def insert_experiences(items: Sequence[ExperienceIn | dict[str, Any]]) -> Call[InsertExperiencesResponse]:
-    body = InsertExperiencesRequest.model_validate({"items": [plain(item) for item in items]})
+def insert_experiences(
+    items: Sequence[ExperienceIn | dict[str, Any]], new_episodes: bool = False
+) -> Call[InsertExperiencesResponse]:
+    body = InsertExperiencesRequest.model_validate(
+        {"items": [plain(item) for item in items], "new_episodes": new_episodes}
+    )
     return Call("POST", "/v1/experiences", parse_as(InsertExperiencesResponse), content=json_body(body))
 
 

@@ -11,17 +11,16 @@ activation or deactivation made elsewhere.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import os
 import shutil
 from datetime import datetime
 from pathlib import Path
-from typing import Any
 
 from schemas.inference import ActivationResponse, AdapterInfo, AdapterList
 from schemas.jobs import Adapter
 from services.common import ConflictError, ServiceError
+from services.common.state_file import read_state, write_state
 from services.inference.engine import PolicyEngine
 from services.inference.memory_link import MemoryLink
 from services.inference.trigger import AdaptationTrigger
@@ -194,10 +193,8 @@ class AdapterManager:
         )
 
     def _read_state(self) -> None:
-        path = self.directory / STATE_FILE
-        try:
-            state: dict[str, Any] = json.loads(path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+        state = read_state(self.directory / STATE_FILE)
+        if state is None:
             return
         self._local_active = state.get("active")
         watermark = state.get("watermark")
@@ -208,7 +205,4 @@ class AdapterManager:
             "active": self._local_active,
             "watermark": self._watermark.isoformat() if self._watermark else None,
         }
-        path = self.directory / STATE_FILE
-        partial = path.with_suffix(".partial")
-        partial.write_text(json.dumps(state))
-        os.replace(partial, path)
+        write_state(self.directory / STATE_FILE, state)

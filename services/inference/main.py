@@ -81,7 +81,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     engine = PolicyEngine(policy, settings.max_batch_size, settings.max_batch_wait_ms / 1000)
     engine.start()
     memory = MemoryLink(client, settings.memory_retry_after_s)
-    trigger = AdaptationTrigger(settings.adapt_window, settings.adapt_threshold, settings.auto_adapt)
+    trigger = AdaptationTrigger(
+        settings.adapt_window,
+        settings.adapt_threshold,
+        settings.auto_adapt,
+        path=settings.inference_dir / "trigger.json",
+    )
     adapter_manager = AdapterManager(engine, memory, settings.inference_dir / "adapters", trigger)
     episode_cache = EpisodeCache(settings.episode_cache_bytes, settings.episode_ttl_s)
     service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)

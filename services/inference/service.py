@@ -27,7 +27,7 @@ from schemas.inference import (
 )
 from schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, Job, JobCreate
 from schemas.memory import ExperienceIn, Source
-from services.common import ConflictError, InvalidInputError, ServiceError
+from services.common import ConflictError, InvalidInputError, NotFoundError, ServiceError
 from services.inference.adapters import AdapterManager
 from services.inference.config import InferenceSettings
 from services.inference.engine import ActItem, PolicyEngine
@@ -132,7 +132,8 @@ class InferenceService:
                 for step in stored
             ]
             answer = await self.memory.call(
-                "store the episode's experiences", self.memory.client.insert_experiences(items)
+                "store the episode's experiences",
+                self.memory.client.insert_experiences(items, new_episodes=True),
             )
         except BaseException:
             self.episodes.abort_outcome(episode_id)
@@ -153,12 +154,6 @@ class InferenceService:
     async def demonstration(self, request: DemonstrationRequest) -> DemonstrationResponse:
         instruction = _instruction(request.instruction, "instruction")
         episode_id = request.episode_id or f"demo-{uuid.uuid4().hex}"
-        if request.episode_id is not None:
-            existing = await self.memory.call(
-                "check the episode id", self.memory.client.list_experiences(episode_id=episode_id, limit=1)
-            )
-            if existing.total:
-                raise ConflictError(f"episode {episode_id!r} is already stored; use a new episode id")
         states = (
             [self._state(s, f"states.{i}") for i, s in enumerate(request.states)] if request.states else None
         )
@@ -184,7 +179,7 @@ class InferenceService:
             for i, step in enumerate(steps)
         ]
         answer = await self.memory.call(
-            "store the demonstration", self.memory.client.insert_experiences(items)
+            "store the demonstration", self.memory.client.insert_experiences(items, new_episodes=True)
         )
         self.trigger.record_experiences(len(answer.ids))
         job_id = await self.maybe_adapt()
@@ -255,7 +250,13 @@ class InferenceService:
         job_id = self.trigger.pending_job_id
         if job_id is None:
             return
-        job = await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id))
+        try:
+            job = await self.memory.call(f"read job {job_id}", self.memory.client.get_job(job_id))
+        except NotFoundError:
+            # A restored pending job the memory service no longer knows (its data was reset): waiting
+            # for it would switch the trigger off for good.
+            self.trigger.job_finished(job_id)
+            return
         if job.state in FINISHED_JOB_STATES:
             self.trigger.job_finished(job_id)
 

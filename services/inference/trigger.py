@@ -5,18 +5,26 @@ is already queued or running.
 The window must be full: the paper's point is to adapt on consistent degradation, not on one failure.
 Queuing a job empties the window, so each decision rests on N_w outcomes observed after the previous
 one; so does activating a new adapter, whose own performance is what counts from then on.
+
+With a `path`, the window, the count of new experiences and the pending job are written after every
+change and read back at start-up: a restart (or crash) of the inference service neither forgets the
+outcomes it acknowledged nor queues a second job while one is pending.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import deque
+from pathlib import Path
 
 from schemas.inference import TriggerState
+from services.common.state_file import read_state, write_state
 
 
 class AdaptationTrigger:
-    def __init__(self, window: int = 10, threshold: float = 0.8, enabled: bool = True) -> None:
+    def __init__(
+        self, window: int = 10, threshold: float = 0.8, enabled: bool = True, path: Path | None = None
+    ) -> None:
         if window < 1 or not 0.0 <= threshold <= 1.0:
             raise ValueError("window must be >= 1 and threshold in [0, 1]")
         self.window = window
@@ -27,14 +35,42 @@ class AdaptationTrigger:
         self.pending_job_id: str | None = None
         self.last_job_id: str | None = None
         self._lock = threading.Lock()
+        self.path = path
+        if path is not None:
+            self._restore(path)
+
+    def _restore(self, path: Path) -> None:
+        state = read_state(path)
+        if state is None:
+            return
+        # The newest outcomes are kept when the window was made smaller since the state was written.
+        self._outcomes.extend(bool(outcome) for outcome in state.get("outcomes", []))
+        self._new_experiences = int(state.get("new_experiences", 0))
+        self.pending_job_id = state.get("pending_job_id")
+        self.last_job_id = state.get("last_job_id")
+
+    def _save(self) -> None:
+        """Called with the lock held, after each change."""
+        if self.path is not None:
+            write_state(
+                self.path,
+                {
+                    "outcomes": list(self._outcomes),
+                    "new_experiences": self._new_experiences,
+                    "pending_job_id": self.pending_job_id,
+                    "last_job_id": self.last_job_id,
+                },
+            )
 
     def record_outcome(self, success: bool) -> None:
         with self._lock:
             self._outcomes.append(success)
+            self._save()
 
     def record_experiences(self, count: int) -> None:
         with self._lock:
             self._new_experiences += count
+            self._save()
 
     @property
     def success_rate(self) -> float | None:
@@ -58,15 +94,18 @@ class AdaptationTrigger:
             self.last_job_id = job_id
             self._new_experiences = 0
             self._outcomes.clear()
+            self._save()
 
     def job_finished(self, job_id: str) -> None:
         with self._lock:
             if self.pending_job_id == job_id:
                 self.pending_job_id = None
+                self._save()
 
     def adapter_changed(self) -> None:
         with self._lock:
             self._outcomes.clear()
+            self._save()
 
     def state(self) -> TriggerState:
         with self._lock:

@@ -200,6 +200,15 @@ class ExperienceStore:
 
     # ---- writes --------------------------------------------------------------------------------
 
+    def _refuse_stored_episodes(self, connection: Connection, episode_ids: set[str]) -> None:
+        stored = connection.execute(
+            select(experiences.c.episode_id).where(experiences.c.episode_id.in_(sorted(episode_ids))).limit(1)
+        ).scalar()
+        if stored is not None:
+            raise ConflictError(
+                f"episode {stored!r} is already stored; an episode is written once, use a new episode id"
+            )
+
     def _archive_overflow(self, connection: Connection, buffer: BufferName, now: float) -> list[int]:
         """FIFO: archives the oldest experiences of a buffer beyond its capacity; returns their ids."""
         in_buffer = and_(experiences.c.success == (buffer == "success"), experiences.c.archived.is_(False))
@@ -244,8 +253,9 @@ class ExperienceStore:
             )
         return requested
 
-    def insert(self, items: Sequence[ExperienceIn]) -> InsertExperiencesResponse:
-        """Stores the experiences durably (one transaction), then makes them retrievable."""
+    def insert(self, items: Sequence[ExperienceIn], new_episodes: bool = False) -> InsertExperiencesResponse:
+        """Stores the experiences durably (one transaction), then makes them retrievable; with
+        `new_episodes`, nothing is stored (409) if one of their episode ids already is."""
         if not items:
             raise InvalidInputError("items", "expected at least one experience")
         vectors = unit_embeddings([item.embedding for item in items], self.dim, "items.{index}.embedding")
@@ -278,6 +288,8 @@ class ExperienceStore:
                 for index, item in enumerate(items)
             ]
             with self.engine.begin() as connection:
+                if new_episodes:
+                    self._refuse_stored_episodes(connection, {item.episode_id for item in items})
                 if self.encoder_id is None:
                     self._set_meta(connection, "encoder_id", encoder_id)
                 returned = connection.execute(

@@ -140,3 +140,29 @@ def test_trigger_rule():
     assert not trigger.should_adapt()  # ... and only with data not adapted on yet
     trigger.record_experiences(1)
     assert trigger.should_adapt()
+
+
+def test_trigger_state_survives_a_restart(tmp_path):
+    path = tmp_path / "inference" / "trigger.json"
+    trigger = AdaptationTrigger(window=4, threshold=0.8, path=path)
+    for success in (True, False, False):
+        trigger.record_outcome(success)
+    trigger.record_experiences(7)
+    restarted = AdaptationTrigger(window=4, threshold=0.8, path=path)
+    assert restarted.state() == trigger.state()
+    restarted.record_outcome(False)
+    assert restarted.should_adapt()  # the window filled across the restart
+    restarted.job_queued("job-9")
+    again = AdaptationTrigger(window=4, threshold=0.8, path=path)
+    assert again.pending_job_id == "job-9" and not again.should_adapt()  # never a second job at once
+    smaller = AdaptationTrigger(window=2, threshold=0.8, path=path)
+    assert smaller.state().outcomes_in_window == 0 and smaller.last_job_id == "job-9"
+
+
+def test_trigger_ignores_a_corrupt_state_file(tmp_path):
+    path = tmp_path / "trigger.json"
+    path.write_text("{half a json")
+    trigger = AdaptationTrigger(window=3, path=path)
+    assert trigger.state().outcomes_in_window == 0
+    trigger.record_outcome(True)
+    assert AdaptationTrigger(window=3, path=path).state().outcomes_in_window == 1

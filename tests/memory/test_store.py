@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -234,3 +235,30 @@ def test_ivf_store_evicts_and_rebuilds(make_store, make_item):
     store.close()
     reopened = make_store(index_kind="ivf", ivf_nlist=2, ivf_nprobe=2, success_capacity=90)
     assert sorted(reopened.indexes["success"].rows.row_of) == ids[10:]
+
+
+def test_new_episodes_insert_is_written_once_under_concurrency(make_store, make_item):
+    store = make_store(success_capacity=100)
+    store.insert([make_item(episode_id="old")])
+    with pytest.raises(ConflictError, match="'old' is already stored"):
+        store.insert([make_item(episode_id="fresh"), make_item(episode_id="old")], new_episodes=True)
+    assert store.buffer_size("success") == 1  # nothing of the refused insert was stored
+    outcomes: list[str] = []
+    gate = threading.Barrier(6)
+
+    def write() -> None:
+        gate.wait()
+        try:
+            store.insert([make_item(episode_id="race", step_index=i) for i in range(3)], new_episodes=True)
+            outcomes.append("stored")
+        except ConflictError:
+            outcomes.append("conflict")
+
+    threads = [threading.Thread(target=write) for _ in range(6)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(outcomes) == ["conflict"] * 5 + ["stored"]
+    assert store.buffer_size("success") == 4
+    store.insert([make_item(episode_id="race")])  # without the flag an episode may grow

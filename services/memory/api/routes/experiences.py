@@ -32,7 +32,7 @@ router = api_router(prefix="/v1/experiences", tags=["experiences"])
     summary="Store a batch of experiences (durable when answered; FIFO eviction of full buffers).",
 )
 def insert_experiences(request: InsertExperiencesRequest, store: Store) -> InsertExperiencesResponse:
-    return store.insert(request.items)
+    return store.insert(request.items, new_episodes=request.new_episodes)
 
 
 @router.get("", response_model=Page[Experience], summary="List experiences in insertion order.")
