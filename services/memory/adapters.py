@@ -129,34 +129,45 @@ class AdapterRegistry:
         return row
 
     def create(self, metadata: AdapterMetadata, files: Mapping[str, bytes]) -> Adapter:
+        """Stores an adapter; a job publishes at most one (a re-run job gets a 409 naming the first)."""
         validate_adapter_files(files)
-        adapter_id = secrets.token_hex(8)
-        staging = self.root / f".staging-{adapter_id}"
-        staging.mkdir()
-        entries = []
-        for name, content in sorted(files.items()):
-            with open(staging / name, "wb") as handle:
-                handle.write(content)
-                handle.flush()
-                os.fsync(handle.fileno())
-            entries.append(
-                {"name": name, "size_bytes": len(content), "sha256": hashlib.sha256(content).hexdigest()}
-            )
-        _fsync_directory(staging)
-        os.replace(staging, self.root / adapter_id)
-        _fsync_directory(self.root)
-        now = time.time()
-        with self._lock, self.engine.begin() as connection:
-            connection.execute(
-                insert(adapters).values(
-                    id=adapter_id,
-                    metadata=metadata.model_dump_json(),
-                    files=json.dumps(entries),
-                    created_at=now,
+        with self._lock:
+            if metadata.job_id is not None:
+                self._refuse_second_adapter_of(metadata.job_id)
+            adapter_id = secrets.token_hex(8)
+            staging = self.root / f".staging-{adapter_id}"
+            staging.mkdir()
+            entries = []
+            for name, content in sorted(files.items()):
+                with open(staging / name, "wb") as handle:
+                    handle.write(content)
+                    handle.flush()
+                    os.fsync(handle.fileno())
+                entries.append(
+                    {"name": name, "size_bytes": len(content), "sha256": hashlib.sha256(content).hexdigest()}
                 )
-            )
-            active = self._active(connection)
-            return self._adapter(self._row(connection, adapter_id), _active_id(active))
+            _fsync_directory(staging)
+            os.replace(staging, self.root / adapter_id)
+            _fsync_directory(self.root)
+            with self.engine.begin() as connection:
+                connection.execute(
+                    insert(adapters).values(
+                        id=adapter_id,
+                        metadata=metadata.model_dump_json(),
+                        files=json.dumps(entries),
+                        created_at=time.time(),
+                    )
+                )
+                active = self._active(connection)
+                return self._adapter(self._row(connection, adapter_id), _active_id(active))
+
+    def of_job(self, job_id: str) -> Adapter | None:
+        return next((adapter for adapter in self.list() if adapter.job_id == job_id), None)
+
+    def _refuse_second_adapter_of(self, job_id: str) -> None:
+        existing = self.of_job(job_id)
+        if existing is not None:
+            raise ConflictError(f"job {job_id} already published adapter {existing.id}")
 
     def list(self) -> list[Adapter]:
         """Newest first."""

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from clients.sdk import Conflict, MemoryClient
-from schemas.jobs import AdapterMetadata, Job
+from schemas.jobs import Adapter, AdapterMetadata, Job
 from services.policy.adaptation import AdaptationCancelled, adapt
 from services.policy.embedded import EmbeddedPolicy
 from services.trainer import data, gate
@@ -59,6 +59,12 @@ def run_job(
         )
     # A job re-run after a lost lease keeps the cycle its first attempt saw (the counter may have moved).
     cycle = int(job.metrics["cycle"]) if "cycle" in job.metrics else memory.stats().cycle
+    published = _published_adapter(memory, job.id)
+    if published is not None:
+        # The earlier attempt published, then lost its lease: finish that attempt's work, train nothing.
+        reporter.stage("already published by an earlier attempt")
+        published_cycle = int(published.metrics.get("cycle", cycle))
+        return _finish(memory, published, published_cycle, spec.activate, dict(job.metrics), started)
     reporter.metrics({"cycle": cycle, "config": config.to_dict()}, urgent=True)
     reporter.stage("collecting experiences")
     job_data = data.collect(memory, spec, config, cycle)
@@ -94,25 +100,47 @@ def run_job(
     if reporter.should_stop():
         raise AdaptationCancelled("stopped before publishing")
     reporter.stage("publishing", total, total)
-    adapter = memory.upload_adapter(
-        result.adapter_dir,
-        AdapterMetadata(
-            job_id=job.id,
-            base_checkpoint_id=policy.checkpoint_id,
-            encoder_id=policy.encoder_id,
-            method=spec.method,
-            metrics={**summary, "gate": verdict, "activate": spec.activate, "cycle": cycle},
-            description=f"{spec.method} adaptation on {len(job_data.anchors)} anchors of cycle {cycle}",
-        ),
-    )
+    try:
+        adapter = memory.upload_adapter(
+            result.adapter_dir,
+            AdapterMetadata(
+                job_id=job.id,
+                base_checkpoint_id=policy.checkpoint_id,
+                encoder_id=policy.encoder_id,
+                method=spec.method,
+                metrics={**summary, "gate": verdict, "activate": spec.activate, "cycle": cycle},
+                description=f"{spec.method} adaptation on {len(job_data.anchors)} anchors of cycle {cycle}",
+            ),
+        )
+    except Conflict:
+        # Another attempt of this job published while this one trained (its lease had expired).
+        adapter = _published_adapter(memory, job.id)
+        if adapter is None:
+            raise
+    shutil.rmtree(output, ignore_errors=True)
+    return _finish(memory, adapter, cycle, spec.activate, {**summary, "gate": verdict}, started)
+
+
+def _published_adapter(memory: MemoryClient, job_id: str) -> Adapter | None:
+    return next((adapter for adapter in memory.list_adapters() if adapter.job_id == job_id), None)
+
+
+def _finish(
+    memory: MemoryClient,
+    adapter: Adapter,
+    cycle: int,
+    activate: bool,
+    metrics: dict[str, Any],
+    started: float,
+) -> JobOutcome:
+    """Advance the cycle past the adapted data (once, whichever attempt gets here) and report."""
     try:
         new_cycle = memory.advance_cycle(expected_cycle=cycle).cycle
     except Conflict:
         new_cycle = memory.stats().cycle  # already advanced (by this job's earlier attempt)
-    shutil.rmtree(output, ignore_errors=True)
-    metrics = {**summary, "gate": verdict, "total_wall_time_s": time.perf_counter() - started}
+    verdict = adapter.metrics.get("gate")
     logger.info(
-        "adaptation published", extra={"job_id": job.id, "adapter_id": adapter.id, "gate": verdict["passed"]}
+        "adaptation published", extra={"job_id": adapter.job_id, "adapter_id": adapter.id, "gate": verdict}
     )
     return JobOutcome(
         result={
@@ -120,9 +148,9 @@ def run_job(
             "gate": verdict,
             "cycle": cycle,
             "new_cycle": new_cycle,
-            "activate": spec.activate,
+            "activate": activate,
         },
-        metrics=metrics,
+        metrics={**metrics, "total_wall_time_s": time.perf_counter() - started},
     )
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from schemas.jobs import JobCreate
+from clients.sdk import Conflict
+from schemas.jobs import AdapterMetadata, JobCreate
 from services.policy.adaptation import AdaptationCancelled
 from services.trainer.data import NoTrainingData
 from services.trainer.runner import run_job
@@ -42,6 +43,36 @@ def test_full_adaptation_publishes_a_gated_adapter_and_advances_the_cycle(memory
     training = [s for s in reporter.stages if s[0] == "training"]
     assert training[-1] == ("training", 24, 24)
     assert reporter.stages[-1][0] == "publishing"
+
+
+def test_a_job_rerun_after_publishing_publishes_nothing_twice(memory, policy, reporter, tmp_path):
+    """The worker died after publishing and before reporting: the re-run finishes the first attempt."""
+    store_episodes(memory, policy, successes=6, failures=3)
+    job = queued(memory)
+    first = run_job(policy, memory, job, reporter, tmp_path)
+    rerun = RecordingReporter()
+    again = run_job(policy, memory, job, rerun, tmp_path)
+    assert again.result["adapter_id"] == first.result["adapter_id"]
+    assert again.result["gate"] == first.result["gate"] and again.result["new_cycle"] == 1
+    assert [a.job_id for a in memory.list_adapters()] == [job.id] and memory.stats().cycle == 1
+    assert not [s for s in rerun.stages if s[0] == "training"]
+
+
+def test_the_registry_refuses_a_second_adapter_of_one_job(memory, policy, reporter, tmp_path):
+    store_episodes(memory, policy, successes=6, failures=3)
+    job = queued(memory)
+    first = run_job(policy, memory, job, reporter, tmp_path)
+    adapter_dir = memory.download_adapter(first.result["adapter_id"], tmp_path / "copy")
+    metadata = memory.get_adapter(first.result["adapter_id"])
+    with pytest.raises(Conflict, match=first.result["adapter_id"]):
+        memory.upload_adapter(
+            adapter_dir,
+            AdapterMetadata(
+                job_id=job.id,
+                base_checkpoint_id=metadata.base_checkpoint_id,
+                encoder_id=metadata.encoder_id,
+            ),
+        )
 
 
 class SpyMemory:
