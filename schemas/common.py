@@ -39,10 +39,17 @@ class HealthResponse(BaseModel):
 
 
 class ReadinessResponse(BaseModel):
-    ready: bool = Field(description="True when every check passed; the status is 503 otherwise.")
+    ready: bool = Field(
+        description="True when every check is `ok` or `degraded: ...` (the service serves, with less); "
+        "the status is 503 otherwise."
+    )
     service: str
+    degraded: list[str] = Field(
+        default_factory=list, description="Checks that are degraded: the service serves without them."
+    )
     checks: dict[str, str] = Field(
-        default_factory=dict, description="Each dependency or component and its state (`ok` or why not)."
+        default_factory=dict,
+        description="Each dependency or component and its state: `ok`, `degraded: why`, or why not ready.",
     )
 
 

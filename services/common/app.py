@@ -16,8 +16,11 @@ from services.common.metrics import HttpMetrics, metrics_endpoint
 from services.common.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
 from services.common.settings import ServiceSettings
 
-# Returns each component's state; the service is ready when every value is "ok".
+# Returns each component's state; the service is ready when every value is "ok" or degraded.
 ReadinessCheck = Callable[[FastAPI], Mapping[str, str]]
+# A check whose state starts with this serves with less (the inference service without its memory
+# service still acts): the service stays ready, so a load balancer keeps sending it traffic.
+DEGRADED = "degraded"
 
 # Documented on every route so the OpenAPI schema shows the error body clients receive.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -72,13 +75,14 @@ def create_service_app(
         "/readyz",
         response_model=ReadinessResponse,
         tags=["health"],
-        summary="Readiness: every component loaded and every dependency reachable (503 otherwise).",
+        summary="Readiness: every component loaded and every dependency reachable or degraded (else 503).",
         responses={503: {"model": ReadinessResponse, "description": "Not ready; `checks` says why."}},
     )
     async def readyz() -> JSONResponse:
         checks = dict(readiness(app)) if readiness is not None else {}
-        ready = all(state == "ok" for state in checks.values())
-        body = ReadinessResponse(ready=ready, service=service, checks=checks)
+        degraded = [name for name, state in checks.items() if state.startswith(DEGRADED)]
+        ready = all(state == "ok" or name in degraded for name, state in checks.items())
+        body = ReadinessResponse(ready=ready, service=service, degraded=degraded, checks=checks)
         return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
     # A regular route (not `add_route`) so the app-wide auth dependency covers it too.

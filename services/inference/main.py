@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from clients.sdk import AsyncMemoryClient, RetryPolicy
 from services.common import ServiceError, create_service_app
+from services.common.app import DEGRADED
 from services.common.logs import current_request_id
 from services.inference.adapters import AdapterManager
 from services.inference.api.routes import act, adaptations, adapters, episodes
@@ -138,7 +139,7 @@ def _readiness(app: FastAPI) -> Mapping[str, str]:
         return {"policy": "loading"}
     memory = service.memory.state
     if memory != "ok":
-        memory = f"degraded: {memory}; /v1/act serves, writes answer 503"
+        memory = f"{DEGRADED}: {memory}; /v1/act serves, writes answer 503"
     return {
         "policy": "ok",
         "batcher": "ok" if service.engine.batcher.alive else "stopped",

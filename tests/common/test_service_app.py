@@ -170,7 +170,20 @@ def test_readiness_reports_checks():
     )
     response = TestClient(app).get("/readyz")
     assert response.status_code == 503
-    assert response.json() == {"ready": False, "service": "demo", "checks": {"index": "loading"}}
+    assert response.json() == {
+        "ready": False,
+        "service": "demo",
+        "degraded": [],
+        "checks": {"index": "loading"},
+    }
+    degraded = create_service_app(
+        service="demo",
+        version="0",
+        settings=settings,
+        readiness=lambda _: {"index": "ok", "upstream": "degraded: unreachable"},
+    )
+    response = TestClient(degraded).get("/readyz")
+    assert response.status_code == 200 and response.json()["degraded"] == ["upstream"]
 
 
 def test_settings_read_environment(monkeypatch, tmp_path):

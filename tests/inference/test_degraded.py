@@ -39,7 +39,7 @@ def test_memory_down_keeps_acting_and_refuses_writes(make_inference):
     assert client.post("/v1/adaptations", json={}).status_code == 503
     assert client.get("/v1/adapters").status_code == 503
     ready = client.get("/readyz")
-    assert ready.status_code == 503
+    assert ready.status_code == 200 and ready.json()["degraded"] == ["memory"]  # acting still works
     checks = ready.json()["checks"]
     assert checks["policy"] == "ok" and checks["batcher"] == "ok"
     assert checks["memory"].startswith("degraded: unreachable") and "/v1/act serves" in checks["memory"]
@@ -49,6 +49,7 @@ def test_ready_health_metrics(inference):
     ready = inference.get("/readyz")
     assert ready.status_code == 200, ready.text
     assert ready.json()["checks"] == {"policy": "ok", "batcher": "ok", "memory": "ok"}
+    assert ready.json()["degraded"] == []
     assert inference.get("/healthz").json()["service"] == "inference"
     inference.post("/v1/act", json={"instruction": INSTRUCTION, "image": png_b64(random_frame(0))})
     metrics = inference.get("/metrics").text
