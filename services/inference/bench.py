@@ -1,7 +1,10 @@
 """`expres bench inference`: `/v1/act` over loopback against the in-process forward pass, same inputs,
-same run. Figures: in-process and HTTP latency (1 client, p50/p99, measured in alternation) and their ratio
-(the server's overhead), and the request rate of 1 client against 8 concurrent clients (the gain of
-batching).
+same run. Figures: in-process and HTTP latency (1 client, p50/p99, measured in alternation) and their ratio,
+and the request rate of 1 client against 8 concurrent clients (the gain of batching).
+
+The 1-client HTTP latency is measured twice, through httpx (what the SDK sends with) and through the
+standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
+target's ratio), the first adds what the client library costs (~1.5-2 ms per request on this machine).
 
 The memory and inference services run as child processes; request bodies are encoded before the
 clock starts, so the figures are the service's, not the benchmark client's PNG encoder.
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import http.client
 import json
 import statistics
 import tempfile
@@ -58,32 +62,41 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 
 def one_client(
     checkpoint: str | None, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int
-) -> tuple[dict[str, float], dict[str, float]]:
-    """In-process forward pass and one HTTP client, request by request in alternation, so that both
-    see the same machine (other load on a shared 2-core box hits both alike)."""
+) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+    """In-process forward pass, an httpx client and an `http.client` connection, request by request in
+    rotation, so that all three see the same machine (other load on a shared 2-core box hits them alike).
+    Returns (in-process, httpx, http.client) figures."""
     from services.policy import load_policy
 
     policy = load_policy(checkpoint)
-    local: list[float] = []
-    remote: list[float] = []
+    host, port = httpx.URL(url).host, httpx.URL(url).port
+    headers = {"content-type": "application/json"}
+    samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
+    plain = http.client.HTTPConnection(host, port, timeout=60)
     with httpx.Client(base_url=url, timeout=60) as client:
         for index in range(requests + 10):
-            frame = frames[index % len(frames)]
+            frame, body = frames[index % len(frames)], bodies[index % len(bodies)]
             started = time.perf_counter()
             pixels = resize(frame, SERVING_SIZE)[None]
             policy.act_from_embedding(policy.embed(pixels), [INSTRUCTION], None)
-            middle = time.perf_counter()
-            answer = client.post(
-                "/v1/act", content=bodies[index % len(bodies)], headers={"content-type": "application/json"}
-            )
-            answer.raise_for_status()
+            after_local = time.perf_counter()
+            client.post("/v1/act", content=body, headers=headers).raise_for_status()
+            after_httpx = time.perf_counter()
+            plain.request("POST", "/v1/act", body=body, headers=headers)
+            answer = plain.getresponse()
+            answer.read()
+            if answer.status != 200:
+                raise RuntimeError(f"/v1/act answered {answer.status}")
             finished = time.perf_counter()
             if index >= 10:  # warm-up excluded
-                local.append(middle - started)
-                remote.append(finished - middle)
-    http = _percentiles(remote)
-    http["requests_per_s"] = len(remote) / sum(remote)
-    return _percentiles(local), http
+                samples["local"].append(after_local - started)
+                samples["httpx"].append(after_httpx - after_local)
+                samples["stdlib"].append(finished - after_httpx)
+    plain.close()
+    figures = {name: _percentiles(values) for name, values in samples.items()}
+    for name in ("httpx", "stdlib"):
+        figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])
+    return figures["local"], figures["httpx"], figures["stdlib"]
 
 
 def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) -> dict[str, float]:
@@ -143,15 +156,19 @@ def run_benchmark(args: argparse.Namespace) -> int:
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
-        local, http_one = one_client(args.checkpoint, inference.url, frames, bodies, args.requests)
+        local, http_one, stdlib_one = one_client(
+            args.checkpoint, inference.url, frames, bodies, args.requests
+        )
         http_many = many_clients(inference.url, bodies, args.clients, args.seconds)
     figures = {
         "image": f"{args.image_size}x{args.image_size} {args.encoding}",
         "torch_threads": args.threads,
         "in_process": local,
-        "http_1_client": http_one,
+        "http_1_client": stdlib_one,
+        "http_1_client_httpx": http_one,
         f"http_{args.clients}_clients": http_many,
-        "http_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
+        "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
+        "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
         "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
         "targets": {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"},
     }
@@ -166,13 +183,15 @@ def run_benchmark(args: argparse.Namespace) -> int:
     print(
         f"{'in-process forward':24s}{local['p50_ms']:10.2f}{local['p99_ms']:10.2f}{1000 / local['mean_ms']:10.1f}"
     )
-    print(
-        f"{'HTTP, 1 client':24s}{http_one['p50_ms']:10.2f}{http_one['p99_ms']:10.2f}{http_one['requests_per_s']:10.1f}"
-    )
+    for label, row in (("HTTP, 1 client", stdlib_one), ("  same, through httpx", http_one)):
+        print(f"{label:24s}{row['p50_ms']:10.2f}{row['p99_ms']:10.2f}{row['requests_per_s']:10.1f}")
     print(
         f"{f'HTTP, {args.clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
         f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})"
     )
-    print(f"HTTP p50 / in-process p50 = {figures['http_over_in_process_p50']:.2f} (target <= 1.3)")
+    print(
+        f"HTTP p50 / in-process p50 = {figures['http_over_in_process_p50']:.2f} (target <= 1.3; "
+        f"through httpx {figures['httpx_over_in_process_p50']:.2f})"
+    )
     print(f"{args.clients}-client / 1-client rate = {figures['throughput_gain']:.2f} (target >= 2.0)")
     return 0
