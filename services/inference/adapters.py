@@ -52,6 +52,7 @@ class AdapterManager:
         self._local_active: str | None = None
         self._first_start = not (directory / STATE_FILE).is_file()
         directory.mkdir(parents=True, exist_ok=True)
+        self._written_state: dict[str, Any] | None = None
         self._read_state()
 
     @property
@@ -205,4 +206,6 @@ class AdapterManager:
             "active": self._local_active,
             "watermark": self._watermark.isoformat() if self._watermark else None,
         }
-        write_state(self.directory / STATE_FILE, state)
+        if state != self._written_state:  # the poller calls this every few seconds: no fsync for nothing
+            write_state(self.directory / STATE_FILE, state)
+            self._written_state = state
