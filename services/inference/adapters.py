@@ -16,6 +16,7 @@ import os
 import shutil
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 from schemas.inference import ActivationResponse, AdapterInfo, AdapterList
 from schemas.jobs import Adapter

@@ -193,6 +193,13 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
     return figures
 
 
+# Per-dimension noise around each cluster center. Two members of a cluster then have cosine ~0.81
+# (1 / (1 + 1024 * 0.015^2)): looser than real frames of one episode (the experiment's exact top-5 mean
+# similarity is 0.96), so the approximate index is not flattered. At 0.05 (cosine ~0.28: neighbours
+# barely above chance) IVF at 10^6 measured recall@5 0.25; the figures print the regime they measured.
+CLUSTER_NOISE = 0.015
+
+
 def _clustered(dim: int, size: int, queries: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Clustered data (as frames of episodes are): 1 center per 100 vectors plus noise; queries near
     random centers. Both unit norm, float32."""
@@ -200,11 +207,11 @@ def _clustered(dim: int, size: int, queries: int, rng: np.random.Generator) -> t
     data = np.empty((size, dim), dtype=np.float32)
     for start in range(0, size, 50_000):
         stop = min(start + 50_000, size)
-        noisy = centers[rng.integers(0, len(centers), stop - start)] + 0.05 * rng.standard_normal(
+        noisy = centers[rng.integers(0, len(centers), stop - start)] + CLUSTER_NOISE * rng.standard_normal(
             (stop - start, dim), dtype=np.float32
         )
         data[start:stop] = noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
-    near = centers[rng.integers(0, len(centers), queries)] + 0.05 * rng.standard_normal(
+    near = centers[rng.integers(0, len(centers), queries)] + CLUSTER_NOISE * rng.standard_normal(
         (queries, dim), dtype=np.float32
     )
     return data, near / np.linalg.norm(near, axis=1, keepdims=True)
@@ -212,6 +219,10 @@ def _clustered(dim: int, size: int, queries: int, rng: np.random.Generator) -> t
 
 def _top_k(data: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return np.argpartition(-(queries @ data.T), K, axis=1)[:, :K]
+
+
+def _mean_similarity(data: np.ndarray, queries: np.ndarray, ids: np.ndarray) -> float:
+    return float(np.einsum("qd,qkd->qk", queries, data[ids]).mean())
 
 
 def _recall(found: np.ndarray, exact: np.ndarray) -> float:
@@ -235,6 +246,7 @@ def bench_ivf(
     4 sqrt(N), trained (as the store does) on a sample of 64 points per cell."""
     data, queries = _clustered(dim, size, repeats, rng)
     exact = _top_k(data, queries)
+    exact_similarity = _mean_similarity(data, queries, exact)
     nlist = nlist or int(4 * np.sqrt(size))
     index = IvfIndex(dim, nlist=nlist, nprobe=8)
     index.train_size = size  # train once, when everything is in, as a restart would
@@ -243,7 +255,13 @@ def bench_ivf(
     index.add(list(range(size)), data, metas)
     build_s = time.perf_counter() - started
     del data
-    figures: dict[str, Any] = {"N": size, "nlist": nlist, "build_s": build_s, "by_nprobe": []}
+    figures: dict[str, Any] = {
+        "N": size,
+        "nlist": nlist,
+        "build_s": build_s,
+        "exact_top5_mean_similarity": exact_similarity,
+        "by_nprobe": [],
+    }
     for nprobe in (8, 16, 32):
         index.nprobe = nprobe
         samples, found = [], []
@@ -289,7 +307,8 @@ def _print_table(results: dict[str, Any]) -> None:
         )
     for ivf in results["ivf"]:
         print(
-            f"\nIVF-Flat at N={ivf['N']} (nlist {ivf['nlist']}, built in {ivf['build_s']:.0f} s), one query:"
+            f"\nIVF-Flat at N={ivf['N']} (nlist {ivf['nlist']}, built in {ivf['build_s']:.0f} s; exact top-5 "
+            f"mean similarity {ivf['exact_top5_mean_similarity']:.2f}), one query:"
         )
         for entry in ivf["by_nprobe"]:
             print(

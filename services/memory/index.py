@@ -29,6 +29,7 @@ class RowMeta:
     source: str
     episode_id: str
     cycle: int
+    step_index: int = 0
 
 
 @dataclass(frozen=True)
@@ -56,12 +57,28 @@ class _Interner:
 
     def __init__(self) -> None:
         self.codes: dict[str, int] = {}
+        self.values: list[str] = []
 
     def code(self, value: str) -> int:
-        return self.codes.setdefault(value, len(self.codes))
+        code = self.codes.get(value)
+        if code is None:
+            code = self.codes[value] = len(self.values)
+            self.values.append(value)
+        return code
 
     def lookup(self, value: str) -> int:
         return self.codes.get(value, -1)
+
+
+@dataclass(frozen=True)
+class RowSummary:
+    task: str
+    domain: str
+    episode_id: str
+    step_index: int
+
+
+_COLUMNS = ("ids", "cycles", "sources", "tasks", "domains", "episodes", "steps")
 
 
 class RowTable:
@@ -75,6 +92,7 @@ class RowTable:
         self.tasks = np.empty(0, dtype=np.int32)
         self.domains = np.empty(0, dtype=np.int32)
         self.episodes = np.empty(0, dtype=np.int32)
+        self.steps = np.empty(0, dtype=np.int32)
         self.row_of: dict[int, int] = {}
         self._task_codes = _Interner()
         self._domain_codes = _Interner()
@@ -84,7 +102,7 @@ class RowTable:
         if needed <= len(self.ids):
             return
         size = max(needed, 2 * len(self.ids), 64)
-        for name in ("ids", "cycles", "sources", "tasks", "domains", "episodes"):
+        for name in _COLUMNS:
             old = getattr(self, name)
             grown = np.empty(size, dtype=old.dtype)
             grown[: self.n] = old[: self.n]
@@ -104,9 +122,20 @@ class RowTable:
             self.tasks[position] = self._task_codes.code(meta.task)
             self.domains[position] = self._domain_codes.code(meta.domain)
             self.episodes[position] = self._episode_codes.code(meta.episode_id)
+            self.steps[position] = meta.step_index
             self.row_of[int(experience_id)] = int(position)
         self.n += count
         return positions
+
+    def summary(self, experience_id: int) -> RowSummary:
+        """What a retrieval hit reports without a database read; KeyError for an id not indexed."""
+        row = self.row_of[int(experience_id)]
+        return RowSummary(
+            task=self._task_codes.values[self.tasks[row]],
+            domain=self._domain_codes.values[self.domains[row]],
+            episode_id=self._episode_codes.values[self.episodes[row]],
+            step_index=int(self.steps[row]),
+        )
 
     def remove(self, ids: Iterable[int]) -> list[tuple[int, int]]:
         """Removes the rows of `ids` present; returns the (destination, source) row moves done to stay
@@ -118,7 +147,8 @@ class RowTable:
                 continue
             last = self.n - 1
             if row != last:
-                for array in (self.ids, self.cycles, self.sources, self.tasks, self.domains, self.episodes):
+                for name in _COLUMNS:
+                    array = getattr(self, name)
                     array[row] = array[last]
                 self.row_of[int(self.ids[row])] = row
                 moves.append((row, last))

@@ -91,9 +91,7 @@ def retrieve(store: ExperienceStore, request: RetrieveRequest) -> RetrieveRespon
         records = (
             _records(store, [i for ids, *_ in hits_per_query for i in ids]) if request.include_records else {}
         )
-        summaries = records or _records(
-            store, [i for ids, *_ in hits_per_query for i in ids], embeddings=False
-        )
+        summaries = records or store.summaries(buffer, [i for ids, *_ in hits_per_query for i in ids])
         per_buffer[buffer] = [
             BufferHits(
                 k=found.k,

@@ -32,7 +32,7 @@ from schemas.memory import (
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from services.memory.config import MemorySettings
 from services.memory.db import create_store_engine, experiences, store_meta
-from services.memory.index import ExactIndex, RowFilter, RowMeta, make_index
+from services.memory.index import ExactIndex, RowFilter, RowMeta, RowSummary, make_index
 from services.memory.rwlock import ReadWriteLock
 from services.memory.vectors import (
     decode_actions,
@@ -57,6 +57,7 @@ _SUMMARY_COLUMNS = (
     experiences.c.source,
     experiences.c.episode_id,
     experiences.c.cycle,
+    experiences.c.step_index,
 )
 
 
@@ -172,7 +173,8 @@ class ExperienceStore:
                 for rows in result.partitions():
                     vectors = np.stack([decode_embedding(row.embedding, self.dim) for row in rows])
                     metas = [
-                        RowMeta(row.task, row.domain, row.source, row.episode_id, row.cycle) for row in rows
+                        RowMeta(row.task, row.domain, row.source, row.episode_id, row.cycle, row.step_index)
+                        for row in rows
                     ]
                     self.indexes[buffer].add([row.id for row in rows], vectors, metas)
         problems = self.verify()
@@ -320,6 +322,7 @@ class ExperienceStore:
                                     items[p].source,
                                     items[p].episode_id,
                                     self.cycle,
+                                    items[p].step_index,
                                 )
                                 for p in keep
                             ],
@@ -481,6 +484,19 @@ class ExperienceStore:
             similarities, ids = index.search(queries, k_used, row_filter)
             cycles = _cycles_of(index, ids)
         return SearchResult(k=k_used, size=size, ids=ids, similarities=similarities, cycles=cycles)
+
+    def summaries(self, buffer: BufferName, ids: Sequence[int]) -> dict[int, RowSummary]:
+        """Task, domain, episode and step of indexed experiences, from memory (no database read)."""
+        found: dict[int, RowSummary] = {}
+        with self._index_lock.reading():
+            rows = self.indexes[buffer].rows
+            for experience_id in map(int, ids):
+                if experience_id in rows.row_of:
+                    found[experience_id] = rows.summary(experience_id)
+        missing = sorted(set(map(int, ids)) - found.keys())  # evicted since the search: still in SQLite
+        for record in self.get_many(missing, include_embedding=False) if missing else []:
+            found[record.id] = RowSummary(record.task, record.domain, record.episode_id, record.step_index)
+        return found
 
     def candidates(self, buffer: BufferName, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
         """(ids ascending, their insert cycles) of a buffer's experiences passing the filter."""

@@ -233,3 +233,40 @@ def test_empty_buffer_gives_empty_samples(make_store, make_item):
     ids = store.insert([make_item(success=True)]).ids
     batch = build_batches(store, BatchRequest(encoder_id=ENCODER, anchor_ids=ids, seed=0)).batches[0]
     assert batch.successes == [] and batch.failures == []
+
+
+def test_hit_summaries_match_the_stored_records_before_and_after_a_restart(make_store, make_item):
+    settings = {"success_capacity": 50, "failure_capacity": 50}
+    store = make_store(**settings)
+    rng = np.random.default_rng(5)
+    items = [
+        make_item(
+            rng.normal(size=DIM).tolist(),
+            task=f"t{i % 3}",
+            domain=f"d{i % 2}",
+            episode_id=f"e{i}",
+            step_index=i,
+        )
+        for i in range(12)
+    ]
+    store.insert(items)
+    request = RetrieveRequest(queries=[items[4].embedding], encoder_id=ENCODER, k=5, buffers=["success"])
+
+    def hits(current):
+        return [
+            (h.id, h.task, h.domain, h.episode_id, h.step_index)
+            for h in retrieve(current, request).results[0].success.hits
+        ]
+
+    before = hits(store)
+    for experience_id, task, domain, episode_id, step_index in before:
+        record = store.get(experience_id)
+        assert (record.task, record.domain, record.episode_id, record.step_index) == (
+            task,
+            domain,
+            episode_id,
+            step_index,
+        )
+    assert before[0][3:] == ("e4", 4)
+    store.close()
+    assert hits(make_store(**settings)) == before
