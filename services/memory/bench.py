@@ -180,9 +180,12 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
                         raise RuntimeError("memory service did not start")
                     time.sleep(0.05)
                 figures["service_start_s"] = time.perf_counter() - started
-                body = request.model_dump()
+                # Encoded once, before the clock: the figure is the service's, not the client's JSON encoder.
+                body = request.model_dump_json().encode()
+                headers = {"content-type": "application/json"}
                 figures["http_retrieve"] = _time(
-                    lambda: client.post("/v1/retrieve", json=body).raise_for_status(), repeats
+                    lambda: client.post("/v1/retrieve", content=body, headers=headers).raise_for_status(),
+                    repeats,
                 )
         finally:
             process.terminate()

@@ -1,4 +1,8 @@
-"""Route dependencies: the cores the lifespan put on `app.state`."""
+"""Route dependencies: the cores the lifespan put on `app.state`.
+
+`async def` although they never await: FastAPI runs a plain `def` dependency on its thread pool, a
+thread hop per request for an attribute lookup.
+"""
 
 from __future__ import annotations
 
@@ -19,15 +23,15 @@ def _state(request: Request, name: str) -> object:
     return value
 
 
-def get_store(request: Request) -> ExperienceStore:
+async def get_store(request: Request) -> ExperienceStore:
     return _state(request, "store")  # type: ignore[return-value]
 
 
-def get_jobs(request: Request) -> JobQueue:
+async def get_jobs(request: Request) -> JobQueue:
     return _state(request, "jobs")  # type: ignore[return-value]
 
 
-def get_adapters(request: Request) -> AdapterRegistry:
+async def get_adapters(request: Request) -> AdapterRegistry:
     return _state(request, "adapters")  # type: ignore[return-value]
 
 
