@@ -246,11 +246,12 @@ def bench_ivf(
     dim: int, size: int, repeats: int, rng: np.random.Generator, nlist: int | None = None
 ) -> dict[str, Any]:
     """IVF-Flat latency and recall@5 against exact search on clustered data; `nlist` defaults to
-    4 sqrt(N), trained (as the store does) on a sample of 64 points per cell."""
+    4 sqrt(N) (at most 2048), trained (as the store does) on a sample of 64 points per cell."""
     data, queries = _clustered(dim, size, repeats, rng)
     exact = _top_k(data, queries)
     exact_similarity = _mean_similarity(data, queries, exact)
-    nlist = nlist or int(4 * np.sqrt(size))
+    # 4 sqrt(N) as FAISS advises, capped: k-means over 4000 cells at 10^6 takes many CPU-minutes here.
+    nlist = nlist or min(int(4 * np.sqrt(size)), 2048)
     index = IvfIndex(dim, nlist=nlist, nprobe=8)
     index.train_size = size  # train once, when everything is in, as a restart would
     started = time.perf_counter()

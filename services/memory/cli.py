@@ -48,7 +48,7 @@ def register(tree: CommandTree) -> None:
         help="buffer sizes for the IVF index (comma-separated; empty string skips; 10^6 takes minutes)",
     )
     bench.add_argument(
-        "--ivf-nlist", type=int, default=None, help="IVF cells (default 4 sqrt(N), as FAISS advises)"
+        "--ivf-nlist", type=int, default=None, help="IVF cells (default 4 sqrt(N), at most 2048)"
     )
     bench.add_argument("--dim", type=int, default=1024, help="embedding dimension")
     bench.add_argument("--queries", type=int, default=200, help="timed queries per figure")
