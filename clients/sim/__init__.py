@@ -11,7 +11,15 @@ Public API (imported lazily, so `import clients.sim` stays cheap for the CLI):
 from __future__ import annotations
 
 import importlib
+import os
 from typing import Any
+
+# MuJoCo picks its GL backend when `mujoco` is first imported, so the headless default (EGL when no
+# display is configured) must be in place before any submodule of this package imports it.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl"
+if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 _EXPORTS = {
     "make_env": "clients.sim.rollout",

@@ -9,7 +9,6 @@ they are the point of the domain. The full preset is for videos and figures.
 
 from __future__ import annotations
 
-import os
 from typing import Literal
 
 import mujoco
@@ -21,21 +20,12 @@ RenderQuality = Literal["fast", "full"]
 RENDER_QUALITIES: tuple[RenderQuality, ...] = ("fast", "full")
 
 
-def ensure_headless_backend() -> None:
-    """Default to EGL when no display is configured, before MuJoCo creates a GL context."""
-    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-        os.environ["MUJOCO_GL"] = "egl"
-    if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
-        os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-
-
 class CameraRenderer:
     """Renders named cameras of one model at one resolution and quality."""
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, quality: RenderQuality) -> None:
         if quality not in RENDER_QUALITIES:
             raise ValueError(f"render_quality must be one of {list(RENDER_QUALITIES)}, got {quality!r}")
-        ensure_headless_backend()
         self.quality = quality
         model.vis.quality.offsamples = 0 if quality == "fast" else 4
         self._renderer = mujoco.Renderer(model, height=height, width=width)
