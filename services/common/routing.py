@@ -14,6 +14,7 @@ from typing import Any
 import pydantic_core
 from fastapi import APIRouter, Request, Response
 from fastapi.routing import APIRoute
+from pydantic import BaseModel
 
 
 class _JiterRequest(Request):
@@ -39,5 +40,11 @@ class JiterRoute(APIRoute):
 
 
 def api_router(**kwargs: Any) -> APIRouter:
-    """`api_router(**kwargs)` with the fast JSON body parser; every service router is made with it."""
+    """`APIRouter(**kwargs)` with the fast JSON body parser; every service router is made with it."""
     return APIRouter(route_class=JiterRoute, **kwargs)
+
+
+def model_response(answer: BaseModel) -> Response:
+    """The answer serialised once: returned as a model, FastAPI would validate what it was just built
+    from a second time against the route's `response_model` (for a batch, every embedding again)."""
+    return Response(content=answer.model_dump_json(), media_type="application/json")

@@ -198,6 +198,7 @@ class AdapterManager:
         state = read_state(self.directory / STATE_FILE)
         if state is None:
             return
+        self._written_state = state
         self._local_active = state.get("active")
         watermark = state.get("watermark")
         self._watermark = datetime.fromisoformat(watermark) if watermark else None

@@ -69,10 +69,10 @@ def one_client(
     from services.policy import load_policy
 
     policy = load_policy(checkpoint)
-    host, port = httpx.URL(url).host, httpx.URL(url).port
+    address = httpx.URL(url)
     headers = {"content-type": "application/json"}
     samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
-    plain = http.client.HTTPConnection(host, port, timeout=60)
+    plain = http.client.HTTPConnection(address.host, address.port, timeout=60)
     with httpx.Client(base_url=url, timeout=60) as client:
         for index in range(requests + 10):
             frame, body = frames[index % len(frames)], bodies[index % len(bodies)]

@@ -139,8 +139,7 @@ class InferenceService:
             self.episodes.abort_outcome(episode_id)
             raise
         self.episodes.finish_outcome(episode_id)
-        self.trigger.record_outcome(request.success)
-        self.trigger.record_experiences(len(answer.ids))
+        self.trigger.record_outcome(request.success, len(answer.ids))
         job_id = await self.maybe_adapt()
         return OutcomeResponse(
             episode_id=episode_id,

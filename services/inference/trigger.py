@@ -62,9 +62,11 @@ class AdaptationTrigger:
                 },
             )
 
-    def record_outcome(self, success: bool) -> None:
+    def record_outcome(self, success: bool, experiences: int = 0) -> None:
+        """One outcome and the experiences it stored (one state write for both)."""
         with self._lock:
             self._outcomes.append(success)
+            self._new_experiences += experiences
             self._save()
 
     def record_experiences(self, count: int) -> None:

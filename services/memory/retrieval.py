@@ -11,6 +11,7 @@ from __future__ import annotations
 import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -223,7 +224,7 @@ def _pools(
             pool = _Pool(ids, None, store.weights(cycles), uniform)
             for position in members:
                 pools[position] = pool
-    return [pool for pool in pools if pool is not None]
+    return cast(list[_Pool], pools)  # every position belongs to exactly one group
 
 
 def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchResponse:

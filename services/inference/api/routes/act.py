@@ -12,7 +12,7 @@ from fastapi.responses import Response
 
 from schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
 from services.common import InvalidInputError
-from services.common.routing import api_router
+from services.common.routing import api_router, model_response
 from services.inference.api.deps import Service
 from services.inference.images import check_pixels
 
@@ -25,9 +25,7 @@ router = api_router(tags=["act"])
     summary="The action chunk (H x 7) for a frame and an instruction, with the adapter that computed it.",
 )
 async def act(request: ActRequest, service: Service) -> Response:
-    answer: ActResponse = await service.act(request)
-    # Serialised directly: FastAPI would validate the model it was just built from a second time.
-    return Response(content=answer.model_dump_json(), media_type="application/json")
+    return model_response(await service.act(request))
 
 
 @router.post(

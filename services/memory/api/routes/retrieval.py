@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from fastapi.responses import Response
-from pydantic import BaseModel
 
 from schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
-from services.common.routing import api_router
+from services.common.routing import api_router, model_response
 from services.memory.api.deps import Store
 from services.memory.retrieval import build_batches, retrieve
 
@@ -19,7 +18,7 @@ router = api_router(prefix="/v1", tags=["retrieval"])
     summary="Top-k similar experiences per buffer for each query, with weights and sampling probabilities.",
 )
 def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
-    return _json(retrieve(store, request))
+    return model_response(retrieve(store, request))
 
 
 @router.post(
@@ -28,10 +27,4 @@ def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
     summary="For each anchor: anchor + sample(R_s, n_success) + sample(R_f, n_failure), with full records.",
 )
 def batches(request: BatchRequest, store: Store) -> Response:
-    return _json(build_batches(store, request))
-
-
-def _json(answer: BaseModel) -> Response:
-    # Serialised directly: FastAPI would validate the model it was just built from a second time
-    # (for a batch, every record's embedding and action chunk again).
-    return Response(content=answer.model_dump_json(), media_type="application/json")
+    return model_response(build_batches(store, request))
