@@ -18,6 +18,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from starlette.concurrency import run_in_threadpool
+
 from schemas.inference import ActivationResponse, AdapterInfo, AdapterList
 from schemas.jobs import Adapter
 from services.common import ConflictError, ServiceError
@@ -112,7 +114,7 @@ class AdapterManager:
                     await self._serve(None)
             elif registry_active.id != self.active_id:
                 await self._activate(registry_active, persist=False)
-            self._write_state()
+            await run_in_threadpool(self._write_state)
             return None
 
     # --- internals -------------------------------------------------------------------------------------
@@ -141,9 +143,10 @@ class AdapterManager:
         previous = self.active_id
         swap_s = await self.engine.swap(adapter_id)
         self._local_active = adapter_id
-        self._write_state()
+        # State files are fsynced: off the event loop, like every other blocking write.
+        await run_in_threadpool(self._write_state)
         if previous != adapter_id:
-            self.trigger.adapter_changed()
+            await run_in_threadpool(self.trigger.adapter_changed)
             logger.info("serving adapter changed", extra={"previous": previous, "active": adapter_id})
         return ActivationResponse(
             active_adapter_id=adapter_id, previous_adapter_id=previous, swap_ms=swap_s * 1000

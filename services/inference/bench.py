@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import base64
-import http.client
 import json
 import statistics
 import tempfile
@@ -26,6 +25,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from services.common.bench_http import JSON, KeepAliveClient
 from services.inference.images import encode_png, resize
 from services.inference.local_stack import LocalStack
 
@@ -69,30 +69,22 @@ def one_client(
     from services.policy import load_policy
 
     policy = load_policy(checkpoint)
-    address = httpx.URL(url)
-    headers = {"content-type": "application/json"}
     samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
-    plain = http.client.HTTPConnection(address.host, address.port, timeout=60)
-    with httpx.Client(base_url=url, timeout=60) as client:
+    with httpx.Client(base_url=url, timeout=60) as client, KeepAliveClient(url) as plain:
         for index in range(requests + 10):
             frame, body = frames[index % len(frames)], bodies[index % len(bodies)]
             started = time.perf_counter()
             pixels = resize(frame, SERVING_SIZE)[None]
             policy.act_from_embedding(policy.embed(pixels), [INSTRUCTION], None)
             after_local = time.perf_counter()
-            client.post("/v1/act", content=body, headers=headers).raise_for_status()
+            client.post("/v1/act", content=body, headers=JSON).raise_for_status()
             after_httpx = time.perf_counter()
-            plain.request("POST", "/v1/act", body=body, headers=headers)
-            answer = plain.getresponse()
-            answer.read()
-            if answer.status != 200:
-                raise RuntimeError(f"/v1/act answered {answer.status}")
+            plain.post("/v1/act", body)
             finished = time.perf_counter()
             if index >= 10:  # warm-up excluded
                 samples["local"].append(after_local - started)
                 samples["httpx"].append(after_httpx - after_local)
                 samples["stdlib"].append(finished - after_httpx)
-    plain.close()
     figures = {name: _percentiles(values) for name, values in samples.items()}
     for name in ("httpx", "stdlib"):
         figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])
@@ -115,7 +107,7 @@ def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) ->
                 answer = client.post(
                     "/v1/act",
                     content=bodies[index % len(bodies)],
-                    headers={"content-type": "application/json"},
+                    headers=JSON,
                 )
                 if answer.status_code != 200:
                     errors.append(answer.text[:200])

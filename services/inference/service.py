@@ -139,7 +139,7 @@ class InferenceService:
             self.episodes.abort_outcome(episode_id)
             raise
         self.episodes.finish_outcome(episode_id)
-        self.trigger.record_outcome(request.success, len(answer.ids))
+        await run_in_threadpool(self.trigger.record_outcome, request.success, len(answer.ids))
         job_id = await self.maybe_adapt()
         return OutcomeResponse(
             episode_id=episode_id,
@@ -180,7 +180,7 @@ class InferenceService:
         answer = await self.memory.call(
             "store the demonstration", self.memory.client.insert_experiences(items, new_episodes=True)
         )
-        self.trigger.record_experiences(len(answer.ids))
+        await run_in_threadpool(self.trigger.record_experiences, len(answer.ids))
         job_id = await self.maybe_adapt()
         return DemonstrationResponse(
             episode_id=episode_id, experience_ids=answer.ids, adaptation_job_id=job_id
@@ -202,7 +202,7 @@ class InferenceService:
         except ServiceError as exc:
             logger.warning("automatic adaptation not queued: %s", exc.detail)
             return None
-        self.trigger.job_queued(job.id)
+        await run_in_threadpool(self.trigger.job_queued, job.id)
         logger.info(
             "automatic adaptation queued",
             extra={"job_id": job.id, "trigger": self.trigger.state().model_dump()},
@@ -225,7 +225,7 @@ class InferenceService:
             "queue the adaptation",
             self.memory.client.create_job(JobCreate(spec=spec, exclusive=request.exclusive)),
         )
-        self.trigger.job_queued(job.id)
+        await run_in_threadpool(self.trigger.job_queued, job.id)
         return adaptation_view(job)
 
     async def adaptation(self, job_id: str) -> AdaptationJob:
@@ -254,10 +254,10 @@ class InferenceService:
         except NotFoundError:
             # A restored pending job the memory service no longer knows (its data was reset): waiting
             # for it would switch the trigger off for good.
-            self.trigger.job_finished(job_id)
+            await run_in_threadpool(self.trigger.job_finished, job_id)
             return
         if job.state in FINISHED_JOB_STATES:
-            self.trigger.job_finished(job_id)
+            await run_in_threadpool(self.trigger.job_finished, job_id)
 
     # --- helpers ---------------------------------------------------------------------------------------
     async def _decode(self, image: ImageField, field: str) -> np.ndarray:

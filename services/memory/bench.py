@@ -1,5 +1,8 @@
 """`expres bench memory`: insert throughput, retrieve latency (in-process, HTTP, numpy, FAISS flat) and
-the IVF index's latency and recall@5 against exact search, all on the same data in one run."""
+the IVF index's latency and recall@5 against exact search, all on the same data in one run.
+
+HTTP is timed with the standard library's client on a kept-alive connection (the service's own
+overhead, `services.common.bench_http`) and, in rotation with it, through httpx, the SDK's client."""
 
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from schemas.memory import ExperienceIn
+from services.common.bench_http import JSON, KeepAliveClient
 from services.memory.config import MemorySettings
 from services.memory.index import IvfIndex, RowFilter, RowMeta
 from services.memory.store import ExperienceStore
@@ -40,6 +44,20 @@ def _time(call: Callable[[], Any], repeats: int) -> dict[str, float]:
         call()
         samples.append(time.perf_counter() - started)
     return _percentiles(samples)
+
+
+def _time_alternately(
+    first: Callable[[], Any], second: Callable[[], Any], repeats: int
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Both calls timed in rotation, so that other load on the machine hits them alike."""
+    first(), second()  # warm-up
+    samples: tuple[list[float], list[float]] = ([], [])
+    for _ in range(repeats):
+        for call, into in ((first, samples[0]), (second, samples[1])):
+            started = time.perf_counter()
+            call()
+            into.append(time.perf_counter() - started)
+    return _percentiles(samples[0]), _percentiles(samples[1])
 
 
 def _unit(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
@@ -182,11 +200,12 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
                 figures["service_start_s"] = time.perf_counter() - started
                 # Encoded once, before the clock: the figure is the service's, not the client's JSON encoder.
                 body = request.model_dump_json().encode()
-                headers = {"content-type": "application/json"}
-                figures["http_retrieve"] = _time(
-                    lambda: client.post("/v1/retrieve", content=body, headers=headers).raise_for_status(),
-                    repeats,
-                )
+                with KeepAliveClient(str(client.base_url)) as plain:
+                    figures["http_retrieve"], figures["http_retrieve_httpx"] = _time_alternately(
+                        lambda: plain.post("/v1/retrieve", body),
+                        lambda: client.post("/v1/retrieve", content=body, headers=JSON).raise_for_status(),
+                        repeats,
+                    )
         finally:
             process.terminate()
             process.wait(30)
@@ -286,7 +305,7 @@ def _print_table(results: dict[str, Any]) -> None:
     print(f"\nretrieve top-{K} from both buffers, one query (ms, p50 / p99):")
     print(
         f"{'N/buffer':>9} {'search':>15} {'numpy':>15} {'faiss flat':>15} {'retrieve()':>15} {'HTTP':>15}"
-        f" {'search/numpy':>12} {'start s':>8}"
+        f" {'HTTP (httpx)':>15} {'search/numpy':>12} {'start s':>8}"
     )
     for row in results["retrieve"]:
         cells = [
@@ -297,6 +316,7 @@ def _print_table(results: dict[str, Any]) -> None:
                 "faiss_index_flat_ip",
                 "in_process_retrieve",
                 "http_retrieve",
+                "http_retrieve_httpx",
             )
         ]
         print(

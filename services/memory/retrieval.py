@@ -238,7 +238,7 @@ def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchRespons
         else (request.replay_cycle if request.replay_cycle is not None else store.cycle)
     )
     filters = [_anchor_filter(request, anchor, cycle) for anchor in anchors]
-    wanted = {"success": request.n_success, "failure": request.n_failure}
+    wanted: dict[BufferName, int] = {"success": request.n_success, "failure": request.n_failure}
     pools = {
         buffer: _pools(store, request, buffer, anchors, filters) if n else [] for buffer, n in wanted.items()
     }

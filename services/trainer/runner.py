@@ -114,9 +114,10 @@ def run_job(
         )
     except Conflict:
         # Another attempt of this job published while this one trained (its lease had expired).
-        adapter = _published_adapter(memory, job.id)
-        if adapter is None:
+        published = _published_adapter(memory, job.id)
+        if published is None:
             raise
+        adapter = published
     shutil.rmtree(output, ignore_errors=True)
     return _finish(memory, adapter, cycle, spec.activate, {**summary, "gate": verdict}, started)
 

@@ -204,3 +204,31 @@ def test_json_log_line_carries_extras():
     record.status = 201
     line = json.loads(JsonFormatter("demo").format(record))
     assert line["message"] == "hello you" and line["status"] == 201 and line["service"] == "demo"
+
+
+def test_log_lines_are_written_by_the_listener_with_request_id_and_traceback():
+    import io
+
+    from services.common.logs import configure_logging, reset_request_id, set_request_id, stop_logging
+
+    stream = io.StringIO()
+    configure_logging("demo", "INFO", stream=stream)
+    try:
+        token = set_request_id("req-42")
+        try:
+            logging.getLogger("expres.test").info("hello %s", "you", extra={"status": 201})
+            try:
+                raise RuntimeError("boom")
+            except RuntimeError:
+                logging.getLogger("expres.test").exception("failed")
+        finally:
+            reset_request_id(token)
+        logging.getLogger("expres.test").debug("below the level")
+    finally:
+        stop_logging()  # flushes the queue; the lines are formatted on the listener thread
+        logging.getLogger().handlers = []
+    lines = [json.loads(line) for line in stream.getvalue().splitlines()]
+    assert [line["message"] for line in lines] == ["hello you", "failed"]
+    assert all(line["request_id"] == "req-42" and line["service"] == "demo" for line in lines)
+    assert lines[0]["status"] == 201 and "exception" not in lines[0]
+    assert "RuntimeError: boom" in lines[1]["exception"]

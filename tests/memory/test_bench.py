@@ -27,3 +27,19 @@ def test_ivf_recall_grows_with_nprobe_and_reaches_exact():
     recalls = [entry["recall_at_5"] for entry in figures["by_nprobe"]]
     assert figures["nlist"] == 16 and recalls == sorted(recalls)
     assert recalls[-1] == pytest.approx(1.0)  # nprobe 32 >= nlist 16: every cell is scanned
+
+
+def test_retrieve_is_timed_in_process_and_over_http_through_both_clients():
+    from services.memory.bench import bench_retrieve
+
+    figures = bench_retrieve(16, 50, 3, np.random.default_rng(0))
+    for name in ("in_process_search", "numpy_brute_force", "http_retrieve", "http_retrieve_httpx"):
+        assert 0 < figures[name]["p50_ms"] <= figures[name]["p99_ms"]
+    assert figures["N_per_buffer"] == 50 and figures["http_over_in_process_search"] > 0
+
+
+def test_keep_alive_client_refuses_a_url_without_a_port():
+    from services.common.bench_http import KeepAliveClient
+
+    with pytest.raises(ValueError, match="http://127.0.0.1:8000"):
+        KeepAliveClient("http://localhost")

@@ -1,4 +1,8 @@
-"""Route dependencies: the service core the lifespan put on `app.state`."""
+"""Route dependencies: the service core the lifespan put on `app.state`.
+
+`async` on purpose: FastAPI runs a plain `def` dependency on a worker thread, a hop that cost more than
+the dependency itself on every request.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ from services.common import UnavailableError
 from services.inference.service import InferenceService
 
 
-def get_service(request: Request) -> InferenceService:
+async def get_service(request: Request) -> InferenceService:
     service = getattr(request.app.state, "service", None)
     if service is None:
         raise UnavailableError("the inference service is still loading its policy")
