@@ -14,14 +14,16 @@ from services.policy.pretrain.augment import AugmentConfig
 class PretrainConfig:
     tasks: tuple[str, ...] = ()  # empty: every simulator task
     domain: str = "source"
-    clean_episodes_per_task: int = 100  # scripted expert, seeds [0, n)
-    noisy_episodes_per_task: int = 40  # DART: executed-motion noise, clean labels, seeds after the clean ones
+    # The defaults are the recipe of the shipped checkpoint (one run, 57 min wall on the 2-core machine):
+    # 1000 demonstrations and one long end-to-end stage; stage B is off (it lowered success when tried).
+    clean_episodes_per_task: int = 140  # scripted expert, seeds [0, n)
+    noisy_episodes_per_task: int = 60  # DART: executed-motion noise, clean labels, seeds after the clean ones
     noise: float = 0.1  # std of the executed-motion noise, fraction of each action bound
     architecture: PolicyConfig = field(default_factory=PolicyConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     # Stage A: encoder + trunk + auxiliary object-position head, end to end on augmented frames.
     steps: int = 20000  # an upper bound: the stage also ends after stage_a_minutes
-    stage_a_minutes: float | None = 24.0
+    stage_a_minutes: float | None = 50.0
     batch_size: int = 32
     learning_rate: float = 1e-3
     weight_decay: float = 0.01
@@ -29,7 +31,7 @@ class PretrainConfig:
     aux_weight: float = 1.0  # object positions from the embedding (pre-training only)
     state_dropout: float = 0.1  # so the policy still acts when a robot sends no proprio state
     # Stage B: encoder frozen, trunk trained on cached embeddings of augmented frames (what adaptation sees).
-    frozen_steps: int = 20000
+    frozen_steps: int = 0  # 20000 with stage_b_minutes 10 was the first recipe's stage B
     stage_b_minutes: float | None = 10.0
     frozen_batch_size: int = 256
     frozen_learning_rate: float = 3e-4
@@ -44,7 +46,7 @@ class PretrainConfig:
     midpoint_eval: bool = True  # an extra evaluation point halfway through stage A (the curve's middle)
     workers: int = 2
     seed: int = 0
-    max_minutes: float = 60.0  # the training loops stop early (and say so) past this wall time
+    max_minutes: float = 58.0  # the training loops stop early (and say so) past this wall time
 
     def validate(self) -> PretrainConfig:
         self.architecture.validate()
