@@ -23,7 +23,12 @@ from typing import Any, TextIO
 _request_id: ContextVar[str | None] = ContextVar("expres_request_id", default=None)
 
 # Attributes every LogRecord has; anything else was passed through `extra=` and belongs in the line.
-_STANDARD_ATTRIBUTES = set(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {"message", "asctime"}
+# `request_id` is written by the formatter itself (the queue handler attaches it to every record).
+_STANDARD_ATTRIBUTES = set(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {
+    "message",
+    "asctime",
+    "request_id",
+}
 
 
 def current_request_id() -> str | None:

@@ -114,7 +114,7 @@ class AdapterManager:
                     await self._serve(None)
             elif registry_active.id != self.active_id:
                 await self._activate(registry_active, persist=False)
-            await run_in_threadpool(self._write_state)
+            await self._write_state()
             return None
 
     # --- internals -------------------------------------------------------------------------------------
@@ -143,8 +143,7 @@ class AdapterManager:
         previous = self.active_id
         swap_s = await self.engine.swap(adapter_id)
         self._local_active = adapter_id
-        # State files are fsynced: off the event loop, like every other blocking write.
-        await run_in_threadpool(self._write_state)
+        await self._write_state()
         if previous != adapter_id:
             await run_in_threadpool(self.trigger.adapter_changed)
             logger.info("serving adapter changed", extra={"previous": previous, "active": adapter_id})
@@ -206,11 +205,12 @@ class AdapterManager:
         watermark = state.get("watermark")
         self._watermark = datetime.fromisoformat(watermark) if watermark else None
 
-    def _write_state(self) -> None:
+    async def _write_state(self) -> None:
         state = {
             "active": self._local_active,
             "watermark": self._watermark.isoformat() if self._watermark else None,
         }
         if state != self._written_state:  # the poller calls this every few seconds: no fsync for nothing
-            write_state(self.directory / STATE_FILE, state)
+            # fsynced, so off the event loop like every other blocking write
+            await run_in_threadpool(write_state, self.directory / STATE_FILE, state)
             self._written_state = state

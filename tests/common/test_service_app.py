@@ -224,11 +224,13 @@ def test_log_lines_are_written_by_the_listener_with_request_id_and_traceback():
         finally:
             reset_request_id(token)
         logging.getLogger("expres.test").debug("below the level")
+        logging.getLogger("expres.test").info("outside a request")
     finally:
         stop_logging()  # flushes the queue; the lines are formatted on the listener thread
         logging.getLogger().handlers = []
     lines = [json.loads(line) for line in stream.getvalue().splitlines()]
-    assert [line["message"] for line in lines] == ["hello you", "failed"]
-    assert all(line["request_id"] == "req-42" and line["service"] == "demo" for line in lines)
+    assert [line["message"] for line in lines] == ["hello you", "failed", "outside a request"]
+    assert all(line["request_id"] == "req-42" and line["service"] == "demo" for line in lines[:2])
+    assert "request_id" not in lines[2]
     assert lines[0]["status"] == 201 and "exception" not in lines[0]
     assert "RuntimeError: boom" in lines[1]["exception"]
