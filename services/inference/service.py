@@ -3,10 +3,12 @@ follow adaptations. Errors are `services.common` exceptions, which the app turns
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 
 import numpy as np
 from starlette.concurrency import run_in_threadpool
@@ -61,6 +63,10 @@ class InferenceService:
         self.trigger = trigger
         self.adapters = adapters
         self._tokens: dict[str, list[int]] = {}
+        # One adaptation decision at a time, and none between an outcome being counted and that
+        # outcome's own decision: otherwise the background retry can queue the job the outcome
+        # triggered, and the outcome's response would not name it.
+        self._adapt_lock = asyncio.Lock()
 
     # --- acting ----------------------------------------------------------------------------------------
     async def act(self, request: ActRequest) -> ActResponse:
@@ -139,8 +145,9 @@ class InferenceService:
             self.episodes.abort_outcome(episode_id)
             raise
         self.episodes.finish_outcome(episode_id)
-        await run_in_threadpool(self.trigger.record_outcome, request.success, len(answer.ids))
-        job_id = await self.maybe_adapt()
+        job_id = await self._record_then_adapt(
+            partial(self.trigger.record_outcome, request.success, len(answer.ids))
+        )
         return OutcomeResponse(
             episode_id=episode_id,
             buffer="success" if request.success else "failure",
@@ -180,8 +187,7 @@ class InferenceService:
         answer = await self.memory.call(
             "store the demonstration", self.memory.client.insert_experiences(items, new_episodes=True)
         )
-        await run_in_threadpool(self.trigger.record_experiences, len(answer.ids))
-        job_id = await self.maybe_adapt()
+        job_id = await self._record_then_adapt(partial(self.trigger.record_experiences, len(answer.ids)))
         return DemonstrationResponse(
             episode_id=episode_id, experience_ids=answer.ids, adaptation_job_id=job_id
         )
@@ -190,6 +196,16 @@ class InferenceService:
     async def maybe_adapt(self) -> str | None:
         """Queue an automatic adaptation when the trigger says so; never fails the calling request
         (its data is stored already): a refusal or an unreachable queue is logged and retried later."""
+        async with self._adapt_lock:
+            return await self._maybe_adapt_locked()
+
+    async def _record_then_adapt(self, record: Callable[[], None]) -> str | None:
+        """Counts new data in the trigger (a state-file write, so off the loop), then decides."""
+        async with self._adapt_lock:
+            await run_in_threadpool(record)
+            return await self._maybe_adapt_locked()
+
+    async def _maybe_adapt_locked(self) -> str | None:
         if not self.trigger.should_adapt():
             return None
         spec = AdaptationSpec(
