@@ -1,10 +1,15 @@
-"""Dynamic batching: concurrent requests share one forward pass, run on one worker thread off the loop.
+"""Dynamic batching: concurrent requests share one forward pass, run on worker threads off the loop.
 
 A batch closes when it holds `max_batch` items, or `max_wait_s` after its first item arrived, or as soon
 as no other request is on its way: callers announce themselves (`expect()`) before they decode their
 input, so a lone client never waits for company that is not coming, while eight concurrent clients
-fill a batch. Control calls (`call(fn)`) run on the same thread between two batches; this is how the
-serving adapter is swapped atomically: every batch runs wholly on one adapter.
+fill a batch.
+
+With several workers, one gathers the next batch while the others run theirs: torch releases the GIL
+while it computes, so on two cores two batches overlap (and the event loop's work between them no
+longer idles the model). Batches share the model under a readers-writer lock; control calls
+(`call(fn)`) take it alone, between batches. This is how the serving adapter is swapped atomically:
+every batch runs wholly on one adapter.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
+
+from services.common.rwlock import ReadWriteLock
 
 ItemT = TypeVar("ItemT")
 ResultT = TypeVar("ResultT")
@@ -76,34 +83,47 @@ class DynamicBatcher(Generic[ItemT, ResultT]):
         max_batch: int,
         max_wait_s: float,
         name: str = "batcher",
+        workers: int = 1,
     ) -> None:
-        if max_batch < 1 or max_wait_s < 0:
-            raise ValueError("max_batch must be >= 1 and max_wait_s >= 0")
+        if max_batch < 1 or max_wait_s < 0 or workers < 1:
+            raise ValueError("max_batch and workers must be >= 1 and max_wait_s >= 0")
         self._run_batch = run_batch
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self._queue: queue.Queue[Any] = queue.Queue()
         self._expected = 0  # announced requests not yet submitted
         self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._gathering = threading.Lock()  # one worker at a time takes items off the queue
+        self._model = ReadWriteLock()  # batches share it, control calls take it alone
+        self._threads = [
+            threading.Thread(target=self._loop, name=name if workers == 1 else f"{name}-{i}", daemon=True)
+            for i in range(workers)
+        ]
         self._stopped = False
         self.batches_run = 0
         self.items_run = 0
 
     # --- lifecycle -------------------------------------------------------------------------------------
+    @property
+    def workers(self) -> int:
+        return len(self._threads)
+
     def start(self) -> None:
-        self._thread.start()
+        for thread in self._threads:
+            thread.start()
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """Finish what is queued, then end the worker thread."""
+        """Finish what is queued, then end the worker threads."""
         if not self._stopped:
             self._stopped = True
-            self._queue.put(_STOP)
-            self._thread.join(timeout_s)
+            self._queue.put(_STOP)  # each worker that meets it passes it on
+            deadline = time.monotonic() + timeout_s
+            for thread in self._threads:
+                thread.join(max(0.0, deadline - time.monotonic()))
 
     @property
     def alive(self) -> bool:
-        return self._thread.is_alive()
+        return all(thread.is_alive() for thread in self._threads)
 
     # --- submitting ------------------------------------------------------------------------------------
     def expect(self) -> Ticket:
@@ -138,21 +158,22 @@ class DynamicBatcher(Generic[ItemT, ResultT]):
         self._queue.put(_Control(function, future))
         return future
 
-    # --- the worker thread -----------------------------------------------------------------------------
+    # --- the worker threads ----------------------------------------------------------------------------
     def _loop(self) -> None:
-        pending: Any = None
         while True:
-            first = pending if pending is not None else self._queue.get()
-            pending = None
-            if first is _STOP:
+            with self._gathering:
+                first = self._queue.get()
+                batch = [first] if isinstance(first, _Entry) else []
+                after = self._fill(batch) if batch else first  # a control or stop met on the way
+            if batch:
+                self._run(batch)
+            if after is _STOP:
                 self._drain()
+                self._queue.put(_STOP)  # the next worker stops too
                 return
-            if isinstance(first, _Control):
-                _run_control(first)
-                continue
-            batch = [first]
-            pending = self._fill(batch)
-            self._run(batch)
+            if isinstance(after, _Control):
+                with self._model.writing():
+                    _run_control(after)
 
     def _fill(self, batch: list[_Entry[ItemT, ResultT]]) -> Any:
         """Add entries until the batch is full, the wait is over or nobody else is coming; returns a
@@ -177,18 +198,20 @@ class DynamicBatcher(Generic[ItemT, ResultT]):
         return None
 
     def _run(self, batch: list[_Entry[ItemT, ResultT]]) -> None:
-        started = time.perf_counter()
         try:
-            results = self._run_batch([entry.item for entry in batch])
+            with self._model.reading():
+                started = time.perf_counter()
+                results = self._run_batch([entry.item for entry in batch])
+                finished = time.perf_counter()
             if len(results) != len(batch):
                 raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} items")
         except BaseException as exc:  # every waiting request learns of the failure
             for entry in batch:
                 entry.future.set_exception(exc)
             return
-        finished = time.perf_counter()
-        self.batches_run += 1
-        self.items_run += len(batch)
+        with self._lock:
+            self.batches_run += 1
+            self.items_run += len(batch)
         for entry, result in zip(batch, results, strict=True):
             entry.future.set_result(
                 (result, BatchInfo(len(batch), started - entry.submitted, finished - started))

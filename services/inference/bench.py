@@ -26,6 +26,7 @@ import httpx
 import numpy as np
 
 from services.common.bench_http import JSON, KeepAliveClient
+from services.inference.config import InferenceSettings
 from services.inference.images import encode_png, resize
 from services.inference.local_stack import LocalStack
 
@@ -140,6 +141,8 @@ def run_benchmark(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)  # the in-process baseline runs as the service does
     env = {"EXPRES_TORCH_THREADS": str(args.threads)}
+    if args.workers is not None:
+        env["EXPRES_BATCH_WORKERS"] = str(args.workers)
     if args.checkpoint:
         env["EXPRES_CHECKPOINT"] = args.checkpoint
     with (
@@ -155,6 +158,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     figures = {
         "image": f"{args.image_size}x{args.image_size} {args.encoding}",
         "torch_threads": args.threads,
+        "batch_workers": args.workers or InferenceSettings.model_fields["batch_workers"].default,
         "in_process": local,
         "http_1_client": stdlib_one,
         "http_1_client_httpx": http_one,
@@ -169,7 +173,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         return 0
     print(
         f"/v1/act, {figures['image']} frames, {args.requests} requests, {args.clients} clients for "
-        f"{args.seconds:g} s, {args.threads} torch thread(s)"
+        f"{args.seconds:g} s, {args.threads} torch thread(s), {figures['batch_workers']} batch worker(s)"
     )
     print(f"{'':24s}{'p50 ms':>10s}{'p99 ms':>10s}{'req/s':>10s}")
     print(

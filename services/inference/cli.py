@@ -53,3 +53,9 @@ def register(tree: CommandTree) -> None:
     bench.add_argument(
         "--threads", type=int, default=1, help="torch threads of the service and of the in-process baseline"
     )
+    bench.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="batch workers of the service (default: its EXPRES_BATCH_WORKERS default)",
+    )

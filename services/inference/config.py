@@ -21,6 +21,11 @@ class InferenceSettings(ServiceSettings):
         None, description="Base checkpoint directory; unset: the shipped default."
     )
     device: str = Field("cpu", description="Torch device of the policy (`cpu`, `cuda`, `cuda:1`, ...).")
+    traced_forward: bool = Field(
+        True,
+        description="Serve from TorchScript traces of the encoder and trunk: bitwise the same outputs, "
+        "faster, and one GIL round trip per graph instead of one per op. false: the eager modules.",
+    )
     torch_threads: int | None = Field(
         1,
         ge=1,
@@ -30,6 +35,14 @@ class InferenceSettings(ServiceSettings):
         "beats two whose spinning barriers fight for the cores (`expres bench inference` shows it).",
     )
 
+    batch_workers: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="Threads that run batches: one gathers the next batch while the others compute "
+        "theirs (torch releases the GIL), so batches overlap and the event loop's work between them "
+        "does not idle the model. Adapter swaps still land between batches.",
+    )
     max_batch_size: int = Field(8, ge=1, le=256, description="Most requests sharing one forward pass.")
     max_batch_wait_ms: float = Field(
         5.0,

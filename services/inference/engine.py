@@ -1,8 +1,9 @@
 """The serving policy behind the dynamic batcher: batched forward passes, embeddings, adapter swaps.
 
-Every use of the policy goes through the batcher's single worker thread, so torch never runs on the
-event loop, forward passes never overlap, and an adapter swap lands between two batches: each batch,
-and so each request, runs wholly on one adapter, and the adapter id it reports is the one it used.
+Every use of the policy goes through the batcher's worker threads, so torch never runs on the event
+loop. Batches may overlap one another (several workers), but an adapter swap is a control call that runs
+alone, between batches: each batch, and so each request, runs wholly on one adapter, and the adapter id
+it reports is the one it used.
 """
 
 from __future__ import annotations
@@ -37,12 +38,12 @@ class ActResult:
 
 
 class PolicyEngine:
-    def __init__(self, policy: Policy, max_batch: int, max_wait_s: float) -> None:
+    def __init__(self, policy: Policy, max_batch: int, max_wait_s: float, workers: int = 1) -> None:
         self.policy = policy
         self.batcher: DynamicBatcher[ActItem, ActResult] = DynamicBatcher(
-            self._run_batch, max_batch, max_wait_s, name="policy-batcher"
+            self._run_batch, max_batch, max_wait_s, name="policy-batcher", workers=workers
         )
-        self.active_adapter_id: str | None = None  # written only on the batcher thread
+        self.active_adapter_id: str | None = None  # written only by control calls, which run alone
         self._names: dict[str, str] = {}  # adapter id -> name inside the policy
 
     @property

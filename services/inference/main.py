@@ -45,7 +45,7 @@ MEMORY_RETRY = RetryPolicy(max_retries=1, backoff_s=0.1, max_backoff_s=0.5, max_
 def _load_policy(settings: InferenceSettings) -> Policy:
     from services.policy import load_policy
 
-    return load_policy(settings.checkpoint, device=settings.device)
+    return load_policy(settings.checkpoint, device=settings.device, traced=settings.traced_forward)
 
 
 def _memory_client(settings: InferenceSettings) -> AsyncMemoryClient:
@@ -79,7 +79,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: InferenceSettings = app.state.settings
     policy: Policy = app.state.policy or await run_in_threadpool(_load_policy, settings)
     client: AsyncMemoryClient = getattr(app.state, "memory_client", None) or _memory_client(settings)
-    engine = PolicyEngine(policy, settings.max_batch_size, settings.max_batch_wait_ms / 1000)
+    engine = PolicyEngine(
+        policy, settings.max_batch_size, settings.max_batch_wait_ms / 1000, settings.batch_workers
+    )
     engine.start()
     memory = MemoryLink(client, settings.memory_retry_after_s)
     trigger = AdaptationTrigger(

@@ -30,10 +30,10 @@ from schemas.memory import (
     StatsResponse,
 )
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from services.common.rwlock import ReadWriteLock
 from services.memory.config import MemorySettings
 from services.memory.db import create_store_engine, experiences, store_meta
 from services.memory.index import ExactIndex, RowFilter, RowMeta, RowSummary, make_index
-from services.memory.rwlock import ReadWriteLock
 from services.memory.vectors import (
     decode_actions,
     decode_embedding,

@@ -1,14 +1,14 @@
 """The embedded default policy: a checkpoint plus instruction encoder and LoRA adapters, behind `Policy`.
 
-Every public method takes one re-entrant lock, so an adapter swap waits for the forward passes in flight
-and requests never see a half-applied adapter. Tensors are created on the policy's device; inputs and
+Forward passes share a readers-writer lock and adapter changes take it alone, so several threads can run
+forward passes at once, an adapter swap waits for the ones in flight, and none sees a half-applied
+adapter. Tensors are created on the policy's device; inputs and
 outputs are numpy.
 """
 
 from __future__ import annotations
 
 import copy
-import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,10 +16,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.common.rwlock import ReadWriteLock
 from services.policy.adapters import AdapterSet
 from services.policy.checkpoint import Checkpoint, load_checkpoint
 from services.policy.encoder import resize_images, to_unit_float
 from services.policy.language import InstructionEncoder, shared_instruction_encoder
+from services.policy.traced import TracedForward
 from services.policy.trunk import ActionTrunk
 
 MAX_BATCH = 1024  # a guard against accidental giant batches, far above what serving uses
@@ -31,6 +33,7 @@ class EmbeddedPolicy:
         checkpoint: Checkpoint,
         instruction_encoder: InstructionEncoder | None = None,
         device: str = "cpu",
+        traced: bool = True,
     ) -> None:
         self._checkpoint = checkpoint
         self._device = torch.device(device)
@@ -39,7 +42,9 @@ class EmbeddedPolicy:
         # The pristine trunk weights, so trainers can build fresh LoRA copies however many adapters are in.
         self._base_trunk_state = {k: v.detach().clone() for k, v in self._model.trunk.state_dict().items()}
         self._adapters = AdapterSet(self._model.trunk, checkpoint.checkpoint_id, checkpoint.encoder_id)
-        self._lock = threading.RLock()
+        # `embed` and `act_from_embedding` run traced graphs (see services/policy/traced.py).
+        self.serving = TracedForward(self._model.encoder, self._model.trunk, enabled=traced)
+        self._lock = ReadWriteLock()
         config = checkpoint.config
         self.encoder_id: str = checkpoint.encoder_id
         self.checkpoint_id: str = checkpoint.checkpoint_id
@@ -52,18 +57,14 @@ class EmbeddedPolicy:
     # --- Policy protocol -------------------------------------------------------------------------------
     def embed(self, images: np.ndarray) -> np.ndarray:
         images = _check_images(images)
-        with self._lock, torch.inference_mode():
-            pixels = resize_images(
-                torch.from_numpy(images).to(self._device), self._checkpoint.config.encoder.image_size
-            )
-            return self._model.encoder(to_unit_float(pixels)).float().cpu().numpy()
+        with self._lock.reading():
+            return self._embed(images)
 
     def act_from_embedding(
         self, embeddings: np.ndarray, instructions: Sequence[str], states: np.ndarray | None = None
     ) -> np.ndarray:
-        with self._lock, torch.inference_mode():
-            logits, _ = self.trunk_forward(self._model.trunk, embeddings, instructions, states)
-            return self._checkpoint.action_space.decode_logits(logits)
+        with self._lock.reading():
+            return self._act(embeddings, instructions, states)
 
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         if not isinstance(observation, Mapping):
@@ -78,15 +79,32 @@ class EmbeddedPolicy:
             raise ValueError(f"observation['image'] must have shape (H, W, 3), got {image.shape}")
         state = observation.get("state")
         states = None if state is None else np.asarray(state, dtype=np.float32)[None]
-        with self._lock:
-            embedding = self.embed(image[None])
-            return self.act_from_embedding(embedding, [observation["instruction"]], states)[0]
+        images = _check_images(image[None])
+        with self._lock.reading():  # both steps on one adapter
+            return self._act(self._embed(images), [observation["instruction"]], states)[0]
 
     def tokenize(self, instruction: str) -> list[int]:
         return self._language.tokenize(instruction)
 
     def reset(self) -> None:
         """The embedded policy is stateless between queries; nothing to forget."""
+
+    def _embed(self, images: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            pixels = resize_images(
+                torch.from_numpy(images).to(self._device), self._checkpoint.config.encoder.image_size
+            )
+            return self.serving.encode(to_unit_float(pixels)).float().cpu().numpy()
+
+    def _act(
+        self, embeddings: np.ndarray, instructions: Sequence[str], states: np.ndarray | None
+    ) -> np.ndarray:
+        with torch.inference_mode():
+            embedding_tensor, instruction_tensor, state_tensor, _ = self._trunk_inputs(
+                embeddings, instructions, states, None
+            )
+            logits, _ = self.serving.trunk(embedding_tensor, instruction_tensor, state_tensor)
+            return self._checkpoint.action_space.decode_logits(logits)
 
     # --- adapters --------------------------------------------------------------------------------------
     @property
@@ -98,15 +116,18 @@ class EmbeddedPolicy:
         return self._adapters.active
 
     def load_adapter(self, name: str, directory: Path) -> None:
-        with self._lock:
+        with self._lock.writing():
+            self.serving.forget_trunk()  # PEFT rebuilds the trunk's layers on the first load
             self._adapters.load(name, directory)
 
     def set_adapter(self, name: str | None) -> None:
-        with self._lock:
+        with self._lock.writing():
+            self.serving.forget_trunk()
             self._adapters.set(name)
 
     def delete_adapter(self, name: str) -> None:
-        with self._lock:
+        with self._lock.writing():
+            self.serving.forget_trunk()
             self._adapters.delete(name)
 
     # --- what the trainer builds on --------------------------------------------------------------------
@@ -133,7 +154,16 @@ class EmbeddedPolicy:
         states: np.ndarray | None,
         state_present: np.ndarray | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Validate inputs and run `trunk` (serving or a training copy) -> (logits, h)."""
+        """Validate inputs and run `trunk` (serving or a training copy) eagerly -> (logits, h)."""
+        return trunk(*self._trunk_inputs(embeddings, instructions, states, state_present))
+
+    def _trunk_inputs(
+        self,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        state_present: np.ndarray | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         embeddings = _check_embeddings(embeddings, self.embed_dim)
         batch = embeddings.shape[0]
         if isinstance(instructions, str) or len(instructions) != batch:
@@ -145,7 +175,7 @@ class EmbeddedPolicy:
         present = (
             None if state_present is None else torch.from_numpy(np.asarray(state_present, bool)).to(device)
         )
-        return trunk(
+        return (
             torch.from_numpy(embeddings).to(device),
             torch.from_numpy(instruction_vectors).to(device),
             state_tensor,
@@ -153,10 +183,13 @@ class EmbeddedPolicy:
         )
 
 
-def load_policy(checkpoint_dir: Path | str | None = None, device: str = "cpu") -> EmbeddedPolicy:
-    """Load a checkpoint directory (None: the one shipped in the repository) as a ready policy."""
+def load_policy(
+    checkpoint_dir: Path | str | None = None, device: str = "cpu", traced: bool = True
+) -> EmbeddedPolicy:
+    """Load a checkpoint directory (None: the one shipped in the repository) as a ready policy;
+    `traced=False` serves from the eager modules (same outputs, slower under a busy event loop)."""
     checkpoint = load_checkpoint(Path(checkpoint_dir) if checkpoint_dir is not None else None, device=device)
-    return EmbeddedPolicy(checkpoint, device=device)
+    return EmbeddedPolicy(checkpoint, device=device, traced=traced)
 
 
 def _check_images(images: Any) -> np.ndarray:

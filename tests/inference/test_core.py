@@ -72,6 +72,47 @@ def test_batcher_failure_reaches_every_request_of_the_batch():
         batcher.stop()
 
 
+def test_batcher_workers_overlap_batches_and_control_calls_run_alone():
+    both_running = threading.Barrier(2, timeout=5)
+    lock = threading.Lock()
+    running = [0]
+    during_control: list[int] = []
+
+    def run(items):
+        with lock:
+            running[0] += 1
+        try:
+            if items[0] < 2:
+                both_running.wait()  # the first two batches only get past this if they overlap
+            return list(items)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    def control():
+        for _ in range(5):  # nothing starts while a control call runs
+            during_control.append(running[0])
+            time.sleep(0.02)
+        return "done"
+
+    batcher: DynamicBatcher[int, int] = DynamicBatcher(run, max_batch=1, max_wait_s=0.0, workers=2)
+    batcher.start()
+    try:
+        assert batcher.workers == 2 and batcher.alive
+        first, second = batcher.submit(0), batcher.submit(1)
+        control_future = batcher.call_future(control)
+        later = [batcher.submit(i) for i in (2, 3, 4)]
+        assert [first.result(5)[0], second.result(5)[0]] == [0, 1]
+        assert control_future.result(5) == "done"
+        assert during_control == [0] * 5
+        assert [future.result(5)[0] for future in later] == [2, 3, 4]
+    finally:
+        started = time.perf_counter()
+        batcher.stop()
+    assert not any(thread.is_alive() for thread in batcher._threads)
+    assert time.perf_counter() - started < 2.0
+
+
 def step(index: int, dim: int = 256) -> CachedStep:
     return CachedStep(index, np.zeros(dim, np.float32), "do it", None)
 

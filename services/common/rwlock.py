@@ -1,8 +1,9 @@
-"""A readers-writer lock: searches share the index, mutations take it alone.
+"""A readers-writer lock: readers share a resource, a writer takes it alone.
 
-numpy and FAISS release the GIL while they compute, so searches really run in parallel; a mutation
-(append, swap-remove, growth of the matrix) must not happen under them. Writers are preferred so a
-stream of searches cannot starve an insert.
+numpy, FAISS and torch release the GIL while they compute, so readers really run in parallel: searches
+of the memory index, forward passes of the serving policy. A mutation (an insert into the index, an
+adapter swap) must not happen under them. Writers are preferred, so a stream of readers cannot starve
+one. Not re-entrant: a reader that asks again while a writer waits would wait forever.
 """
 
 from __future__ import annotations

@@ -1,0 +1,135 @@
+"""The serving forward pass as TorchScript traces: the frozen encoder once, the trunk per adapter state.
+
+Why: eager PyTorch gives up and retakes the GIL around each of the forward's few hundred small ops, and
+runs Python for every module call. In the inference service the batcher threads share the interpreter
+with the event loop, which holds the GIL for milliseconds at a time while it parses requests and writes
+responses, so every op could wait for it. A traced graph runs all its ops in C++ after one release of the
+GIL. Measured on the 2-core machine (batch 1, image to logits): 13.1 ms eager, 9.9 ms traced; beside a
+thread that holds the GIL a quarter of the time, 27.5 ms eager, 13.7 ms traced. Outputs are bitwise
+those of the eager modules (tests), so embeddings and actions do not move.
+
+The trunk's trace bakes in which PEFT adapter was active, so `forget_trunk()` drops it after every
+adapter change and the next forward traces again (~0.2 s on the 2-core machine, once per swap). Traces
+run with the JIT's optimisations off: the profiling executor re-specialises on every new batch size (a
+30-250 ms stall the first time each size is seen), while the plain interpreter is as fast here.
+
+`torch.jit.trace` is deprecated in favour of torch.compile and torch.export. Neither fits yet: an
+exported program runs as Python, one GIL round trip per op again, and torch.compile generates and
+compiles C++ at start-up (and for new shapes), a toolchain every deployment would need. A module that cannot be traced runs eagerly,
+with a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import nn
+
+logger = logging.getLogger("expres.policy")
+
+TensorFn = Callable[..., Any]
+
+
+class TracedForward:
+    def __init__(self, encoder: nn.Module, trunk: nn.Module, enabled: bool = True) -> None:
+        self._encoder_module = encoder
+        self._trunk_module = trunk
+        self.enabled = enabled
+        self._encoder: TensorFn | None = None
+        self._trunks: dict[bool, TensorFn] = {}  # with a state input or not -> the traced trunk
+        self._tracing = threading.Lock()  # forward passes may run on several threads at once
+
+    @property
+    def traced_parts(self) -> list[str]:
+        """What currently runs traced: "encoder", "trunk" and/or "trunk+state"."""
+        parts = ["encoder"] if isinstance(self._encoder, torch.jit.ScriptModule) else []
+        for with_state, traced in sorted(self._trunks.items()):
+            if isinstance(traced, torch.jit.ScriptModule):
+                parts.append("trunk+state" if with_state else "trunk")
+        return parts
+
+    def encode(self, pixels: torch.Tensor) -> torch.Tensor:
+        """float (B, 3, S, S) in [0, 1] -> unit-norm embeddings (B, D)."""
+        if not self.enabled:
+            return self._encoder_module(pixels)
+        if self._encoder is None:
+            with self._tracing:
+                if self._encoder is None:
+                    self._encoder = _trace(self._encoder_module, (pixels,), "encoder")
+        return _run(self._encoder, (pixels,))
+
+    def trunk(
+        self, embeddings: torch.Tensor, instructions: torch.Tensor, states: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, D), (B, L), (B, state_dim) | None -> (logits (B, H, A, bins), h (B, hidden))."""
+        inputs = (embeddings, instructions) if states is None else (embeddings, instructions, states)
+        if not self.enabled:
+            return self._trunk_module(*inputs)
+        with_state = states is not None
+        traced = self._trunks.get(with_state)
+        if traced is None:
+            with self._tracing:
+                traced = self._trunks.get(with_state)
+                if traced is None:
+                    traced = self._trunks[with_state] = _trace(self._trunk_module, inputs, "trunk")
+        return _run(traced, inputs)
+
+    def forget_trunk(self) -> None:
+        """The trunk's adapters changed: its traces no longer compute what the module does. The caller
+        makes sure no forward pass runs meanwhile (the policy's writer lock)."""
+        with self._tracing:
+            self._trunks.clear()
+
+
+def _trace(module: nn.Module, example: tuple[torch.Tensor, ...], name: str) -> TensorFn:
+    # Trace outside inference mode, from plain copies of the inputs: inference tensors may not be
+    # recorded into a graph that later runs on ordinary ones.
+    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+        # The tracer warns about Python values it freezes; here they are sizes and flags that hold for
+        # every batch (the tests check traced against eager at several batch sizes), and deprecation.
+        warnings.simplefilter("ignore")
+        plain = tuple(tensor.clone() for tensor in example)
+        try:
+            return torch.jit.trace(module, plain, check_trace=False)
+        except Exception as exc:  # an unusual module keeps working, only slower under load
+            logger.warning("the %s could not be traced, it runs eagerly: %s", name, exc)
+            return module
+
+
+class _Unoptimised:
+    """`torch.jit.optimized_execution(False)` while any traced forward runs. The flag it sets is global:
+    two threads entering and leaving the context manager each on their own would restore each other's."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._running = 0
+        self._context: Any = None
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._running == 0:
+                self._context = torch.jit.optimized_execution(False)
+                self._context.__enter__()
+            self._running += 1
+
+    def __exit__(self, *_: object) -> None:
+        with self._lock:
+            self._running -= 1
+            if self._running == 0:
+                self._context.__exit__(None, None, None)
+                self._context = None
+
+
+_UNOPTIMISED = _Unoptimised()
+
+
+def _run(function: TensorFn, inputs: tuple[torch.Tensor, ...]) -> Any:
+    if not isinstance(function, torch.jit.ScriptModule):
+        return function(*inputs)
+    with _UNOPTIMISED:
+        return function(*inputs)
