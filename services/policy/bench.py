@@ -56,6 +56,16 @@ def run_policy_benchmark(
             warmup=2,
         )
         throughput[f"batch_{batch}_samples_per_s"] = float(batch / (np.median(ms) / 1000.0))
+    # The same batch-1 path through the eager modules, in rotation with the traced one: what tracing buys.
+    eager = load_policy(checkpoint, traced=False)
+    traced_ms, eager_ms = [], []
+    for _ in range(max(20, iterations // 2)):
+        traced_ms.append(
+            _timings(lambda: policy.act_from_embedding(policy.embed(images), instructions, states), 1, 0)[0]
+        )
+        eager_ms.append(
+            _timings(lambda: eager.act_from_embedding(eager.embed(images), instructions, states), 1, 0)[0]
+        )
     p50 = float(np.median(both_ms))
     return {
         "checkpoint_id": policy.checkpoint_id,
@@ -67,6 +77,8 @@ def run_policy_benchmark(
         "image_to_chunk_p50_ms": p50,
         "image_to_chunk_p99_ms": float(np.percentile(both_ms, 99)),
         "batch_1_samples_per_s": float(1000.0 / p50),
+        "rotation_traced_p50_ms": float(np.median(traced_ms)),
+        "rotation_eager_p50_ms": float(np.median(eager_ms)),
         **throughput,
         "target_p50_ms": LATENCY_TARGET_MS,
         "meets_target": p50 <= LATENCY_TARGET_MS,
@@ -79,6 +91,11 @@ def format_policy_benchmark(result: dict[str, Any]) -> str:
         ("act_from_embedding (batch 1) p50", f"{result['act_from_embedding_p50_ms']:.2f} ms"),
         ("image -> chunk (batch 1) p50", f"{result['image_to_chunk_p50_ms']:.2f} ms"),
         ("image -> chunk (batch 1) p99", f"{result['image_to_chunk_p99_ms']:.2f} ms"),
+        (
+            "traced / eager modules, in rotation",
+            f"{result['rotation_traced_p50_ms']:.2f} / {result['rotation_eager_p50_ms']:.2f} ms "
+            f"({result['rotation_eager_p50_ms'] / result['rotation_traced_p50_ms']:.2f}x)",
+        ),
         ("throughput batch 1", f"{result['batch_1_samples_per_s']:.0f} samples/s"),
         ("throughput batch 8", f"{result['batch_8_samples_per_s']:.0f} samples/s"),
         ("throughput batch 32", f"{result['batch_32_samples_per_s']:.0f} samples/s"),

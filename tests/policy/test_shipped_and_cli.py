@@ -47,6 +47,8 @@ def test_bench_policy_prints_json_figures(capsys, tiny_checkpoint: Path):
         "image_to_chunk_p50_ms",
         "batch_8_samples_per_s",
         "batch_32_samples_per_s",
+        "rotation_traced_p50_ms",
+        "rotation_eager_p50_ms",
     ):
         assert result[key] > 0
 
