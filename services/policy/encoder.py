@@ -107,7 +107,10 @@ def resize_images(images: torch.Tensor, size: int) -> torch.Tensor:
     if x.shape[-2:] == (size, size):
         return x.contiguous()
     x = F.interpolate(x.float(), size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return x.round_().clamp_(0, 255).to(torch.uint8)
+    # interpolate keeps the channels-last layout of a stacked (B, H, W, 3) batch. NCHW makes a frame's
+    # embedding independent of how its batch was laid out (the layouts agree only to ~1e-7), and the
+    # encoder's convolutions ran 0.5-0.9 ms faster per batch-1 forward on it here.
+    return x.round_().clamp_(0, 255).to(torch.uint8).contiguous()
 
 
 def to_unit_float(images: torch.Tensor) -> torch.Tensor:

@@ -102,3 +102,11 @@ def test_language_embedding_matches_sentence_transformers(tiny_policy: EmbeddedP
 def test_bad_input_is_rejected_with_a_clear_message(tiny_policy: EmbeddedPolicy, call, message):
     with pytest.raises(ValueError, match=message):
         call(tiny_policy)
+
+
+def test_embed_does_not_depend_on_the_memory_layout_of_its_input(tiny_policy: EmbeddedPolicy):
+    # A served batch is stacked (B, H, W, 3) frames; `infer` passes a view of one frame. The encoder must
+    # see the same NCHW tensor either way, or the same frame embeds differently in the two paths.
+    rng = np.random.default_rng(4)
+    frame = rng.integers(0, 256, (48, 48, 3), dtype=np.uint8)
+    assert np.array_equal(tiny_policy.embed(np.stack([frame])), tiny_policy.embed(frame[None]))
