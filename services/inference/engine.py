@@ -21,6 +21,8 @@ from services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
 from services.policy import Policy
 
 EMBED_CHUNK = 32  # frames per encoder pass when embedding a demonstration
+WARM_UP_INSTRUCTION = "warm up"
+WARM_UP_IMAGE_SIZE = 32  # a swap only retraces the trunk; any frame size does
 
 
 @dataclass(frozen=True)
@@ -94,8 +96,14 @@ class PolicyEngine:
         await self.batcher.call(lambda: self._unload(adapter_id))
 
     async def swap(self, adapter_id: str | None) -> float:
-        """Make `adapter_id` (None: the base) serve from the next batch on; returns the swap's seconds."""
+        """Make `adapter_id` (None: the base) serve from the next batch on; returns the swap's seconds
+        (the trunk's new traces included, so that no request pays for them)."""
         return await self.batcher.call(lambda: self._swap(adapter_id))
+
+    async def warm_up(self, image_size: int) -> None:
+        """Forward passes on a blank frame, with and without a proprio state, before serving: the first
+        requests then pay neither the traces (~0.3 s) nor torch's first allocations."""
+        await self.batcher.call(lambda: self._warm(image_size))
 
     # --- on the batcher thread -------------------------------------------------------------------------
     def _run_batch(self, items: Sequence[ActItem]) -> list[ActResult]:
@@ -140,7 +148,15 @@ class PolicyEngine:
             raise KeyError(f"adapter {adapter_id!r} is not loaded")
         self.policy.set_adapter(None if adapter_id is None else self._names[adapter_id])
         self.active_adapter_id = adapter_id
+        self._warm(WARM_UP_IMAGE_SIZE)
         return time.perf_counter() - started
+
+    def _warm(self, image_size: int) -> None:
+        frame = np.zeros((image_size, image_size, 3), np.uint8)
+        items = [ActItem(frame, WARM_UP_INSTRUCTION, None)]
+        if self.state_dim:
+            items.append(ActItem(frame, WARM_UP_INSTRUCTION, np.zeros(self.state_dim, np.float32)))
+        self._run_batch(items)
 
 
 def _policy_name(adapter_id: str) -> str:

@@ -94,6 +94,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     episode_cache = EpisodeCache(settings.episode_cache_bytes, settings.episode_ttl_s)
     service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)
     await adapter_manager.restore()
+    await engine.warm_up(settings.image_size)
     _register_gauges(app, service)
     app.state.service = service
     task = asyncio.create_task(_background(app, service), name="inference-background")

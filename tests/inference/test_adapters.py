@@ -46,6 +46,19 @@ def test_activate_and_deactivate(inference, registry, policy, tmp_path):
     assert registry.active_adapter().adapter is None
 
 
+def test_serving_is_traced_before_the_first_request_and_again_at_each_swap(
+    inference, registry, policy, tmp_path
+):
+    # The lifespan's warm-up traced everything; a swap drops the trunk's traces and the swap rebuilds them.
+    expected = ["encoder", "trunk", "trunk+state"] if policy.state_dim else ["encoder", "trunk"]
+    assert policy.serving.traced_parts == expected
+    adapter_id = publish(registry, policy, tmp_path)
+    assert inference.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
+    assert policy.serving.traced_parts == expected
+    assert inference.post("/v1/adapters/deactivate").status_code == 200
+    assert policy.serving.traced_parts == expected
+
+
 def test_unknown_and_incompatible_adapters(inference, registry, policy, tmp_path):
     assert inference.post("/v1/adapters/nope/activate").status_code == 404
     other = publish(registry, policy, tmp_path, base_checkpoint_id="another-checkpoint")
