@@ -109,7 +109,7 @@ def resize_images(images: torch.Tensor, size: int) -> torch.Tensor:
     x = F.interpolate(x.float(), size=(size, size), mode="bilinear", antialias=True, align_corners=False)
     # interpolate keeps the channels-last layout of a stacked (B, H, W, 3) batch. NCHW makes a frame's
     # embedding independent of how its batch was laid out (the layouts agree only to ~1e-7), and the
-    # encoder's convolutions ran 0.5-0.9 ms faster per batch-1 forward on it here.
+    # encoder's convolutions run faster on it here.
     return x.round_().clamp_(0, 255).to(torch.uint8).contiguous()
 
 

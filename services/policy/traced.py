@@ -4,19 +4,20 @@ Why: eager PyTorch gives up and retakes the GIL around each of the forward's few
 runs Python for every module call. In the inference service the batcher threads share the interpreter
 with the event loop, which holds the GIL for milliseconds at a time while it parses requests and writes
 responses, so every op could wait for it. A traced graph runs all its ops in C++ after one release of the
-GIL. Measured on the 2-core machine (batch 1, image to logits): 13.1 ms eager, 9.9 ms traced; beside a
-thread that holds the GIL a quarter of the time, 27.5 ms eager, 13.7 ms traced. Outputs are bitwise
-those of the eager modules (tests), so embeddings and actions do not move.
+GIL, and it skips the per-module Python besides: `expres bench policy` times both in rotation (batch 1
+on the 2-core machine: 12.5 ms traced, 16.0 ms eager). Outputs are bitwise those of the eager modules
+(tests), so embeddings and actions do not move.
 
 The trunk's trace bakes in which PEFT adapter was active, so `forget_trunk()` drops it after every
-adapter change and the next forward traces again (~0.2 s on the 2-core machine, once per swap). Traces
-run with the JIT's optimisations off: the profiling executor re-specialises on every new batch size (a
-30-250 ms stall the first time each size is seen), while the plain interpreter is as fast here.
+adapter change and the next forward traces again (a fraction of a second; the inference engine does it
+inside the swap, between two batches, rather than in a request's forward pass). Traces run with the JIT's optimisations off: the profiling
+executor re-specialises on every new batch size, stalling tens to hundreds of milliseconds the first
+time each size is seen, while the plain interpreter was as fast here.
 
 `torch.jit.trace` is deprecated in favour of torch.compile and torch.export. Neither fits yet: an
 exported program runs as Python, one GIL round trip per op again, and torch.compile generates and
-compiles C++ at start-up (and for new shapes), a toolchain every deployment would need. A module that cannot be traced runs eagerly,
-with a warning.
+compiles C++ at start-up (and for new shapes), a toolchain every deployment would need. A module that
+cannot be traced runs eagerly, with a warning.
 """
 
 from __future__ import annotations
