@@ -165,15 +165,18 @@ class DynamicBatcher(Generic[ItemT, ResultT]):
                 first = self._queue.get()
                 batch = [first] if isinstance(first, _Entry) else []
                 after = self._fill(batch) if batch else first  # a control or stop met on the way
-            if batch:
-                self._run(batch)
-            if after is _STOP:
-                self._drain()
-                self._queue.put(_STOP)  # the next worker stops too
-                return
-            if isinstance(after, _Control):
-                with self._model.writing():
-                    _run_control(after)
+                if after is not None:
+                    # Still gathering, so nothing queued after the control or stop starts before it.
+                    if batch:
+                        self._run(batch)
+                    if after is _STOP:
+                        self._drain()
+                        self._queue.put(_STOP)  # the next worker stops too
+                        return
+                    with self._model.writing():
+                        _run_control(after)
+                    continue
+            self._run(batch)
 
     def _fill(self, batch: list[_Entry[ItemT, ResultT]]) -> Any:
         """Add entries until the batch is full, the wait is over or nobody else is coming; returns a

@@ -113,6 +113,32 @@ def test_batcher_workers_overlap_batches_and_control_calls_run_alone():
     assert time.perf_counter() - started < 2.0
 
 
+def test_with_several_workers_a_control_call_keeps_its_place_in_the_queue():
+    order: list[str] = []
+    gate = threading.Event()
+
+    def run(items):
+        if items[0] == 0:
+            gate.wait(1)  # long enough for another worker to run item 1 first, were it allowed to
+        order.extend(str(item) for item in items)
+        return list(items)
+
+    batcher: DynamicBatcher[int, int] = DynamicBatcher(run, max_batch=2, max_wait_s=1.0, workers=2)
+    # Queued before the workers start: the batch gathering item 0 meets the control call next.
+    first = batcher.submit(0)
+    control = batcher.call_future(lambda: order.append("control"))
+    later = batcher.submit(1)
+    batcher.start()
+    try:
+        time.sleep(0.2)
+        gate.set()
+        for future in (first, control, later):
+            future.result(5)
+        assert order == ["0", "control", "1"]
+    finally:
+        batcher.stop()
+
+
 def step(index: int, dim: int = 256) -> CachedStep:
     return CachedStep(index, np.zeros(dim, np.float32), "do it", None)
 
