@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from services.policy.action_tokenizer import ActionTokenizer
+from services.policy.adaptation import AdaptationConfig, adapt
 from services.policy.checkpoint import save_checkpoint
 from services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
 from services.policy.embedded import EmbeddedPolicy, load_policy
@@ -83,3 +84,18 @@ def random_batches(policy: EmbeddedPolicy, n: int, seed: int = 0) -> list[Traini
         )
         for _ in range(n)
     ]
+
+
+FAST_ADAPTATION = AdaptationConfig(learning_rate=5e-2, epochs=1, grad_accumulation=2, bf16_autocast=False)
+
+
+@pytest.fixture
+def two_adapters(tiny_policy: EmbeddedPolicy, tmp_path: Path) -> tuple[Path, Path]:
+    """Two different LoRA adapters trained briefly on random batches."""
+    first = adapt(
+        tiny_policy, random_batches(tiny_policy, 4, seed=1), FAST_ADAPTATION, output_dir=tmp_path / "a"
+    ).adapter_dir
+    second = adapt(
+        tiny_policy, random_batches(tiny_policy, 4, seed=2), FAST_ADAPTATION, output_dir=tmp_path / "b"
+    ).adapter_dir
+    return first, second

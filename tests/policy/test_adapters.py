@@ -4,24 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.adaptation import AdaptationConfig, adapt
 from services.policy.adapters import AdapterError
 from services.policy.embedded import EmbeddedPolicy
-
-from .conftest import random_batches
-
-FAST = AdaptationConfig(learning_rate=5e-2, epochs=1, grad_accumulation=2, bf16_autocast=False)
-
-
-@pytest.fixture
-def two_adapters(tiny_policy: EmbeddedPolicy, tmp_path: Path) -> tuple[Path, Path]:
-    first = adapt(
-        tiny_policy, random_batches(tiny_policy, 4, seed=1), FAST, output_dir=tmp_path / "a"
-    ).adapter_dir
-    second = adapt(
-        tiny_policy, random_batches(tiny_policy, 4, seed=2), FAST, output_dir=tmp_path / "b"
-    ).adapter_dir
-    return first, second
 
 
 def logits(policy: EmbeddedPolicy, seed: int = 0) -> np.ndarray:

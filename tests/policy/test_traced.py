@@ -6,13 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.adaptation import AdaptationConfig, adapt
 from services.policy.embedded import EmbeddedPolicy, load_policy
 from services.policy.traced import TracedForward
 
-from .conftest import STATE_DIM, random_batches
+from .conftest import STATE_DIM
 
-FAST = AdaptationConfig(learning_rate=5e-2, epochs=1, grad_accumulation=2, bf16_autocast=False)
 INSTRUCTIONS = ["stack the bowls", "knock over the can", "stack the bowls", "push the box"]
 
 
@@ -60,14 +58,9 @@ def test_traced_embeddings_and_chunks_equal_eager_at_any_batch_and_image_size(
 
 
 def test_trunk_traces_follow_adapter_loads_swaps_and_deletes(
-    tiny_policy: EmbeddedPolicy, eager_policy: EmbeddedPolicy, tmp_path: Path
+    tiny_policy: EmbeddedPolicy, eager_policy: EmbeddedPolicy, two_adapters: tuple[Path, Path]
 ):
-    first = adapt(
-        tiny_policy, random_batches(tiny_policy, 4, seed=1), FAST, output_dir=tmp_path / "a"
-    ).adapter_dir
-    second = adapt(
-        tiny_policy, random_batches(tiny_policy, 4, seed=2), FAST, output_dir=tmp_path / "b"
-    ).adapter_dir
+    first, second = two_adapters
     embeddings = tiny_policy.embed(frames(4, 32))
     base, base_eager = serving_logits(tiny_policy, embeddings)
     assert np.array_equal(base, base_eager)
