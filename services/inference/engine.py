@@ -127,29 +127,36 @@ class PolicyEngine:
             results.append(ActResult(np.asarray(chunk, dtype=np.float32), embeddings[i], adapter_id))
         return results
 
+    # Every change of the trunk's adapters drops its traces; each ends by tracing again (`_warm`), so the
+    # next request does not pay for it.
     def _load(self, adapter_id: str, directory: Path) -> None:
         if adapter_id in self._names:
             return
         name = _policy_name(adapter_id)
         self.policy.load_adapter(name, directory)
         self._names[adapter_id] = name
+        self._warm(WARM_UP_IMAGE_SIZE)
 
     def _unload(self, adapter_id: str) -> None:
         name = self._names.pop(adapter_id, None)
         if name is None:
             return
         if self.active_adapter_id == adapter_id:
-            self._swap(None)
+            self._set_active(None)
         self.policy.delete_adapter(name)
+        self._warm(WARM_UP_IMAGE_SIZE)
 
     def _swap(self, adapter_id: str | None) -> float:
         started = time.perf_counter()
+        self._set_active(adapter_id)
+        self._warm(WARM_UP_IMAGE_SIZE)
+        return time.perf_counter() - started
+
+    def _set_active(self, adapter_id: str | None) -> None:
         if adapter_id is not None and adapter_id not in self._names:
             raise KeyError(f"adapter {adapter_id!r} is not loaded")
         self.policy.set_adapter(None if adapter_id is None else self._names[adapter_id])
         self.active_adapter_id = adapter_id
-        self._warm(WARM_UP_IMAGE_SIZE)
-        return time.perf_counter() - started
 
     def _warm(self, image_size: int) -> None:
         frame = np.zeros((image_size, image_size, 3), np.uint8)
