@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import itertools
 import json
 import statistics
 import tempfile
@@ -66,26 +67,34 @@ def one_client(
 ) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
     """In-process forward pass, an httpx client and an `http.client` connection, request by request in
     rotation, so that all three see the same machine (other load on a shared 2-core box hits them alike).
+    The order of the three turns through all six permutations: no arm always runs right after another
+    (the server just warm from the previous request, or the in-process model just evicted by it).
     Returns (in-process, httpx, http.client) figures."""
     from services.policy import load_policy
 
     policy = load_policy(checkpoint)
     samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
     with httpx.Client(base_url=url, timeout=60) as client, KeepAliveClient(url) as plain:
-        for index in range(requests + 10):
-            frame, body = frames[index % len(frames)], bodies[index % len(bodies)]
-            started = time.perf_counter()
+
+        def local(frame: np.ndarray, _: bytes) -> None:
             pixels = resize(frame, SERVING_SIZE)[None]
             policy.act_from_embedding(policy.embed(pixels), [INSTRUCTION], None)
-            after_local = time.perf_counter()
+
+        def through_httpx(_: np.ndarray, body: bytes) -> None:
             client.post("/v1/act", content=body, headers=JSON).raise_for_status()
-            after_httpx = time.perf_counter()
+
+        def through_stdlib(_: np.ndarray, body: bytes) -> None:
             plain.post("/v1/act", body)
-            finished = time.perf_counter()
-            if index >= 10:  # warm-up excluded
-                samples["local"].append(after_local - started)
-                samples["httpx"].append(after_httpx - after_local)
-                samples["stdlib"].append(finished - after_httpx)
+
+        arms = {"local": local, "httpx": through_httpx, "stdlib": through_stdlib}
+        orders = list(itertools.permutations(arms))
+        for index in range(requests + 10):
+            frame, body = frames[index % len(frames)], bodies[index % len(bodies)]
+            for name in orders[index % len(orders)]:
+                started = time.perf_counter()
+                arms[name](frame, body)
+                if index >= 10:  # warm-up excluded
+                    samples[name].append(time.perf_counter() - started)
     figures = {name: _percentiles(values) for name, values in samples.items()}
     for name in ("httpx", "stdlib"):
         figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])

@@ -49,7 +49,13 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--clients", type=int, default=8, help="concurrent clients for the throughput figure")
     bench.add_argument("--seconds", type=float, default=10.0, help="duration of each throughput run")
     bench.add_argument("--image-size", type=int, default=224, help="side of the square test frames")
-    bench.add_argument("--encoding", choices=("png", "raw"), default="png", help="how frames are sent")
+    bench.add_argument(
+        "--encoding",
+        choices=("raw", "png"),
+        default="raw",
+        help="how frames are sent: raw pixels, as a camera gives them and the in-process baseline takes "
+        "them (default), or PNG, whose decoding the server pays and the baseline does not",
+    )
     bench.add_argument(
         "--threads", type=int, default=1, help="torch threads of the service and of the in-process baseline"
     )
