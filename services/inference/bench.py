@@ -30,6 +30,7 @@ from services.common.bench_http import JSON, KeepAliveClient
 from services.inference.config import InferenceSettings
 from services.inference.images import encode_png, resize
 from services.inference.local_stack import LocalStack
+from services.policy import Policy
 
 INSTRUCTION = "put the red cube in the bowl"
 FRAMES = 16
@@ -63,16 +64,13 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 
 
 def one_client(
-    checkpoint: str | None, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int
+    policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int
 ) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
     """In-process forward pass, an httpx client and an `http.client` connection, request by request in
     rotation, so that all three see the same machine (other load on a shared 2-core box hits them alike).
     The order of the three turns through all six permutations: no arm always runs right after another
     (the server just warm from the previous request, or the in-process model just evicted by it).
     Returns (in-process, httpx, http.client) figures."""
-    from services.policy import load_policy
-
-    policy = load_policy(checkpoint)
     samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
     with httpx.Client(base_url=url, timeout=60) as client, KeepAliveClient(url) as plain:
 
@@ -143,7 +141,46 @@ def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) ->
     }
 
 
+TARGETS = {"http_over_in_process_p50": ("<=", 1.3), "throughput_gain": (">=", 2.0)}
+
+
+def measure(
+    policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], args: argparse.Namespace
+) -> dict[str, Any]:
+    """One run: the 1-client rotation, then the concurrent clients' window."""
+    local, http_one, stdlib_one = one_client(policy, url, frames, bodies, args.requests)
+    http_many = many_clients(url, bodies, args.clients, args.seconds)
+    return {
+        "in_process": local,
+        "http_1_client": stdlib_one,
+        "http_1_client_httpx": http_one,
+        f"http_{args.clients}_clients": http_many,
+        "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
+        "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
+        "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
+    }
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Median, range and the number of runs that meet it, for each target's figure."""
+    summary = {}
+    for name, (sense, bound) in TARGETS.items():
+        values = [run[name] for run in runs]
+        met = [value <= bound if sense == "<=" else value >= bound for value in values]
+        summary[name] = {
+            "median": float(np.median(values)),
+            "min": min(values),
+            "max": max(values),
+            "runs_meeting_target": float(sum(met)),
+        }
+    return summary
+
+
 def run_benchmark(args: argparse.Namespace) -> int:
+    from services.policy import load_policy
+
+    if args.runs < 1:
+        raise SystemExit("--runs: expected at least 1")
     frames = _frames(args.image_size)
     bodies = [_body(frame, args.encoding) for frame in frames]
     import torch
@@ -154,36 +191,46 @@ def run_benchmark(args: argparse.Namespace) -> int:
         env["EXPRES_BATCH_WORKERS"] = str(args.workers)
     if args.checkpoint:
         env["EXPRES_CHECKPOINT"] = args.checkpoint
+    policy = load_policy(args.checkpoint)
     with (
         tempfile.TemporaryDirectory(prefix="expres-bench-inference-") as root,
         LocalStack(Path(root), env) as stack,
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
-        local, http_one, stdlib_one = one_client(
-            args.checkpoint, inference.url, frames, bodies, args.requests
-        )
-        http_many = many_clients(inference.url, bodies, args.clients, args.seconds)
+        runs = [measure(policy, inference.url, frames, bodies, args) for _ in range(args.runs)]
     figures = {
         "image": f"{args.image_size}x{args.image_size} {args.encoding}",
         "torch_threads": args.threads,
         "batch_workers": args.workers or InferenceSettings.model_fields["batch_workers"].default,
-        "in_process": local,
-        "http_1_client": stdlib_one,
-        "http_1_client_httpx": http_one,
-        f"http_{args.clients}_clients": http_many,
-        "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
-        "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
-        "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
-        "targets": {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"},
+        "runs": runs,
+        "summary": summarise(runs),
+        "targets": {name: f"{sense} {bound}" for name, (sense, bound) in TARGETS.items()},
     }
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
     print(
         f"/v1/act, {figures['image']} frames, {args.requests} requests, {args.clients} clients for "
-        f"{args.seconds:g} s, {args.threads} torch thread(s), {figures['batch_workers']} batch worker(s)"
+        f"{args.seconds:g} s, {args.threads} torch thread(s), {figures['batch_workers']} batch worker(s), "
+        f"{args.runs} run(s)"
     )
+    for index, run in enumerate(runs):
+        if args.runs > 1:
+            print(f"run {index + 1}")
+        _print_run(run, args.clients)
+    if args.runs > 1:
+        for name, row in figures["summary"].items():
+            print(
+                f"{name} over {args.runs} runs: median {row['median']:.2f}, {row['min']:.2f}-{row['max']:.2f}, "
+                f"{int(row['runs_meeting_target'])} of {args.runs} meet the target ({figures['targets'][name]})"
+            )
+    return 0
+
+
+def _print_run(run: dict[str, Any], clients: int) -> None:
+    local, stdlib_one, http_one = run["in_process"], run["http_1_client"], run["http_1_client_httpx"]
+    http_many = run[f"http_{clients}_clients"]
     print(f"{'':24s}{'p50 ms':>10s}{'p99 ms':>10s}{'req/s':>10s}")
     print(
         f"{'in-process forward':24s}{local['p50_ms']:10.2f}{local['p99_ms']:10.2f}{1000 / local['mean_ms']:10.1f}"
@@ -191,12 +238,11 @@ def run_benchmark(args: argparse.Namespace) -> int:
     for label, row in (("HTTP, 1 client", stdlib_one), ("  same, through httpx", http_one)):
         print(f"{label:24s}{row['p50_ms']:10.2f}{row['p99_ms']:10.2f}{row['requests_per_s']:10.1f}")
     print(
-        f"{f'HTTP, {args.clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
+        f"{f'HTTP, {clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
         f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})"
     )
     print(
-        f"HTTP p50 / in-process p50 = {figures['http_over_in_process_p50']:.2f} (target <= 1.3; "
-        f"through httpx {figures['httpx_over_in_process_p50']:.2f})"
+        f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} (target <= 1.3; "
+        f"through httpx {run['httpx_over_in_process_p50']:.2f})"
     )
-    print(f"{args.clients}-client / 1-client rate = {figures['throughput_gain']:.2f} (target >= 2.0)")
-    return 0
+    print(f"{clients}-client / 1-client rate = {run['throughput_gain']:.2f} (target >= 2.0)")

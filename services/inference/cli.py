@@ -60,6 +60,13 @@ def register(tree: CommandTree) -> None:
         "--threads", type=int, default=1, help="torch threads of the service and of the in-process baseline"
     )
     bench.add_argument(
+        "--runs",
+        type=int,
+        default=1,
+        help="repeat the measurement on the same services; prints each run and the median and range "
+        "of the two target figures (this VM's run-to-run noise is several percent)",
+    )
+    bench.add_argument(
         "--workers",
         type=int,
         default=None,

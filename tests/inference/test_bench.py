@@ -1,5 +1,5 @@
-"""`expres bench inference` end to end on a tiny checkpoint: the services start as processes, every
-figure is computed from real requests, and none of them failed."""
+"""`expres bench inference`: end to end on a tiny checkpoint (the services start as processes, every
+figure is computed from real requests, and none of them failed), and the summary of repeated runs."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 from clients.cli import main
 from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-
+@pytest.mark.integration
+@pytest.mark.slow
 @pytest.mark.parametrize("encoding", [None, "png"])  # None: the default, raw pixels
 def test_bench_inference_times_every_arm_and_reports_the_targets(
     encoding: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
@@ -26,12 +26,38 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     figures = json.loads(capsys.readouterr().out)
 
     assert figures["image"] == f"48x48 {encoding or 'raw'}" and figures["batch_workers"] == 2
+    (run,) = figures["runs"]
     for arm in ("in_process", "http_1_client", "http_1_client_httpx"):
-        assert 0 < figures[arm]["p50_ms"] <= figures[arm]["p99_ms"], arm
-    many = figures["http_3_clients"]
+        assert 0 < run[arm]["p50_ms"] <= run[arm]["p99_ms"], arm
+    many = run["http_3_clients"]
     assert many["errors"] == 0 and many["requests_per_s"] > 0 and 1 <= many["mean_batch_size"] <= 3
-    ratio = figures["http_1_client"]["p50_ms"] / figures["in_process"]["p50_ms"]
-    assert figures["http_over_in_process_p50"] == pytest.approx(ratio)
-    gain = many["requests_per_s"] / figures["http_1_client_httpx"]["requests_per_s"]
-    assert figures["throughput_gain"] == pytest.approx(gain)
-    assert set(figures["targets"]) == {"http_over_in_process_p50", "throughput_gain"}
+    ratio = run["http_1_client"]["p50_ms"] / run["in_process"]["p50_ms"]
+    assert run["http_over_in_process_p50"] == pytest.approx(ratio)
+    gain = many["requests_per_s"] / run["http_1_client_httpx"]["requests_per_s"]
+    assert run["throughput_gain"] == pytest.approx(gain)
+    summary = figures["summary"]
+    assert summary["http_over_in_process_p50"]["median"] == pytest.approx(ratio)
+    assert summary["throughput_gain"]["runs_meeting_target"] == float(gain >= 2.0)
+    assert figures["targets"] == {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"}
+
+
+def test_repeated_runs_are_summarised_by_median_range_and_runs_meeting_each_target() -> None:
+    from services.inference.bench import summarise
+
+    runs = [
+        {"http_over_in_process_p50": r, "throughput_gain": g}
+        for r, g in ((1.2, 2.5), (1.4, 1.9), (1.25, 2.1))
+    ]
+    summary = summarise(runs)
+    assert summary["http_over_in_process_p50"] == {
+        "median": 1.25,
+        "min": 1.2,
+        "max": 1.4,
+        "runs_meeting_target": 2.0,
+    }
+    assert summary["throughput_gain"] == {"median": 2.1, "min": 1.9, "max": 2.5, "runs_meeting_target": 2.0}
+
+
+def test_bench_inference_refuses_zero_runs() -> None:
+    with pytest.raises(SystemExit, match="--runs"):
+        main(["bench", "inference", "--runs", "0"])
