@@ -16,6 +16,7 @@ import argparse
 import base64
 import itertools
 import json
+import operator
 import statistics
 import tempfile
 import threading
@@ -142,6 +143,12 @@ def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) ->
 
 
 TARGETS = {"http_over_in_process_p50": ("<=", 1.3), "throughput_gain": (">=", 2.0)}
+_MEETS = {"<=": operator.le, ">=": operator.ge}
+
+
+def _target(name: str) -> str:
+    sense, bound = TARGETS[name]
+    return f"{sense} {bound}"
 
 
 def measure(
@@ -166,12 +173,11 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     summary = {}
     for name, (sense, bound) in TARGETS.items():
         values = [run[name] for run in runs]
-        met = [value <= bound if sense == "<=" else value >= bound for value in values]
         summary[name] = {
             "median": float(np.median(values)),
             "min": min(values),
             "max": max(values),
-            "runs_meeting_target": float(sum(met)),
+            "runs_meeting_target": sum(_MEETS[sense](value, bound) for value in values),
         }
     return summary
 
@@ -205,7 +211,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         "batch_workers": args.workers or InferenceSettings.model_fields["batch_workers"].default,
         "runs": runs,
         "summary": summarise(runs),
-        "targets": {name: f"{sense} {bound}" for name, (sense, bound) in TARGETS.items()},
+        "targets": {name: _target(name) for name in TARGETS},
     }
     if args.json:
         print(json.dumps(figures, indent=2))
@@ -223,7 +229,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         for name, row in figures["summary"].items():
             print(
                 f"{name} over {args.runs} runs: median {row['median']:.2f}, {row['min']:.2f}-{row['max']:.2f}, "
-                f"{int(row['runs_meeting_target'])} of {args.runs} meet the target ({figures['targets'][name]})"
+                f"{row['runs_meeting_target']} of {args.runs} meet the target ({_target(name)})"
             )
     return 0
 
@@ -242,7 +248,10 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
         f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})"
     )
     print(
-        f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} (target <= 1.3; "
+        f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} "
+        f"(target {_target('http_over_in_process_p50')}; "
         f"through httpx {run['httpx_over_in_process_p50']:.2f})"
     )
-    print(f"{clients}-client / 1-client rate = {run['throughput_gain']:.2f} (target >= 2.0)")
+    print(
+        f"{clients}-client / 1-client rate = {run['throughput_gain']:.2f} (target {_target('throughput_gain')})"
+    )
