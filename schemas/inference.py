@@ -20,7 +20,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 
 from schemas.common import StrictModel
-from schemas.jobs import AdaptationMethod, JobState
+from schemas.jobs import AdaptationMethod, AdaptationPreset, JobState
 from schemas.memory import ACTION_COLUMNS, ACTION_DIM
 
 ImageFormat = Literal["auto", "png", "jpeg", "raw"]
@@ -178,6 +178,11 @@ class TriggerState(BaseModel):
     new_experiences: int = Field(description="Experiences written since the last adaptation was queued.")
     pending_job_id: str | None = Field(description="The automatic job queued or running, if any.")
     last_job_id: str | None = Field(description="The last job this trigger queued.")
+    fires: bool = Field(
+        False,
+        description="The rule holds now (full window below theta_adapt, new data, no job pending): an "
+        "enabled trigger queues a job on the next outcome; a disabled one leaves the decision to the caller.",
+    )
 
 
 class OutcomeResponse(BaseModel):
@@ -262,10 +267,15 @@ class AdaptationRequest(StrictModel):
         "sampling from the buffers), `no_replay` (-E: current cycle's data only), `naive` (plain LoRA "
         "behaviour cloning on the new data).",
     )
+    preset: AdaptationPreset = Field(
+        "default",
+        description="`default`: the hyper-parameters the base checkpoint carries (tuned for it); `paper`: "
+        "the paper's recipe for a 7B OpenVLA. Overrides apply on top.",
+    )
     overrides: dict[str, Any] = Field(
         default_factory=dict,
-        description='Hyper-parameter overrides of the adaptation config, e.g. {"lr": 1e-4, "epochs": 1}; '
-        "unknown names are refused with 422.",
+        description='Hyper-parameter overrides of the adaptation config, e.g. {"learning_rate": 1e-4, '
+        '"steps": 300}; unknown names are refused with 422.',
     )
     episode_ids: list[str] | None = Field(
         None, max_length=100_000, description="Train on these episodes; null: the current cycle's data."
@@ -289,6 +299,7 @@ class AdaptationJob(BaseModel):
     id: str
     state: JobState
     method: AdaptationMethod
+    preset: AdaptationPreset = "default"
     overrides: dict[str, Any]
     episode_ids: list[str] | None
     activate: bool

@@ -21,6 +21,9 @@ JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 FINISHED_JOB_STATES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
 # Paper ablations: full ExpReS, -C (no THCL), -R (uniform instead of retrieval), -E (no replay), plain LoRA.
 AdaptationMethod = Literal["full", "no_contrastive", "no_retrieval", "no_replay", "naive"]
+# Where a job's hyper-parameters start: `default`, the values the base checkpoint carries (tuned for it);
+# `paper`, the paper's recipe for a 7B OpenVLA (lr 2e-5, 2 epochs, LoRA r 32 on q/v), whatever the model.
+AdaptationPreset = Literal["default", "paper"]
 
 REQUIRED_ADAPTER_FILES = ("adapter_config.json", "adapter_model.safetensors")
 ADAPTER_FILE_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
@@ -30,8 +33,14 @@ class AdaptationSpec(StrictModel):
     """What an adaptation job should do; the trainer interprets it."""
 
     method: AdaptationMethod = "full"
+    preset: AdaptationPreset = Field(
+        default="default",
+        description="`default`: the hyper-parameters the base checkpoint carries, tuned for it; `paper`: "
+        "the paper's 7B recipe. Overrides apply on top.",
+    )
     overrides: dict[str, Any] = Field(
-        default_factory=dict, description='Hyper-parameter overrides, e.g. {"lr": 1e-5, "epochs": 3}.'
+        default_factory=dict,
+        description='Hyper-parameter overrides, e.g. {"learning_rate": 1e-4, "steps": 300}.',
     )
     episode_ids: list[str] | None = Field(
         default=None,

@@ -205,7 +205,8 @@ class InlineAnchor(ExperienceLabels):
 
 class BatchRequest(StrictModel):
     """Retrieval-augmented batches (paper 4.3): for each anchor, the anchor plus `n_success` samples from
-    its top-k successes and `n_failure` from its top-k failures, drawn by p_i."""
+    its top-k successes and `n_failure` from its top-k failures, drawn by p_i, plus `n_replay` successes
+    of earlier cycles drawn uniformly (experience replay of what the policy already knew)."""
 
     encoder_id: str = Field(min_length=1, max_length=200)
     anchor_ids: list[int] = Field(default_factory=list, max_length=4096, description="Stored anchors.")
@@ -225,7 +226,22 @@ class BatchRequest(StrictModel):
         default=True, description="False (ablation -E): draw only experiences inserted in `replay_cycle`."
     )
     replay_cycle: int | None = Field(
-        default=None, ge=0, description="Cycle used when replay is off; default current."
+        default=None,
+        ge=0,
+        le=2**31 - 1,
+        description="The anchors' cycle: the only one drawn from when replay is off, and the one before "
+        "which `n_replay` draws; default current.",
+    )
+    n_replay: int = Field(
+        default=0,
+        ge=0,
+        le=100,
+        description="Successes inserted before `replay_cycle` drawn uniformly per anchor (none when replay "
+        "is off): they keep earlier tasks and sites in L_BC.",
+    )
+    same_task: bool = Field(
+        default=False,
+        description="Retrieve only experiences of the anchor's own task (successes and failures alike).",
     )
     exclude_same_episode: bool = Field(default=False, description="Never draw from the anchor's own episode.")
     filters: RetrievalFilters = Field(default_factory=RetrievalFilters)
@@ -243,6 +259,9 @@ class AnchorBatch(BaseModel):
     anchor: Experience | None = Field(description="The stored anchor (null for an inline anchor).")
     successes: list[SampledExperience]
     failures: list[SampledExperience]
+    replayed: list[SampledExperience] = Field(
+        default_factory=list, description="Uniform draws from earlier cycles (`n_replay`)."
+    )
 
 
 class BatchResponse(BaseModel):

@@ -55,6 +55,34 @@ def register(tree: Any) -> None:
         metavar="KEY=JSON",
         help="adaptation hyper-parameter for every job, e.g. --override epochs=1 (repeatable)",
     )
+    scale.add_argument(
+        "--online",
+        nargs="?",
+        type=int,
+        const=4,
+        default=0,
+        metavar="K",
+        help="the online loop (paper 4.5): K adaptation cycles (default 4) of attempts in target -> "
+        "outcomes -> trigger -> adaptation -> the new adapter serves the next round; methods naive,full",
+    )
+    scale.add_argument(
+        "--demo-frame-every",
+        type=int,
+        default=None,
+        help="post every n-th frame of a demonstration (default: the preset's)",
+    )
+    parser.add_argument(
+        "--adaptation-preset",
+        choices=("default", "paper"),
+        default="default",
+        help="default: the hyper-parameters the checkpoint carries (tuned for it); paper: the paper's 7B recipe",
+    )
+    parser.add_argument(
+        "--seed-plan",
+        choices=("evaluation", "validation"),
+        default="evaluation",
+        help="validation: layouts disjoint from the reported evaluation plan's, for tuning presets",
+    )
     parser.add_argument(
         "--replan-every", type=int, default=4, help="receding horizon: re-query every r steps"
     )
@@ -114,6 +142,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         "adaptation_timeout_s": args.adaptation_timeout,
         "overrides": _overrides(args.override),
         "sweep": args.sweep,
+        "adaptation_preset": args.adaptation_preset,
+        "seed_plan": args.seed_plan,
     }
     if args.seeds is not None:
         changes["seeds"] = args.seeds
@@ -123,6 +153,11 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.videos is not None:
         changes["videos"] = args.videos
+    if args.online:
+        changes["online_cycles"] = args.online
+        changes.setdefault("methods", ("naive", "full"))
+    if args.demo_frame_every is not None:
+        changes["demo_frame_every"] = args.demo_frame_every
     config = preset("quick" if args.quick else "full", **changes)
     counts = {
         f.name: getattr(args, f.name)

@@ -103,6 +103,11 @@ class ExperimentConfig:
     adaptation_timeout_s: float = 900.0
     videos: int = 2  # rollout videos per evaluated model (first in-distribution episodes)
     preset: str = "full"
+    adaptation_preset: str = "default"  # the jobs' hyper-parameter preset: `default` (tuned) or `paper`
+    # > 0: the online loop (paper 4.5) instead of one-shot adaptation: this many adaptation cycles, each
+    # after a round of `attempts_per_task` attempts per task (one more round measures the last adapter).
+    online_cycles: int = 0
+    seed_plan: str = "evaluation"  # `validation`: disjoint layouts for tuning (clients.runner.seeds)
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -115,6 +120,20 @@ class ExperimentConfig:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
         if self.sweep is not None and self.sweep not in SWEEP_VALUES:
             raise ValueError(f"sweep must be one of {list(SWEEP_VALUES)}, got {self.sweep!r}")
+        if self.adaptation_preset not in ("default", "paper"):
+            raise ValueError(
+                f"adaptation_preset must be 'default' or 'paper', got {self.adaptation_preset!r}"
+            )
+        if self.seed_plan not in ("evaluation", "validation"):
+            raise ValueError(f"seed_plan must be 'evaluation' or 'validation', got {self.seed_plan!r}")
+        if not 0 <= self.online_cycles <= 20:
+            raise ValueError(f"online_cycles must be in [0, 20], got {self.online_cycles}")
+        if self.online_cycles and self.sweep is not None:
+            raise ValueError("the online loop runs the methods, not a sweep: give one of --online, --sweep")
+        if self.online_cycles and self.counts.attempts_per_task < 1:
+            raise ValueError("the online loop needs attempts_per_task >= 1")
+        if self.demo_frame_every < 1:
+            raise ValueError(f"demo_frame_every must be >= 1, got {self.demo_frame_every}")
         if self.replan_every < 1:
             raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
         for name, value in dataclasses.asdict(self.counts).items():

@@ -55,6 +55,10 @@ class Experiment:
     def total_units(self) -> int:
         c, counts = self.config, self.config.counts
         tasks = len(c.tasks)
+        if c.online_cycles:
+            rounds = (c.online_cycles + 1) * tasks * counts.attempts_per_task
+            per_method = counts.target_demos + rounds + c.online_cycles
+            return tasks * counts.source_demos_per_task + c.seeds * len(c.adapted_models) * per_method
         per_seed = (
             counts.target_demos + tasks * counts.attempts_per_task + tasks * counts.retrieval_probes_per_task
         )
@@ -73,20 +77,28 @@ class Experiment:
             with self._timed("seed_memory_s"):
                 self.seed_memory()
             for seed in range(self.config.seeds):
-                self.run_seed(seed)
+                if self.config.online_cycles:
+                    self.run_online_seed(seed)
+                else:
+                    self.run_seed(seed)
         finally:
             self.pool.close()
 
     def seed_memory(self) -> None:
-        """Step 0: source-domain demonstrations of every task, shared by all experiment seeds."""
-        plan = SeedPlan(0)
+        """Step 0: source-domain demonstrations of every task, shared by all experiment seeds, then one
+        cycle boundary: they are what the robot knew before this site (earlier cycles), so replay draws
+        them, -E does not, and the forgetting gate scores on them."""
+        plan = SeedPlan(0, self.config.seed_plan)  # type: ignore[arg-type]
         for task_index, task in enumerate(self.config.tasks):
             for episode in range(self.config.counts.source_demos_per_task):
                 key = f"source/{task}/{episode}"
                 self._demo(key, task, "source", plan.source_demo(task_index, episode))
+        if "step0/cycle" not in self.ledger:
+            cycle = self.memory.advance_cycle().cycle
+            self.ledger.finish("step0/cycle", {"cycle": cycle})
 
     def run_seed(self, seed: int) -> None:
-        plan = SeedPlan(seed)
+        plan = SeedPlan(seed, self.config.seed_plan)  # type: ignore[arg-type]
         prefix = f"s{seed}"
         self.inference.deactivate_adapter()
         with self._timed(f"{prefix}/evaluate_base_s"):
@@ -110,9 +122,113 @@ class Experiment:
             self.measure_retrieval(seed, plan)
         self.cleanup(seed)
 
+    # --- the online loop (paper 4.5) --------------------------------------------------------------------
+    def run_online_seed(self, seed: int) -> None:
+        """Per method, from the same 12 demonstrations and the step-0 memory: rounds of attempts in
+        `target` with whatever adapter serves, each round's outcomes reported, and an adaptation on that
+        round's data whenever the service's trigger rule holds (activated if the gate passes). Every
+        method meets the same layouts in the same round; its episodes are deleted afterwards."""
+        plan = SeedPlan(seed, self.config.seed_plan)  # type: ignore[arg-type]
+        for method in self.config.adapted_models:
+            prefix = f"s{seed}/online/{method}"
+            self.inference.deactivate_adapter()
+            for task_index, episode in demo_assignment(
+                self.config.counts.target_demos, len(self.config.tasks)
+            ):
+                task = self.config.tasks[task_index]
+                self._demo(
+                    f"{prefix}/demo/{task}/{episode}",
+                    task,
+                    TARGET_DOMAIN,
+                    plan.target_demo(task_index, episode),
+                )
+            for cycle in range(self.config.online_cycles + 1):
+                self._online_round(seed, plan, prefix, cycle)
+                if cycle < self.config.online_cycles:
+                    self._online_adapt(seed, method, prefix, cycle)
+            self.inference.deactivate_adapter()
+            self._cleanup_prefix(f"{prefix}/")
+
+    def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
+        per_task = self.config.counts.attempts_per_task
+        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
+        serving = previous.get("serving_adapter_id") if previous else None
+        if serving is None:
+            self.inference.deactivate_adapter()
+        else:
+            self.inference.activate_adapter(serving)  # a resumed run serves what the round served
+        for episode in range(per_task):
+            for task_index, task in enumerate(self.config.tasks):
+                key = f"{prefix}/c{cycle}/attempt/{task}/{episode}"
+                self._stored_rollout(
+                    key,
+                    seed,
+                    task,
+                    TARGET_DOMAIN,
+                    plan.attempt(task_index, cycle * per_task + episode),
+                    extra={"cycle": cycle, "online": prefix, "adapter_id": serving},
+                )
+
+    def _online_adapt(self, seed: int, method: str, prefix: str, cycle: int) -> None:
+        key = f"{prefix}/c{cycle}/adapt"
+        if key in self.ledger:
+            self.progress(f"skip {key}")
+            return
+        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
+        serving = previous.get("serving_adapter_id") if previous else None
+        trigger = self.inference.adaptation_trigger()
+        result: dict[str, Any] = {
+            "seed": seed,
+            "model": method,
+            "cycle": cycle,
+            "online": prefix,
+            "trigger_success_rate": trigger.success_rate,
+            "fired": trigger.fires,
+        }
+        if trigger.fires:
+            _, overrides = self.config.adaptation_of(method)
+            job = self._resume_job(key)
+            if job is None:
+                job = self.inference.create_adaptation(
+                    method=method,
+                    preset=self.config.adaptation_preset,
+                    overrides=overrides,
+                    activate=False,  # activated below when the gate passes, before the next round
+                    exclusive=True,
+                )
+                self.ledger.start(key, job_id=job.id)
+            job = self.inference.wait_for_adaptation(job.id, timeout=self.config.adaptation_timeout_s)
+            gate = job.gate or {}
+            result.update(
+                job_id=job.id,
+                state=job.state,
+                adapter_id=job.adapter_id if job.state == "succeeded" else None,
+                gate_passed=gate.get("passed"),
+                gate=_scalars(gate),
+                wall_time_s=_number((job.metrics or {}).get("wall_time_s")),
+                error=job.error,
+            )
+            if job.state == "succeeded" and gate.get("passed") and job.adapter_id is not None:
+                serving = job.adapter_id
+            else:
+                self.notes.append(f"{key}: adaptation {job.state}, gate {gate.get('passed')}: kept {serving}")
+        result["serving_adapter_id"] = serving
+        self.ledger.finish(key, result)
+        self.progress(f"online {method} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
+
+    def _cleanup_prefix(self, prefix: str) -> None:
+        key = prefix + "cleanup"
+        if key in self.ledger:
+            return
+        deleted = 0
+        for unit, data in self.ledger.items(prefix):
+            if "/demo/" in unit or "/attempt/" in unit:
+                deleted += self.memory.delete_episode(data["episode_id"]).deleted
+        self.ledger.finish(key, {"deleted": deleted})
+
     # --- step 1 / 3: evaluation ------------------------------------------------------------------------
     def evaluate(self, seed: int, model: str, adapter_id: str | None) -> None:
-        plan = SeedPlan(seed)
+        plan = SeedPlan(seed, self.config.seed_plan)  # type: ignore[arg-type]
         for split in self.config.eval_splits(model):
             for episode in range(self.config.eval_count(split)):
                 for task_index, task in enumerate(self.config.tasks):
@@ -237,7 +353,15 @@ class Experiment:
         self.progress(f"demonstration {domain} {task}")
         return self.ledger.finish(key, result.to_dict())
 
-    def _stored_rollout(self, key: str, seed: int, task: str, domain: str, env_seed: int) -> dict[str, Any]:
+    def _stored_rollout(
+        self,
+        key: str,
+        seed: int,
+        task: str,
+        domain: str,
+        env_seed: int,
+        extra: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
         done = self.ledger.get(key)
         if done is not None:
             self.progress(f"skip {key}")
@@ -272,6 +396,7 @@ class Experiment:
                 "success": record.success,
                 "steps": record.steps,
                 "experiences": len(answer.experience_ids) if answer is not None else 0,
+                **(extra or {}),
             },
         )
 
@@ -304,7 +429,12 @@ class Experiment:
         job = self._resume_job(key)
         if job is None:
             job = self.inference.create_adaptation(
-                method=method, overrides=overrides, episode_ids=episode_ids, activate=False, exclusive=True
+                method=method,
+                preset=self.config.adaptation_preset,
+                overrides=overrides,
+                episode_ids=episode_ids,
+                activate=False,
+                exclusive=True,
             )
             self.ledger.start(key, job_id=job.id)
         self.progress(f"adapting {model} (job {job.id})")

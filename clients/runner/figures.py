@@ -194,8 +194,38 @@ def sweep_plot(results: Mapping[str, Any], path: Path) -> Path | None:
     return path
 
 
+def online_curves(results: Mapping[str, Any], path: Path) -> Path | None:
+    """The paper's learning-curve figure for the online loop: success per round, methods side by side."""
+    methods = stats.online_methods(results)
+    if not methods:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for method in methods:
+        curve = stats.online_curve(results, method)
+        x = np.array([cycle for cycle, _, _ in curve])
+        mean = np.array([m.mean if m.mean is not None else np.nan for _, m, _ in curve])
+        se = np.array([m.se if m.se is not None else 0.0 for _, m, _ in curve])
+        (line,) = ax.plot(
+            x, 100 * mean, marker="o", label=label(method), linewidth=2 if method == "full" else 1.3
+        )
+        if np.any(se > 0):
+            ax.fill_between(x, 100 * (mean - se), 100 * (mean + se), color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("Round of attempts in target (0: base; k: after k adaptation cycles)")
+    ax.set_ylabel("Success rate of the round (%)")
+    ax.set_title("Online loop: the robot's own outcomes drive each adaptation")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def write_figures(results: Mapping[str, Any], out_dir: Path) -> list[Path]:
     written = [
+        online_curves(results, out_dir / "online_curve.png"),
         learning_curves(results, out_dir / "learning_curve.png"),
         success_bars(results, out_dir / "success_bars.png"),
         secondary(results, out_dir / "secondary.png"),

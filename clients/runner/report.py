@@ -206,6 +206,32 @@ def _duration(seconds: Any) -> str:
     return f"{minutes} min {secs:02d} s"
 
 
+def online_table(results: Mapping[str, Any]) -> list[str]:
+    """The online loop: the robot's success in each round of attempts, and what each adaptation did."""
+    methods = stats.online_methods(results)
+    if not methods:
+        return []
+    curves = {m: stats.online_curve(results, m) for m in methods}
+    adaptations = results.get("online_adaptations", [])
+    rounds = sorted({cycle for curve in curves.values() for cycle, _, _ in curve})
+    rows = []
+    for cycle in rounds:
+        cells = [f"{cycle}" + (" (base)" if cycle == 0 else f" (after {cycle} cycle(s))")]
+        for method in methods:
+            point = next(((m, c) for k, m, c in curves[method] if k == cycle), None)
+            cells.append("—" if point is None else f"{point[0].percent()} ({point[1].fraction()})")
+        rows.append(cells)
+    lines = _table(["Round of attempts in target", *(label(m) for m in methods)], rows)
+    for method in methods:
+        mine = [a for a in adaptations if a.get("model") == method]
+        fired = sum(bool(a.get("fired")) for a in mine)
+        passed = sum(a.get("gate_passed") is True for a in mine)
+        lines.append(
+            f"- {label(method)}: trigger fired {fired} of {len(mine)} times; gate passed {passed} of {fired}."
+        )
+    return [*lines, ""]
+
+
 def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
     lines = [f"# ExpReS experiment `{results.get('run_id', '?')}`", ""]
     lines += [
@@ -223,6 +249,7 @@ def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> 
     if sweep:
         lines += ["## Sensitivity (paper Table 2 form)", "", *sweep]
     for title, part in (
+        ("## Online loop (paper 4.5): success per round, % mean ± SE over seeds", online_table(results)),
         ("## Adaptation", adaptation_table(results)),
         ("## Retrieval quality", retrieval_table(results)),
         ("## Storage", storage_table(results)),

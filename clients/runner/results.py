@@ -45,10 +45,16 @@ def build_results(
     ledger: Ledger, config: ExperimentConfig, run_id: str, command: str, notes: list[str]
 ) -> dict[str, Any]:
     rollouts, adaptations, retrieval, memory, demos, attempts, invocations = [], [], [], [], [], [], []
+    online_attempts, online_adaptations = [], []
     videos: list[str] = []
     for key, data in ledger.items():
         kind = key.split("/")[1] if "/" in key else key
-        if kind == "eval":
+        if kind == "online":
+            if "/attempt/" in key:
+                online_attempts.append(data)
+            elif key.endswith("/adapt"):
+                online_adaptations.append(data)
+        elif kind == "eval":
             rollouts.append(data)
             if data.get("video"):
                 videos.append(data["video"])
@@ -81,6 +87,8 @@ def build_results(
         "memory": memory,
         "demonstrations": demos,
         "attempts": attempts,
+        "online_attempts": online_attempts,
+        "online_adaptations": online_adaptations,
         "videos": videos,
         "notes": list(dict.fromkeys(recorded_notes + notes)),
     }

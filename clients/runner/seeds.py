@@ -10,6 +10,10 @@ a sub-block. All models of one experiment seed are evaluated on the same layouts
     attempt          3_000_000   (step 2: the base robot's own tries, stored as outcomes)
     probe            4_000_000   (retrieval-quality probes, stored briefly, then deleted)
     eval             5_000_000 + split_index * SPLIT_STRIDE   (steps 1 and 3)
+
+The `validation` plan (for tuning adaptation presets) shifts every purpose but source_demo by
+VALIDATION_OFFSET: its demonstrations, attempts and evaluation layouts are disjoint from the reported
+`evaluation` plan's.
 """
 
 from __future__ import annotations
@@ -27,6 +31,10 @@ OFFSETS: dict[Purpose, int] = {
     "probe": 4_000_000,
     "eval": 5_000_000,
 }
+# The validation plan (tuning presets) adds this to every purpose but the shared source memory, so no
+# layout a reported table is evaluated on, demonstrated or attempted was ever seen while tuning.
+VALIDATION_OFFSET = 10_000_000
+SeedPlanName = Literal["evaluation", "validation"]
 SEED_STRIDE = 10_000  # experiment seeds
 TASK_STRIDE = 1_000  # tasks within an experiment seed; also the most episodes per (purpose, task)
 SPLIT_STRIDE = 100_000  # evaluation splits; keeps 10 experiment seeds apart
@@ -36,8 +44,11 @@ MAX_EXPERIMENT_SEEDS = SPLIT_STRIDE // SEED_STRIDE
 @dataclass(frozen=True)
 class SeedPlan:
     experiment_seed: int
+    plan: SeedPlanName = "evaluation"
 
     def __post_init__(self) -> None:
+        if self.plan not in ("evaluation", "validation"):
+            raise ValueError(f"seed plan must be 'evaluation' or 'validation', got {self.plan!r}")
         if not 0 <= self.experiment_seed < MAX_EXPERIMENT_SEEDS:
             raise ValueError(
                 f"experiment seed must be in [0, {MAX_EXPERIMENT_SEEDS}), got {self.experiment_seed}"
@@ -55,6 +66,8 @@ class SeedPlan:
             base += SPLITS.index(split) * SPLIT_STRIDE
         # The memory's prior tasks are seeded once per run, so their seeds do not depend on the seed.
         block = 0 if purpose == "source_demo" else self.experiment_seed
+        if self.plan == "validation" and purpose != "source_demo":
+            base += VALIDATION_OFFSET
         return base + block * SEED_STRIDE + task_index * TASK_STRIDE + episode
 
     def source_demo(self, task_index: int, episode: int) -> int:

@@ -5,6 +5,8 @@ A results dict (what `expres experiment` writes to results.json) holds flat list
   adaptations: {seed, model, method, wall_time_s, triplet_fraction, gate_passed, ...}
   retrieval:   {seed, split, queries, mean_topk_similarity, random_similarity, same_task_fraction, k}
   memory:      {seed, bytes_per_experience, raw_bytes_per_experience, ...}
+  online_attempts:    {seed, online, cycle, task, success, adapter_id, ...}   (the online loop)
+  online_adaptations: {seed, model, cycle, fired, gate_passed, serving_adapter_id, ...}
 """
 
 from __future__ import annotations
@@ -161,3 +163,20 @@ def retrieval_summary(results: Mapping[str, Any], split: str, field: str) -> Mea
 
 def memory_summary(results: Mapping[str, Any], field: str) -> MeanSE:
     return mean_se(m.get(field) for m in results.get("memory", []))
+
+
+def online_methods(results: Mapping[str, Any]) -> list[str]:
+    """Methods of the online loop, in the order they ran."""
+    return list(dict.fromkeys(a["online"].rsplit("/", 1)[-1] for a in results.get("online_attempts", [])))
+
+
+def online_curve(results: Mapping[str, Any], method: str) -> list[tuple[int, MeanSE, Count]]:
+    """Per round of the online loop: success of the robot's attempts, mean ± SE over seeds and summed."""
+    attempts = [a for a in results.get("online_attempts", []) if a["online"].endswith(f"/{method}")]
+    seeds = sorted({a["seed"] for a in attempts})
+    curve = []
+    for cycle in sorted({a["cycle"] for a in attempts}):
+        round_ = [a for a in attempts if a["cycle"] == cycle]
+        rates = [count([a for a in round_ if a["seed"] == seed]).rate for seed in seeds]
+        curve.append((cycle, mean_se(rates), count(round_)))
+    return curve

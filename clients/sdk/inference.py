@@ -93,7 +93,7 @@ class ExpresClient(SyncClientBase):
         return self._send(inference_api.post_demonstration(demo, self.wire_format))
 
     def create_adaptation(self, request: AdaptationRequest | None = None, **fields: Any) -> AdaptationJob:
-        """Queues an adaptation (202); `method`, `overrides`, `episode_ids`, `activate`, `exclusive`."""
+        """Queues an adaptation (202); `method`, `preset`, `overrides`, `episode_ids`, `activate`, `exclusive`."""
         return self._send(inference_api.create_adaptation(request, **fields))
 
     def get_adaptation(self, job_id: str) -> AdaptationJob:

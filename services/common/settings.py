@@ -39,3 +39,13 @@ class ServiceSettings(BaseSettings):
             return None
         value = self.api_key.get_secret_value()
         return value or None
+
+
+# Shared by the services that run torch (inference, trainer): one description, so the generated
+# configuration table has one row for the variable.
+TORCH_THREADS_DESCRIPTION = (
+    "Torch intra-op CPU threads of the service; null: torch's default (all cores). 1 by default: on a "
+    "small box shared by the three services, one thread beats two whose spinning barriers fight for "
+    "the cores (`expres bench inference` shows it for serving; for the trainer, whose jobs run on a "
+    "worker thread, `expres bench adapt` trained 100 steps in 9.9 s with two and 6.7 s with one)."
+)

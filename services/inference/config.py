@@ -8,7 +8,7 @@ from typing import Any
 from pydantic import Field
 
 from schemas.jobs import AdaptationMethod
-from services.common.settings import ServiceSettings
+from services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
 INFERENCE_PORT = 8000
 
@@ -30,9 +30,7 @@ class InferenceSettings(ServiceSettings):
         1,
         ge=1,
         le=1024,
-        description="Torch intra-op CPU threads of `expres serve inference`; null: torch's default (all "
-        "cores). 1 by default: on a small box shared with the memory service and a trainer, one thread "
-        "beats two whose spinning barriers fight for the cores (`expres bench inference` shows it).",
+        description=TORCH_THREADS_DESCRIPTION,
     )
 
     batch_workers: int = Field(

@@ -228,13 +228,14 @@ class InferenceService:
     async def create_adaptation(self, request: AdaptationRequest) -> AdaptationJob:
         spec = AdaptationSpec(
             method=request.method,
+            preset=request.preset,
             overrides=request.overrides,
             episode_ids=request.episode_ids,
             base_checkpoint_id=self.engine.policy.checkpoint_id,
             activate=request.activate,
         )
         try:
-            job_config(spec)
+            job_config(spec, policy_defaults=self.engine.policy.adaptation_defaults)
         except ValueError as exc:
             raise InvalidInputError("overrides", str(exc)) from exc
         job = await self.memory.call(
@@ -337,6 +338,7 @@ def adaptation_view(job: Job) -> AdaptationJob:
         id=job.id,
         state=job.state,
         method=job.spec.method,
+        preset=job.spec.preset,
         overrides=job.spec.overrides,
         episode_ids=job.spec.episode_ids,
         activate=job.spec.activate,

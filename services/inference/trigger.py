@@ -81,13 +81,16 @@ class AdaptationTrigger:
 
     def should_adapt(self) -> bool:
         with self._lock:
-            return (
-                self.enabled
-                and self.pending_job_id is None
-                and len(self._outcomes) == self.window
-                and sum(self._outcomes) / self.window < self.threshold
-                and self._new_experiences > 0
-            )
+            return self.enabled and self._rule_holds()
+
+    def _rule_holds(self) -> bool:
+        """The paper's rule, whether or not automatic adaptation is enabled (called with the lock held)."""
+        return (
+            self.pending_job_id is None
+            and len(self._outcomes) == self.window
+            and sum(self._outcomes) / self.window < self.threshold
+            and self._new_experiences > 0
+        )
 
     def job_queued(self, job_id: str) -> None:
         """A job (automatic or requested) now covers the data seen so far."""
@@ -121,4 +124,5 @@ class AdaptationTrigger:
                 new_experiences=self._new_experiences,
                 pending_job_id=self.pending_job_id,
                 last_job_id=self.last_job_id,
+                fires=self._rule_holds(),
             )

@@ -38,6 +38,7 @@ class RowFilter:
     domain: str | None = None
     source: str | None = None
     cycle: int | None = None
+    before_cycle: int | None = None  # keep only experiences inserted in an earlier cycle (replay)
     exclude_ids: frozenset[int] = field(default_factory=frozenset)
     exclude_episode_ids: frozenset[str] = field(default_factory=frozenset)
 
@@ -47,6 +48,7 @@ class RowFilter:
             and self.domain is None
             and self.source is None
             and self.cycle is None
+            and self.before_cycle is None
             and not self.exclude_ids
             and not self.exclude_episode_ids
         )
@@ -168,6 +170,8 @@ class RowTable:
             keep &= self.sources[: self.n] == SOURCE_CODES[row_filter.source]
         if row_filter.cycle is not None:
             keep &= self.cycles[: self.n] == row_filter.cycle
+        if row_filter.before_cycle is not None:
+            keep &= self.cycles[: self.n] < row_filter.before_cycle
         for experience_id in row_filter.exclude_ids:
             row = self.row_of.get(experience_id)
             if row is not None:

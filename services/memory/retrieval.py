@@ -65,12 +65,18 @@ def row_filter(
     cycle: int | None = None,
     exclude_ids: Sequence[int] = (),
     exclude_episode_ids: Sequence[str] = (),
+    task: str | None = None,
+    before_cycle: int | None = None,
 ) -> RowFilter:
+    if task is not None and filters.task is not None and task != filters.task:
+        # The anchor's own task and the request's task filter disagree: nothing may be drawn.
+        return RowFilter(task=filters.task, before_cycle=0)
     return RowFilter(
-        task=filters.task,
+        task=task if task is not None else filters.task,
         domain=filters.domain,
         source=filters.source,
         cycle=cycle,
+        before_cycle=before_cycle,
         exclude_ids=frozenset(filters.exclude_ids) | frozenset(int(i) for i in exclude_ids),
         exclude_episode_ids=frozenset(filters.exclude_episode_ids) | frozenset(exclude_episode_ids),
     )
@@ -131,6 +137,7 @@ class _Anchor:
     vector: np.ndarray
     record: Experience | None
     episode_id: str
+    task: str
 
 
 @dataclass
@@ -149,12 +156,12 @@ def _anchors(store: ExperienceStore, request: BatchRequest) -> list[_Anchor]:
     for position, record in enumerate(stored):
         if record.encoder_id != request.encoder_id:
             raise InvalidInputError(f"anchor_ids.{position}", f"encoded by {record.encoder_id!r}")
-    anchors = [_Anchor(np.asarray(r.embedding, dtype=np.float32), r, r.episode_id) for r in stored]
+    anchors = [_Anchor(np.asarray(r.embedding, dtype=np.float32), r, r.episode_id, r.task) for r in stored]
     if request.anchors:
         vectors = unit_embeddings(
             [a.embedding for a in request.anchors], store.dim, "anchors.{index}.embedding"
         )
-        anchors += [_Anchor(vectors[i], None, a.episode_id) for i, a in enumerate(request.anchors)]
+        anchors += [_Anchor(vectors[i], None, a.episode_id, a.task) for i, a in enumerate(request.anchors)]
     return anchors
 
 
@@ -188,6 +195,7 @@ def _anchor_filter(request: BatchRequest, anchor: _Anchor, cycle: int | None) ->
         cycle=cycle,
         exclude_ids=own,
         exclude_episode_ids=[anchor.episode_id] if request.exclude_same_episode else [],
+        task=anchor.task if request.same_task else None,
     )
 
 
@@ -219,16 +227,28 @@ def _pools(
                 )
         else:
             # Ablation -R: uniform over the whole (filtered) buffer, no similarity, no recency weighting.
-            ids, cycles = store.candidates(buffer, anchor_filter)
-            uniform = np.full(len(ids), 1.0 / len(ids)) if len(ids) else np.empty(0)
-            pool = _Pool(ids, None, store.weights(cycles), uniform)
+            pool = _uniform_pool(store, buffer, anchor_filter)
             for position in members:
                 pools[position] = pool
     return cast(list[_Pool], pools)  # every position belongs to exactly one group
 
 
+def _replay_pool(store: ExperienceStore, request: BatchRequest) -> _Pool:
+    """Experience replay: every success inserted before the anchors' cycle, uniformly, whatever its task
+    or domain (the request's filters still apply, so held-out episodes stay out)."""
+    before = request.replay_cycle if request.replay_cycle is not None else store.cycle
+    return _uniform_pool(store, "success", row_filter(request.filters, before_cycle=before))
+
+
+def _uniform_pool(store: ExperienceStore, buffer: BufferName, pool_filter: RowFilter) -> _Pool:
+    ids, cycles = store.candidates(buffer, pool_filter)
+    uniform = np.full(len(ids), 1.0 / len(ids)) if len(ids) else np.empty(0)
+    return _Pool(ids, None, store.weights(cycles), uniform)
+
+
 def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchResponse:
-    """For each anchor: itself + sample(R_s, n_success) + sample(R_f, n_failure) (paper 4.3)."""
+    """For each anchor: itself + sample(R_s, n_success) + sample(R_f, n_failure) (paper 4.3), plus
+    `n_replay` uniform draws from earlier cycles' successes."""
     anchors = _anchors(store, request)
     seed = request.seed if request.seed is not None else secrets.randbelow(2**31)
     # Ablation -E: only what was inserted in one cycle (the current one by default) is drawn.
@@ -242,14 +262,16 @@ def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchRespons
     pools = {
         buffer: _pools(store, request, buffer, anchors, filters) if n else [] for buffer, n in wanted.items()
     }
-    drawn: list[tuple[list[_Draw], list[_Draw]]] = []
+    replay_pool = _replay_pool(store, request) if request.replay and request.n_replay else None
+    drawn: list[tuple[list[_Draw], list[_Draw], list[_Draw]]] = []
     for position in range(len(anchors)):
         rng = np.random.default_rng([seed, position])  # per anchor: adding anchors never reshuffles others
         successes, failures = (
             pools[buffer][position].draws(rng, n) if n else [] for buffer, n in wanted.items()
         )
-        drawn.append((successes, failures))
-    records = _records(store, [d.experience_id for pair in drawn for group in pair for d in group])
+        replayed = replay_pool.draws(rng, request.n_replay) if replay_pool is not None else []
+        drawn.append((successes, failures, replayed))
+    records = _records(store, [d.experience_id for group in drawn for part in group for d in part])
 
     def sampled(group: list[_Draw]) -> list[SampledExperience]:
         return [
@@ -263,7 +285,12 @@ def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchRespons
         ]
 
     batches = [
-        AnchorBatch(anchor=anchor.record, successes=sampled(successes), failures=sampled(failures))
-        for anchor, (successes, failures) in zip(anchors, drawn, strict=True)
+        AnchorBatch(
+            anchor=anchor.record,
+            successes=sampled(successes),
+            failures=sampled(failures),
+            replayed=sampled(replayed),
+        )
+        for anchor, (successes, failures, replayed) in zip(anchors, drawn, strict=True)
     ]
     return BatchResponse(batches=batches, cycle=store.cycle, seed=seed)

@@ -11,9 +11,16 @@ live here:
   no_replay       as full; the caller uses only the current cycle's data   (paper -E)
   naive           plain LoRA BC on the anchor alone, no retrieved records, no THCL
 
-Optimiser per the paper: AdamW, lr with cosine decay, batch 1 with gradient accumulation, gradient
-clipping ||grad||_inf <= 1, weight decay on the LoRA parameters (the only trainable ones), bf16 autocast
-forward with fp32 parameters and gradients (on CUDA; see `bf16_autocast`).
+Optimiser: AdamW, lr with linear warm-up then cosine decay, `grad_accumulation` retrieval-augmented
+batches per optimiser step (the paper's batch 1 with accumulation 8; here they go through the trunk in
+one forward, which gives the same gradient), gradient clipping ||grad||_inf <= 1, weight decay on the
+LoRA parameters (the only trainable ones), bf16 autocast forward with fp32 parameters and gradients (on
+CUDA; see `bf16_autocast`).
+
+The dataclass defaults below are the paper's recipe for a 7B OpenVLA (`PAPER` preset: lr 2e-5, 2 epochs,
+LoRA r 32 / alpha 16 on q/v). On a small trunk that budget moves nothing; a checkpoint carries its own
+tuned values (`Checkpoint.adaptation_defaults`), which the trainer applies unless a job asks for the
+paper preset. The training length is `steps` optimiser steps when set, else `epochs` passes.
 """
 
 from __future__ import annotations
@@ -50,7 +57,9 @@ class AdaptationCancelled(RuntimeError):
 class AdaptationConfig:
     method: Method = "full"
     epochs: int = 2
+    steps: int | None = None  # optimiser steps; None: `epochs` passes over the batches
     learning_rate: float = 2e-5
+    warmup_steps: int = 0  # linear warm-up before the cosine decay
     weight_decay: float = 1e-4
     grad_accumulation: int = 8
     grad_clip_inf: float = 1.0
@@ -58,6 +67,7 @@ class AdaptationConfig:
     margin: float = 0.5  # THCL alpha
     threshold: float = 1.0  # THCL beta
     temperature: float = 0.1  # THCL tau
+    thcl_normalize: bool = False  # THCL on unit-length h (services.policy.thcl); the paper: raw h
     lora_rank: int = 32
     lora_alpha: int = 16  # OpenVLA's fine-tuning recipe: alpha = min(rank, 16)
     lora_dropout: float = 0.0
@@ -73,6 +83,10 @@ class AdaptationConfig:
         for name in ("epochs", "grad_accumulation", "lora_rank", "lora_alpha"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.steps is not None and (not isinstance(self.steps, int) or not 1 <= self.steps <= 1_000_000):
+            raise ValueError(f"steps must be an integer in [1, 1000000] or null, got {self.steps!r}")
+        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be an integer >= 0, got {self.warmup_steps!r}")
         for name in ("learning_rate", "grad_clip_inf"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -105,6 +119,12 @@ class AdaptationConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def optimizer_steps(self, n_batches: int) -> int:
+        """How many optimiser steps training on `n_batches` retrieval-augmented batches takes."""
+        if self.steps is not None:
+            return self.steps
+        return math.ceil(n_batches * self.epochs / self.grad_accumulation)
+
 
 @dataclass(frozen=True)
 class AdaptationResult:
@@ -126,8 +146,8 @@ def adapt(
 ) -> AdaptationResult:
     """Train a fresh LoRA adapter on `batches` (Algorithm 1) and save it in PEFT format.
 
-    progress(done, total) is called after every batch; should_stop() is polled before every batch and a
-    True answer raises AdaptationCancelled. The serving trunk of `policy` is never touched.
+    progress(done, total) is called after every optimiser step; should_stop() is polled before every
+    step and a True answer raises AdaptationCancelled. The serving trunk of `policy` is never touched.
     """
     config = config or AdaptationConfig()
     if not batches:
@@ -138,42 +158,51 @@ def adapt(
     model = _fresh_lora_trunk(policy, config)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=config.learning_rate, weight_decay=config.weight_decay)
-    total_batches = len(batches) * config.epochs
-    total_steps = math.ceil(total_batches / config.grad_accumulation)
-    thcl_config = THCLConfig(config.margin, config.threshold, config.temperature)
-    order = list(range(len(batches)))
-    shuffler = random.Random(config.seed)
+    total_steps = config.optimizer_steps(len(batches))
+    thcl_config = THCLConfig(config.margin, config.threshold, config.temperature, config.thcl_normalize)
+    groups = _step_groups(len(batches), config, total_steps)
     log: dict[str, list[Any]] = {"loss": [], "bc": [], "thcl": [], "branch": [], "step_loss": []}
-    done = steps = 0
-    pending: list[float] = []
     model.train()
-    for _ in range(config.epochs):
-        shuffler.shuffle(order)
-        for index in order:
-            if should_stop is not None and should_stop():
-                raise AdaptationCancelled(f"adaptation stopped after {done} of {total_batches} batches")
-            loss = _batch_loss(policy, model, batches[index], config, thcl_config, log)
-            if loss.requires_grad:  # a batch of failures alone (no BC row, no THCL) teaches nothing
-                (loss / config.grad_accumulation).backward()
-            pending.append(float(loss.item()))
-            done += 1
-            if len(pending) == config.grad_accumulation or done == total_batches:
-                _set_lr(optimizer, config.learning_rate, steps, total_steps)
-                torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip_inf, norm_type=math.inf)
-                optimizer.step()
-                optimizer.zero_grad(set_to_none=True)
-                log["step_loss"].append(float(np.mean(pending)))
-                pending.clear()
-                steps += 1
-            if progress is not None:
-                progress(done, total_batches)
+    for step, group in enumerate(groups):
+        if should_stop is not None and should_stop():
+            raise AdaptationCancelled(f"adaptation stopped after {step} of {total_steps} optimiser steps")
+        losses = _group_losses(policy, model, [batches[i] for i in group], config, thcl_config, log)
+        loss = torch.stack(losses).sum() / config.grad_accumulation
+        if loss.requires_grad:  # batches of failures alone (no BC row, no THCL) teach nothing
+            loss.backward()
+        _set_lr(optimizer, config, step, total_steps)
+        torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip_inf, norm_type=math.inf)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        log["step_loss"].append(float(np.mean([float(x.item()) for x in losses])))
+        if progress is not None:
+            progress(step + 1, total_steps)
     model.eval()
     directory = (
         Path(output_dir) if output_dir is not None else Path(tempfile.mkdtemp(prefix="expres-adapter-"))
     )
-    metrics = _metrics(log, steps, trainable, time.perf_counter() - started, config)
+    metrics = _metrics(log, total_steps, trainable, time.perf_counter() - started, config)
     save_adapter(model, directory, policy, config, metrics)
     return AdaptationResult(directory, metrics)
+
+
+def _step_groups(n_batches: int, config: AdaptationConfig, total_steps: int) -> list[list[int]]:
+    """The batch indices of every optimiser step: passes over the batches in a fresh shuffled order
+    each, cut into groups of `grad_accumulation` (a group may span two passes, as accumulation does)."""
+    shuffler = random.Random(config.seed)
+    stream: list[int] = []
+    if config.steps is None:
+        for _ in range(config.epochs):
+            order = list(range(n_batches))
+            shuffler.shuffle(order)
+            stream += order
+    else:
+        while len(stream) < total_steps * config.grad_accumulation:
+            order = list(range(n_batches))
+            shuffler.shuffle(order)
+            stream += order
+    size = config.grad_accumulation
+    return [stream[i : i + size] for i in range(0, len(stream), size)][:total_steps]
 
 
 def score_bc(
@@ -187,6 +216,16 @@ def score_bc(
     This is the trainer's gate (paper: F(T) <= epsilon): compare the score of a new adapter with the
     current one on held-out successes, earlier tasks and domains included. Lower is better.
     """
+    return float(np.mean(score_bc_per_record(policy, records, adapter_dir, batch_size)))
+
+
+def score_bc_per_record(
+    policy: EmbeddedPolicy,
+    records: Sequence[TrainingRecord],
+    adapter_dir: Path | None = None,
+    batch_size: int = 64,
+) -> np.ndarray:
+    """L_BC of each success record (failures are skipped), in order: what `score_bc` averages."""
     successes = [r for r in records if r.success]
     if not successes:
         raise ValueError("score_bc needs at least one success record")
@@ -199,13 +238,13 @@ def score_bc(
         check_adapter_directory(Path(adapter_dir), policy.checkpoint_id, policy.encoder_id)
         trunk = PeftModel.from_pretrained(trunk, str(adapter_dir))
     trunk.eval()
-    total = 0.0
+    losses = []
     with torch.inference_mode():
         for start in range(0, len(successes), batch_size):
             chunk = successes[start : start + batch_size]
             logits, _ = _forward_records(policy, trunk, chunk)
-            total += float(bc_loss(logits, _targets(policy, chunk), reduction="none").sum())
-    return total / len(successes)
+            losses.append(bc_loss(logits, _targets(policy, chunk), reduction="none").cpu().numpy())
+    return np.concatenate(losses).astype(np.float64)
 
 
 def save_adapter(
@@ -246,42 +285,54 @@ def _fresh_lora_trunk(policy: EmbeddedPolicy, config: AdaptationConfig) -> Any:
     return get_peft_model(trunk, lora)
 
 
-def _batch_loss(
+def _group_losses(
     policy: EmbeddedPolicy,
     model: Any,
-    batch: TrainingBatch,
+    group: Sequence[TrainingBatch],
     config: AdaptationConfig,
     thcl_config: THCLConfig,
     log: dict[str, list[Any]],
-) -> torch.Tensor:
+) -> list[torch.Tensor]:
+    """One loss per batch of the group (L_BC over its successes + lambda * L_THCL), from one forward."""
     retrieved = config.uses_retrieved_records
-    successes = list(batch.successes) if retrieved else []
-    failures = list(batch.failures) if retrieved else []
-    records = [batch.anchor, *successes, *failures]
+    layouts = []  # per batch: (successes, failures, replayed) as used
+    records: list[TrainingRecord] = []
+    for batch in group:
+        successes = list(batch.successes) if retrieved else []
+        failures = list(batch.failures) if retrieved else []
+        replayed = list(batch.replayed) if retrieved else []
+        layouts.append((len(records), len(successes), len(failures)))
+        records += [batch.anchor, *successes, *failures, *replayed]
+    ends = [start for start, *_ in layouts[1:]] + [len(records)]
     device_type = policy.device.type
     bf16 = config.bf16_autocast if config.bf16_autocast is not None else device_type == "cuda"
     with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
         logits, h = _forward_records(policy, model, records)
     h = h.float()
-    bc_rows = [i for i, r in enumerate(records) if r.success]  # failures never enter behaviour cloning
-    bc = (
-        bc_loss(logits[bc_rows], _targets(policy, [records[i] for i in bc_rows]))
-        if bc_rows
-        else torch.zeros((), device=h.device)
-    )
-    loss = bc
-    branch = "none"
+    success_rows = [i for i, r in enumerate(records) if r.success]  # failures never enter cloning
+    per_row = torch.zeros(len(records), device=h.device)
+    if success_rows:
+        per_row[success_rows] = bc_loss(
+            logits[success_rows], _targets(policy, [records[i] for i in success_rows]), reduction="none"
+        )
     weight = config.effective_contrastive_weight
-    if weight > 0 and batch.anchor.success and successes and failures:
-        n_pos = len(successes)
-        out = thcl_loss(h[0], h[1], h[1 + n_pos :], thcl_config)
-        loss = bc + weight * out.loss
-        branch = out.branch
-        log["thcl"].append(float(out.loss.item()))
-    log["loss"].append(float(loss.item()))
-    log["bc"].append(float(bc.item()))
-    log["branch"].append(branch)
-    return loss
+    losses = []
+    for batch, (start, n_pos, n_neg), end in zip(group, layouts, ends, strict=True):
+        rows = [i for i in range(start, end) if records[i].success]
+        bc = per_row[rows].mean() if rows else torch.zeros((), device=h.device)
+        loss = bc
+        branch = "none"
+        if weight > 0 and batch.anchor.success and n_pos and n_neg:
+            negatives = h[start + 1 + n_pos : start + 1 + n_pos + n_neg]
+            out = thcl_loss(h[start], h[start + 1], negatives, thcl_config)
+            loss = bc + weight * out.loss
+            branch = out.branch
+            log["thcl"].append(float(out.loss.item()))
+        log["loss"].append(float(loss.item()))
+        log["bc"].append(float(bc.item()))
+        log["branch"].append(branch)
+        losses.append(loss)
+    return losses
 
 
 def _forward_records(
@@ -307,7 +358,12 @@ def _check_batches(policy: EmbeddedPolicy, batches: Sequence[TrainingBatch]) -> 
     for b, batch in enumerate(batches):
         if not isinstance(batch, TrainingBatch):
             raise ValueError(f"batches[{b}] must be a TrainingBatch, got {type(batch).__name__}")
-        groups = (("anchor", [batch.anchor]), ("successes", batch.successes), ("failures", batch.failures))
+        groups = (
+            ("anchor", [batch.anchor]),
+            ("successes", batch.successes),
+            ("failures", batch.failures),
+            ("replayed", batch.replayed),
+        )
         for group, records in groups:
             for i, record in enumerate(records):
                 where = f"batches[{b}].{group}" + ("" if group == "anchor" else f"[{i}]")
@@ -324,10 +380,17 @@ def _check_batches(policy: EmbeddedPolicy, batches: Sequence[TrainingBatch]) -> 
             raise ValueError(f"batches[{b}].successes holds a record with success=False")
         if any(r.success for r in batch.failures):
             raise ValueError(f"batches[{b}].failures holds a record with success=True")
+        if any(not r.success for r in batch.replayed):
+            raise ValueError(f"batches[{b}].replayed holds a record with success=False")
 
 
-def _set_lr(optimizer: torch.optim.Optimizer, peak: float, step: int, total: int) -> None:
-    lr = peak * 0.5 * (1.0 + math.cos(math.pi * step / max(total, 1)))
+def _set_lr(optimizer: torch.optim.Optimizer, config: AdaptationConfig, step: int, total: int) -> None:
+    warmup = min(config.warmup_steps, max(total - 1, 0))
+    if step < warmup:
+        lr = config.learning_rate * (step + 1) / (warmup + 1)
+    else:
+        progress = (step - warmup) / max(total - warmup, 1)
+        lr = config.learning_rate * 0.5 * (1.0 + math.cos(math.pi * progress))
     for group in optimizer.param_groups:
         group["lr"] = lr
 

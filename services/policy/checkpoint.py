@@ -41,6 +41,13 @@ def default_checkpoint_dir() -> Path:
     return Path(__file__).resolve().parent / "checkpoints" / "default"
 
 
+def shipped_adaptation_defaults() -> dict[str, Any]:
+    """The adaptation hyper-parameters tuned for the shipped checkpoint: the starting point a newly
+    pre-trained checkpoint of the same architecture family carries until it is tuned itself."""
+    defaults = read_checkpoint_config(default_checkpoint_dir()).get("adaptation_defaults") or {}
+    return dict(defaults) if isinstance(defaults, dict) else {}
+
+
 @dataclass
 class Checkpoint:
     model: VLAModel
@@ -50,6 +57,8 @@ class Checkpoint:
     execute_steps: int = DEFAULT_EXECUTE_STEPS
     state_layout: list[str] | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
+    # Adaptation hyper-parameters tuned for this model (the trainer's `default` preset); {}: the paper's.
+    adaptation_defaults: dict[str, Any] = field(default_factory=dict)
 
     @property
     def config(self) -> PolicyConfig:
@@ -98,6 +107,7 @@ def save_checkpoint(
     provenance: Mapping[str, Any],
     execute_steps: int = DEFAULT_EXECUTE_STEPS,
     state_layout: list[str] | None = None,
+    adaptation_defaults: Mapping[str, Any] | None = None,
 ) -> Checkpoint:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -119,10 +129,18 @@ def save_checkpoint(
         "execute_steps": execute_steps,
         "state_layout": state_layout,
         "provenance": dict(provenance),
+        "adaptation_defaults": dict(adaptation_defaults or {}),
     }
     (directory / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
     return Checkpoint(
-        model, action_space, encoder_id, checkpoint_id, execute_steps, state_layout, dict(provenance)
+        model,
+        action_space,
+        encoder_id,
+        checkpoint_id,
+        execute_steps,
+        state_layout,
+        dict(provenance),
+        dict(adaptation_defaults or {}),
     )
 
 
@@ -151,6 +169,12 @@ def load_checkpoint(directory: Path | None = None, device: str = "cpu") -> Check
             f"{directory}: execute_steps must be an integer in [1, {architecture.action.chunk_size}], "
             f"got {execute_steps!r}"
         )
+    adaptation_defaults = config.get("adaptation_defaults") or {}
+    if not isinstance(adaptation_defaults, dict):
+        raise CheckpointError(
+            f"{directory}: adaptation_defaults must be an object of setting -> value, "
+            f"got {type(adaptation_defaults).__name__}"
+        )
     return Checkpoint(
         model.to(device),
         action_space,
@@ -159,6 +183,7 @@ def load_checkpoint(directory: Path | None = None, device: str = "cpu") -> Check
         execute_steps,
         config.get("state_layout"),
         dict(config.get("provenance") or {}),
+        dict(adaptation_defaults),
     )
 
 

@@ -139,6 +139,11 @@ class EmbeddedPolicy:
     def device(self) -> torch.device:
         return self._device
 
+    @property
+    def adaptation_defaults(self) -> dict[str, Any]:
+        """The adaptation hyper-parameters tuned for this checkpoint (the trainer's `default` preset)."""
+        return dict(self._checkpoint.adaptation_defaults)
+
     def fresh_base_trunk(self) -> ActionTrunk:
         """A private copy of the base trunk (no adapters) for training; the serving trunk is untouched."""
         config = self._checkpoint.config

@@ -39,6 +39,11 @@ class Policy(Protocol):
 
     def tokenize(self, instruction: str) -> list[int]: ...
 
+    @property
+    def adaptation_defaults(self) -> dict[str, Any]:
+        """Adaptation hyper-parameters tuned for this model ({}: the paper's recipe)."""
+        ...
+
     def reset(self) -> None:
         """Forget per-episode state (the embedded policy keeps none; a recurrent backend would)."""
         ...

@@ -47,10 +47,12 @@ class TrainingBatch:
     anchor: TrainingRecord
     successes: Sequence[TrainingRecord] = ()  # retrieved from the success buffer (paper: 3)
     failures: Sequence[TrainingRecord] = ()  # retrieved from the failure buffer (paper: 2)
+    # Successes of earlier cycles drawn uniformly (experience replay): behaviour cloning only, no THCL.
+    replayed: Sequence[TrainingRecord] = ()
 
     @property
     def records(self) -> list[TrainingRecord]:
-        return [self.anchor, *self.successes, *self.failures]
+        return [self.anchor, *self.successes, *self.failures, *self.replayed]
 
 
 def check_record(

@@ -37,7 +37,9 @@ def demonstration_records(
 
 
 def dataset_records(policy: Any, data: Any) -> list[Any]:
-    """Embed a FrameDataset's frames (already at encoder size, so `embed` resizes nothing) into records."""
+    """Embed a FrameDataset's frames (already at encoder size, so `embed` resizes nothing) into records,
+    each labelled with its episode's real outcome (a scripted expert can fail: its frames are failures,
+    which behaviour cloning never imitates)."""
     from services.policy.records import TrainingRecord
 
     embeddings = np.concatenate(
@@ -48,7 +50,7 @@ def dataset_records(policy: Any, data: Any) -> list[Any]:
             embedding=embeddings[i],
             instruction=data.instructions[data.task_index[i]],
             action_chunk=data.chunks[i],
-            success=True,
+            success=bool(data.episodes[int(data.episode_index[i])]["success"]),
             state=data.states[i],
         )
         for i in range(len(data))

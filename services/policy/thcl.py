@@ -8,6 +8,12 @@ L_InfoNCE = -log exp(h.h+/tau) / (exp(h.h+/tau) + sum_i exp(h.h-_i/tau))   (K = 
 Defaults alpha = 0.5, beta = 1.0, tau = 0.1. h is the trunk's unnormalised penultimate representation,
 so dot products / tau can be large: InfoNCE is computed with log-sum-exp, never with exp directly.
 The triplet uses the first negative (the retrieval order puts the most relevant first); InfoNCE uses all.
+
+`normalize=True` first scales h, h+ and h- to unit length (distances and dot products of directions).
+On a small trunk whose h has a norm of tens, h.h+/tau reaches thousands: an InfoNCE batch then costs
+hundreds of nats while behaviour cloning costs ~2, and the contrastive gradient swamps the imitation
+one (measured: steps with losses of 20-500 in a `full` adaptation). On unit vectors alpha = 0.5 and
+tau = 0.1 have their usual contrastive-learning scale and the loss stays O(1).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ class THCLConfig:
     margin: float = 0.5  # alpha
     threshold: float = 1.0  # beta
     temperature: float = 0.1  # tau
+    normalize: bool = False  # unit-length h before both losses (module docstring)
 
     def __post_init__(self) -> None:
         if self.margin < 0:
@@ -65,6 +72,10 @@ def thcl_loss(
     config = config or THCLConfig()
     if negatives.dim() != 2 or negatives.shape[0] < 1:
         raise ValueError(f"negatives must have shape (K >= 1, D), got {tuple(negatives.shape)}")
+    if config.normalize:
+        h, positive, negatives = (
+            torch.nn.functional.normalize(x.float(), dim=-1) for x in (h, positive, negatives)
+        )
     triplet = triplet_loss(h.float(), positive.float(), negatives[0].float(), config.margin)
     if triplet.item() <= config.threshold:
         return THCLOutput(loss=triplet, branch="triplet", triplet=float(triplet.item()), infonce=None)

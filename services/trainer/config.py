@@ -9,7 +9,7 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
-from services.common.settings import ServiceSettings
+from services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
 TRAINER_PORT = 8002
 
@@ -28,6 +28,7 @@ class TrainerSettings(ServiceSettings):
         None, description="Base checkpoint directory; unset: the shipped default."
     )
     device: str = Field("cpu", description="Torch device adaptation runs on.")
+    torch_threads: int | None = Field(1, ge=1, le=1024, description=TORCH_THREADS_DESCRIPTION)
     worker_id: str = Field(
         default_factory=_default_worker_id,
         min_length=1,

@@ -28,6 +28,8 @@ class JobData:
     anchors: list[Experience]
     held_out: list[Experience]  # successes of this cycle's episodes kept out of training
     earlier: list[Experience]  # successes from earlier cycles (tasks, domains): the forgetting set
+    # Every episode the gate scores: none of their experiences may reach a training batch.
+    gate_episodes: frozenset[str] = frozenset()
 
 
 def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle: int) -> JobData:
@@ -44,24 +46,42 @@ def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle
         where = f"episodes {spec.episode_ids}" if spec.episode_ids else f"cycle {cycle}"
         raise NoTrainingData(f"no experiences to adapt on in {where}")
     knobs = config.knobs
-    success_episodes = sorted({e.episode_id for e in selected if e.success})
-    held_episodes: set[str] = set()
-    if len(success_episodes) >= knobs.holdout_min_episodes and knobs.holdout_fraction > 0:
-        count = max(1, round(knobs.holdout_fraction * len(success_episodes)))
-        held_episodes = set(random.Random(config.adaptation.seed).sample(success_episodes, count))
-    anchors = [e for e in selected if e.episode_id not in held_episodes][: knobs.max_anchors]
-    held_out = [e for e in selected if e.episode_id in held_episodes]
-    trained_episodes = {e.episode_id for e in selected}
-    earlier = _sample(
-        (
-            e
-            for e in memory.iter_experiences(success=True, include_embedding=True)
-            if e.cycle < cycle and e.episode_id not in trained_episodes
-        ),
-        knobs.max_gate_records,
-        config.adaptation.seed,
+    seed = config.adaptation.seed
+    held_episodes = _held_out_episodes(
+        {e.episode_id for e in selected if e.success},
+        knobs.holdout_fraction,
+        knobs.holdout_min_episodes,
+        seed,
     )
-    return JobData(anchors, held_out, earlier)
+    anchors = [
+        e for e in selected if e.episode_id not in held_episodes and (e.success or knobs.failure_anchors)
+    ][: knobs.max_anchors]
+    held_out = [e for e in selected if e.episode_id in held_episodes]
+    # The forgetting set: whole episodes of earlier cycles, kept out of replay like the held-out ones,
+    # so the gate scores successes the candidate never trained on.
+    trained_episodes = {e.episode_id for e in selected}
+    earlier_all = [
+        e
+        for e in memory.iter_experiences(success=True, include_embedding=True)
+        if e.cycle < cycle and e.episode_id not in trained_episodes
+    ]
+    # Replay needs most of them: one in `holdout_fraction` (at least one when two or more exist).
+    earlier_episodes = _held_out_episodes(
+        {e.episode_id for e in earlier_all}, knobs.holdout_fraction, 2, seed + 1
+    )
+    earlier = _sample(
+        (e for e in earlier_all if e.episode_id in earlier_episodes), knobs.max_gate_records, seed
+    )
+    gate_episodes = frozenset(held_episodes | {e.episode_id for e in earlier})
+    return JobData(anchors, held_out, earlier, gate_episodes)
+
+
+def _held_out_episodes(episodes: set[str], fraction: float, minimum: int, seed: int) -> set[str]:
+    """A seeded `fraction` of the episodes (at least one); none when fewer than `minimum` exist."""
+    if len(episodes) < minimum or fraction <= 0:
+        return set()
+    count = max(1, round(fraction * len(episodes)))
+    return set(random.Random(seed).sample(sorted(episodes), count))
 
 
 def training_batches(
@@ -71,7 +91,7 @@ def training_batches(
         # naive: plain behaviour cloning on the new successes, nothing retrieved.
         return [TrainingBatch(anchor=record(e)) for e in data.anchors if e.success]
     knobs = config.knobs
-    held = sorted({e.episode_id for e in data.held_out})
+    held = sorted(data.gate_episodes)
     # -E draws only from "this cycle's data": the cycle the job's own episodes were stored in, which is
     # not the store's counter when other adaptations ran since (every job advances it).
     data_cycle = max((e.cycle for e in data.anchors), default=cycle)
@@ -88,6 +108,8 @@ def training_batches(
                 retrieval=config.retrieval,
                 replay=config.replay,
                 replay_cycle=data_cycle,
+                n_replay=knobs.n_replay,
+                same_task=knobs.same_task,
                 exclude_same_episode=knobs.exclude_same_episode,
                 filters=RetrievalFilters(exclude_episode_ids=held),
                 seed=config.adaptation.seed + start,
@@ -100,6 +122,7 @@ def training_batches(
                     anchor=record(batch.anchor),
                     successes=[record(s.record) for s in batch.successes],
                     failures=[record(s.record) for s in batch.failures],
+                    replayed=[record(s.record) for s in batch.replayed],
                 )
             )
     # A failure anchor that retrieved no success has nothing to imitate (failures never enter L_BC).

@@ -9,6 +9,10 @@ data switches in the memory service's batch request):
   no_retrieval    -R: `retrieval: false`, the buffers sampled uniformly instead of by similarity
   no_replay       -E: `replay: false`, samples only from the current cycle's data
   naive           plain LoRA behaviour cloning on the new data: anchors only, no memory, no THCL
+
+A job's values come in layers: the dataclass defaults (the paper's recipe, preset `paper`), then, for
+preset `default`, the base checkpoint's own tuned values (`adaptation_defaults` in its config.json),
+then the deployment's overrides, then the job's.
 """
 
 from __future__ import annotations
@@ -28,20 +32,29 @@ class TrainerKnobs:
     n_failure: int = 2  # retrieved failures per anchor (paper: 2)
     k: int | None = None  # top-k per buffer; None: the paper's min(5, |B|/10)
     exclude_same_episode: bool = True  # an anchor's own episode never serves as its positive
+    same_task: bool = False  # retrieve only the anchor's own task (the paper leaves it to similarity)
+    n_replay: int = 0  # earlier cycles' successes replayed uniformly per anchor (experience replay)
+    # Every experience of the data is an anchor (paper: "each trajectory in collected data"); False: only
+    # successes are, and failures serve as THCL's retrieved negatives (a failure anchor adds nothing but
+    # the successes retrieved for it to L_BC, most of the batches when the robot mostly fails).
+    failure_anchors: bool = True
     gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
+    gate_z: float = 2.0  # ... or z standard errors of the per-episode rise, if larger (services.trainer.gate)
     holdout_fraction: float = 0.2  # share of the new success episodes held out of training for the gate
     holdout_min_episodes: int = 5  # fewer new success episodes than this: none held out
     max_gate_records: int = 512  # earlier-cycle successes scored by the gate (a random sample beyond)
     max_anchors: int = 100_000
 
     def __post_init__(self) -> None:
-        for name in ("n_success", "n_failure"):
+        for name in ("n_success", "n_failure", "n_replay"):
             if not 0 <= getattr(self, name) <= 100:
                 raise ValueError(f"{name} must be in [0, 100], got {getattr(self, name)!r}")
         if self.k is not None and not 1 <= self.k <= 1000:
             raise ValueError(f"k must be in [1, 1000] or null, got {self.k!r}")
         if not self.gate_epsilon >= 0:
             raise ValueError(f"gate_epsilon must be >= 0, got {self.gate_epsilon!r}")
+        if not 0 <= self.gate_z <= 10:
+            raise ValueError(f"gate_z must be in [0, 10], got {self.gate_z!r}")
         if not 0 <= self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction!r}")
         for name in ("holdout_min_episodes", "max_gate_records", "max_anchors"):
@@ -78,16 +91,26 @@ ADAPTATION_FIELDS = frozenset(f.name for f in dataclasses.fields(AdaptationConfi
 KNOB_FIELDS = frozenset(f.name for f in dataclasses.fields(TrainerKnobs))
 
 
-def job_config(spec: AdaptationSpec, deployment: Mapping[str, Any] | None = None) -> JobConfig:
-    """The config of a job: defaults, then the deployment's overrides, then the job's. Raises
-    ValueError naming an unknown or invalid setting."""
-    merged = {**(deployment or {}), **spec.overrides}
-    unknown = sorted(set(merged) - ADAPTATION_FIELDS - KNOB_FIELDS)
-    if unknown:
-        raise ValueError(
-            f"unknown setting(s) {unknown}; valid: {sorted(ADAPTATION_FIELDS | KNOB_FIELDS)} "
-            "(the method is the job's `method`, not an override)"
-        )
+def job_config(
+    spec: AdaptationSpec,
+    deployment: Mapping[str, Any] | None = None,
+    policy_defaults: Mapping[str, Any] | None = None,
+) -> JobConfig:
+    """The config of a job (layers in the module docstring). Raises ValueError naming an unknown or
+    invalid setting."""
+    layers = {
+        "checkpoint's adaptation_defaults": dict(policy_defaults or {}) if spec.preset == "default" else {},
+        "deployment overrides": dict(deployment or {}),
+        "job overrides": dict(spec.overrides),
+    }
+    for where, values in layers.items():
+        unknown = sorted(set(values) - ADAPTATION_FIELDS - KNOB_FIELDS)
+        if unknown:
+            raise ValueError(
+                f"unknown setting(s) {unknown} in the {where}; valid: "
+                f"{sorted(ADAPTATION_FIELDS | KNOB_FIELDS)} (the method is the job's `method`, not an override)"
+            )
+    merged = {key: value for values in layers.values() for key, value in values.items()}
     try:
         adaptation = AdaptationConfig(method=spec.method).with_overrides(
             {key: value for key, value in merged.items() if key in ADAPTATION_FIELDS}

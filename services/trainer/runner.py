@@ -52,7 +52,7 @@ def run_job(
 ) -> JobOutcome:
     started = time.perf_counter()
     spec = job.spec
-    config = job_config(spec, deployment_overrides)
+    config = job_config(spec, deployment_overrides, policy.adaptation_defaults)
     if spec.base_checkpoint_id and spec.base_checkpoint_id != policy.checkpoint_id:
         raise ValueError(
             f"job adapts checkpoint {spec.base_checkpoint_id}, this worker holds {policy.checkpoint_id}"
@@ -83,7 +83,7 @@ def run_job(
     )
     output = work_dir / job.id
     shutil.rmtree(output, ignore_errors=True)
-    total = len(batches) * config.adaptation.epochs
+    total = config.adaptation.optimizer_steps(len(batches))
     reporter.stage("training", 0, total)
     result = adapt(
         policy,
@@ -96,7 +96,9 @@ def run_job(
     summary = {k: v for k, v in result.metrics.items() if k not in _PER_BATCH_METRICS}
     reporter.metrics(summary)
     reporter.stage("gating against the serving adapter", total, total)
-    verdict = _gate(policy, memory, result.adapter_dir, job_data, config.knobs.gate_epsilon)
+    verdict = _gate(
+        policy, memory, result.adapter_dir, job_data, config.knobs.gate_epsilon, config.knobs.gate_z
+    )
     if reporter.should_stop():
         raise AdaptationCancelled("stopped before publishing")
     reporter.stage("publishing", total, total)
@@ -156,7 +158,12 @@ def _finish(
 
 
 def _gate(
-    policy: EmbeddedPolicy, memory: MemoryClient, candidate: Path, job_data: data.JobData, epsilon: float
+    policy: EmbeddedPolicy,
+    memory: MemoryClient,
+    candidate: Path,
+    job_data: data.JobData,
+    epsilon: float,
+    z: float,
 ) -> dict[str, Any]:
     active = memory.active_adapter().adapter
     compatible = (
@@ -168,4 +175,10 @@ def _gate(
     with tempfile.TemporaryDirectory(prefix="expres-current-") as scratch:
         current_id = active.id if active is not None and compatible else None
         current_dir = memory.download_adapter(current_id, Path(scratch) / current_id) if current_id else None
-        return gate.evaluate(policy, candidate, current_dir, current_id, held_out, earlier, epsilon)
+        episodes = {
+            "held_out": [e.episode_id for e in job_data.held_out if e.success],
+            "earlier": [e.episode_id for e in job_data.earlier if e.success],
+        }
+        return gate.evaluate(
+            policy, candidate, current_dir, current_id, held_out, earlier, epsilon, episodes, z
+        )

@@ -107,6 +107,11 @@ class TrainerWorker:
         return self._thread.is_alive()
 
     def _loop(self) -> None:
+        if self.settings.torch_threads is not None:
+            import torch
+
+            # Per thread: jobs run here, not on the thread `expres serve trainer` configured.
+            torch.set_num_threads(self.settings.torch_threads)
         self.status.state = "idle"
         while not self._shutdown.is_set():
             try:

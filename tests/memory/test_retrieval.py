@@ -167,6 +167,50 @@ def test_replay_off_draws_only_the_current_cycle(make_store, make_item):
     assert {s.record.id for s in build_batches(store, older).batches[0].successes} <= set(old_successes)
 
 
+def test_replayed_successes_come_uniformly_from_earlier_cycles(make_store, make_item):
+    store = make_store(success_capacity=100, failure_capacity=50)
+    old_successes, _ = _fill(store, make_item, 12, 2, episode_id="old")
+    held = store.insert([make_item(episode_id="held-out") for _ in range(4)]).ids
+    store.advance_cycle()
+    new_successes, _ = _fill(store, make_item, 6, 6, episode_id="new")
+    request = BatchRequest(
+        encoder_id=ENCODER,
+        anchor_ids=new_successes[:3],
+        n_replay=4,
+        k=3,
+        replay_cycle=1,
+        filters=RetrievalFilters(exclude_episode_ids=["held-out"]),
+        seed=5,
+    )
+    seen: set[int] = set()
+    for batch in build_batches(store, request).batches:
+        assert len(batch.replayed) == 4 and all(r.similarity is None for r in batch.replayed)
+        assert {r.record.id for r in batch.replayed} <= set(old_successes)  # earlier, not held out
+        assert all(r.probability == pytest.approx(1 / 12) for r in batch.replayed)
+        seen |= {r.record.id for r in batch.replayed}
+    assert not seen & set(held)
+    # -E (replay off) replays nothing, and n_replay = 0 is the paper's batch
+    assert all(not b.replayed for b in build_batches(store, request.model_copy(update={"replay": False})).batches)
+    assert all(not b.replayed for b in build_batches(store, request.model_copy(update={"n_replay": 0})).batches)
+
+
+def test_same_task_retrieves_only_the_anchors_task(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    mine = store.insert([make_item(basis(0), task="stack") for _ in range(3)]).ids
+    store.insert([make_item(basis(0), task="push") for _ in range(6)])  # closer in number, other task
+    store.insert([make_item(basis(0), task="stack", success=False) for _ in range(2)])
+    store.insert([make_item(basis(0), task="push", success=False) for _ in range(4)])
+    request = BatchRequest(encoder_id=ENCODER, anchor_ids=[mine[0]], k=5, same_task=True, seed=0)
+    batch = build_batches(store, request).batches[0]
+    assert {s.record.task for s in batch.successes + batch.failures} == {"stack"}
+    anywhere = build_batches(store, request.model_copy(update={"same_task": False})).batches[0]
+    assert "push" in {s.record.task for s in anywhere.successes + anywhere.failures}
+    # a task filter that contradicts the anchor's task leaves nothing to draw
+    other = request.model_copy(update={"filters": RetrievalFilters(task="push")})
+    contradicted = build_batches(store, other).batches[0]
+    assert contradicted.successes == [] and contradicted.failures == []
+
+
 def test_exclude_same_episode(make_store, make_item):
     store = make_store(success_capacity=50)
     first = store.insert([make_item(basis(0), episode_id="a"), make_item(basis(0), episode_id="a")]).ids

@@ -36,7 +36,7 @@ def test_adaptation_lowers_bc_loss_and_saves_a_peft_adapter(tiny_policy: Embedde
     assert peft_config["r"] == 4 and sorted(peft_config["target_modules"]) == ["q_proj", "v_proj"]
     metadata = json.loads((result.adapter_dir / "expres_adapter.json").read_text())
     assert metadata["base_checkpoint_id"] == tiny_policy.checkpoint_id
-    assert seen[-1] == (48, 48) and len(seen) == 48
+    assert seen[-1] == (24, 24) and len(seen) == 24  # one report per optimiser step (48 batches / 2)
     m = result.metrics
     assert m["batches"] == 48 and m["optimizer_steps"] == 24
     assert m["triplet_batches"] + m["infonce_batches"] == 48
@@ -94,6 +94,7 @@ def test_cancellation_raises_and_writes_nothing(tiny_policy: EmbeddedPolicy, tmp
         adapt(
             tiny_policy,
             random_batches(tiny_policy, 4),
+            AdaptationConfig(grad_accumulation=1),  # polled before each of 8 optimiser steps
             should_stop=lambda: next(calls),
             output_dir=tmp_path / "x",
         )

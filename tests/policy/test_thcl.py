@@ -73,3 +73,18 @@ def test_bad_configs_and_shapes_are_rejected():
         THCLConfig(margin=-1.0)
     with pytest.raises(ValueError, match="negatives"):
         thcl_loss(t(0, 0), t(1, 0), torch.zeros(0, 2))
+
+
+def test_normalized_thcl_is_scale_free_and_bounded():
+    # The same directions at norm 100: raw InfoNCE costs 2e5 nats, normalised it is the unit case.
+    h, pos, neg = t(100, 0), t(-100, 0), torch.stack([t(100, 0)])
+    config = THCLConfig(normalize=True)
+    big = thcl_loss(h, pos, neg, config)
+    unit = thcl_loss(h / 100, pos / 100, neg / 100, config)
+    assert big.branch == unit.branch == "infonce"
+    assert big.loss.item() == pytest.approx(unit.loss.item(), rel=1e-6)
+    # logits h.h+ / tau = -10 and h.h- / tau = 10: 20 + log(1 + e^-20)
+    assert big.loss.item() == pytest.approx(20.0 + math.log(1 + math.exp(-20)), rel=1e-6)
+    # triplet on unit vectors: ||h - h+|| = 2, ||h - h-|| = 0 -> 2 + 0.5
+    assert big.triplet == pytest.approx(2.5)
+    assert thcl_loss(h, pos, neg).loss.item() == pytest.approx(2e5, rel=1e-6)

@@ -34,6 +34,11 @@ class FakeInference:
     active: str | None = None
     jobs: list[dict[str, Any]] = field(default_factory=list)
     activations: list[str | None] = field(default_factory=list)
+    fires: bool = True
+    refuse: set[str] = field(default_factory=set)  # job ids whose gate refuses
+
+    def adaptation_trigger(self) -> Any:
+        return SimpleNamespace(fires=self.fires, success_rate=0.5)
 
     def deactivate_adapter(self) -> None:
         self.active = None
@@ -55,7 +60,7 @@ class FakeInference:
             adapter_id=f"adapter-{number}",
             error=None,
             metrics={"wall_time_s": 3.0, "triplet_fraction": 0.75, "losses": [1, 2]},
-            gate={"passed": True},
+            gate={"passed": job_id not in self.refuse},
         )
 
 
@@ -63,6 +68,11 @@ class FakeInference:
 class FakeMemory:
     episodes: dict[str, int] = field(default_factory=dict)  # episode id -> experiences
     deleted: list[str] = field(default_factory=list)
+    cycle: int = 0
+
+    def advance_cycle(self) -> Any:
+        self.cycle += 1
+        return SimpleNamespace(cycle=self.cycle)
 
     def stats(self) -> Any:
         buffers = {
@@ -72,7 +82,7 @@ class FakeMemory:
         return SimpleNamespace(
             total=sum(self.episodes.values()),
             archived=0,
-            cycle=0,
+            cycle=self.cycle,
             buffers=buffers,
             bytes_per_experience=4400.0,
             raw_bytes_per_experience=150_000.0,
@@ -157,11 +167,13 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
 def _experiment(tmp_path: Path, fakes: dict[str, Any], **changes: Any) -> Experiment:
     config = preset(
         "quick",
-        counts=COUNTS,
-        tasks=("stack_bowls", "knock_over_can"),
-        methods=("naive", "full"),
-        videos=0,
-        **changes,
+        **{
+            "counts": COUNTS,
+            "tasks": ("stack_bowls", "knock_over_can"),
+            "methods": ("naive", "full"),
+            "videos": 0,
+            **changes,
+        },
     )
     ledger = Ledger(tmp_path / "units.jsonl")
     return Experiment(config, "t", tmp_path, fakes["inference"], fakes["memory"], ledger)
@@ -249,3 +261,53 @@ def test_total_units_matches_the_units_run(tmp_path: Path, fakes: dict[str, Any]
     experiment.progress = seen.append
     experiment.run()
     assert len(seen) == experiment.total_units()
+
+
+def test_source_memory_ends_its_own_cycle(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    """Prior knowledge is an earlier cycle: replay draws it, -E does not, the gate scores on it."""
+    experiment = _experiment(tmp_path, fakes)
+    experiment.seed_memory()
+    experiment.seed_memory()  # resumed: no second boundary
+    assert fakes["memory"].cycle == 1
+
+
+def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    from clients.runner.report import online_table
+    from clients.runner.results import build_results
+
+    inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
+    inference.refuse = {"job-2"}  # naive's second adaptation is refused by the gate
+    experiment = _experiment(tmp_path, fakes, online_cycles=2)
+    seen: list[str] = []
+    experiment.progress = seen.append
+    experiment.run()
+    assert len(seen) == experiment.total_units()
+    assert [job["method"] for job in inference.jobs] == ["naive", "naive", "full", "full"]
+    # each job adapts on the current cycle's data (no episode list) and is activated by the runner
+    assert all(job.get("episode_ids") is None and job["activate"] is False for job in inference.jobs)
+    stored = [r for r in calls["rollouts"] if r["store"]]
+    assert len(stored) == 2 * 3 * 2  # 2 methods x 3 rounds x 2 tasks x 1 attempt
+    naive, full = stored[:6], stored[6:]
+    # rounds: base, then the first adapter, then (naive's second refused) still the first / the second
+    assert [r["adapter"] for r in naive] == [None, None, "adapter-1", "adapter-1", "adapter-1", "adapter-1"]
+    assert [r["adapter"] for r in full] == [None, None, "adapter-3", "adapter-3", "adapter-4", "adapter-4"]
+    # the same layouts for both methods, round by round, and new layouts every round
+    assert [r["env_seed"] for r in naive] == [r["env_seed"] for r in full]
+    assert len({r["env_seed"] for r in naive}) == 6
+    # every online episode was deleted afterwards; only the source memory is left
+    assert sorted(memory.episodes) == sorted(f"t-source.{t}.0" for t in ("stack_bowls", "knock_over_can"))
+    results = build_results(experiment.ledger, experiment.config, "t", "expres experiment --online", [])
+    assert len(results["online_attempts"]) == 12 and len(results["online_adaptations"]) == 4
+    table = "\n".join(online_table(results))
+    assert "0 (base)" in table and "2 (after 2 cycle(s))" in table
+    assert "gate passed 1 of 2" in table and "gate passed 2 of 2" in table
+
+
+def test_online_loop_adapts_only_when_the_trigger_fires(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    fakes["inference"].fires = False
+    experiment = _experiment(tmp_path, fakes, online_cycles=2, methods=("full",))
+    experiment.run()
+    assert fakes["inference"].jobs == []
+    assert all(r["adapter"] is None for r in fakes["calls"]["rollouts"] if r["store"])

@@ -41,7 +41,7 @@ def test_full_adaptation_publishes_a_gated_adapter_and_advances_the_cycle(memory
     assert metrics["contrastive_batches"] > 0 and metrics["triplet_fraction"] is not None
     assert result["cycle"] == 0 and result["new_cycle"] == 1 and memory.stats().cycle == 1
     training = [s for s in reporter.stages if s[0] == "training"]
-    assert training[-1] == ("training", 24, 24)
+    assert training[-1] == ("training", 12, 12)  # optimiser steps
     assert reporter.stages[-1][0] == "publishing"
 
 
@@ -148,7 +148,8 @@ def test_earlier_cycles_form_the_forgetting_set(memory, policy, reporter, tmp_pa
     store_episodes(memory, policy, successes=2, failures=1, seed=2)
     outcome = run_job(policy, memory, queued(memory), reporter, tmp_path)
     gate = outcome.result["gate"]
-    assert reporter.values["anchors"] == 9 and gate["sets"]["earlier"]["records"] == 6
+    # One of the two earlier episodes is the forgetting set (3 records), kept out of every batch.
+    assert reporter.values["anchors"] == 9 and gate["sets"]["earlier"]["records"] == 3
     assert outcome.result["cycle"] == 1 and memory.stats().cycle == 2
 
 

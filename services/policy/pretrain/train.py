@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.checkpoint import load_checkpoint, save_checkpoint
+from services.policy.checkpoint import load_checkpoint, save_checkpoint, shipped_adaptation_defaults
 from services.policy.config import PolicyConfig, TrunkConfig
 from services.policy.encoder import to_unit_float
 from services.policy.language import shared_instruction_encoder
@@ -360,7 +360,13 @@ class Pretrainer:
         snapshot = copy.deepcopy(model).eval()
         provenance = self._provenance(label)
         checkpoint = save_checkpoint(
-            path, snapshot, data.action_space, provenance, self.config.execute_steps, _state_layout()
+            path,
+            snapshot,
+            data.action_space,
+            provenance,
+            self.config.execute_steps,
+            _state_layout(),
+            shipped_adaptation_defaults(),
         )
         model.train()
         train_wall = self.log.wall()
