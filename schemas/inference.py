@@ -17,7 +17,7 @@ import math
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, StrictBool, field_validator, model_validator
 
 from schemas.common import StrictModel
 from schemas.jobs import AdaptationMethod, AdaptationPreset, JobState
@@ -148,7 +148,8 @@ class ActResponse(BaseModel):
 class OutcomeRequest(StrictModel):
     """How an episode ended and what the robot executed; labels come from the executed actions."""
 
-    success: bool = Field(description="Whether the episode succeeded: success or failure buffer.")
+    # Strict: a label decides the buffer, so "yes", 1 or "true" are refused rather than coerced.
+    success: StrictBool = Field(description="Whether the episode succeeded: success or failure buffer.")
     executed_actions: list[list[float]] = Field(
         min_length=1,
         max_length=100_000,

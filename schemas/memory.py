@@ -12,7 +12,7 @@ import math
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, StrictBool, field_validator
 
 from schemas.common import StrictModel
 
@@ -65,7 +65,10 @@ class ExperienceLabels(StrictModel):
     state: list[float] | None = Field(
         default=None, max_length=256, description="Optional proprioceptive state."
     )
-    success: bool = Field(description="Whether the episode succeeded: selects the success or failure buffer.")
+    # Strict: a label decides the buffer, so "yes", 1 or "true" are refused rather than coerced.
+    success: StrictBool = Field(
+        description="Whether the episode succeeded: selects the success or failure buffer (a JSON boolean)."
+    )
     source: Source = Field(
         default="policy", description="`demonstration` (expert) or `policy` (the robot's own try)."
     )

@@ -14,6 +14,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from schemas.jobs import AdaptationPreset
+
 TASKS: tuple[str, ...] = (
     "place_mug_in_bowl",
     "stack_bowls",
@@ -53,6 +55,7 @@ METHOD_LABELS: dict[str, str] = {
     "full": "ExpReS (full)",
 }
 SweepName = Literal["beta", "k"]
+SeedPlanName = Literal["evaluation", "validation"]  # `validation`: the tuning layouts (clients.runner.seeds)
 # Paper Table 2 grids, and the adaptation setting each one overrides.
 SWEEP_VALUES: dict[str, tuple[float, ...]] = {"beta": (0.5, 0.75, 1.0, 1.25, 1.5), "k": (1, 3, 5, 7, 10)}
 SWEEP_OVERRIDE: dict[str, str] = {"beta": "threshold", "k": "k"}
@@ -98,16 +101,18 @@ class ExperimentConfig:
     sweep: SweepName | None = None
     replan_every: int = 4
     image_size: int = 224
-    demo_frame_every: int = 4  # demonstration frames posted at the runtime's query cadence
+    # Every frame of a demonstration is posted (an expert recording has them all; the adaptation defaults
+    # were tuned with them). Up to the 2026-12-17-v3 reports: every 4th, the runtime's query cadence.
+    demo_frame_every: int = 1
     overrides: dict[str, Any] = field(default_factory=dict)  # adaptation hyper-parameters for every job
     adaptation_timeout_s: float = 900.0
     videos: int = 2  # rollout videos per evaluated model (first in-distribution episodes)
     preset: str = "full"
-    adaptation_preset: str = "default"  # the jobs' hyper-parameter preset: `default` (tuned) or `paper`
+    adaptation_preset: AdaptationPreset = "default"  # the jobs' preset: `default` (tuned) or `paper`
     # > 0: the online loop (paper 4.5) instead of one-shot adaptation: this many adaptation cycles, each
     # after a round of `attempts_per_task` attempts per task (one more round measures the last adapter).
     online_cycles: int = 0
-    seed_plan: str = "evaluation"  # `validation`: disjoint layouts for tuning (clients.runner.seeds)
+    seed_plan: SeedPlanName = "evaluation"  # `validation`: disjoint layouts for tuning
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))

@@ -88,7 +88,7 @@ class Experiment:
         """Step 0: source-domain demonstrations of every task, shared by all experiment seeds, then one
         cycle boundary: they are what the robot knew before this site (earlier cycles), so replay draws
         them, -E does not, and the forgetting gate scores on them."""
-        plan = SeedPlan(0, self.config.seed_plan)  # type: ignore[arg-type]
+        plan = SeedPlan(0, self.config.seed_plan)
         for task_index, task in enumerate(self.config.tasks):
             for episode in range(self.config.counts.source_demos_per_task):
                 key = f"source/{task}/{episode}"
@@ -98,7 +98,7 @@ class Experiment:
             self.ledger.finish("step0/cycle", {"cycle": cycle})
 
     def run_seed(self, seed: int) -> None:
-        plan = SeedPlan(seed, self.config.seed_plan)  # type: ignore[arg-type]
+        plan = SeedPlan(seed, self.config.seed_plan)
         prefix = f"s{seed}"
         self.inference.deactivate_adapter()
         with self._timed(f"{prefix}/evaluate_base_s"):
@@ -128,7 +128,7 @@ class Experiment:
         `target` with whatever adapter serves, each round's outcomes reported, and an adaptation on that
         round's data whenever the service's trigger rule holds (activated if the gate passes). Every
         method meets the same layouts in the same round; its episodes are deleted afterwards."""
-        plan = SeedPlan(seed, self.config.seed_plan)  # type: ignore[arg-type]
+        plan = SeedPlan(seed, self.config.seed_plan)
         for method in self.config.adapted_models:
             prefix = f"s{seed}/online/{method}"
             self.inference.deactivate_adapter()
@@ -228,7 +228,7 @@ class Experiment:
 
     # --- step 1 / 3: evaluation ------------------------------------------------------------------------
     def evaluate(self, seed: int, model: str, adapter_id: str | None) -> None:
-        plan = SeedPlan(seed, self.config.seed_plan)  # type: ignore[arg-type]
+        plan = SeedPlan(seed, self.config.seed_plan)
         for split in self.config.eval_splits(model):
             for episode in range(self.config.eval_count(split)):
                 for task_index, task in enumerate(self.config.tasks):

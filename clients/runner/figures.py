@@ -40,9 +40,22 @@ def learning_curves(results: Mapping[str, Any], path: Path) -> Path | None:
     if not drawn:
         plt.close(fig)
         return None
-    ax.set_xlabel("Evaluation rollout (in-distribution, then OOD)")
-    ax.set_ylabel("Cumulative success rate (%)")
-    ax.set_title(f"Cumulative success over rollouts (moving average, window {CURVE_WINDOW})")
+    return _save_curve(
+        plt,
+        fig,
+        ax,
+        path,
+        "Evaluation rollout (in-distribution, then OOD)",
+        "Cumulative success rate (%)",
+        f"Cumulative success over rollouts (moving average, window {CURVE_WINDOW})",
+    )
+
+
+def _save_curve(plt: Any, fig: Any, ax: Any, path: Path, xlabel: str, ylabel: str, title: str) -> Path:
+    """Labels, the 0-100 % axis, grid and legend of a success curve; writes and closes the figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
@@ -211,16 +224,15 @@ def online_curves(results: Mapping[str, Any], path: Path) -> Path | None:
         )
         if np.any(se > 0):
             ax.fill_between(x, 100 * (mean - se), 100 * (mean + se), color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("Round of attempts in target (0: base; k: after k adaptation cycles)")
-    ax.set_ylabel("Success rate of the round (%)")
-    ax.set_title("Online loop: the robot's own outcomes drive each adaptation")
-    ax.set_ylim(0, 100)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_curve(
+        plt,
+        fig,
+        ax,
+        path,
+        "Round of attempts in target (0: base; k: after k adaptation cycles)",
+        "Success rate of the round (%)",
+        "Online loop: the robot's own outcomes drive each adaptation",
+    )
 
 
 def write_figures(results: Mapping[str, Any], out_dir: Path) -> list[Path]:

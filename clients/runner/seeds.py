@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from clients.runner.config import SPLITS, Split
+from clients.runner.config import SPLITS, SeedPlanName, Split
 
 Purpose = Literal["source_demo", "target_demo", "attempt", "probe", "eval"]
 OFFSETS: dict[Purpose, int] = {
@@ -34,7 +34,6 @@ OFFSETS: dict[Purpose, int] = {
 # The validation plan (tuning presets) adds this to every purpose but the shared source memory, so no
 # layout a reported table is evaluated on, demonstrated or attempted was ever seen while tuning.
 VALIDATION_OFFSET = 10_000_000
-SeedPlanName = Literal["evaluation", "validation"]
 SEED_STRIDE = 10_000  # experiment seeds
 TASK_STRIDE = 1_000  # tasks within an experiment seed; also the most episodes per (purpose, task)
 SPLIT_STRIDE = 100_000  # evaluation splits; keeps 10 experiment seeds apart

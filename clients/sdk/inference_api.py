@@ -88,7 +88,9 @@ def report_outcome(
     task: str,
     domain: str | None = None,
 ) -> Call[OutcomeResponse]:
-    body = OutcomeRequest(success=success, executed_actions=plain(executed_actions), task=task, domain=domain)
+    # numpy's bool (what `info["success"]` of many environments is) is a boolean; "yes" or 1 are not.
+    label = bool(success) if isinstance(success, np.bool_) else success
+    body = OutcomeRequest(success=label, executed_actions=plain(executed_actions), task=task, domain=domain)
     path = f"/v1/episodes/{path_segment(episode_id)}/outcome"
     return Call("POST", path, parse_as(OutcomeResponse), content=json_body(body))
 

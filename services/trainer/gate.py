@@ -13,7 +13,7 @@ at all the gate cannot judge, and passes saying so.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ def evaluate(
     held_out: list[TrainingRecord],
     earlier: list[TrainingRecord],
     epsilon: float,
-    episodes: dict[str, Sequence[str]] | None = None,
+    episodes: Mapping[str, Sequence[str]] | None = None,
     z: float = DEFAULT_Z,
 ) -> dict[str, Any]:
     """`episodes[name]`: the episode id of each success record of set `name` ("held_out", "earlier");

@@ -72,6 +72,9 @@ def test_outcome_errors(inference):
     outcome = {"success": True, "executed_actions": actions(4), "task": "cube"}
     assert inference.post("/v1/episodes/nope/outcome", json=outcome).status_code == 404
     query(inference, "ep-2", 0)
+    for label in ("yes", "true", 1):  # a label decides the buffer: a JSON boolean, never coerced
+        answer = inference.post("/v1/episodes/ep-2/outcome", json={**outcome, "success": label})
+        assert answer.status_code == 422 and "success" in answer.json()["detail"]
     bad = {**outcome, "executed_actions": [[0.0] * 6]}
     answer = inference.post("/v1/episodes/ep-2/outcome", json=bad)
     assert answer.status_code == 422 and "executed_actions" in answer.json()["detail"]

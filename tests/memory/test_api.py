@@ -55,6 +55,8 @@ def test_insert_get_list_delete(client):
         ({"action_chunk": [[0.0] * 6]}, "items.0.action_chunk"),
         ({"action_chunk": []}, "items.0.action_chunk"),
         ({"success": None}, "items.0.success"),
+        ({"success": "yes"}, "items.0.success"),  # a label is a JSON boolean, never coerced
+        ({"success": 1}, "items.0.success"),
         ({"source": "robot"}, "items.0.source"),
         ({"instruction_tokens": [-1]}, "items.0.instruction_tokens"),
         ({"step_index": -2}, "items.0.step_index"),

@@ -190,8 +190,12 @@ def test_replayed_successes_come_uniformly_from_earlier_cycles(make_store, make_
         seen |= {r.record.id for r in batch.replayed}
     assert not seen & set(held)
     # -E (replay off) replays nothing, and n_replay = 0 is the paper's batch
-    assert all(not b.replayed for b in build_batches(store, request.model_copy(update={"replay": False})).batches)
-    assert all(not b.replayed for b in build_batches(store, request.model_copy(update={"n_replay": 0})).batches)
+    assert all(
+        not b.replayed for b in build_batches(store, request.model_copy(update={"replay": False})).batches
+    )
+    assert all(
+        not b.replayed for b in build_batches(store, request.model_copy(update={"n_replay": 0})).batches
+    )
 
 
 def test_same_task_retrieves_only_the_anchors_task(make_store, make_item):

@@ -303,6 +303,10 @@ def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
     table = "\n".join(online_table(results))
     assert "0 (base)" in table and "2 (after 2 cycle(s))" in table
     assert "gate passed 1 of 2" in table and "gate passed 2 of 2" in table
+    from clients.runner.figures import online_curves
+
+    assert online_curves(results, tmp_path / "online.png") == tmp_path / "online.png"
+    assert (tmp_path / "online.png").stat().st_size > 1000
 
 
 def test_online_loop_adapts_only_when_the_trigger_fires(tmp_path: Path, fakes: dict[str, Any]) -> None:

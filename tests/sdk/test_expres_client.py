@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from PIL import Image
 
 from clients.sdk import (
@@ -85,7 +86,12 @@ async def test_episode_outcome(robot: AsyncExpresClient) -> None:
     for step in (0, 2):
         await robot.act(INSTRUCTION, frame(step), episode_id="ep-1", step_index=step)
     executed = np.zeros((5, 7))
-    outcome = await robot.report_outcome("ep-1", success=False, executed_actions=executed, task="mug")
+    with pytest.raises(ValidationError):  # a label is a boolean, checked before anything is sent
+        await robot.report_outcome("ep-1", success="no", executed_actions=executed, task="mug")  # type: ignore[arg-type]
+    # numpy's bool is one (environments' `info["success"]` often is)
+    outcome = await robot.report_outcome(
+        "ep-1", success=np.bool_(False), executed_actions=executed, task="mug"
+    )
     assert outcome.buffer == "failure" and len(outcome.experience_ids) == 2 and outcome.skipped_steps == []
     with pytest.raises(Conflict, match="already reported"):
         await robot.report_outcome("ep-1", success=True, executed_actions=executed, task="mug")
