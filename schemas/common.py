@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Generic, TypeVar
+from typing import Annotated, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
 ItemT = TypeVar("ItemT")
+
+# Bounds of integers that reach storage: SQLite's INTEGER is 64-bit signed, and cycle counters are
+# held as int32 in the in-memory indexes. A larger value is a 422 naming the field, never an overflow.
+SQLITE_INT_MAX = 2**63 - 1
+CYCLE_MAX = 2**31 - 1
+StoredId = Annotated[int, Field(ge=0, le=SQLITE_INT_MAX)]
 
 
 class StrictModel(BaseModel):

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, StrictBool, field_validator, model_validator
 
@@ -79,8 +79,9 @@ class ImageIn(StrictModel):
         return self
 
 
-# A bare string is a base64 PNG/JPEG file (`format: auto`), the common case for simple clients.
-ImageField = str | ImageIn
+# A bare string is a base64 PNG/JPEG file (`format: auto`), the common case for simple clients; an empty
+# one is refused here, naming the field (decoding it later raised a validation error of its own: a 500).
+ImageField = Annotated[str, Field(min_length=1)] | ImageIn
 
 
 class ActRequest(StrictModel):

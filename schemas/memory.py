@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field, StrictBool, field_validator
 
-from schemas.common import StrictModel
+from schemas.common import CYCLE_MAX, SQLITE_INT_MAX, StoredId, StrictModel
 
 ACTION_DIM = 7
 ACTION_COLUMNS = "dx, dy, dz, droll, dpitch, dyaw, gripper"
@@ -56,7 +56,9 @@ class ExperienceLabels(StrictModel):
     task: str = Field(min_length=1, max_length=200, description="Task name, e.g. `mug_on_plate`.")
     domain: str = Field(min_length=1, max_length=200, description="Environment variant, e.g. `target`.")
     episode_id: str = Field(min_length=1, max_length=200, description="The episode this step belongs to.")
-    step_index: int = Field(ge=0, description="Step of the episode at which the frame was observed.")
+    step_index: int = Field(
+        ge=0, le=SQLITE_INT_MAX, description="Step of the episode at which the frame was observed."
+    )
     action_chunk: list[list[float]] = Field(
         min_length=1,
         max_length=1024,
@@ -146,7 +148,9 @@ class RetrievalFilters(StrictModel):
     task: str | None = None
     domain: str | None = None
     source: Source | None = None
-    exclude_ids: list[int] = Field(default_factory=list, max_length=10_000, description="Never retrieved.")
+    exclude_ids: list[StoredId] = Field(
+        default_factory=list, max_length=10_000, description="Never retrieved."
+    )
     exclude_episode_ids: list[str] = Field(default_factory=list, max_length=10_000)
 
 
@@ -212,7 +216,7 @@ class BatchRequest(StrictModel):
     of earlier cycles drawn uniformly (experience replay of what the policy already knew)."""
 
     encoder_id: str = Field(min_length=1, max_length=200)
-    anchor_ids: list[int] = Field(default_factory=list, max_length=4096, description="Stored anchors.")
+    anchor_ids: list[StoredId] = Field(default_factory=list, max_length=4096, description="Stored anchors.")
     anchors: list[InlineAnchor] = Field(
         default_factory=list, max_length=4096, description="Unstored anchors."
     )
@@ -231,7 +235,7 @@ class BatchRequest(StrictModel):
     replay_cycle: int | None = Field(
         default=None,
         ge=0,
-        le=2**31 - 1,
+        le=CYCLE_MAX,
         description="The anchors' cycle: the only one drawn from when replay is off, and the one before "
         "which `n_replay` draws; default current.",
     )
@@ -248,7 +252,9 @@ class BatchRequest(StrictModel):
     )
     exclude_same_episode: bool = Field(default=False, description="Never draw from the anchor's own episode.")
     filters: RetrievalFilters = Field(default_factory=RetrievalFilters)
-    seed: int | None = Field(default=None, ge=0, description="Same seed and same store: same batches.")
+    seed: int | None = Field(
+        default=None, ge=0, le=SQLITE_INT_MAX, description="Same seed and same store: same batches."
+    )
 
 
 class SampledExperience(BaseModel):
@@ -277,6 +283,7 @@ class AdvanceCycleRequest(StrictModel):
     expected_cycle: int | None = Field(
         default=None,
         ge=0,
+        le=CYCLE_MAX,
         description="If given, advance only when the counter equals it (409 otherwise): a safe retry.",
     )
 

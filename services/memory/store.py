@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import Connection, Integer, and_, delete, func, insert, select, update
 
-from schemas.common import Page
+from schemas.common import SQLITE_INT_MAX, Page
 from schemas.memory import (
     RAW_IMAGE_BYTES,
     BufferName,
@@ -443,7 +443,7 @@ class ExperienceStore:
             ]
         after = 0
         if cursor is not None:
-            if not cursor.isdigit():
+            if not cursor.isdigit() or int(cursor) > SQLITE_INT_MAX:
                 raise InvalidInputError("cursor", "expected the next_cursor of a previous page")
             after = int(cursor)
         where = and_(*conditions) if conditions else None

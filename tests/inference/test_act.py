@@ -59,6 +59,7 @@ def test_image_encodings_and_sizes(inference, image):
     ("image", "fragment"),
     [
         ("not base64 !!", "not valid base64"),
+        ("", "at least 1 character"),
         (base64.b64encode(b"GIF89a....").decode(), "not a PNG or JPEG"),
         (base64.b64encode(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40).decode(), "corrupt PNG"),
         (

@@ -195,3 +195,35 @@ def test_default_dimension_compression_is_the_papers():
     from schemas.memory import RAW_IMAGE_BYTES
 
     assert RAW_IMAGE_BYTES / (MemorySettings().embedding_dim * 4) == pytest.approx(36.75)
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "body", "field"),
+    [
+        ("post", "/v1/batches", {"encoder_id": ENCODER, "anchor_ids": [2**64]}, "anchor_ids.0"),
+        ("post", "/v1/batches", {"encoder_id": ENCODER, "anchor_ids": [1], "seed": 2**64}, "seed"),
+        (
+            "post",
+            "/v1/batches",
+            {"encoder_id": ENCODER, "anchor_ids": [1], "replay_cycle": 2**40},
+            "replay_cycle",
+        ),
+        (
+            "post",
+            "/v1/retrieve",
+            {"encoder_id": ENCODER, "queries": [basis(0)], "filters": {"exclude_ids": [2**64]}},
+            "filters.exclude_ids.0",
+        ),
+        ("get", "/v1/experiences?cycle=18446744073709551616", None, "cycle"),
+        ("get", "/v1/experiences?min_cycle=18446744073709551616", None, "min_cycle"),
+        ("get", "/v1/experiences?cursor=18446744073709551616", None, "cursor"),
+        ("get", "/v1/experiences/18446744073709551616", None, "experience_id"),
+        ("delete", "/v1/experiences/18446744073709551616", None, "experience_id"),
+        ("post", "/v1/cycles", {"expected_cycle": 2**64}, "expected_cycle"),
+    ],
+)
+def test_integers_beyond_storage_are_422_naming_the_field(client, method, path, body, field):
+    """An id, cycle, seed or cursor beyond 64 bits (cycles: 31) cannot reach SQLite or the index."""
+    response = client.request(method.upper(), path, json=body)
+    assert response.status_code == 422, response.text
+    assert field in response.json()["detail"]

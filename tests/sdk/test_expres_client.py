@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pydantic import ValidationError
 from PIL import Image
+from pydantic import ValidationError
 
 from clients.sdk import (
     AsyncExpresClient,

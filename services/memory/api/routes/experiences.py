@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Query
+from fastapi import Path, Query
 
-from schemas.common import Page
+from schemas.common import CYCLE_MAX, SQLITE_INT_MAX, Page
 from schemas.memory import (
     DeleteResponse,
     Experience,
@@ -44,8 +44,10 @@ def list_experiences(
     episode_id: str | None = None,
     success: bool | None = None,
     placement: Annotated[Placement | None, Query(description="success / failure buffer, or archived")] = None,
-    cycle: Annotated[int | None, Query(ge=0, description="Inserted in this cycle")] = None,
-    min_cycle: Annotated[int | None, Query(ge=0, description="Inserted in this cycle or later")] = None,
+    cycle: Annotated[int | None, Query(ge=0, le=CYCLE_MAX, description="Inserted in this cycle")] = None,
+    min_cycle: Annotated[
+        int | None, Query(ge=0, le=CYCLE_MAX, description="Inserted in this cycle or later")
+    ] = None,
     include_embedding: bool = False,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
@@ -66,12 +68,16 @@ def list_experiences(
 
 
 @router.get("/{experience_id}", response_model=Experience, summary="One experience, embedding included.")
-def get_experience(experience_id: int, store: Store, include_embedding: bool = True) -> Experience:
+def get_experience(
+    experience_id: Annotated[int, Path(ge=0, le=SQLITE_INT_MAX)], store: Store, include_embedding: bool = True
+) -> Experience:
     return store.get(experience_id, include_embedding=include_embedding)
 
 
 @router.delete("/{experience_id}", response_model=DeleteResponse, summary="Delete one experience.")
-def delete_experience(experience_id: int, store: Store) -> DeleteResponse:
+def delete_experience(
+    experience_id: Annotated[int, Path(ge=0, le=SQLITE_INT_MAX)], store: Store
+) -> DeleteResponse:
     store.delete(experience_id)
     return DeleteResponse(deleted=1)
 
