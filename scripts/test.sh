@@ -4,6 +4,10 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 [ -f .venv/bin/activate ] && . .venv/bin/activate
 export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
+# The habits of CONTRIBUTING.md, enforced: lint, format and types first (seconds), then the suite.
+python -m ruff check . || exit 1
+python -m ruff format --check . || exit 1
+python -m mypy services clients schemas || exit 1
 python -m pytest "$@"
 status=$?
 if [ "$status" -eq 5 ]; then
