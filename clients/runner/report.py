@@ -193,6 +193,13 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         "untouched: every method adapts from the same memory. Evaluation seeds are disjoint from "
         "demonstration, attempt and probe seeds (`clients/runner/seeds.py`).",
     ]
+    preset = config.get("adaptation_preset", "paper (before presets existed)")
+    plan = config.get("seed_plan", "evaluation")
+    lines.append(
+        f"- Adaptation preset: `{preset}`; seed plan: `{plan}`"
+        + (" (tuning layouts, disjoint from the reported ones)" if plan == "validation" else "")
+        + f"; one demonstration frame in {config.get('demo_frame_every', 4)} posted."
+    )
     overrides = config.get("overrides") or {}
     if overrides:
         lines.append(f"- Adaptation overrides for every job: `{overrides}`")
