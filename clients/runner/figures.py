@@ -224,6 +224,7 @@ def online_curves(results: Mapping[str, Any], path: Path) -> Path | None:
         )
         if np.any(se > 0):
             ax.fill_between(x, 100 * (mean - se), 100 * (mean + se), color=line.get_color(), alpha=0.15)
+    ax.set_xticks(sorted({cycle for m in methods for cycle, _, _ in stats.online_curve(results, m)}))
     return _save_curve(
         plt,
         fig,

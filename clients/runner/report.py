@@ -193,6 +193,13 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         "untouched: every method adapts from the same memory. Evaluation seeds are disjoint from "
         "demonstration, attempt and probe seeds (`clients/runner/seeds.py`).",
     ]
+    if config.get("online_cycles"):
+        lines.append(
+            f"- Online loop: {config['online_cycles']} adaptation cycles per method, each after a round of "
+            f"{counts.get('attempts_per_task', '?')} attempts per task in target (one more round measures the "
+            "last adapter); an adaptation runs when the service's trigger rule holds, on that round's data, "
+            "and serves the next round when the gate passes."
+        )
     preset = config.get("adaptation_preset", "paper (before presets existed)")
     plan = config.get("seed_plan", "evaluation")
     lines.append(
@@ -229,6 +236,8 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
             cells.append("—" if point is None else f"{point[0].percent()} ({point[1].fraction()})")
         rows.append(cells)
     lines = _table(["Round of attempts in target", *(label(m) for m in methods)], rows)
+    if lines and lines[-1] != "":
+        lines.append("")
     for method in methods:
         mine = [a for a in adaptations if a.get("model") == method]
         fired = sum(bool(a.get("fired")) for a in mine)
@@ -247,11 +256,12 @@ def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> 
         "seeds ± standard error.",
         "",
     ]
-    lines += ["## Physical-robot-style table (paper Table 3 form)", ""]
-    for split in SPLITS:
-        lines += counts_table(results, split)
-    lines += ["## Per-method summary (LIBERO-table form, % success, mean ± SE over seeds)", ""]
-    lines += summary_table(results)
+    if results.get("rollouts"):  # an online-loop run evaluates nothing outside its rounds
+        lines += ["## Physical-robot-style table (paper Table 3 form)", ""]
+        for split in SPLITS:
+            lines += counts_table(results, split)
+        lines += ["## Per-method summary (LIBERO-table form, % success, mean ± SE over seeds)", ""]
+        lines += summary_table(results)
     sweep = sweep_table(results)
     if sweep:
         lines += ["## Sensitivity (paper Table 2 form)", "", *sweep]
