@@ -151,8 +151,7 @@ class Experiment:
 
     def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
         per_task = self.config.counts.attempts_per_task
-        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
-        serving = previous.get("serving_adapter_id") if previous else None
+        serving = self._online_serving(prefix, cycle)
         if serving is None:
             self.inference.deactivate_adapter()
         else:
@@ -174,8 +173,7 @@ class Experiment:
         if key in self.ledger:
             self.progress(f"skip {key}")
             return
-        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
-        serving = previous.get("serving_adapter_id") if previous else None
+        serving = self._online_serving(prefix, cycle)
         trigger = self.inference.adaptation_trigger()
         result: dict[str, Any] = {
             "seed": seed,
@@ -216,15 +214,15 @@ class Experiment:
         self.ledger.finish(key, result)
         self.progress(f"online {method} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
 
+    def _online_serving(self, prefix: str, cycle: int) -> str | None:
+        """The adapter that serves round `cycle`: what the previous cycle's adaptation left serving."""
+        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
+        return previous.get("serving_adapter_id") if previous else None
+
     def _cleanup_prefix(self, prefix: str) -> None:
         key = prefix + "cleanup"
-        if key in self.ledger:
-            return
-        deleted = 0
-        for unit, data in self.ledger.items(prefix):
-            if "/demo/" in unit or "/attempt/" in unit:
-                deleted += self.memory.delete_episode(data["episode_id"]).deleted
-        self.ledger.finish(key, {"deleted": deleted})
+        if key not in self.ledger:
+            self.ledger.finish(key, {"deleted": self._delete_stored(prefix, ("demo", "attempt"))})
 
     # --- step 1 / 3: evaluation ------------------------------------------------------------------------
     def evaluate(self, seed: int, model: str, adapter_id: str | None) -> None:
@@ -514,12 +512,17 @@ class Experiment:
         if key in self.ledger:
             self.progress(f"skip {key}")
             return
-        deleted = 0
-        for kind in ("demo", "attempt", "probe"):
-            for _, data in self.ledger.items(f"s{seed}/{kind}/"):
-                deleted += self.memory.delete_episode(data["episode_id"]).deleted
+        deleted = self._delete_stored(f"s{seed}/", ("demo", "attempt", "probe"))
         self.ledger.finish(key, {"deleted": deleted, "memory_total_after": self.memory.stats().total})
         self.progress(f"seed {seed} cleaned up")
+
+    def _delete_stored(self, prefix: str, kinds: tuple[str, ...]) -> int:
+        """Deletes the episodes of the units under `prefix` whose key names one of `kinds`."""
+        deleted = 0
+        for unit, data in self.ledger.items(prefix):
+            if any(f"/{kind}/" in unit for kind in kinds):
+                deleted += self.memory.delete_episode(data["episode_id"]).deleted
+        return deleted
 
     def _memory_facts(self) -> dict[str, Any]:
         stats = self.memory.stats()

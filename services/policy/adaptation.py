@@ -174,7 +174,7 @@ def adapt(
         torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip_inf, norm_type=math.inf)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        log["step_loss"].append(float(np.mean([float(x.item()) for x in losses])))
+        log["step_loss"].append(float(np.mean(log["loss"][-len(group) :])))  # the group's, just logged
         if progress is not None:
             progress(step + 1, total_steps)
     model.eval()
