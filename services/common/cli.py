@@ -1,4 +1,4 @@
-"""`expres config`: every `EXPRES_` setting of every service, as the README's table."""
+"""`expres config`: every `EXPRES_` setting of every service, as docs/configuration.md's table."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The README's configuration table, generated from the settings classes so the two cannot drift."""
+"""The configuration table of docs/configuration.md, generated from the settings classes so the two cannot drift."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 from pydantic_core import PydanticUndefined
 from pydantic_settings import BaseSettings
 
-# (service, settings class) in the order the README lists them.
+# (service, settings class) in the order docs/configuration.md lists them.
 SETTINGS_CLASSES = (
     ("memory", "services.memory.config:MemorySettings"),
     ("inference", "services.inference.config:InferenceSettings"),

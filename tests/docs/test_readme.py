@@ -1,4 +1,5 @@
-"""The README promises things that can drift: its configuration table and its two commands."""
+"""The docs promise things that can drift: the configuration table (docs/configuration.md) and the
+README's two commands."""
 
 from pathlib import Path
 
@@ -6,11 +7,12 @@ from services.common.config_table import configuration_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
+CONFIGURATION = (ROOT / "docs" / "configuration.md").read_text()
 
 
 def test_configuration_table_matches_the_settings_classes():
     # Regenerate with `expres config` when a setting changes.
-    assert configuration_markdown() in README
+    assert configuration_markdown() in CONFIGURATION
 
 
 def test_ci_runs_exactly_the_readme_test_command():
