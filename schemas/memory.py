@@ -230,14 +230,15 @@ class BatchRequest(StrictModel):
         description="False (ablation -R): sample uniformly from the whole buffer instead of top-k by p_i.",
     )
     replay: bool = Field(
-        default=True, description="False (ablation -E): draw only experiences inserted in `replay_cycle`."
+        default=True,
+        description="False (ablation -E): draw only experiences inserted in `replay_cycle` or later.",
     )
     replay_cycle: int | None = Field(
         default=None,
         ge=0,
         le=CYCLE_MAX,
-        description="The anchors' cycle: the only one drawn from when replay is off, and the one before "
-        "which `n_replay` draws; default current.",
+        description="The anchors' first cycle: with replay off nothing older is drawn, and `n_replay` "
+        "draws from the cycles before it; default current.",
     )
     n_replay: int = Field(
         default=0,

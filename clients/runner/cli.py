@@ -65,6 +65,13 @@ def register(tree: Any) -> None:
         help="the online loop (paper 4.5): K adaptation cycles (default 4) of attempts in target -> "
         "outcomes -> trigger -> adaptation -> the new adapter serves the next round; methods naive,full",
     )
+    parser.add_argument(
+        "--online-anchors",
+        choices=("site", "cycle"),
+        default=None,
+        help="what an online adaptation trains on: every episode of the site so far (site, default) or "
+        "the last round's only (cycle)",
+    )
     scale.add_argument(
         "--demo-frame-every",
         type=int,
@@ -156,6 +163,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
     if args.online:
         changes["online_cycles"] = args.online
         changes.setdefault("methods", ("naive", "full"))
+    if args.online_anchors is not None:
+        changes["online_anchors"] = args.online_anchors
     if args.demo_frame_every is not None:
         changes["demo_frame_every"] = args.demo_frame_every
     config = preset("quick" if args.quick else "full", **changes)

@@ -55,6 +55,7 @@ METHOD_LABELS: dict[str, str] = {
     "full": "ExpReS (full)",
 }
 SweepName = Literal["beta", "k"]
+OnlineAnchors = Literal["site", "cycle"]
 SeedPlanName = Literal["evaluation", "validation"]  # `validation`: the tuning layouts (clients.runner.seeds)
 # Paper Table 2 grids, and the adaptation setting each one overrides.
 SWEEP_VALUES: dict[str, tuple[float, ...]] = {"beta": (0.5, 0.75, 1.0, 1.25, 1.5), "k": (1, 3, 5, 7, 10)}
@@ -112,6 +113,10 @@ class ExperimentConfig:
     # > 0: the online loop (paper 4.5) instead of one-shot adaptation: this many adaptation cycles, each
     # after a round of `attempts_per_task` attempts per task (one more round measures the last adapter).
     online_cycles: int = 0
+    # What an online adaptation trains on: `site`, every episode stored at the site so far (the 12
+    # demonstrations and every round's attempts: the memory that grows); `cycle`, only the last round's
+    # episodes, the earlier ones reaching it through retrieval and replay alone.
+    online_anchors: OnlineAnchors = "site"
     seed_plan: SeedPlanName = "evaluation"  # `validation`: disjoint layouts for tuning
 
     def __post_init__(self) -> None:
@@ -133,6 +138,8 @@ class ExperimentConfig:
             raise ValueError(f"seed_plan must be 'evaluation' or 'validation', got {self.seed_plan!r}")
         if not 0 <= self.online_cycles <= 20:
             raise ValueError(f"online_cycles must be in [0, 20], got {self.online_cycles}")
+        if self.online_anchors not in ("site", "cycle"):
+            raise ValueError(f"online_anchors must be 'site' or 'cycle', got {self.online_anchors!r}")
         if self.online_cycles and self.sweep is not None:
             raise ValueError("the online loop runs the methods, not a sweep: give one of --online, --sweep")
         if self.online_cycles and self.counts.attempts_per_task < 1:

@@ -191,6 +191,7 @@ class Experiment:
                     method=method,
                     preset=self.config.adaptation_preset,
                     overrides=overrides,
+                    episode_ids=self._site_episodes(prefix) if self.config.online_anchors == "site" else None,
                     activate=False,  # activated below when the gate passes, before the next round
                     exclusive=True,
                 )
@@ -213,6 +214,15 @@ class Experiment:
         result["serving_adapter_id"] = serving
         self.ledger.finish(key, result)
         self.progress(f"online {method} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
+
+    def _site_episodes(self, prefix: str) -> list[str]:
+        """Every episode the loop has stored at the site so far: the demonstrations the expert completed
+        and every attempt of every round (failures included: THCL's negatives)."""
+        return [
+            data["episode_id"]
+            for unit, data in self.ledger.items(f"{prefix}/")
+            if ("/attempt/" in unit or ("/demo/" in unit and data.get("success")))
+        ]
 
     def _online_serving(self, prefix: str, cycle: int) -> str | None:
         """The adapter that serves round `cycle`: what the previous cycle's adaptation left serving."""

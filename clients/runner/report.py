@@ -194,10 +194,16 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         "demonstration, attempt and probe seeds (`clients/runner/seeds.py`).",
     ]
     if config.get("online_cycles"):
+        # Reports written before `online_anchors` existed trained on the round's data alone.
+        data = (
+            "every episode stored at the site so far (demonstrations and all rounds' attempts)"
+            if config.get("online_anchors", "cycle") == "site"
+            else "that round's data (earlier rounds through retrieval and replay only)"
+        )
         lines.append(
             f"- Online loop: {config['online_cycles']} adaptation cycles per method, each after a round of "
             f"{counts.get('attempts_per_task', '?')} attempts per task in target (one more round measures the "
-            "last adapter); an adaptation runs when the service's trigger rule holds, on that round's data, "
+            f"last adapter); an adaptation runs when the service's trigger rule holds, on {data}, "
             "and serves the next round when the gate passes."
         )
     preset = config.get("adaptation_preset", "paper (before presets existed)")

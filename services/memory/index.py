@@ -37,7 +37,7 @@ class RowFilter:
     task: str | None = None
     domain: str | None = None
     source: str | None = None
-    cycle: int | None = None
+    since_cycle: int | None = None  # keep only experiences inserted in this cycle or later (-E)
     before_cycle: int | None = None  # keep only experiences inserted in an earlier cycle (replay)
     exclude_ids: frozenset[int] = field(default_factory=frozenset)
     exclude_episode_ids: frozenset[str] = field(default_factory=frozenset)
@@ -47,7 +47,7 @@ class RowFilter:
             self.task is None
             and self.domain is None
             and self.source is None
-            and self.cycle is None
+            and self.since_cycle is None
             and self.before_cycle is None
             and not self.exclude_ids
             and not self.exclude_episode_ids
@@ -168,8 +168,8 @@ class RowTable:
             keep &= self.domains[: self.n] == self._domain_codes.lookup(row_filter.domain)
         if row_filter.source is not None:
             keep &= self.sources[: self.n] == SOURCE_CODES[row_filter.source]
-        if row_filter.cycle is not None:
-            keep &= self.cycles[: self.n] == row_filter.cycle
+        if row_filter.since_cycle is not None:
+            keep &= self.cycles[: self.n] >= row_filter.since_cycle
         if row_filter.before_cycle is not None:
             keep &= self.cycles[: self.n] < row_filter.before_cycle
         for experience_id in row_filter.exclude_ids:

@@ -62,7 +62,7 @@ def draw(rng: np.random.Generator, probabilities: np.ndarray, n: int) -> np.ndar
 
 def row_filter(
     filters: RetrievalFilters,
-    cycle: int | None = None,
+    since_cycle: int | None = None,
     exclude_ids: Sequence[int] = (),
     exclude_episode_ids: Sequence[str] = (),
     task: str | None = None,
@@ -75,7 +75,7 @@ def row_filter(
         task=task if task is not None else filters.task,
         domain=filters.domain,
         source=filters.source,
-        cycle=cycle,
+        since_cycle=since_cycle,
         before_cycle=before_cycle,
         exclude_ids=frozenset(filters.exclude_ids) | frozenset(int(i) for i in exclude_ids),
         exclude_episode_ids=frozenset(filters.exclude_episode_ids) | frozenset(exclude_episode_ids),
@@ -186,13 +186,13 @@ class _Pool:
         ]
 
 
-def _anchor_filter(request: BatchRequest, anchor: _Anchor, cycle: int | None) -> RowFilter:
+def _anchor_filter(request: BatchRequest, anchor: _Anchor, since_cycle: int | None) -> RowFilter:
     # With same-episode exclusion a stored anchor leaves with its own episode, so its id need not be
     # listed: the anchors of one episode then share a filter, and `_pools` one search.
     own = [anchor.record.id] if anchor.record is not None and not request.exclude_same_episode else []
     return row_filter(
         request.filters,
-        cycle=cycle,
+        since_cycle=since_cycle,
         exclude_ids=own,
         exclude_episode_ids=[anchor.episode_id] if request.exclude_same_episode else [],
         task=anchor.task if request.same_task else None,
@@ -251,13 +251,13 @@ def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchRespons
     `n_replay` uniform draws from earlier cycles' successes."""
     anchors = _anchors(store, request)
     seed = request.seed if request.seed is not None else secrets.randbelow(2**31)
-    # Ablation -E: only what was inserted in one cycle (the current one by default) is drawn.
-    cycle = (
+    # Ablation -E: only what was inserted since the anchors' first cycle (the current one by default).
+    since_cycle = (
         None
         if request.replay
         else (request.replay_cycle if request.replay_cycle is not None else store.cycle)
     )
-    filters = [_anchor_filter(request, anchor, cycle) for anchor in anchors]
+    filters = [_anchor_filter(request, anchor, since_cycle) for anchor in anchors]
     wanted: dict[BufferName, int] = {"success": request.n_success, "failure": request.n_failure}
     pools = {
         buffer: _pools(store, request, buffer, anchors, filters) if n else [] for buffer, n in wanted.items()

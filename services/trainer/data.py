@@ -92,9 +92,10 @@ def training_batches(
         return [TrainingBatch(anchor=record(e)) for e in data.anchors if e.success]
     knobs = config.knobs
     held = sorted(data.gate_episodes)
-    # -E draws only from "this cycle's data": the cycle the job's own episodes were stored in, which is
-    # not the store's counter when other adaptations ran since (every job advances it).
-    data_cycle = max((e.cycle for e in data.anchors), default=cycle)
+    # The job's data starts in the first cycle its anchors were stored in (not the store's counter: every
+    # job advances it). -E draws from that cycle on; replay draws what came before it, so when a job
+    # trains on a site's accumulated episodes (several cycles) they are anchors, never replay.
+    data_cycle = min((e.cycle for e in data.anchors), default=cycle)
     batches: list[TrainingBatch] = []
     for start in range(0, len(data.anchors), MAX_ANCHORS_PER_REQUEST):
         chunk = data.anchors[start : start + MAX_ANCHORS_PER_REQUEST]

@@ -161,10 +161,14 @@ def test_replay_off_draws_only_the_current_cycle(make_store, make_item):
         assert {s.record.id for s in batch.successes} <= set(new_successes)
         assert {f.record.id for f in batch.failures} <= set(new_failures)
         assert all(s.record.cycle == 1 for s in batch.successes + batch.failures)
-    older = BatchRequest(
-        encoder_id=ENCODER, anchor_ids=[new_successes[0]], replay=False, replay_cycle=0, k=5, seed=0
+    # A job whose data spans cycles 1 and 2 (a site's accumulated rounds): -E draws from both, never 0.
+    store.advance_cycle()
+    newest, _ = _fill(store, make_item, 6, 6)
+    since = BatchRequest(
+        encoder_id=ENCODER, anchor_ids=[newest[0]], replay=False, replay_cycle=1, k=30, n_success=30, seed=0
     )
-    assert {s.record.id for s in build_batches(store, older).batches[0].successes} <= set(old_successes)
+    drawn = {s.record.id for s in build_batches(store, since).batches[0].successes}
+    assert drawn & set(new_successes) and drawn & set(newest) and not drawn & set(old_successes)
 
 
 def test_replayed_successes_come_uniformly_from_earlier_cycles(make_store, make_item):

@@ -128,6 +128,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
                 "env_seed": env_seed,
                 "store": store,
                 "adapter": inference.active,
+                "episode_id": episode_id,
             }
         )
         record = EpisodeRecord(
@@ -285,9 +286,16 @@ def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
     experiment.run()
     assert len(seen) == experiment.total_units()
     assert [job["method"] for job in inference.jobs] == ["naive", "naive", "full", "full"]
-    # each job adapts on the current cycle's data (no episode list) and is activated by the runner
-    assert all(job.get("episode_ids") is None and job["activate"] is False for job in inference.jobs)
+    # each job is activated by the runner, and trains on every episode of the site so far: the
+    # demonstrations, then one more round of attempts per cycle
+    assert all(job["activate"] is False for job in inference.jobs)
     stored = [r for r in calls["rollouts"] if r["store"]]
+    for job, rounds in zip(inference.jobs, (1, 2, 1, 2), strict=True):
+        method = job["method"]
+        attempts = [r["episode_id"] for r in stored if f".online.{method}." in r["episode_id"]]
+        demos = [e for e in job["episode_ids"] if ".demo." in e]
+        assert demos and all(f".online.{method}.demo." in e for e in demos)
+        assert job["episode_ids"] == demos + attempts[: 2 * rounds]
     assert len(stored) == 2 * 3 * 2  # 2 methods x 3 rounds x 2 tasks x 1 attempt
     naive, full = stored[:6], stored[6:]
     # rounds: base, then the first adapter, then (naive's second refused) still the first / the second
@@ -307,6 +315,14 @@ def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
 
     assert online_curves(results, tmp_path / "online.png") == tmp_path / "online.png"
     assert (tmp_path / "online.png").stat().st_size > 1000
+
+
+def test_online_loop_on_the_rounds_data_alone(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    """`online_anchors` cycle: no episode list, the job takes the current cycle (the last round)."""
+    experiment = _experiment(tmp_path, fakes, online_cycles=2, online_anchors="cycle")
+    experiment.run()
+    jobs = fakes["inference"].jobs
+    assert len(jobs) == 4 and all(job.get("episode_ids") is None for job in jobs)
 
 
 def test_online_loop_adapts_only_when_the_trigger_fires(tmp_path: Path, fakes: dict[str, Any]) -> None:
