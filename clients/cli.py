@@ -18,9 +18,10 @@ COMMAND_MODULES = (
     "clients.sim.cli",
     "services.common.cli",
     "services.memory.cli",
-    "services.policy.cli",
     "services.inference.cli",
     "services.trainer.cli",
+    "services.workflows.cli",
+    "services.benchmarks.cli",
     "clients.runner.cli",
     "clients.up",
 )

@@ -113,6 +113,51 @@ class EpisodeRecord:
         }
 
 
+class ChunkExecutor:
+    """Receding horizon, the one home of it: holds the last chunk and says when to query again.
+
+    `due()` is true before the first chunk and once `replan_every` of the current chunk's actions (or
+    all of them, if the chunk is shorter or `replan_every` is None) have run; `load` takes a new chunk
+    and `next_action` hands out its actions in order.
+    """
+
+    def __init__(self, replan_every: int | None = DEFAULT_REPLAN_EVERY) -> None:
+        if replan_every is not None and (not isinstance(replan_every, int) or replan_every < 1):
+            raise ValueError(f"replan_every must be an integer >= 1 or None, got {replan_every!r}")
+        self.replan_every = replan_every
+        self._chunk = np.zeros((0, ACTION_DIM), np.float32)
+        self._cursor = 0
+
+    def due(self) -> bool:
+        length = int(self._chunk.shape[0])
+        budget = length if self.replan_every is None else min(self.replan_every, length)
+        return self._cursor >= budget
+
+    def load(self, chunk: np.ndarray) -> None:
+        self._chunk = chunk
+        self._cursor = 0
+
+    def next_action(self) -> np.ndarray:
+        action = self._chunk[self._cursor]
+        self._cursor += 1
+        return action
+
+
+def receding_horizon(
+    chunk_of: Callable[[Any, dict[str, Any]], np.ndarray], replan_every: int | None
+) -> Callable[[Any, dict[str, Any]], np.ndarray]:
+    """A per-step policy `(obs, info) -> action` from a chunk policy: what the simulator's episode loop
+    and in-process evaluation drive (`chunk_of` is asked only when the executor is due)."""
+    executor = ChunkExecutor(replan_every)
+
+    def act(obs: Any, info: dict[str, Any]) -> np.ndarray:
+        if executor.due():
+            executor.load(np.asarray(chunk_of(obs, info), dtype=np.float32))
+        return executor.next_action()
+
+    return act
+
+
 class RobotRuntime:
     """Runs episodes: query, execute `replan_every` actions of the chunk, re-query, report the outcome.
 
@@ -127,8 +172,7 @@ class RobotRuntime:
         send_state: bool = True,
         max_steps: int | None = None,
     ) -> None:
-        if replan_every is not None and (not isinstance(replan_every, int) or replan_every < 1):
-            raise ValueError(f"replan_every must be an integer >= 1 or None, got {replan_every!r}")
+        ChunkExecutor(replan_every)  # validates replan_every
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps must be >= 1 or None, got {max_steps!r}")
         self.act = act
@@ -163,18 +207,17 @@ class RobotRuntime:
         query_frames: list[np.ndarray] | None = [] if record_frames else None
         executed: list[np.ndarray] = []
         expert: list[np.ndarray] = []
-        chunk = np.zeros((0, ACTION_DIM), np.float32)
-        cursor = 0  # next action of `chunk` to execute
+        executor = ChunkExecutor(self.replan_every)
         while True:
             if frames is not None:
                 frames.append(_image_of(obs))
-            if cursor >= self._budget(chunk):
-                chunk = self._query(obs, instruction, episode_id if store else None, len(executed), record)
-                cursor = 0
+            if executor.due():
+                executor.load(
+                    self._query(obs, instruction, episode_id if store else None, len(executed), record)
+                )
                 if query_frames is not None:
                     query_frames.append(_image_of(obs))
-            action = chunk[cursor]
-            cursor += 1
+            action = executor.next_action()
             if record_expert:
                 expert.append(np.asarray(info["expert_action"], dtype=np.float32).reshape(ACTION_DIM))
             obs, _, terminated, truncated, info = env.step(action)
@@ -194,11 +237,6 @@ class RobotRuntime:
             record.report = report(outcome)
         record.wall_time_s = time.perf_counter() - started
         return record
-
-    def _budget(self, chunk: np.ndarray) -> int:
-        """Actions of the current chunk to execute before re-querying."""
-        length = int(chunk.shape[0])
-        return length if self.replan_every is None else min(self.replan_every, length)
 
     def _query(
         self, obs: Any, instruction: str, episode_id: str | None, step_index: int, record: EpisodeRecord

@@ -11,7 +11,7 @@ metadata needed to know what they are; one adapter at most is active, and that c
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, Field
 
@@ -21,6 +21,7 @@ JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 FINISHED_JOB_STATES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
 # Paper ablations: full ExpReS, -C (no THCL), -R (uniform instead of retrieval), -E (no replay), plain LoRA.
 AdaptationMethod = Literal["full", "no_contrastive", "no_retrieval", "no_replay", "naive"]
+ADAPTATION_METHODS: tuple[AdaptationMethod, ...] = get_args(AdaptationMethod)  # the one list of methods
 # Where a job's hyper-parameters start: `default`, the values the base checkpoint carries (tuned for it);
 # `paper`, the paper's recipe for a 7B OpenVLA (lr 2e-5, 2 epochs, LoRA r 32 on q/v), whatever the model.
 AdaptationPreset = Literal["default", "paper"]

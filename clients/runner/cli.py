@@ -8,8 +8,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-DEFAULT_INFERENCE_URL = "http://127.0.0.1:8000"
-DEFAULT_MEMORY_URL = "http://127.0.0.1:8001"
+from schemas import defaults
+
+DEFAULT_INFERENCE_URL = defaults.INFERENCE_URL
+DEFAULT_MEMORY_URL = defaults.MEMORY_URL
 
 
 def register(tree: Any) -> None:

@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from schemas.jobs import AdaptationPreset
+from schemas.jobs import ADAPTATION_METHODS, AdaptationPreset
 
 TASKS: tuple[str, ...] = (
     "place_mug_in_bowl",
@@ -45,7 +45,8 @@ Split = Literal["in_distribution", "ood", "source"]
 SPLITS: tuple[Split, ...] = ("in_distribution", "ood", "source")
 BASE = "base"
 # Ablations first, the full method last, as in the paper's tables.
-METHODS: tuple[str, ...] = ("naive", "no_replay", "no_retrieval", "no_contrastive", "full")
+# The report's order: from plain fine-tuning up to the full method.
+METHODS: tuple[str, ...] = tuple(reversed(ADAPTATION_METHODS))
 METHOD_LABELS: dict[str, str] = {
     "base": "Base (no adaptation)",
     "naive": "Naive LoRA FT (-CRE)",

@@ -16,7 +16,7 @@ finish; a rerun with the same run id skips what is done and cleans up what a cra
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from clients.runner.config import BASE, TARGET_DOMAIN, ExperimentConfig, Split, domain_of
-from clients.runner.episodes import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
 from clients.runner.ledger import Ledger
-from clients.runner.retrieval import buffer_contents, measure
+from clients.runner.retrieval_quality import buffer_contents, measure
+from clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
 from clients.runner.seeds import SeedPlan, demo_assignment
 
 Progress = Callable[[str], None]  # called once per unit, done or skipped, with a short description
@@ -572,9 +572,3 @@ def _number(value: Any) -> float | None:
 def _scalars(data: dict[str, Any]) -> dict[str, Any]:
     """The JSON scalars of a metrics dict (per-batch loss lists are left to the service's own record)."""
     return {k: v for k, v in data.items() if isinstance(v, str | int | float | bool) or v is None}
-
-
-def iter_rollouts(ledger: Ledger) -> Iterator[dict[str, Any]]:
-    for key, data in ledger.items():
-        if "/eval/" in key:
-            yield data

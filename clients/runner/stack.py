@@ -1,6 +1,6 @@
 """The services an experiment talks to: the running ones, or a stack started for the run and stopped after.
 
-A stack started here (`clients.up.Stack`, the same one `expres up` runs) keeps its state under the run's
+A stack started here (`clients.supervisor.Supervisor`, the same one `expres up` runs) keeps its state under the run's
 state directory, serves on the requested ports (free ones when those are taken), never adapts on its
 own (`EXPRES_AUTO_ADAPT=false`: the runner decides every adaptation) and has buffers large enough that
 nothing the run stores is evicted, so that deleting a seed's episodes returns the memory to what it was.
@@ -8,8 +8,6 @@ nothing the run stores is evicted, so that deleting a seed's episodes returns th
 
 from __future__ import annotations
 
-import os
-import socket
 import sys
 import threading
 import time
@@ -19,7 +17,8 @@ from types import TracebackType
 from typing import Literal
 from urllib.parse import urlparse
 
-from clients.up import SERVICE_ORDER, ChildService, Stack, is_healthy
+from clients.supervisor import SERVICE_ORDER, ServiceProcess, Supervisor, free_port, is_healthy
+from schemas import defaults
 
 StartMode = Literal["auto", "never", "always"]
 RUN_BUFFER_CAPACITY = 20_000  # per buffer; the full preset stores a few thousand experiences at most
@@ -46,7 +45,7 @@ class RunStack:
         memory_url: str,
         state_dir: Path,
         start: StartMode = "auto",
-        trainer_port: int = 8002,
+        trainer_port: int = defaults.TRAINER_PORT,
         startup_timeout_s: float = 180.0,
         extra_env: dict[str, str] | None = None,
         log_path: Path | None = None,
@@ -61,7 +60,7 @@ class RunStack:
         self.startup_timeout_s = startup_timeout_s
         self.extra_env = dict(extra_env or {})
         self.log_path = log_path
-        self._stack: Stack | None = None
+        self._stack: Supervisor | None = None
         self._thread: threading.Thread | None = None
         self.startup_s: float = 0.0
 
@@ -80,18 +79,17 @@ class RunStack:
         started = time.monotonic()
         host = urlparse(self.inference_url).hostname or "127.0.0.1"
         wanted = {
-            "inference": urlparse(self.inference_url).port or 8000,
-            "memory": urlparse(self.memory_url).port or 8001,
+            "inference": urlparse(self.inference_url).port or defaults.INFERENCE_PORT,
+            "memory": urlparse(self.memory_url).port or defaults.MEMORY_PORT,
             "trainer": self.trainer_port,
         }
-        services = [ChildService(name, _free_port(host, wanted[name]), host) for name in SERVICE_ORDER]
-        by_name = {s.name: s for s in services}
+        ports = {name: free_port(host, wanted[name]) for name in SERVICE_ORDER}
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ)
+        env: dict[str, str] = {}
         env.update(
             {
                 "EXPRES_DATA_DIR": str(self.state_dir),
-                "EXPRES_MEMORY_URL": by_name["memory"].url,
+                "EXPRES_MEMORY_URL": defaults.local_url(ports["memory"], host),
                 "EXPRES_AUTO_ADAPT": "false",
                 "EXPRES_SUCCESS_CAPACITY": str(RUN_BUFFER_CAPACITY),
                 "EXPRES_FAILURE_CAPACITY": str(RUN_BUFFER_CAPACITY),
@@ -99,7 +97,9 @@ class RunStack:
             }
         )
         env.update(self.extra_env)
-        self._stack = Stack(services, env, self.startup_timeout_s)
+        services = [ServiceProcess(name, env, host=host, port=ports[name]) for name in SERVICE_ORDER]
+        by_name = {s.name: s for s in services}
+        self._stack = Supervisor(services, self.startup_timeout_s)
         self._thread = threading.Thread(target=self._stack.run, name="expres-stack", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.startup_timeout_s * len(services)
@@ -134,16 +134,3 @@ class RunStack:
     def alive(self) -> bool:
         """False once a service of a stack started here has exited."""
         return self._thread is None or self._thread.is_alive()
-
-
-def _free_port(host: str, preferred: int) -> int:
-    """`preferred` when nothing listens there, else a free port the OS picks."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        try:
-            probe.bind((host, preferred))
-            return preferred
-        except OSError:
-            pass
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind((host, 0))
-        return int(probe.getsockname()[1])

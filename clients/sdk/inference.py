@@ -15,6 +15,7 @@ from clients.sdk.errors import WaitTimeout
 from clients.sdk.images import Frame, WireFormat
 from clients.sdk.inference_api import Array, Demonstration, Vector
 from clients.sdk.transport import AsyncClientBase, SyncClientBase
+from schemas import defaults
 from schemas.common import HealthResponse, ReadinessResponse
 from schemas.inference import (
     ActivationResponse,
@@ -29,7 +30,7 @@ from schemas.inference import (
 )
 from schemas.jobs import FINISHED_JOB_STATES
 
-INFERENCE_URL = "http://127.0.0.1:8000"
+INFERENCE_URL = defaults.INFERENCE_URL
 DEFAULT_POLL_S = 1.0
 
 

@@ -17,6 +17,7 @@ from clients.sdk import jobs_api, memory_api, transport
 from clients.sdk.adapter_files import adapter_upload, prepare_directory, write_verified
 from clients.sdk.memory_api import ExperienceQuery
 from clients.sdk.transport import AsyncClientBase, SyncClientBase
+from schemas import defaults
 from schemas.common import HealthResponse, Page, ReadinessResponse
 from schemas.jobs import (
     ActiveAdapter,
@@ -42,7 +43,7 @@ from schemas.memory import (
     StatsResponse,
 )
 
-MEMORY_URL = "http://127.0.0.1:8001"
+MEMORY_URL = defaults.MEMORY_URL
 ExperienceItem = ExperienceIn | dict[str, Any]
 Metadata = AdapterMetadata | dict[str, Any]
 PathLike = str | os.PathLike[str]

@@ -35,9 +35,6 @@ class RetryPolicy:
             raise ValueError("backoff_s, max_backoff_s and max_retry_after_s must be >= 0")
 
 
-NO_RETRIES = RetryPolicy(max_retries=0)
-
-
 def parse_retry_after(value: str | None, now: datetime | None = None) -> float | None:
     """Seconds to wait from a `Retry-After` header: delta-seconds or an HTTP date; None if absent or
     unreadable (a malformed header must not turn a retryable answer into a crash)."""

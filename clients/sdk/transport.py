@@ -24,6 +24,7 @@ from typing_extensions import Self
 
 from clients.sdk.errors import REQUEST_ID_HEADER, RequestTimeout, TransportError, api_error
 from clients.sdk.retry import RetryPolicy, parse_retry_after, retry_delay
+from schemas import defaults
 from schemas.common import HealthResponse, ReadinessResponse
 
 T = TypeVar("T")
@@ -199,7 +200,7 @@ class _ClientBase(Generic[HttpT]):
     `clients.sdk.testing.in_process_client` of a TestClient, or one shared by several SDK clients) is
     used as is and not closed here; its base URL applies when `base_url` is None."""
 
-    DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+    DEFAULT_BASE_URL = defaults.INFERENCE_URL
     _http_type: ClassVar[type[httpx.Client] | type[httpx.AsyncClient]]
 
     def __init__(

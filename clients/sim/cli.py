@@ -1,4 +1,4 @@
-"""`expres sim tasks|domains|rollout` and `expres bench sim`.
+"""`expres sim tasks|domains|rollout|picture`.
 
 Module scope imports argparse-level things only; MuJoCo loads inside the handlers.
 """
@@ -61,16 +61,6 @@ def register(tree: Any) -> None:
     picture.add_argument("--render-quality", choices=("fast", "full"), default="full")
     picture.add_argument("--out", required=True, help="PNG path")
     picture.set_defaults(func=_picture)
-
-    bench = tree.bench("sim", "simulator speed: control steps/s and ms per frame, side by side", _bench)
-    bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--steps", type=_positive_int, default=300, help="control steps per timing")
-    bench.add_argument(
-        "--expert-seeds",
-        type=int,
-        default=50,
-        help="also run each task's expert on this many seeds in source and target (0: skip)",
-    )
 
 
 def _usage(args: argparse.Namespace) -> int:
@@ -155,13 +145,4 @@ def _picture(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(path)
-    return 0
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from clients.sim.bench import run_benchmark
-
-    report = run_benchmark(args.steps, args.expert_seeds, progress=None if args.json else print)
-    if args.json:
-        print(json.dumps(report))
     return 0

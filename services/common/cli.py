@@ -1,8 +1,15 @@
-"""`expres config`: every `EXPRES_` setting of every service, as docs/configuration.md's table."""
+"""`expres config`: every `EXPRES_` setting of every service, as docs/configuration.md's table.
+
+The table is generated from the settings classes so the two cannot drift (the docs test compares them).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+
+from pydantic_core import PydanticUndefined
+from pydantic_settings import BaseSettings
 
 
 def register(cli) -> None:
@@ -10,7 +17,65 @@ def register(cli) -> None:
 
 
 def _print_table(_: argparse.Namespace) -> int:
-    from services.common.config_table import configuration_markdown
-
     print(configuration_markdown())
     return 0
+
+
+def settings_classes() -> tuple[tuple[str, type[BaseSettings]], ...]:
+    """(service, settings class) in the order docs/configuration.md lists them."""
+    from services.inference.config import InferenceSettings
+    from services.memory.config import MemorySettings
+    from services.trainer.config import TrainerSettings
+
+    return (("memory", MemorySettings), ("inference", InferenceSettings), ("trainer", TrainerSettings))
+
+
+def _default_text(field) -> str:
+    if field.default is PydanticUndefined or field.default is None:
+        if field.default_factory is None:
+            return "unset"
+        value = field.default_factory()
+        # A factory that builds a container is a fixed default; anything else (an id) is per process.
+        return json.dumps(value) if isinstance(value, (dict, list)) else "generated"
+    value = field.default
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (dict, list)):
+        return json.dumps(value)
+    return str(value)
+
+
+def configuration_rows() -> list[tuple[str, str, str, str]]:
+    """(variable, services, default, description) per setting; a setting shared by several services
+    is one row, with each service's default where they differ."""
+    from services.common.settings import ServiceSettings
+
+    shared_descriptions = {name: field.description for name, field in ServiceSettings.model_fields.items()}
+    defaults: dict[str, dict[str, str]] = {}
+    descriptions: dict[str, str] = {}
+    for service, settings_class in settings_classes():
+        prefix = settings_class.model_config.get("env_prefix", "")
+        for name, field in settings_class.model_fields.items():
+            variable = f"{prefix}{name}".upper()
+            defaults.setdefault(variable, {})[service] = _default_text(field)
+            description = descriptions.setdefault(variable, field.description or "")
+            if description != (field.description or ""):
+                descriptions[variable] = shared_descriptions.get(name) or description
+    rows = []
+    for variable, per_service in defaults.items():
+        values = set(per_service.values())
+        default = (
+            f"`{values.pop()}`"
+            if len(values) == 1
+            else ", ".join(f"{service}: `{value}`" for service, value in per_service.items())
+        )
+        description = descriptions[variable].replace("|", "\\|").replace("\n", " ")
+        rows.append((variable, ", ".join(per_service), default, description))
+    return rows
+
+
+def configuration_markdown() -> str:
+    lines = ["| variable | services | default | meaning |", "| --- | --- | --- | --- |"]
+    for variable, services, default, description in configuration_rows():
+        lines.append(f"| `{variable}` | {services} | {default} | {description} |")
+    return "\n".join(lines)

@@ -8,6 +8,8 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from schemas import defaults
+
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 
 
@@ -31,7 +33,9 @@ class ServiceSettings(BaseSettings):
         default=32 * 1024 * 1024, ge=1024, description="Request bodies larger than this are refused with 413."
     )
     host: str = Field(default="127.0.0.1", description="Interface `expres serve` binds to.")
-    port: int = Field(default=8000, ge=1, le=65535, description="Port `expres serve` listens on.")
+    port: int = Field(
+        default=defaults.INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve` listens on."
+    )
 
     def api_key_value(self) -> str | None:
         """The API key in clear, or None when auth is off (an empty string also means off)."""

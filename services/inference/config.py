@@ -7,15 +7,16 @@ from typing import Any
 
 from pydantic import Field
 
+from schemas import defaults
 from schemas.jobs import AdaptationMethod
 from services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
-INFERENCE_PORT = 8000
+INFERENCE_PORT = defaults.INFERENCE_PORT
 
 
 class InferenceSettings(ServiceSettings):
     port: int = Field(INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve inference` listens on.")
-    memory_url: str = Field("http://127.0.0.1:8001", description="Base URL of the memory service.")
+    memory_url: str = Field(defaults.MEMORY_URL, description="Base URL of the memory service.")
     memory_timeout_s: float = Field(10.0, gt=0, description="Timeout of each call to the memory service.")
     checkpoint: Path | None = Field(
         None, description="Base checkpoint directory; unset: the shipped default."
@@ -82,6 +83,13 @@ class InferenceSettings(ServiceSettings):
         default_factory=dict, description="Hyper-parameter overrides of automatically queued jobs (JSON)."
     )
 
+    max_loaded_adapters: int = Field(
+        4,
+        ge=2,
+        le=1000,
+        description="Adapters kept loaded in the policy (the serving one and the one before it always "
+        "stay, for an instant rollback); older ones are unloaded and reload from disk when activated again.",
+    )
     adapter_poll_s: float = Field(
         2.0, gt=0, description="How often the registry is checked for new or re-activated adapters."
     )

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
-from services.policy import Policy
+from services.policy.protocol import Policy
 
 EMBED_CHUNK = 32  # frames per encoder pass when embedding a demonstration
 WARM_UP_INSTRUCTION = "warm up"

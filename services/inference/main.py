@@ -13,18 +13,18 @@ from prometheus_client import Gauge
 from starlette.concurrency import run_in_threadpool
 
 from clients.sdk import AsyncMemoryClient, RetryPolicy
-from services.common import ServiceError, create_service_app
-from services.common.app import DEGRADED
+from services.common.app import DEGRADED, create_service_app
+from services.common.exceptions import ServiceError
 from services.common.logs import current_request_id
-from services.inference.adapters import AdapterManager
+from services.inference.adapter_swap import AdapterManager
 from services.inference.api.routes import act, adaptations, adapters, episodes
 from services.inference.config import InferenceSettings
 from services.inference.engine import PolicyEngine
-from services.inference.episodes import EpisodeCache
+from services.inference.episode_cache import EpisodeCache
 from services.inference.memory_link import MemoryLink
 from services.inference.service import InferenceService
 from services.inference.trigger import AdaptationTrigger
-from services.policy import Policy
+from services.policy.protocol import Policy
 
 SERVICE = "inference"
 VERSION = "0.1.0"
@@ -43,7 +43,7 @@ MEMORY_RETRY = RetryPolicy(max_retries=1, backoff_s=0.1, max_backoff_s=0.5, max_
 
 
 def _load_policy(settings: InferenceSettings) -> Policy:
-    from services.policy import load_policy
+    from services.policy.embedded import load_policy
 
     return load_policy(settings.checkpoint, device=settings.device, traced=settings.traced_forward)
 
@@ -90,7 +90,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         settings.auto_adapt,
         path=settings.inference_dir / "trigger.json",
     )
-    adapter_manager = AdapterManager(engine, memory, settings.inference_dir / "adapters", trigger)
+    adapter_manager = AdapterManager(
+        engine, memory, settings.inference_dir / "adapters", trigger, settings.max_loaded_adapters
+    )
     episode_cache = EpisodeCache(settings.episode_cache_bytes, settings.episode_ttl_s)
     service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)
     await adapter_manager.restore()

@@ -7,7 +7,6 @@ is answered 503 with Retry-After: the caller keeps its data and retries; nothing
 
 from __future__ import annotations
 
-import time
 from collections.abc import Awaitable
 from typing import TypeVar
 
@@ -20,7 +19,7 @@ from clients.sdk import (
     TransportError,
     ValidationFailed,
 )
-from services.common import (
+from services.common.exceptions import (
     ConflictError,
     InvalidInputError,
     NotFoundError,
@@ -42,16 +41,10 @@ class MemoryLink:
         self.client = client
         self.retry_after_s = retry_after_s
         self.state = "unknown: not contacted yet"
-        self.changed_at = time.time()
-
-    @property
-    def reachable(self) -> bool:
-        return self.state == "ok"
 
     def _mark(self, state: str) -> None:
         if state != self.state:
             self.state = state
-            self.changed_at = time.time()
 
     async def call(self, what: str, pending: Awaitable[T]) -> T:
         """Await one SDK call; its failure becomes the HTTP error this service answers with."""

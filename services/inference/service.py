@@ -29,16 +29,16 @@ from schemas.inference import (
 )
 from schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, Job, JobCreate
 from schemas.memory import ExperienceIn, Source
-from services.common import ConflictError, InvalidInputError, NotFoundError, ServiceError
-from services.inference.adapters import AdapterManager
+from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceError
+from services.inference.adapter_swap import AdapterManager
 from services.inference.config import InferenceSettings
 from services.inference.engine import ActItem, PolicyEngine
-from services.inference.episodes import CachedStep, EpisodeCache
+from services.inference.episode_cache import CachedStep, EpisodeCache
 from services.inference.images import decode_image, resize
 from services.inference.labels import chunk_label
 from services.inference.memory_link import MemoryLink
 from services.inference.trigger import AdaptationTrigger
-from services.trainer.job_config import job_config
+from services.policy.job_config import job_config
 
 logger = logging.getLogger("expres.inference")
 # Payloads up to this many base64 characters (a 256x256 frame even as raw pixels or noisy PNG) are

@@ -7,10 +7,11 @@ from typing import Literal
 
 from pydantic import Field
 
+from schemas import defaults
 from schemas.memory import DEFAULT_EMBEDDING_DIM
 from services.common.settings import ServiceSettings
 
-MEMORY_PORT = 8001
+MEMORY_PORT = defaults.MEMORY_PORT
 
 
 class MemorySettings(ServiceSettings):

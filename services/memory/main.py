@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from schemas.memory import BufferName
 from services.common.app import create_service_app
-from services.memory.adapters import AdapterRegistry
+from services.memory.adapter_registry import AdapterRegistry
 from services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
 from services.memory.config import MemorySettings
 from services.memory.jobs import JobQueue

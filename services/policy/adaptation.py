@@ -39,14 +39,15 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from services.policy.adapters import ADAPTER_METADATA_FILE, check_adapter_directory
+from schemas.jobs import ADAPTATION_METHODS
 from services.policy.embedded import EmbeddedPolicy
+from services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
 from services.policy.records import TrainingBatch, TrainingRecord, check_record
 from services.policy.thcl import THCLConfig, thcl_loss
 from services.policy.trunk import bc_loss
 
 Method = Literal["full", "no_contrastive", "no_retrieval", "no_replay", "naive"]
-METHODS: tuple[str, ...] = ("full", "no_contrastive", "no_retrieval", "no_replay", "naive")
+METHODS: tuple[str, ...] = ADAPTATION_METHODS
 
 
 class AdaptationCancelled(RuntimeError):

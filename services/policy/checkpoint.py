@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -260,7 +259,3 @@ def _parse(build: Any, directory: Path) -> Any:
         return build()
     except ConfigError as exc:
         raise CheckpointError(f"{directory / CONFIG_FILE}: {exc}") from exc
-
-
-def parameter_count(model: torch.nn.Module) -> int:
-    return sum(math.prod(p.shape) for p in model.parameters())

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from services.common.rwlock import ReadWriteLock
-from services.policy.adapters import AdapterSet
 from services.policy.checkpoint import Checkpoint, load_checkpoint
 from services.policy.encoder import resize_images, to_unit_float
 from services.policy.language import InstructionEncoder, shared_instruction_encoder
+from services.policy.lora import AdapterSet
 from services.policy.traced import TracedForward
 from services.policy.trunk import ActionTrunk
 

@@ -9,9 +9,10 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
+from schemas import defaults
 from services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
-TRAINER_PORT = 8002
+TRAINER_PORT = defaults.TRAINER_PORT
 
 
 def _default_worker_id() -> str:
@@ -20,9 +21,7 @@ def _default_worker_id() -> str:
 
 class TrainerSettings(ServiceSettings):
     port: int = Field(TRAINER_PORT, ge=1, le=65535, description="Port of the worker's health server.")
-    memory_url: str = Field(
-        "http://127.0.0.1:8001", description="Base URL of the memory service (queue, data)."
-    )
+    memory_url: str = Field(defaults.MEMORY_URL, description="Base URL of the memory service (queue, data).")
     memory_timeout_s: float = Field(30.0, gt=0, description="Timeout of each call to the memory service.")
     checkpoint: Path | None = Field(
         None, description="Base checkpoint directory; unset: the shipped default."

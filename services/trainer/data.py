@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from clients.sdk import MemoryClient
 from schemas.jobs import AdaptationSpec
 from schemas.memory import BatchRequest, Experience, RetrievalFilters
+from services.policy.job_config import JobConfig
 from services.policy.records import TrainingBatch, TrainingRecord
-from services.trainer.job_config import JobConfig
 
 MAX_ANCHORS_PER_REQUEST = 512
 

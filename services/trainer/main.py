@@ -11,7 +11,8 @@ from starlette.concurrency import run_in_threadpool
 
 from clients.sdk import MemoryClient
 from schemas.inference import AdaptationProgress, TrainerStatus
-from services.common import UnavailableError, create_service_app
+from services.common.app import create_service_app
+from services.common.exceptions import UnavailableError
 from services.common.routing import api_router
 from services.policy.embedded import EmbeddedPolicy
 from services.trainer.config import TrainerSettings
@@ -54,7 +55,7 @@ async def worker_status(request: Request) -> TrainerStatus:
 
 
 def _load_policy(settings: TrainerSettings) -> EmbeddedPolicy:
-    from services.policy import load_policy
+    from services.policy.embedded import load_policy
 
     return load_policy(settings.checkpoint, device=settings.device)
 

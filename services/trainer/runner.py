@@ -20,8 +20,8 @@ from clients.sdk import Conflict, MemoryClient
 from schemas.jobs import Adapter, AdapterMetadata, Job
 from services.policy.adaptation import AdaptationCancelled, adapt
 from services.policy.embedded import EmbeddedPolicy
+from services.policy.job_config import job_config
 from services.trainer import data, gate
-from services.trainer.job_config import job_config
 
 logger = logging.getLogger("expres.trainer")
 # Per-batch lists are kept in the adapter's metadata file; the job gets the summary and the curve.

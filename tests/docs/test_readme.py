@@ -3,7 +3,7 @@ README's two commands."""
 
 from pathlib import Path
 
-from services.common.config_table import configuration_markdown
+from services.common.cli import configuration_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()

@@ -17,10 +17,10 @@ from services.inference.images import encode_png
 from services.memory.config import MemorySettings
 from services.memory.main import create_app as create_memory_app
 from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.adapters import ADAPTER_METADATA_FILE
 from services.policy.checkpoint import save_checkpoint
 from services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
 from services.policy.embedded import EmbeddedPolicy
+from services.policy.lora import ADAPTER_METADATA_FILE
 from services.policy.model import ActionSpace, VLAModel
 from services.policy.normalization import ActionNormalizer, StateNormalizer
 

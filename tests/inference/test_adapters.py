@@ -162,3 +162,21 @@ def test_swaps_are_atomic_under_load(make_inference, registry, policy, tmp_path)
     assert {answer["adapter_id"] for answer in answers} <= {None, adapter_id} and len(answers) > 10
     for answer in answers:
         np.testing.assert_allclose(answer["actions"], expected[answer["adapter_id"]], atol=1e-5)
+
+
+def test_only_max_loaded_adapters_stay_in_the_policy(make_inference, registry, policy, tmp_path):
+    """Each activation loads one more adapter; past the limit the least recently served are unloaded
+    (never the serving one or the one before it), and an unloaded one serves again when re-activated."""
+    inference = make_inference(max_loaded_adapters=2)
+    ids = [publish(registry, policy, tmp_path, seed=seed) for seed in range(4)]
+    outputs = {}
+    for adapter_id in ids:
+        assert inference.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
+        outputs[adapter_id] = act(inference)["actions"]
+    loaded = {item["id"] for item in inference.get("/v1/adapters").json()["items"] if item["loaded"]}
+    assert loaded == set(ids[-2:])  # the serving one and the one before it
+    assert inference.post(f"/v1/adapters/{ids[0]}/activate").status_code == 200  # reloaded from disk
+    again = act(inference)
+    assert again["adapter_id"] == ids[0] and np.allclose(again["actions"], outputs[ids[0]])
+    loaded = {item["id"] for item in inference.get("/v1/adapters").json()["items"] if item["loaded"]}
+    assert loaded == {ids[0], ids[-1]}

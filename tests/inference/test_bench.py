@@ -42,7 +42,7 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
 
 
 def test_repeated_runs_are_summarised_by_median_range_and_runs_meeting_each_target() -> None:
-    from services.inference.bench import summarise
+    from services.benchmarks.inference import summarise
 
     runs = [
         {"http_over_in_process_p50": r, "throughput_gain": g}

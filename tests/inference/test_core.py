@@ -8,9 +8,9 @@ import time
 import numpy as np
 import pytest
 
-from services.common import ConflictError, NotFoundError
+from services.common.exceptions import ConflictError, NotFoundError
 from services.inference.batcher import BatcherStopped, DynamicBatcher
-from services.inference.episodes import CachedStep, EpisodeCache
+from services.inference.episode_cache import CachedStep, EpisodeCache
 from services.inference.labels import chunk_label
 from services.inference.trigger import AdaptationTrigger
 

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.up import http_status
-from services.inference.local_stack import free_port
+from clients.supervisor import free_port, http_status
 
 pytestmark = pytest.mark.integration
 

@@ -9,7 +9,7 @@ import pytest
 
 from schemas.jobs import AdapterMetadata
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.adapters import AdapterRegistry
+from services.memory.adapter_registry import AdapterRegistry
 from services.memory.db import create_store_engine
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from clients.cli import main
-from services.policy import load_policy
+from services.policy.embedded import load_policy
 
 pytest.importorskip("mujoco")
 

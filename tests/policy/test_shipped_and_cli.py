@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from clients.cli import build_parser, main
-from services.policy import default_checkpoint_dir, load_policy
-from services.policy.checkpoint import read_checkpoint_config
-from services.policy.evaluation import EvalSpec, format_summary, summarise, wilson_interval
+from services.policy.checkpoint import default_checkpoint_dir, read_checkpoint_config
+from services.policy.embedded import load_policy
+from services.workflows.evaluation import EvalSpec, format_summary, summarise, wilson_interval
 
 
 def test_shipped_checkpoint_loads_acts_and_fits_the_size_budget():

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from services.policy.embedded import EmbeddedPolicy
-from services.policy.pretrain.data import FrameDataset
-from services.policy.sweep import dataset_records
+from services.workflows.pretrain.data import FrameDataset
+from services.workflows.sweep import dataset_records
 
 
 def test_dataset_records_are_labelled_by_the_experts_outcome(tiny_policy: EmbeddedPolicy) -> None:

@@ -13,9 +13,9 @@ import pytest
 
 from clients.runner import experiment as experiment_module
 from clients.runner.config import EpisodeCounts, preset
-from clients.runner.episodes import DemoResult
 from clients.runner.experiment import Experiment, ExperimentError
 from clients.runner.ledger import Ledger
+from clients.runner.rollouts import DemoResult
 from clients.runtime import EpisodeRecord
 
 COUNTS = EpisodeCounts(

@@ -16,7 +16,7 @@ from services.inference.config import InferenceSettings
 from services.inference.main import create_app as create_inference_app
 from services.memory.config import MemorySettings
 from services.memory.main import create_app as create_memory_app
-from services.policy import EmbeddedPolicy
+from services.policy.embedded import EmbeddedPolicy
 
 IMAGE_SIZE = 32
 

@@ -22,7 +22,7 @@ from clients.sdk import (
     WaitTimeout,
 )
 from clients.sdk.testing import in_process_client
-from services.policy import EmbeddedPolicy, load_policy
+from services.policy.embedded import EmbeddedPolicy, load_policy
 from tests.policy.conftest import make_tiny_checkpoint
 from tests.sdk.services import running_services, running_services_sync
 

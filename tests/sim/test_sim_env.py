@@ -21,6 +21,22 @@ def test_check_env_passes():
     environment.close()
 
 
+def test_gymnasium_makes_the_env_with_no_import_of_ours():
+    """Gymnasium 1.x loads no plugin entry points; the module-qualified id imports what registers it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym\n"
+        "env = gym.make('clients.sim.env:expres/FrankaTabletop-v0', task='knock_over_can', image_size=32)\n"
+        "obs, info = env.reset(seed=0)\n"
+        "print(obs['image'].shape, info['task'])\n"
+    )
+    answer = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert answer.returncode == 0, answer.stderr
+    assert answer.stdout.strip() == "(32, 32, 3) knock_over_can"
+
+
 def test_observation_and_info_follow_the_contract(env):
     obs, info = env.reset(seed=3)
     assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8

@@ -10,7 +10,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from services.common import UnavailableError
+from services.common.exceptions import UnavailableError
 from services.inference.service import InferenceService
 
 

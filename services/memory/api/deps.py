@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from services.common.exceptions import UnavailableError
-from services.memory.adapters import AdapterRegistry
+from services.memory.adapter_registry import AdapterRegistry
 from services.memory.jobs import JobQueue
 from services.memory.store import ExperienceStore
 

@@ -11,7 +11,7 @@ from fastapi import Request
 from fastapi.responses import Response
 
 from schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
-from services.common import InvalidInputError
+from services.common.exceptions import InvalidInputError
 from services.common.routing import api_router, model_response
 from services.inference.api.deps import Service
 from services.inference.images import check_pixels

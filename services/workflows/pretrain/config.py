@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.policy.config import PolicyConfig
-from services.policy.pretrain.augment import AugmentConfig
+from services.workflows.pretrain.augment import AugmentConfig
 
 
 @dataclass(frozen=True)

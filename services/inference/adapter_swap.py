@@ -22,7 +22,7 @@ from starlette.concurrency import run_in_threadpool
 
 from schemas.inference import ActivationResponse, AdapterInfo, AdapterList
 from schemas.jobs import Adapter
-from services.common import ConflictError, ServiceError
+from services.common.exceptions import ConflictError, ServiceError
 from services.common.state_file import read_state, write_state
 from services.inference.engine import PolicyEngine
 from services.inference.memory_link import MemoryLink
@@ -44,9 +44,20 @@ def wants_activation(adapter: Adapter) -> bool:
 
 class AdapterManager:
     def __init__(
-        self, engine: PolicyEngine, memory: MemoryLink, directory: Path, trigger: AdaptationTrigger
+        self,
+        engine: PolicyEngine,
+        memory: MemoryLink,
+        directory: Path,
+        trigger: AdaptationTrigger,
+        max_loaded: int = 4,
     ) -> None:
+        if max_loaded < 2:
+            raise ValueError(
+                f"max_loaded must be >= 2 (the serving adapter and the one before it), got {max_loaded}"
+            )
         self.engine = engine
+        self.max_loaded = max_loaded
+        self._served: list[str] = []  # adapter ids in the order they last served, most recent last
         self.memory = memory
         self.directory = directory
         self.trigger = trigger
@@ -144,12 +155,29 @@ class AdapterManager:
         swap_s = await self.engine.swap(adapter_id)
         self._local_active = adapter_id
         await self._write_state()
+        if adapter_id is not None:
+            self._served = [a for a in self._served if a != adapter_id] + [adapter_id]
+        await self._unload_beyond_limit(keep={adapter_id, previous})
         if previous != adapter_id:
             await run_in_threadpool(self.trigger.adapter_changed)
             logger.info("serving adapter changed", extra={"previous": previous, "active": adapter_id})
         return ActivationResponse(
             active_adapter_id=adapter_id, previous_adapter_id=previous, swap_ms=swap_s * 1000
         )
+
+    async def _unload_beyond_limit(self, keep: set[str | None]) -> None:
+        """A long deployment adapts again and again: keep `max_loaded` adapters in the policy (the least
+        recently served go first, never the serving one or the one before it); their files stay on disk."""
+        loaded = self.engine.loaded_adapter_ids
+        by_age = sorted(loaded, key=lambda a: self._served.index(a) if a in self._served else -1)
+        for adapter_id in by_age:
+            if len(loaded) <= self.max_loaded:
+                break
+            if adapter_id in keep:
+                continue
+            await self.engine.unload_adapter(adapter_id)
+            loaded.remove(adapter_id)
+            logger.info("adapter unloaded", extra={"adapter_id": adapter_id})
 
     async def _download(self, adapter_id: str, directory: Path) -> None:
         staging = self.directory / f".download-{adapter_id}"

@@ -2,16 +2,13 @@
 the IVF index's latency and recall@5 against exact search, all on the same data in one run.
 
 HTTP is timed with the standard library's client on a kept-alive connection (the service's own
-overhead, `services.common.bench_http`) and, in rotation with it, through httpx, the SDK's client."""
+overhead, `services.benchmarks.http`) and, in rotation with it, through httpx, the SDK's client."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -20,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from clients.supervisor import ServiceProcess
 from schemas.memory import ExperienceIn
-from services.common.bench_http import JSON, KeepAliveClient
+from services.benchmarks.http import JSON, KeepAliveClient
 from services.memory.config import MemorySettings
 from services.memory.index import IvfIndex, RowFilter, RowMeta
 from services.memory.store import ExperienceStore
@@ -106,28 +104,16 @@ def bench_insert(dim: int, count: int, rng: np.random.Generator) -> dict[str, An
     return {"experiences": count, "batch": 64, "synchronous": "FULL", "experiences_per_s": count / elapsed}
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _serve(settings: MemorySettings, port: int) -> subprocess.Popen[bytes]:
+def _memory_child(settings: MemorySettings) -> ServiceProcess:
     env = {
-        **os.environ,
         "EXPRES_DATA_DIR": str(settings.data_dir),
         "EXPRES_EMBEDDING_DIM": str(settings.embedding_dim),
         "EXPRES_SUCCESS_CAPACITY": str(settings.success_capacity),
         "EXPRES_FAILURE_CAPACITY": str(settings.failure_capacity),
         "EXPRES_LOG_LEVEL": "WARNING",
+        "EXPRES_API_KEY": "",  # auth off: the figure is the service's, not the token check's
     }
-    env.pop("EXPRES_API_KEY", None)
-    return subprocess.Popen(
-        [sys.executable, "-m", "clients.cli", "serve", "memory", "--port", str(port)],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    return ServiceProcess("memory", env, log_path=Path(settings.data_dir) / "memory.log")
 
 
 def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
@@ -183,20 +169,10 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
             "faiss_index_flat_ip": _time(faiss_flat, repeats),
         }
         store.close()
-        port = _free_port()
         started = time.perf_counter()
-        process = _serve(settings, port)
+        child = _memory_child(settings).start(wait_for="/readyz", timeout_s=600)
         try:
-            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-                while True:
-                    try:
-                        if client.get("/readyz").status_code == 200:
-                            break
-                    except httpx.HTTPError:
-                        pass
-                    if process.poll() is not None or time.perf_counter() - started > 600:
-                        raise RuntimeError("memory service did not start")
-                    time.sleep(0.05)
+            with httpx.Client(base_url=child.url, timeout=30) as client:
                 figures["service_start_s"] = time.perf_counter() - started
                 # Encoded once, before the clock: the figure is the service's, not the client's JSON encoder.
                 body = request.model_dump_json().encode()
@@ -207,8 +183,7 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
                         repeats,
                     )
         finally:
-            process.terminate()
-            process.wait(30)
+            child.stop(grace_s=30)
     search, brute = figures["in_process_search"]["p50_ms"], figures["numpy_brute_force"]["p50_ms"]
     figures["search_over_numpy"] = search / brute
     figures["http_over_in_process_search"] = figures["http_retrieve"]["p50_ms"] / search

@@ -31,10 +31,10 @@ from services.policy.encoder import to_unit_float
 from services.policy.language import shared_instruction_encoder
 from services.policy.model import ActionSpace, VLAModel
 from services.policy.normalization import ActionNormalizer, StateNormalizer
-from services.policy.pretrain.augment import augment
-from services.policy.pretrain.config import PretrainConfig
-from services.policy.pretrain.data import EpisodeJob, FrameDataset, collect
 from services.policy.trunk import bc_loss
+from services.workflows.pretrain.augment import augment
+from services.workflows.pretrain.config import PretrainConfig
+from services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
 
 
 class ObjectPositionHead(nn.Module):
@@ -354,7 +354,7 @@ class Pretrainer:
         return True
 
     def _evaluate(self, model: VLAModel, data: PreparedData, label: str) -> None:
-        from services.policy.evaluation import evaluate
+        from services.workflows.evaluation import evaluate
 
         path = self.out_dir / "checkpoints" / label.replace("@", "_")
         snapshot = copy.deepcopy(model).eval()
@@ -427,7 +427,7 @@ class Pretrainer:
             "config": _jsonable(self.config.to_dict()),
         }
         (self.out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        from services.policy.pretrain.report import write_report
+        from services.workflows.pretrain.report import write_report
 
         write_report(self.out_dir, report)
         return report

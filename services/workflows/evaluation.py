@@ -66,35 +66,35 @@ def _worker_init(spec: EvalSpec) -> None:
 
 
 def _run_eval_job(job: EvalJob) -> dict[str, Any]:
-    from clients.sim.rollout import make_env
+    from clients.runtime import receding_horizon
+    from clients.sim.rollout import make_env, run_episode
 
     policy = _worker_state["policy"]
-    execute_steps = _worker_state["execute_steps"]
     envs = _worker_state["envs"]
     key = (job.task, job.domain)
     if key not in envs:
         envs[key] = make_env(task=job.task, domain=job.domain, image_size=CAMERA_SIZE)
-    env = envs[key]
-    obs, info = env.reset(seed=job.seed)
-    steps = queries = 0
-    started = time.perf_counter()
-    while True:
-        chunk = policy.infer(
+    queries = 0
+
+    def chunk_of(obs: dict[str, Any], info: dict[str, Any]) -> Any:
+        nonlocal queries
+        queries += 1
+        return policy.infer(
             {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
         )
-        queries += 1
-        for action in chunk[:execute_steps]:
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            if terminated or truncated:
-                return {
-                    "task": job.task,
-                    "seed": job.seed,
-                    "success": bool(info["success"]),
-                    "steps": steps,
-                    "queries": queries,
-                    "wall_s": time.perf_counter() - started,
-                }
+
+    started = time.perf_counter()
+    episode = run_episode(
+        envs[key], job.seed, policy=receding_horizon(chunk_of, _worker_state["execute_steps"]), record=False
+    )
+    return {
+        "task": job.task,
+        "seed": job.seed,
+        "success": bool(episode.success),
+        "steps": int(episode.steps),
+        "queries": queries,
+        "wall_s": time.perf_counter() - started,
+    }
 
 
 def evaluate(

@@ -27,11 +27,11 @@ from typing import Any
 import httpx
 import numpy as np
 
-from services.common.bench_http import JSON, KeepAliveClient
+from clients.supervisor import LocalStack
+from services.benchmarks.http import JSON, KeepAliveClient
 from services.inference.config import InferenceSettings
 from services.inference.images import encode_png, resize
-from services.inference.local_stack import LocalStack
-from services.policy import Policy
+from services.policy.protocol import Policy
 
 INSTRUCTION = "put the red cube in the bowl"
 FRAMES = 16
@@ -183,7 +183,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    from services.policy import load_policy
+    from services.policy.embedded import load_policy
 
     if args.runs < 1:
         raise SystemExit("--runs: expected at least 1")

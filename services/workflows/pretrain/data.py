@@ -163,6 +163,7 @@ def _receding_horizon_driver(
     job: EpisodeJob,
 ) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
     """A callable for run_episode that queries the policy every `execute_steps` steps."""
+    from clients.runtime import receding_horizon
     from services.policy.embedded import load_policy
 
     assert job.policy_dir is not None
@@ -170,17 +171,13 @@ def _receding_horizon_driver(
         _worker_policies.clear()  # a new DAgger round brings a new checkpoint
         _worker_policies[job.policy_dir] = load_policy(job.policy_dir)
     policy = _worker_policies[job.policy_dir]
-    queue: list[np.ndarray] = []
 
-    def drive(obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
-        if not queue:
-            chunk = policy.infer(
-                {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
-            )
-            queue.extend(chunk[: job.execute_steps])
-        return queue.pop(0)
+    def chunk_of(obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        return policy.infer(
+            {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
+        )
 
-    return drive
+    return receding_horizon(chunk_of, job.execute_steps)
 
 
 # --- parent side ---------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common import ConflictError, NotFoundError
+from services.common.exceptions import ConflictError, NotFoundError
 
 # Rough fixed cost of one step besides its arrays (dict slot, dataclass, instruction reference).
 _STEP_OVERHEAD_BYTES = 200
@@ -59,7 +59,6 @@ class EpisodeCache:
         self._in_progress: set[str] = set()  # outcomes being written right now
         self._nbytes = 0
         self._lock = threading.Lock()
-        self.evicted_episodes = 0
 
     @property
     def nbytes(self) -> int:
@@ -155,4 +154,3 @@ class EpisodeCache:
     def _drop(self, episode_id: str) -> None:
         episode = self._episodes.pop(episode_id)
         self._nbytes -= episode.nbytes
-        self.evicted_episodes += 1

@@ -1,4 +1,4 @@
-"""`expres pretrain`, `expres eval` and `expres bench policy` (argparse only at import)."""
+"""`expres pretrain` and `expres eval` (argparse only at import)."""
 
 from __future__ import annotations
 
@@ -47,8 +47,8 @@ class _Bars:
 
 def _pretrain(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
-    from services.policy.pretrain.config import PretrainConfig, tiny_pretrain_config
-    from services.policy.pretrain.train import Pretrainer
+    from services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
+    from services.workflows.pretrain.train import Pretrainer
 
     overrides = {
         name: value
@@ -89,7 +89,7 @@ def _pretrain(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     from clients.sim.tasks import task_names
-    from services.policy.evaluation import evaluate, format_summary
+    from services.workflows.evaluation import evaluate, format_summary
 
     known = list(task_names())
     tasks = known if args.task == "all" else [args.task]
@@ -109,17 +109,6 @@ def _eval(args: argparse.Namespace) -> int:
         progress=lambda done, total: bars("eval", done, total),
     )
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
-    return 0
-
-
-def _bench(args: argparse.Namespace) -> int:
-    _set_threads(args.threads)
-    from services.policy.bench import format_policy_benchmark, run_policy_benchmark
-
-    result = run_policy_benchmark(
-        Path(args.checkpoint) if args.checkpoint else None, iterations=args.iterations
-    )
-    print(json.dumps(result, indent=2) if args.json else format_policy_benchmark(result))
     return 0
 
 
@@ -177,11 +166,3 @@ def register(tree: CommandTree) -> None:
     ev.add_argument("--workers", type=int, default=2, help="simulator worker processes")
     ev.add_argument("--threads", type=int, default=None, help="torch threads in this process")
     ev.add_argument("--json", action="store_true", help="print the summary as JSON")
-
-    bench = tree.bench(
-        "policy", "embed + act_from_embedding latency (batch 1) and throughput (8, 32)", _bench
-    )
-    bench.add_argument("--checkpoint", help="checkpoint directory (default: the shipped one)")
-    bench.add_argument("--iterations", type=int, default=100)
-    bench.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")

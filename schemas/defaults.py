@@ -1,0 +1,18 @@
+"""Where the services listen by default: the one home of the ports and URLs that the SDK, the CLI, the
+services' settings and the supervisor read (plain constants, so any layer may import them)."""
+
+from __future__ import annotations
+
+HOST = "127.0.0.1"
+INFERENCE_PORT = 8000
+MEMORY_PORT = 8001
+TRAINER_PORT = 8002
+DEFAULT_PORTS = {"inference": INFERENCE_PORT, "memory": MEMORY_PORT, "trainer": TRAINER_PORT}
+
+
+def local_url(port: int, host: str = HOST) -> str:
+    return f"http://{host}:{port}"
+
+
+INFERENCE_URL = local_url(INFERENCE_PORT)
+MEMORY_URL = local_url(MEMORY_PORT)

@@ -1,0 +1,159 @@
+"""`expres bench NAME`: every benchmark of the project, in one place (argparse only at import).
+
+Each benchmark prints its figures side by side in one run (speed targets are ratios, never timed test
+assertions); the handlers import torch, MuJoCo or the services when they run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from clients.cli import CommandTree
+
+
+def _set_threads(threads: int | None) -> None:
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+
+
+def _bench_memory(args: argparse.Namespace) -> int:
+    from services.benchmarks.memory import run_benchmark
+
+    return run_benchmark(args)
+
+
+def _bench_inference(args: argparse.Namespace) -> int:
+    from services.benchmarks.inference import run_benchmark
+
+    return run_benchmark(args)
+
+
+def _bench_trainer(args: argparse.Namespace) -> int:
+    from services.benchmarks.trainer import run_benchmark
+
+    return run_benchmark(args)
+
+
+def _bench_policy(args: argparse.Namespace) -> int:
+    _set_threads(args.threads)
+    from services.benchmarks.policy import format_policy_benchmark, run_policy_benchmark
+
+    result = run_policy_benchmark(
+        Path(args.checkpoint) if args.checkpoint else None, iterations=args.iterations
+    )
+    print(json.dumps(result, indent=2) if args.json else format_policy_benchmark(result))
+    return 0
+
+
+def _bench_sim(args: argparse.Namespace) -> int:
+    if args.steps < 1:
+        raise SystemExit(f"error: --steps must be >= 1, got {args.steps}")
+    from services.benchmarks.sim import run_benchmark
+
+    report = run_benchmark(args.steps, args.expert_seeds, progress=None if args.json else print)
+    if args.json:
+        print(json.dumps(report))
+    return 0
+
+
+def register(tree: CommandTree) -> None:
+    bench = tree.bench(
+        "memory", "insert throughput, retrieve latency (in-process, HTTP, numpy), IVF recall", _bench_memory
+    )
+    bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    bench.add_argument(
+        "--sizes",
+        default="50,10000,100000",
+        help="buffer sizes N for the exact retrieval figures (comma-separated)",
+    )
+    bench.add_argument(
+        "--approx-sizes",
+        default="1000000",
+        help="buffer sizes for the IVF index (comma-separated; empty string skips; 10^6 takes minutes)",
+    )
+    bench.add_argument(
+        "--ivf-nlist", type=int, default=None, help="IVF cells (default 4 sqrt(N), at most 2048)"
+    )
+    bench.add_argument("--dim", type=int, default=1024, help="embedding dimension")
+    bench.add_argument("--queries", type=int, default=200, help="timed queries per figure")
+    bench.add_argument(
+        "--inserts", type=int, default=2048, help="experiences inserted for the throughput figure"
+    )
+    bench.add_argument("--seed", type=int, default=0)
+
+    bench = tree.bench(
+        "inference",
+        "/v1/act latency (1 client) and throughput (8 clients) over loopback vs in-process",
+        _bench_inference,
+    )
+    bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")
+    bench.add_argument("--requests", type=int, default=200, help="timed requests for the 1-client figures")
+    bench.add_argument("--clients", type=int, default=8, help="concurrent clients for the throughput figure")
+    bench.add_argument("--seconds", type=float, default=10.0, help="duration of each throughput run")
+    bench.add_argument("--image-size", type=int, default=224, help="side of the square test frames")
+    bench.add_argument(
+        "--encoding",
+        choices=("raw", "png"),
+        default="raw",
+        help="how frames are sent: raw pixels, as a camera gives them and the in-process baseline takes "
+        "them (default), or PNG, whose decoding the server pays and the baseline does not",
+    )
+    bench.add_argument(
+        "--threads", type=int, default=1, help="torch threads of the service and of the in-process baseline"
+    )
+    bench.add_argument(
+        "--runs",
+        type=int,
+        default=1,
+        help="repeat the measurement on the same services; prints each run and the median and range "
+        "of the two target figures (this VM's run-to-run noise is several percent)",
+    )
+    bench.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="batch workers of the service (default: its EXPRES_BATCH_WORKERS default)",
+    )
+
+    bench = tree.bench(
+        "adapt",
+        "wall time of one `full` adaptation on 12 demonstrations, queued to activated",
+        _bench_trainer,
+    )
+    bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")
+    bench.add_argument("--demonstrations", type=int, default=12, help="demonstrations posted before adapting")
+    bench.add_argument(
+        "--failures", type=int, default=3, help="failed policy episodes posted (THCL negatives)"
+    )
+    bench.add_argument("--frames", type=int, default=10, help="query frames per episode (one per 4 actions)")
+    bench.add_argument("--method", default="full", help="adaptation method")
+    bench.add_argument(
+        "--override", action="append", default=[], metavar="NAME=JSON", help="hyper-parameter override"
+    )
+    bench.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+
+    bench = tree.bench(
+        "policy", "embed + act_from_embedding latency (batch 1) and throughput (8, 32)", _bench_policy
+    )
+    bench.add_argument("--checkpoint", help="checkpoint directory (default: the shipped one)")
+    bench.add_argument("--iterations", type=int, default=100)
+    bench.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+
+    bench = tree.bench("sim", "simulator speed: control steps/s and ms per frame, side by side", _bench_sim)
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--steps", type=int, default=300, help="control steps per timing")
+    bench.add_argument(
+        "--expert-seeds",
+        type=int,
+        default=50,
+        help="also run each task's expert on this many seeds in source and target (0: skip)",
+    )
