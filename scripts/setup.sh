@@ -24,4 +24,10 @@ python -m pip install -q --upgrade pip
 # CPU build first so no dependency pulls the multi-GB CUDA build (GPU users: see README "GPU install").
 python -m pip install -q torch==2.13.0
 python -m pip install -q -e ".[dev]"
+deactivate
+# The robot's install, in its own environment: tests/integration/test_client_install.py checks that it
+# holds no torch, FAISS or MuJoCo and that its SDK drives a running service.
+[ -x .venv-client/bin/python ] || python3 -m venv .venv-client
+.venv-client/bin/python -m pip install -q --upgrade pip
+.venv-client/bin/python -m pip install -q --force-reinstall --no-cache-dir ".[client]"
 echo "setup done: . .venv/bin/activate"
