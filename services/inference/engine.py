@@ -50,11 +50,11 @@ class PolicyEngine:
 
     @property
     def state_dim(self) -> int:
-        return int(getattr(self.policy, "state_dim", 0) or 0)
+        return self.policy.state_dim
 
     @property
     def execute_steps(self) -> int:
-        return int(getattr(self.policy, "execute_steps", self.policy.chunk_size))
+        return self.policy.execute_steps
 
     def start(self) -> None:
         self.batcher.start()

@@ -40,8 +40,8 @@ import numpy as np
 import torch
 
 from schemas.jobs import ADAPTATION_METHODS
-from services.policy.embedded import EmbeddedPolicy
 from services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
+from services.policy.protocol import AdaptablePolicy
 from services.policy.records import TrainingBatch, TrainingRecord, check_record
 from services.policy.thcl import THCLConfig, thcl_loss
 from services.policy.trunk import bc_loss
@@ -138,7 +138,7 @@ StopCallback = Callable[[], bool]
 
 
 def adapt(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     batches: Sequence[TrainingBatch],
     config: AdaptationConfig | None = None,
     progress: ProgressCallback | None = None,
@@ -207,7 +207,7 @@ def _step_groups(n_batches: int, config: AdaptationConfig, total_steps: int) -> 
 
 
 def score_bc(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     records: Sequence[TrainingRecord],
     adapter_dir: Path | None = None,
     batch_size: int = 64,
@@ -221,7 +221,7 @@ def score_bc(
 
 
 def score_bc_per_record(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     records: Sequence[TrainingRecord],
     adapter_dir: Path | None = None,
     batch_size: int = 64,
@@ -249,7 +249,7 @@ def score_bc_per_record(
 
 
 def save_adapter(
-    model: Any, directory: Path, policy: EmbeddedPolicy, config: AdaptationConfig, metrics: Mapping[str, Any]
+    model: Any, directory: Path, policy: AdaptablePolicy, config: AdaptationConfig, metrics: Mapping[str, Any]
 ) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(str(directory))
@@ -262,7 +262,7 @@ def save_adapter(
     (directory / ADAPTER_METADATA_FILE).write_text(json.dumps(metadata, indent=2) + "\n")
 
 
-def _fresh_lora_trunk(policy: EmbeddedPolicy, config: AdaptationConfig) -> Any:
+def _fresh_lora_trunk(policy: AdaptablePolicy, config: AdaptationConfig) -> Any:
     from peft import LoraConfig, get_peft_model
 
     trunk = policy.fresh_base_trunk()
@@ -287,7 +287,7 @@ def _fresh_lora_trunk(policy: EmbeddedPolicy, config: AdaptationConfig) -> Any:
 
 
 def _group_losses(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     model: Any,
     group: Sequence[TrainingBatch],
     config: AdaptationConfig,
@@ -337,7 +337,7 @@ def _group_losses(
 
 
 def _forward_records(
-    policy: EmbeddedPolicy, trunk: Any, records: Sequence[TrainingRecord]
+    policy: AdaptablePolicy, trunk: Any, records: Sequence[TrainingRecord]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     embeddings = np.stack([r.embedding for r in records])
     present = np.array([r.state is not None for r in records])
@@ -349,13 +349,13 @@ def _forward_records(
     return policy.trunk_forward(trunk, embeddings, [r.instruction for r in records], states, present)
 
 
-def _targets(policy: EmbeddedPolicy, records: Sequence[TrainingRecord]) -> torch.Tensor:
+def _targets(policy: AdaptablePolicy, records: Sequence[TrainingRecord]) -> torch.Tensor:
     chunks = np.stack([r.action_chunk for r in records])
-    bins = policy.checkpoint.action_space.target_bins(chunks)
+    bins = policy.target_bins(chunks)
     return torch.from_numpy(bins).to(policy.device)
 
 
-def _check_batches(policy: EmbeddedPolicy, batches: Sequence[TrainingBatch]) -> None:
+def _check_batches(policy: AdaptablePolicy, batches: Sequence[TrainingBatch]) -> None:
     for b, batch in enumerate(batches):
         if not isinstance(batch, TrainingBatch):
             raise ValueError(f"batches[{b}] must be a TrainingBatch, got {type(batch).__name__}")

@@ -144,6 +144,9 @@ class EmbeddedPolicy:
         """The adaptation hyper-parameters tuned for this checkpoint (the trainer's `default` preset)."""
         return dict(self._checkpoint.adaptation_defaults)
 
+    def target_bins(self, chunks: np.ndarray) -> np.ndarray:
+        return self._checkpoint.action_space.target_bins(chunks)
+
     def fresh_base_trunk(self) -> ActionTrunk:
         """A private copy of the base trunk (no adapters) for training; the serving trunk is untouched."""
         config = self._checkpoint.config

@@ -1,16 +1,26 @@
-"""What the inference service and the trainer need from a policy backend.
+"""What the inference service and the trainer need from a policy backend: the two seams.
 
-The embedded default (`services.policy.embedded.EmbeddedPolicy`) implements it; a hub backend (OpenVLA,
-pi0) can implement the same methods without the services changing.
+- `Policy`: serving (embed, act from an embedding, dimensions, the receding horizon, adapter verbs); the
+  inference service is typed on it.
+- `AdaptablePolicy`: a `Policy` the trainer can adapt from stored embeddings (a trainable copy of the
+  base trunk, its forward to logits and h, the targets of L_BC); the trainer and `adaptation` are typed
+  on it.
+
+The embedded default (`services.policy.embedded.EmbeddedPolicy`) implements both; a hub backend (OpenVLA,
+pi0) implements the same methods without the services changing. `tests/policy/pooled_policy.py` is a
+second, tiny implementation that runs through the inference service and the trainer in the tests.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 
 @runtime_checkable
@@ -20,8 +30,10 @@ class Policy(Protocol):
     encoder_id: str  # names the embedding space; embeddings from another encoder are not comparable
     checkpoint_id: str
     embed_dim: int
-    chunk_size: int
+    chunk_size: int  # H, actions per chunk
     action_dim: int
+    state_dim: int  # proprio state length; 0: the policy takes none
+    execute_steps: int  # actions of a chunk to execute before asking again (receding horizon)
 
     def embed(self, images: np.ndarray) -> np.ndarray:
         """uint8 (B, H, W, 3) of any size -> float32 (B, embed_dim), unit norm."""
@@ -59,3 +71,32 @@ class Policy(Protocol):
     def set_adapter(self, name: str | None) -> None: ...
 
     def delete_adapter(self, name: str) -> None: ...
+
+
+@runtime_checkable
+class AdaptablePolicy(Policy, Protocol):
+    """A policy the trainer adapts with LoRA from stored embeddings (paper 4.1: no pixels, no encoder)."""
+
+    @property
+    def device(self) -> torch.device: ...
+
+    def fresh_base_trunk(self) -> torch.nn.Module:
+        """A private, trainable copy of the base trunk (no adapters); the serving one is untouched. LoRA
+        wraps it by module name (`target_modules`), so its linear layers are what adapters can target."""
+        ...
+
+    def trunk_forward(
+        self,
+        trunk: torch.nn.Module,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        state_present: np.ndarray | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run `trunk` (a fresh copy, with or without LoRA) on (B, embed_dim) embeddings ->
+        (logits (B, H, action_dim, n_bins), h (B, D): the penultimate representation THCL uses)."""
+        ...
+
+    def target_bins(self, chunks: np.ndarray) -> np.ndarray:
+        """float32 (B, H, action_dim) action chunks -> int64 (B, H, action_dim) bins: L_BC's targets."""
+        ...

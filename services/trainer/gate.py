@@ -20,14 +20,14 @@ from typing import Any
 import numpy as np
 
 from services.policy.adaptation import score_bc_per_record
-from services.policy.embedded import EmbeddedPolicy
+from services.policy.protocol import AdaptablePolicy
 from services.policy.records import TrainingRecord
 
 DEFAULT_Z = 2.0
 
 
 def evaluate(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     candidate_dir: Path,
     current_dir: Path | None,
     current_id: str | None,

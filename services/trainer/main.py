@@ -15,6 +15,7 @@ from services.common.app import create_service_app
 from services.common.exceptions import UnavailableError
 from services.common.routing import api_router
 from services.policy.embedded import EmbeddedPolicy
+from services.policy.protocol import AdaptablePolicy
 from services.trainer.config import TrainerSettings
 from services.trainer.worker import TrainerWorker
 
@@ -69,7 +70,7 @@ def _memory_client(settings: TrainerSettings) -> MemoryClient:
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: TrainerSettings = app.state.settings
-    policy: EmbeddedPolicy = app.state.policy or await run_in_threadpool(_load_policy, settings)
+    policy: AdaptablePolicy = app.state.policy or await run_in_threadpool(_load_policy, settings)
     memory = app.state.memory_client or _memory_client(settings)
     heartbeats = app.state.heartbeat_client or _memory_client(settings)
     worker = TrainerWorker(settings, policy, memory, heartbeats)
@@ -95,7 +96,7 @@ def _readiness(app: FastAPI) -> Mapping[str, str]:
 def create_app(
     settings: TrainerSettings | None = None,
     *,
-    policy: EmbeddedPolicy | None = None,
+    policy: AdaptablePolicy | None = None,
     memory_client: MemoryClient | None = None,
     heartbeat_client: MemoryClient | None = None,
 ) -> FastAPI:

@@ -19,8 +19,8 @@ from typing import Any, Protocol
 from clients.sdk import Conflict, MemoryClient
 from schemas.jobs import Adapter, AdapterMetadata, Job
 from services.policy.adaptation import AdaptationCancelled, adapt
-from services.policy.embedded import EmbeddedPolicy
 from services.policy.job_config import job_config
+from services.policy.protocol import AdaptablePolicy
 from services.trainer import data, gate
 
 logger = logging.getLogger("expres.trainer")
@@ -43,7 +43,7 @@ class JobOutcome:
 
 
 def run_job(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     memory: MemoryClient,
     job: Job,
     reporter: Reporter,
@@ -158,7 +158,7 @@ def _finish(
 
 
 def _gate(
-    policy: EmbeddedPolicy,
+    policy: AdaptablePolicy,
     memory: MemoryClient,
     candidate: Path,
     job_data: data.JobData,

@@ -19,7 +19,7 @@ from typing import Any
 from clients.sdk import APIError, ExpresError, MemoryClient
 from schemas.jobs import Job, JobProgress
 from services.policy.adaptation import AdaptationCancelled
-from services.policy.embedded import EmbeddedPolicy
+from services.policy.protocol import AdaptablePolicy
 from services.trainer.config import TrainerSettings
 from services.trainer.data import NoTrainingData
 from services.trainer.runner import run_job
@@ -81,7 +81,7 @@ class TrainerWorker:
     def __init__(
         self,
         settings: TrainerSettings,
-        policy: EmbeddedPolicy,
+        policy: AdaptablePolicy,
         memory: MemoryClient,
         heartbeats: MemoryClient,
     ) -> None:
