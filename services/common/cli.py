@@ -1,6 +1,8 @@
-"""`expres config`: every `EXPRES_` setting of every service, as docs/configuration.md's table.
+"""`expres config` and `expres api`: every `EXPRES_` setting of every service, and every endpoint, as the
+tables of docs/configuration.md and docs/api.md.
 
-The table is generated from the settings classes so the two cannot drift (the docs test compares them).
+Both are generated from the code (the settings classes, the apps' OpenAPI documents) so that the docs
+cannot drift: tests/docs compares them.
 """
 
 from __future__ import annotations
@@ -14,6 +16,50 @@ from pydantic_settings import BaseSettings
 
 def register(cli) -> None:
     cli.command("config", "print every EXPRES_ setting with its default (markdown table)", _print_table)
+    cli.command("api", "print every endpoint of the three services (markdown tables)", _print_api)
+
+
+def _print_api(_: argparse.Namespace) -> int:
+    print(api_markdown())
+    return 0
+
+
+def api_markdown() -> str:
+    """Per service: method, path, what it does, the status codes it answers (from its OpenAPI document;
+    401, 413 and 422 apply to every route and are listed once)."""
+    import tempfile
+    from pathlib import Path
+
+    from services.inference.config import InferenceSettings
+    from services.inference.main import create_app as inference_app
+    from services.memory.config import MemorySettings
+    from services.memory.main import create_app as memory_app
+    from services.trainer.config import TrainerSettings
+    from services.trainer.main import create_app as trainer_app
+
+    common = {"401", "413", "422"}
+    sections = []
+    with tempfile.TemporaryDirectory() as directory:  # the apps are built, never started
+        data = Path(directory)
+        apps = (
+            ("inference", inference_app(InferenceSettings(data_dir=data))),
+            ("memory", memory_app(MemorySettings(data_dir=data))),
+            ("trainer", trainer_app(TrainerSettings(data_dir=data))),
+        )
+        for service, app in apps:
+            lines = [
+                f"### {service}",
+                "",
+                "| method | path | what it does | answers |",
+                "| --- | --- | --- | --- |",
+            ]
+            for path, operations in app.openapi()["paths"].items():
+                for method, operation in operations.items():
+                    codes = sorted(set(operation.get("responses", {})) - common)
+                    summary = (operation.get("summary") or "").replace("|", "\\|")
+                    lines.append(f"| {method.upper()} | `{path}` | {summary} | {', '.join(codes)} |")
+            sections.append("\n".join(lines))
+    return "\n\n".join(sections)
 
 
 def _print_table(_: argparse.Namespace) -> int:

@@ -1,18 +1,24 @@
-"""The docs promise things that can drift: the configuration table (docs/configuration.md) and the
-README's two commands."""
+"""The docs promise things that can drift: the configuration table (docs/configuration.md), the endpoint
+tables (docs/api.md) and the README's two commands."""
 
 from pathlib import Path
 
-from services.common.cli import configuration_markdown
+from services.common.cli import api_markdown, configuration_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
 CONFIGURATION = (ROOT / "docs" / "configuration.md").read_text()
+API = (ROOT / "docs" / "api.md").read_text()
 
 
 def test_configuration_table_matches_the_settings_classes():
     # Regenerate with `expres config` when a setting changes.
     assert configuration_markdown() in CONFIGURATION
+
+
+def test_endpoint_tables_match_the_services_openapi():
+    # Regenerate with `expres api` when a route changes.
+    assert api_markdown() in API
 
 
 def test_ci_runs_exactly_the_readme_test_command():
