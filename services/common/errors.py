@@ -80,3 +80,9 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ServiceError, _on_service_error)
     app.add_exception_handler(StarletteHTTPException, _on_http_exception)
     # Unexpected exceptions are answered by `RequestContextMiddleware`, which still knows the request id.
+
+
+def declared(codes: dict[int, str]) -> dict[int | str, dict[str, Any]]:
+    """`responses=` for a route: each error status it can answer, with the shared error body, so that the
+    OpenAPI document says what the route does (401, 413 and 422 are declared for every route by the app)."""
+    return {code: {"model": ErrorResponse, "description": description} for code, description in codes.items()}

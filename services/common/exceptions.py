@@ -48,3 +48,10 @@ class UnavailableError(ServiceError):
     def __init__(self, detail: str, retry_after_s: int = 5) -> None:
         super().__init__(detail)
         self.retry_after_s = retry_after_s
+
+
+class StorageFullError(ServiceError):
+    """The data directory has no space left: 507. Nothing of the request was stored; what was stored
+    before is intact, and writes succeed again once space returns."""
+
+    status_code = 507

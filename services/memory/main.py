@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import errno
 from collections.abc import AsyncIterator, Callable, Mapping
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
 from prometheus_client import Gauge
+from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 
 from schemas.memory import BufferName
 from services.common.app import create_service_app
+from services.common.errors import error_response
 from services.memory.adapter_registry import AdapterRegistry
 from services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
 from services.memory.config import MemorySettings
@@ -48,20 +52,25 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: MemorySettings = app.state.settings
     # Rebuilding the indexes from SQLite can take seconds for large buffers: off the event loop.
     await run_in_threadpool(_open_state, app, settings)
-    buffer_gauge = Gauge(
-        "expres_memory_buffer_experiences",
-        "Experiences in each buffer.",
-        ["buffer"],
-        registry=app.state.metrics.registry,
-    )
-    for buffer in BUFFERS:
-        buffer_gauge.labels(buffer).set_function(_buffer_size_reader(app, buffer))
     try:
         yield
     finally:
         store: ExperienceStore = app.state.store
         app.state.store = app.state.jobs = app.state.adapters = None
         store.close()
+
+
+async def _on_storage_error(_: Request, exc: Exception) -> JSONResponse:
+    """SQLite's "database or disk is full" and a file write's ENOSPC: 507 (the transaction was rolled
+    back, what was stored before is intact, writes succeed again once space returns). Any other
+    operational error of the database (a lock held too long) is transient: 503 with Retry-After."""
+    text = str(exc).lower()
+    full = (isinstance(exc, OSError) and exc.errno == errno.ENOSPC) or "disk is full" in text
+    if full:
+        return error_response(507, "the memory service's data directory is full: nothing was stored")
+    if isinstance(exc, OperationalError):
+        return error_response(503, "the database is busy: nothing was stored", headers={"Retry-After": "1"})
+    raise exc
 
 
 def _readiness(app: FastAPI) -> Mapping[str, str]:
@@ -71,7 +80,7 @@ def _readiness(app: FastAPI) -> Mapping[str, str]:
 
 def create_app(settings: MemorySettings | None = None) -> FastAPI:
     settings = settings or MemorySettings()
-    return create_service_app(
+    app = create_service_app(
         service=SERVICE,
         version=VERSION,
         settings=settings,
@@ -81,3 +90,16 @@ def create_app(settings: MemorySettings | None = None) -> FastAPI:
         description=DESCRIPTION,
         body_limit_overrides={"/v1/adapters": settings.max_adapter_bytes},
     )
+    app.add_exception_handler(OperationalError, _on_storage_error)
+    app.add_exception_handler(OSError, _on_storage_error)
+    # Registered with the app, not in the lifespan: a second start of the same app (a restarted test
+    # client) would register it twice. The readers see 0 while no store is open.
+    buffer_gauge = Gauge(
+        "expres_memory_buffer_experiences",
+        "Experiences in each buffer.",
+        ["buffer"],
+        registry=app.state.metrics.registry,
+    )
+    for buffer in BUFFERS:
+        buffer_gauge.labels(buffer).set_function(_buffer_size_reader(app, buffer))
+    return app

@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
 from services.common.encoding import decode_base64
+from services.common.errors import declared
 from services.common.exceptions import InvalidInputError
 from services.common.routing import api_router
 from services.memory.api.deps import Adapters
@@ -20,7 +21,16 @@ router = api_router(prefix="/v1/adapters", tags=["adapters"])
 
 
 @router.post(
-    "", status_code=201, response_model=Adapter, summary="Upload an adapter: metadata + base64 files."
+    "",
+    status_code=201,
+    response_model=Adapter,
+    summary="Upload an adapter: metadata + base64 files.",
+    responses=declared(
+        {
+            409: "An adapter with this id already exists.",
+            507: "The data directory is full: nothing was stored.",
+        }
+    ),
 )
 def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
     files: dict[str, bytes] = {}
@@ -34,6 +44,13 @@ def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
     status_code=201,
     response_model=Adapter,
     summary="Upload an adapter as multipart/form-data: `metadata` (JSON text) and the `files`.",
+    responses=declared(
+        {
+            400: "The body is not valid multipart/form-data.",
+            409: "An adapter with this id already exists.",
+            507: "The data directory is full: nothing was stored.",
+        }
+    ),
 )
 async def upload_adapter_multipart(
     registry: Adapters,
@@ -72,7 +89,12 @@ def deactivate_adapter(registry: Adapters) -> ActiveAdapter:
     return registry.deactivate()
 
 
-@router.get("/{adapter_id}", response_model=Adapter, summary="One adapter's metadata and file list.")
+@router.get(
+    "/{adapter_id}",
+    response_model=Adapter,
+    summary="One adapter's metadata and file list.",
+    responses=declared({404: "No adapter with this id."}),
+)
 def get_adapter(adapter_id: str, registry: Adapters) -> Adapter:
     return registry.get(adapter_id)
 
@@ -81,7 +103,10 @@ def get_adapter(adapter_id: str, registry: Adapters) -> Adapter:
     "/{adapter_id}/files/{name}",
     response_class=FileResponse,
     summary="Download one file of an adapter.",
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={
+        200: {"content": {"application/octet-stream": {}}},
+        **declared({404: "No adapter with this id, or no such file in it."}),
+    },
 )
 def download_adapter_file(adapter_id: str, name: str, registry: Adapters) -> Response:
     return FileResponse(
@@ -89,14 +114,24 @@ def download_adapter_file(adapter_id: str, name: str, registry: Adapters) -> Res
     )
 
 
-@router.delete("/{adapter_id}", status_code=204, summary="Delete an adapter (409 while it is active).")
+@router.delete(
+    "/{adapter_id}",
+    status_code=204,
+    summary="Delete an adapter (409 while it is active).",
+    responses=declared({404: "No adapter with this id.", 409: "The adapter is active: deactivate it first."}),
+)
 def delete_adapter(adapter_id: str, registry: Adapters) -> Response:
     registry.delete(adapter_id)
     return Response(status_code=204)
 
 
 @router.post(
-    "/{adapter_id}/activate", response_model=ActiveAdapter, summary="Make this adapter the active one."
+    "/{adapter_id}/activate",
+    response_model=ActiveAdapter,
+    summary="Make this adapter the active one.",
+    responses=declared(
+        {404: "No adapter with this id.", 409: "The adapter was trained for another checkpoint or encoder."}
+    ),
 )
 def activate_adapter(adapter_id: str, registry: Adapters) -> ActiveAdapter:
     return registry.activate(adapter_id)

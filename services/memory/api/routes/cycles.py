@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from schemas.memory import AdvanceCycleRequest, CycleResponse, StatsResponse
+from services.common.errors import declared
 from services.common.routing import api_router
 from services.memory.api.deps import Store
 
@@ -18,6 +19,7 @@ def current_cycle(store: Store) -> CycleResponse:
     "/cycles",
     response_model=CycleResponse,
     summary="Advance the cycle counter by one (the trainer, once per completed adaptation).",
+    responses=declared({409: "The cycle is no longer `expected_cycle` (another adaptation advanced it)."}),
 )
 def advance_cycle(store: Store, request: AdvanceCycleRequest | None = None) -> CycleResponse:
     expected = request.expected_cycle if request is not None else None

@@ -19,6 +19,7 @@ from schemas.memory import (
     Placement,
     Source,
 )
+from services.common.errors import declared
 from services.common.routing import api_router
 from services.memory.api.deps import Store
 
@@ -30,6 +31,12 @@ router = api_router(prefix="/v1/experiences", tags=["experiences"])
     status_code=201,
     response_model=InsertExperiencesResponse,
     summary="Store a batch of experiences (durable when answered; FIFO eviction of full buffers).",
+    responses=declared(
+        {
+            409: "An episode marked new is already stored.",
+            507: "The data directory is full: nothing was stored.",
+        }
+    ),
 )
 def insert_experiences(request: InsertExperiencesRequest, store: Store) -> InsertExperiencesResponse:
     return store.insert(request.items, new_episodes=request.new_episodes)
@@ -67,14 +74,24 @@ def list_experiences(
     )
 
 
-@router.get("/{experience_id}", response_model=Experience, summary="One experience, embedding included.")
+@router.get(
+    "/{experience_id}",
+    response_model=Experience,
+    summary="One experience, embedding included.",
+    responses=declared({404: "No experience with this id."}),
+)
 def get_experience(
     experience_id: Annotated[int, Path(ge=0, le=SQLITE_INT_MAX)], store: Store, include_embedding: bool = True
 ) -> Experience:
     return store.get(experience_id, include_embedding=include_embedding)
 
 
-@router.delete("/{experience_id}", response_model=DeleteResponse, summary="Delete one experience.")
+@router.delete(
+    "/{experience_id}",
+    response_model=DeleteResponse,
+    summary="Delete one experience.",
+    responses=declared({404: "No experience with this id."}),
+)
 def delete_experience(
     experience_id: Annotated[int, Path(ge=0, le=SQLITE_INT_MAX)], store: Store
 ) -> DeleteResponse:
@@ -82,7 +99,12 @@ def delete_experience(
     return DeleteResponse(deleted=1)
 
 
-@router.delete("", response_model=DeleteResponse, summary="Delete every experience of an episode.")
+@router.delete(
+    "",
+    response_model=DeleteResponse,
+    summary="Delete every experience of an episode.",
+    responses=declared({404: "No experience of this episode is stored."}),
+)
 def delete_episode(
     store: Store, episode_id: Annotated[str, Query(min_length=1, description="The episode to delete")]
 ) -> DeleteResponse:

@@ -18,13 +18,20 @@ from schemas.jobs import (
     JobCreate,
     JobState,
 )
+from services.common.errors import declared
 from services.common.routing import api_router
 from services.memory.api.deps import Jobs
 
 router = api_router(prefix="/v1/jobs", tags=["jobs"])
 
 
-@router.post("", status_code=201, response_model=Job, summary="Queue an adaptation job.")
+@router.post(
+    "",
+    status_code=201,
+    response_model=Job,
+    summary="Queue an adaptation job.",
+    responses=declared({409: "`exclusive` and another job is queued or running."}),
+)
 def create_job(request: JobCreate, jobs: Jobs) -> Job:
     return jobs.create(request)
 
@@ -48,7 +55,12 @@ def claim_job(request: ClaimRequest, jobs: Jobs) -> ClaimResponse:
     return ClaimResponse(job=jobs.claim(request.worker_id, request.lease_s))
 
 
-@router.get("/{job_id}", response_model=Job, summary="One job: state, progress, metrics, result.")
+@router.get(
+    "/{job_id}",
+    response_model=Job,
+    summary="One job: state, progress, metrics, result.",
+    responses=declared({404: "No job with this id."}),
+)
 def get_job(job_id: str, jobs: Jobs) -> Job:
     return jobs.get(job_id)
 
@@ -58,21 +70,37 @@ def get_job(job_id: str, jobs: Jobs) -> Job:
     response_model=HeartbeatResponse,
     summary="Renew the lease and report progress; `stop: true` when the job was cancelled; "
     "409 when this worker no longer holds the lease.",
+    responses=declared({404: "No job with this id.", 409: "This worker no longer holds the lease."}),
 )
 def heartbeat(job_id: str, request: HeartbeatRequest, jobs: Jobs) -> HeartbeatResponse:
     return jobs.heartbeat(job_id, request)
 
 
-@router.post("/{job_id}/complete", response_model=Job, summary="Mark the job succeeded with its result.")
+@router.post(
+    "/{job_id}/complete",
+    response_model=Job,
+    summary="Mark the job succeeded with its result.",
+    responses=declared({404: "No job with this id.", 409: "This worker no longer holds the lease."}),
+)
 def complete_job(job_id: str, request: CompleteRequest, jobs: Jobs) -> Job:
     return jobs.complete(job_id, request)
 
 
-@router.post("/{job_id}/fail", response_model=Job, summary="Mark the job failed (or re-queue it with retry).")
+@router.post(
+    "/{job_id}/fail",
+    response_model=Job,
+    summary="Mark the job failed (or re-queue it with retry).",
+    responses=declared({404: "No job with this id.", 409: "This worker no longer holds the lease."}),
+)
 def fail_job(job_id: str, request: FailRequest, jobs: Jobs) -> Job:
     return jobs.fail(job_id, request)
 
 
-@router.post("/{job_id}/cancel", response_model=Job, summary="Cancel a queued or running job.")
+@router.post(
+    "/{job_id}/cancel",
+    response_model=Job,
+    summary="Cancel a queued or running job.",
+    responses=declared({404: "No job with this id.", 409: "The job has already finished."}),
+)
 def cancel_job(job_id: str, jobs: Jobs) -> Job:
     return jobs.cancel(job_id)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi.responses import Response
 
 from schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
+from services.common.errors import declared
 from services.common.routing import api_router, model_response
 from services.memory.api.deps import Store
 from services.memory.retrieval import build_batches, retrieve
@@ -25,6 +26,7 @@ def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
     "/batches",
     response_model=BatchResponse,
     summary="For each anchor: anchor + sample(R_s, n_success) + sample(R_f, n_failure), with full records.",
+    responses=declared({404: "An anchor id names no stored experience."}),
 )
 def batches(request: BatchRequest, store: Store) -> Response:
     return model_response(build_batches(store, request))
