@@ -29,6 +29,11 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         (401, "Missing or wrong bearer token."),
         (413, "Request body over the configured size limit."),
         (422, "Invalid input; `detail` and `errors` name each offending field."),
+        (
+            503,
+            "Not ready yet (still loading) or a dependency is down; nothing was stored, retry after "
+            "Retry-After.",
+        ),
     )
 }
 

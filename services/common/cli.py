@@ -26,7 +26,7 @@ def _print_api(_: argparse.Namespace) -> int:
 
 def api_markdown() -> str:
     """Per service: method, path, what it does, the status codes it answers (from its OpenAPI document;
-    401, 413 and 422 apply to every route and are listed once)."""
+    401, 413, 422 and 503 apply to every route and are listed once)."""
     import tempfile
     from pathlib import Path
 
@@ -37,7 +37,7 @@ def api_markdown() -> str:
     from services.trainer.config import TrainerSettings
     from services.trainer.main import create_app as trainer_app
 
-    common = {"401", "413", "422"}
+    common = {"401", "413", "422", "503"}
     sections = []
     with tempfile.TemporaryDirectory() as directory:  # the apps are built, never started
         data = Path(directory)

@@ -84,5 +84,6 @@ def install_error_handlers(app: FastAPI) -> None:
 
 def declared(codes: dict[int, str]) -> dict[int | str, dict[str, Any]]:
     """`responses=` for a route: each error status it can answer, with the shared error body, so that the
-    OpenAPI document says what the route does (401, 413 and 422 are declared for every route by the app)."""
+    OpenAPI document says what the route does (401, 413, 422 and 503 are declared for every route by the
+    app)."""
     return {code: {"model": ErrorResponse, "description": description} for code, description in codes.items()}

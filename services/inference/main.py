@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator, Callable, Mapping
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -97,7 +97,6 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)
     await adapter_manager.restore()
     await engine.warm_up(settings.image_size)
-    _register_gauges(app, service)
     app.state.service = service
     task = asyncio.create_task(_background(app, service), name="inference-background")
     try:
@@ -111,31 +110,42 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await client.aclose()
 
 
-def _register_gauges(app: FastAPI, service: InferenceService) -> None:
+def _register_gauges(app: FastAPI) -> None:
+    """With the app, not in the lifespan (a second start of the same app would register them twice);
+    they read 0 while no service is loaded."""
     registry = app.state.metrics.registry
-    for name, text, read in (
+
+    def reader(read: Callable[[InferenceService], float]) -> Callable[[], float]:
+        def value() -> float:
+            service: InferenceService | None = getattr(app.state, "service", None)
+            return float(read(service)) if service is not None else 0.0
+
+        return value
+
+    gauges: tuple[tuple[str, str, Callable[[InferenceService], float]], ...] = (
         (
             "expres_inference_episode_cache_bytes",
             "Bytes held by the episode embedding cache.",
-            lambda: service.episodes.nbytes,
+            lambda s: s.episodes.nbytes,
         ),
         (
             "expres_inference_episodes_cached",
             "Running episodes with cached embeddings.",
-            lambda: len(service.episodes),
+            lambda s: len(s.episodes),
         ),
         (
             "expres_inference_batches",
             "Forward passes run by the batcher.",
-            lambda: service.engine.batcher.batches_run,
+            lambda s: s.engine.batcher.batches_run,
         ),
         (
             "expres_inference_batched_requests",
             "Requests served by the batcher.",
-            lambda: service.engine.batcher.items_run,
+            lambda s: s.engine.batcher.items_run,
         ),
-    ):
-        Gauge(name, text, registry=registry).set_function(read)
+    )
+    for name, text, read in gauges:
+        Gauge(name, text, registry=registry).set_function(reader(read))
 
 
 def _readiness(app: FastAPI) -> Mapping[str, str]:
@@ -171,4 +181,5 @@ def create_app(
     )
     app.state.policy = policy
     app.state.memory_client = memory_client
+    _register_gauges(app)
     return app
