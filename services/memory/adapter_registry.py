@@ -25,6 +25,7 @@ from sqlalchemy import Connection, Engine, delete, insert, select, update
 
 from schemas.jobs import (
     ADAPTER_FILE_NAME_PATTERN,
+    ALLOWED_ADAPTER_FILES,
     REQUIRED_ADAPTER_FILES,
     ActiveAdapter,
     Adapter,
@@ -54,6 +55,10 @@ def validate_adapter_files(files: Mapping[str, bytes]) -> None:
     for name in files:
         if not _FILE_NAME.match(name):
             raise InvalidInputError(f"files.{name}", "file names are plain names (letters, digits, . _ -)")
+        if name not in ALLOWED_ADAPTER_FILES:
+            raise InvalidInputError(
+                f"files.{name}", f"not an adapter file: an adapter holds only {list(ALLOWED_ADAPTER_FILES)}"
+            )
     for required in REQUIRED_ADAPTER_FILES:
         if required not in files:
             raise InvalidInputError(
@@ -66,6 +71,17 @@ def validate_adapter_files(files: Mapping[str, bytes]) -> None:
     if not isinstance(config, dict):
         raise InvalidInputError("files.adapter_config.json", "expected a JSON object")
     _check_safetensors(files["adapter_model.safetensors"])
+    if "expres_adapter.json" in files:
+        try:
+            if not isinstance(json.loads(files["expres_adapter.json"]), dict):
+                raise ValueError("not an object")
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise InvalidInputError("files.expres_adapter.json", f"expected a JSON object ({exc})") from exc
+    if "README.md" in files:
+        try:
+            files["README.md"].decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise InvalidInputError("files.README.md", "expected UTF-8 text") from exc
 
 
 def _check_safetensors(content: bytes) -> None:
