@@ -18,8 +18,10 @@ from services.inference.trigger import AdaptationTrigger
 def test_batcher_groups_concurrent_items_and_runs_controls_between_batches():
     seen: list[list[int]] = []
     gate = threading.Event()
+    running = threading.Event()
 
     def run(items):
+        running.set()
         gate.wait(5)
         seen.append(list(items))
         return [item * 10 for item in items]
@@ -28,7 +30,7 @@ def test_batcher_groups_concurrent_items_and_runs_controls_between_batches():
     batcher.start()
     try:
         first = batcher.submit(0)  # runs alone and blocks on the gate while the others queue up
-        time.sleep(0.05)
+        assert running.wait(5)  # item 0's batch has started: the next items cannot join it
         tickets = [batcher.expect() for _ in range(4)]
         futures = [batcher.submit(i, tickets[i - 1]) for i in (1, 2, 3)]
         control = batcher.call_future(lambda: list(map(len, seen)))
