@@ -87,3 +87,7 @@ def declared(codes: dict[int, str]) -> dict[int | str, dict[str, Any]]:
     OpenAPI document says what the route does (401, 413, 422 and 503 are declared for every route by the
     app)."""
     return {code: {"model": ErrorResponse, "description": description} for code, description in codes.items()}
+
+
+# What every write that reaches the disk can answer (services.common.exceptions.StorageFullError).
+STORAGE_FULL: dict[int, str] = {507: "The data directory is full: nothing was stored."}

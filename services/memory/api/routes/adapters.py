@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
 from services.common.encoding import decode_base64
-from services.common.errors import declared
+from services.common.errors import STORAGE_FULL, declared
 from services.common.exceptions import InvalidInputError
 from services.common.routing import api_router
 from services.memory.api.deps import Adapters
@@ -28,7 +28,7 @@ router = api_router(prefix="/v1/adapters", tags=["adapters"])
     responses=declared(
         {
             409: "An adapter with this id already exists.",
-            507: "The data directory is full: nothing was stored.",
+            **STORAGE_FULL,
         }
     ),
 )
@@ -48,7 +48,7 @@ def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
         {
             400: "The body is not valid multipart/form-data.",
             409: "An adapter with this id already exists.",
-            507: "The data directory is full: nothing was stored.",
+            **STORAGE_FULL,
         }
     ),
 )

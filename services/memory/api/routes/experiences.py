@@ -19,7 +19,7 @@ from schemas.memory import (
     Placement,
     Source,
 )
-from services.common.errors import declared
+from services.common.errors import STORAGE_FULL, declared
 from services.common.routing import api_router
 from services.memory.api.deps import Store
 
@@ -34,7 +34,7 @@ router = api_router(prefix="/v1/experiences", tags=["experiences"])
     responses=declared(
         {
             409: "An episode marked new is already stored.",
-            507: "The data directory is full: nothing was stored.",
+            **STORAGE_FULL,
         }
     ),
 )
