@@ -56,7 +56,7 @@ class Experiment:
         c, counts = self.config, self.config.counts
         tasks = len(c.tasks)
         if c.online_cycles:
-            rounds = (c.online_cycles + 1) * tasks * counts.attempts_per_task
+            rounds = (c.online_cycles + 1) * tasks * (counts.attempts_per_task + counts.eval_in_distribution)
             per_method = counts.target_demos + rounds + c.online_cycles
             return tasks * counts.source_demos_per_task + c.seeds * len(c.adapted_models) * per_method
         per_seed = (
@@ -143,11 +143,55 @@ class Experiment:
                     plan.target_demo(task_index, episode),
                 )
             for cycle in range(self.config.online_cycles + 1):
+                self._online_evaluate(seed, plan, prefix, cycle)
                 self._online_round(seed, plan, prefix, cycle)
                 if cycle < self.config.online_cycles:
                     self._online_adapt(seed, method, prefix, cycle)
             self.inference.deactivate_adapter()
             self._cleanup_prefix(f"{prefix}/")
+
+    def _online_evaluate(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
+        """The serving policy of round `cycle` on the same target layouts every round (the single-shot
+        evaluation's in-distribution layouts), stored nowhere: the curve then compares policies, not
+        the luck of each round's layouts."""
+        serving = self._online_serving(prefix, cycle)
+        if serving is None:
+            self.inference.deactivate_adapter()
+        else:
+            self.inference.activate_adapter(serving)
+        for episode in range(self.config.counts.eval_in_distribution):
+            for task_index, task in enumerate(self.config.tasks):
+                key = f"{prefix}/c{cycle}/eval/{task}/{episode}"
+                if key in self.ledger:
+                    self.progress(f"skip {key}")
+                    continue
+                env_seed = plan.evaluation("in_distribution", task_index, episode)
+                record = rollout(
+                    self.inference,
+                    self.pool,
+                    task,
+                    TARGET_DOMAIN,
+                    env_seed,
+                    self.episode_id(key),
+                    self.config.replan_every,
+                    store=False,
+                )
+                if {a for a in record.adapter_ids} != {serving}:
+                    raise ExperimentError(f"{key}: expected every chunk from adapter {serving}")
+                self.ledger.finish(
+                    key,
+                    {
+                        "seed": seed,
+                        "online": prefix,
+                        "cycle": cycle,
+                        "task": task,
+                        "env_seed": env_seed,
+                        "episode": episode,
+                        "success": record.success,
+                        "adapter_id": serving,
+                    },
+                )
+                self.progress(f"online eval {task}: {'success' if record.success else 'failure'}")
 
     def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
         per_task = self.config.counts.attempts_per_task

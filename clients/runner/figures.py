@@ -208,15 +208,19 @@ def sweep_plot(results: Mapping[str, Any], path: Path) -> Path | None:
 
 
 def online_curves(results: Mapping[str, Any], path: Path) -> Path | None:
-    """The paper's learning-curve figure for the online loop: success per round, methods side by side."""
+    """The paper's learning-curve figure for the online loop: success per round, methods side by side
+    (on the fixed evaluation layouts when they were measured, else the rounds' own attempts)."""
     methods = stats.online_methods(results)
     if not methods:
         return None
+    of = "online_evaluations" if results.get("online_evaluations") else "online_attempts"
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.2))
+    rounds: set[int] = set()
     for method in methods:
-        curve = stats.online_curve(results, method)
+        curve = stats.online_curve(results, method, of)
         x = np.array([cycle for cycle, _, _ in curve])
+        rounds |= set(x.tolist())
         mean = np.array([m.mean if m.mean is not None else np.nan for _, m, _ in curve])
         se = np.array([m.se if m.se is not None else 0.0 for _, m, _ in curve])
         (line,) = ax.plot(
@@ -224,14 +228,15 @@ def online_curves(results: Mapping[str, Any], path: Path) -> Path | None:
         )
         if np.any(se > 0):
             ax.fill_between(x, 100 * (mean - se), 100 * (mean + se), color=line.get_color(), alpha=0.15)
-    ax.set_xticks(sorted({cycle for m in methods for cycle, _, _ in stats.online_curve(results, m)}))
+    ax.set_xticks(sorted(rounds))
+    measured = "fixed evaluation layouts" if of == "online_evaluations" else "the round's own attempts"
     return _save_curve(
         plt,
         fig,
         ax,
         path,
-        "Round of attempts in target (0: base; k: after k adaptation cycles)",
-        "Success rate of the round (%)",
+        "Adaptation cycles (0: base policy)",
+        f"Success in target, {measured} (%)",
         "Online loop: the robot's own outcomes drive each adaptation",
     )
 

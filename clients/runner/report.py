@@ -205,6 +205,13 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
             f"{counts.get('attempts_per_task', '?')} attempts per task in target (one more round measures the "
             f"last adapter); an adaptation runs when the service's trigger rule holds, on {data}, "
             "and serves the next round when the gate passes."
+            + (
+                " Before each round the serving policy also runs "
+                f"{counts.get('eval_in_distribution', '?')} episodes per task on the same target layouts "
+                "every round (the evaluation plan's in-distribution layouts), stored nowhere."
+                if results.get("online_evaluations")
+                else ""
+            )
         )
     preset = config.get("adaptation_preset", "paper (before presets existed)")
     plan = config.get("seed_plan", "evaluation")
@@ -227,23 +234,30 @@ def _duration(seconds: Any) -> str:
 
 
 def online_table(results: Mapping[str, Any]) -> list[str]:
-    """The online loop: the robot's success in each round of attempts, and what each adaptation did."""
+    """The online loop: per round, the serving policy on the fixed evaluation layouts (when measured)
+    and the robot's own attempts; then what each adaptation did."""
     methods = stats.online_methods(results)
     if not methods:
         return []
-    curves = {m: stats.online_curve(results, m) for m in methods}
+    lines: list[str] = []
+    tables = [("online_attempts", "Round's own attempts in target")]
+    if results.get("online_evaluations"):
+        tables.insert(0, ("online_evaluations", "Fixed evaluation layouts in target"))
+    for of, title in tables:
+        lines += [f"**{title}**", ""]
+        curves = {m: stats.online_curve(results, m, of) for m in methods}
+        rounds = sorted({cycle for curve in curves.values() for cycle, _, _ in curve})
+        rows = []
+        for cycle in rounds:
+            cells = [f"{cycle}" + (" (base)" if cycle == 0 else f" (after {cycle} cycle(s))")]
+            for method in methods:
+                point = next(((m, c) for k, m, c in curves[method] if k == cycle), None)
+                cells.append("—" if point is None else f"{point[0].percent()} ({point[1].fraction()})")
+            rows.append(cells)
+        lines += _table(["Round", *(label(m) for m in methods)], rows)
+        if lines and lines[-1] != "":
+            lines.append("")
     adaptations = results.get("online_adaptations", [])
-    rounds = sorted({cycle for curve in curves.values() for cycle, _, _ in curve})
-    rows = []
-    for cycle in rounds:
-        cells = [f"{cycle}" + (" (base)" if cycle == 0 else f" (after {cycle} cycle(s))")]
-        for method in methods:
-            point = next(((m, c) for k, m, c in curves[method] if k == cycle), None)
-            cells.append("—" if point is None else f"{point[0].percent()} ({point[1].fraction()})")
-        rows.append(cells)
-    lines = _table(["Round of attempts in target", *(label(m) for m in methods)], rows)
-    if lines and lines[-1] != "":
-        lines.append("")
     for method in methods:
         mine = [a for a in adaptations if a.get("model") == method]
         fired = sum(bool(a.get("fired")) for a in mine)

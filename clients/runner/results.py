@@ -45,13 +45,15 @@ def build_results(
     ledger: Ledger, config: ExperimentConfig, run_id: str, command: str, notes: list[str]
 ) -> dict[str, Any]:
     rollouts, adaptations, retrieval, memory, demos, attempts, invocations = [], [], [], [], [], [], []
-    online_attempts, online_adaptations = [], []
+    online_attempts, online_adaptations, online_evaluations = [], [], []
     videos: list[str] = []
     for key, data in ledger.items():
         kind = key.split("/")[1] if "/" in key else key
         if kind == "online":
             if "/attempt/" in key:
                 online_attempts.append(data)
+            elif "/eval/" in key:
+                online_evaluations.append(data)
             elif key.endswith("/adapt"):
                 online_adaptations.append(data)
         elif kind == "eval":
@@ -89,6 +91,7 @@ def build_results(
         "attempts": attempts,
         "online_attempts": online_attempts,
         "online_adaptations": online_adaptations,
+        "online_evaluations": online_evaluations,
         "videos": videos,
         "notes": list(dict.fromkeys(recorded_notes + notes)),
     }

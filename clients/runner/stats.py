@@ -170,9 +170,12 @@ def online_methods(results: Mapping[str, Any]) -> list[str]:
     return list(dict.fromkeys(a["online"].rsplit("/", 1)[-1] for a in results.get("online_attempts", [])))
 
 
-def online_curve(results: Mapping[str, Any], method: str) -> list[tuple[int, MeanSE, Count]]:
-    """Per round of the online loop: success of the robot's attempts, mean ± SE over seeds and summed."""
-    attempts = [a for a in results.get("online_attempts", []) if a["online"].endswith(f"/{method}")]
+def online_curve(
+    results: Mapping[str, Any], method: str, of: str = "online_attempts"
+) -> list[tuple[int, MeanSE, Count]]:
+    """Per round of the online loop: success of the robot's attempts (`online_attempts`) or of the
+    serving policy on the fixed evaluation layouts (`online_evaluations`), mean ± SE over seeds and summed."""
+    attempts = [a for a in results.get(of, []) if a["online"].endswith(f"/{method}")]
     seeds = sorted({a["seed"] for a in attempts})
     curve = []
     for cycle in sorted({a["cycle"] for a in attempts}):

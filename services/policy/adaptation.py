@@ -69,6 +69,12 @@ class AdaptationConfig:
     threshold: float = 1.0  # THCL beta
     temperature: float = 0.1  # THCL tau
     thcl_normalize: bool = False  # THCL on unit-length h (services.policy.thcl); the paper: raw h
+    # How L_BC weighs a batch's replayed successes. None (the paper's batch): one mean over every success
+    # row, so with n_replay 5 the anchor and its retrieved successes, the site's data, carry 4/9 of the
+    # cloning gradient and the job trains the site ~2x more weakly than naive fine-tuning does at the same
+    # step count. A number w: L_BC = mean over anchor + retrieved successes + w * mean over the replayed
+    # ones, i.e. replay becomes a rehearsal term beside the site's loss instead of diluting it.
+    replay_weight: float | None = None
     lora_rank: int = 32
     lora_alpha: int = 16  # OpenVLA's fine-tuning recipe: alpha = min(rank, 16)
     lora_dropout: float = 0.0
@@ -94,6 +100,8 @@ class AdaptationConfig:
         for name in ("weight_decay", "contrastive_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.replay_weight is not None and not 0 <= self.replay_weight <= 100:
+            raise ValueError(f"replay_weight must be in [0, 100] or null, got {self.replay_weight!r}")
         if not self.target_modules:
             raise ValueError("target_modules must name at least one module (e.g. q_proj, v_proj)")
         THCLConfig(self.margin, self.threshold, self.temperature)  # validates alpha and tau
@@ -296,13 +304,13 @@ def _group_losses(
 ) -> list[torch.Tensor]:
     """One loss per batch of the group (L_BC over its successes + lambda * L_THCL), from one forward."""
     retrieved = config.uses_retrieved_records
-    layouts = []  # per batch: (successes, failures, replayed) as used
+    layouts = []  # per batch: (first row, successes, failures, replayed) as used
     records: list[TrainingRecord] = []
     for batch in group:
         successes = list(batch.successes) if retrieved else []
         failures = list(batch.failures) if retrieved else []
         replayed = list(batch.replayed) if retrieved else []
-        layouts.append((len(records), len(successes), len(failures)))
+        layouts.append((len(records), len(successes), len(failures), len(replayed)))
         records += [batch.anchor, *successes, *failures, *replayed]
     ends = [start for start, *_ in layouts[1:]] + [len(records)]
     device_type = policy.device.type
@@ -318,9 +326,14 @@ def _group_losses(
         )
     weight = config.effective_contrastive_weight
     losses = []
-    for batch, (start, n_pos, n_neg), end in zip(group, layouts, ends, strict=True):
-        rows = [i for i in range(start, end) if records[i].success]
-        bc = per_row[rows].mean() if rows else torch.zeros((), device=h.device)
+    for batch, (start, n_pos, n_neg, n_replay), end in zip(group, layouts, ends, strict=True):
+        if config.replay_weight is None or not n_replay:
+            bc = _mean_of(per_row, [i for i in range(start, end) if records[i].success])
+        else:
+            replay_start = end - n_replay
+            site = _mean_of(per_row, [i for i in range(start, replay_start) if records[i].success])
+            replay = _mean_of(per_row, list(range(replay_start, end)))  # replayed rows are successes
+            bc = site + config.replay_weight * replay
         loss = bc
         branch = "none"
         if weight > 0 and batch.anchor.success and n_pos and n_neg:
@@ -334,6 +347,10 @@ def _group_losses(
         log["branch"].append(branch)
         losses.append(loss)
     return losses
+
+
+def _mean_of(values: torch.Tensor, rows: list[int]) -> torch.Tensor:
+    return values[rows].mean() if rows else torch.zeros((), device=values.device)
 
 
 def _forward_records(

@@ -5,7 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.adaptation import AdaptationCancelled, AdaptationConfig, adapt, score_bc
+from services.policy.adaptation import (
+    AdaptationCancelled,
+    AdaptationConfig,
+    adapt,
+    score_bc,
+    score_bc_per_record,
+)
 from services.policy.embedded import EmbeddedPolicy
 from services.policy.records import TrainingBatch, TrainingRecord
 
@@ -170,3 +176,25 @@ def test_a_batch_without_any_success_trains_nothing_and_does_not_crash(
         tiny_policy, batches, AdaptationConfig(epochs=1, bf16_autocast=False), output_dir=tmp_path / "a"
     ).metrics
     assert "none" in m["branches"]  # the failures-only batch took no contrastive branch
+
+
+def test_replay_weight_makes_replay_a_term_beside_the_sites_loss(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    """None: one mean over every success row (replay dilutes the site's data); w: the site's rows (anchor
+    and retrieved successes) averaged on their own, plus w times the replayed rows' mean."""
+    rng = np.random.default_rng(3)
+    site = [random_record(tiny_policy, rng, True) for _ in range(2)]
+    replayed = [random_record(tiny_policy, rng, True) for _ in range(3)]
+    batch = TrainingBatch(anchor=site[0], successes=[site[1]], replayed=replayed)
+    per_record = score_bc_per_record(tiny_policy, [*site, *replayed])  # the base trunk: LoRA starts at 0
+    first_bc = {}
+    for weight in (None, 0.5):
+        config = AdaptationConfig(
+            method="no_contrastive", steps=1, grad_accumulation=1, bf16_autocast=False, replay_weight=weight
+        )
+        first_bc[weight] = adapt(tiny_policy, [batch], config, output_dir=tmp_path / str(weight)).metrics[
+            "bc_loss"
+        ][0]
+    assert first_bc[None] == pytest.approx(per_record.mean(), rel=1e-4)
+    assert first_bc[0.5] == pytest.approx(per_record[:2].mean() + 0.5 * per_record[2:].mean(), rel=1e-4)
+    with pytest.raises(ValueError, match="replay_weight"):
+        AdaptationConfig(replay_weight=-1.0)
