@@ -308,8 +308,25 @@ def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
     assert sorted(memory.episodes) == sorted(f"t-source.{t}.0" for t in ("stack_bowls", "knock_over_can"))
     results = build_results(experiment.ledger, experiment.config, "t", "expres experiment --online", [])
     assert len(results["online_attempts"]) == 12 and len(results["online_adaptations"]) == 4
+    # Before every round, the serving policy on the same fixed layouts (stored nowhere), under its adapter
+    evaluations = results["online_evaluations"]
+    per_round = COUNTS.eval_in_distribution * 2
+    assert len(evaluations) == 2 * 3 * per_round
+    layouts = [
+        sorted(e["env_seed"] for e in evaluations if e["online"].endswith("/full") and e["cycle"] == c)
+        for c in range(3)
+    ]
+    assert layouts[0] == layouts[1] == layouts[2] and len(set(layouts[0])) == per_round
+    assert [e["adapter_id"] for e in evaluations if e["online"].endswith("/full")][::per_round] == [
+        None,
+        "adapter-3",
+        "adapter-4",
+    ]
+    unstored = [r for r in calls["rollouts"] if not r["store"]]
+    assert len(unstored) == len(evaluations)
     table = "\n".join(online_table(results))
     assert "0 (base)" in table and "2 (after 2 cycle(s))" in table
+    assert "Fixed evaluation layouts in target" in table and "Round's own attempts in target" in table
     assert "gate passed 1 of 2" in table and "gate passed 2 of 2" in table
     from clients.runner.figures import online_curves
 
