@@ -71,8 +71,8 @@ def register(tree: Any) -> None:
         "--online-anchors",
         choices=("site", "cycle"),
         default=None,
-        help="what an online adaptation trains on: every episode of the site so far (site, default) or "
-        "the last round's only (cycle)",
+        help="what an online adaptation trains on: the last round's episodes (cycle, the paper's, default) "
+        "or every episode of the site so far (site)",
     )
     scale.add_argument(
         "--demo-frame-every",

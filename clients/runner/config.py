@@ -114,10 +114,11 @@ class ExperimentConfig:
     # > 0: the online loop (paper 4.5) instead of one-shot adaptation: this many adaptation cycles, each
     # after a round of `attempts_per_task` attempts per task (one more round measures the last adapter).
     online_cycles: int = 0
-    # What an online adaptation trains on: `site`, every episode stored at the site so far (the 12
-    # demonstrations and every round's attempts: the memory that grows); `cycle`, only the last round's
-    # episodes, the earlier ones reaching it through retrieval and replay alone.
-    online_anchors: OnlineAnchors = "site"
+    # What an online adaptation trains on: `cycle` (the paper's Algorithm 1), only the last round's
+    # episodes, the earlier ones reaching it through retrieval and replay alone; `site`, every episode
+    # stored at the site so far (the 12 demonstrations and every round's attempts). On validation seeds
+    # `site` ended lower (docs/adaptation.md, "The online loop"), so `cycle` is the default.
+    online_anchors: OnlineAnchors = "cycle"
     seed_plan: SeedPlanName = "evaluation"  # `validation`: disjoint layouts for tuning
 
     def __post_init__(self) -> None:

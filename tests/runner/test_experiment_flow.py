@@ -272,7 +272,7 @@ def test_source_memory_ends_its_own_cycle(tmp_path: Path, fakes: dict[str, Any])
     assert fakes["memory"].cycle == 1
 
 
-def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
+def test_online_loop_on_the_site_adapts_on_each_round_and_serves_the_new_adapter(
     tmp_path: Path, fakes: dict[str, Any]
 ) -> None:
     from clients.runner.report import online_table
@@ -280,7 +280,7 @@ def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
 
     inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
     inference.refuse = {"job-2"}  # naive's second adaptation is refused by the gate
-    experiment = _experiment(tmp_path, fakes, online_cycles=2)
+    experiment = _experiment(tmp_path, fakes, online_cycles=2, online_anchors="site")
     seen: list[str] = []
     experiment.progress = seen.append
     experiment.run()
@@ -335,8 +335,9 @@ def test_online_loop_adapts_on_each_round_and_serves_the_new_adapter(
 
 
 def test_online_loop_on_the_rounds_data_alone(tmp_path: Path, fakes: dict[str, Any]) -> None:
-    """`online_anchors` cycle: no episode list, the job takes the current cycle (the last round)."""
-    experiment = _experiment(tmp_path, fakes, online_cycles=2, online_anchors="cycle")
+    """`online_anchors` cycle (the default): no episode list, the job takes the current cycle (the last
+    round)."""
+    experiment = _experiment(tmp_path, fakes, online_cycles=2)
     experiment.run()
     jobs = fakes["inference"].jobs
     assert len(jobs) == 4 and all(job.get("episode_ids") is None for job in jobs)
