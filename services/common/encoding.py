@@ -1,4 +1,5 @@
-"""Base64 payloads in request bodies (camera frames, adapter files) -> bytes, or a 422 naming the field.
+"""Text from a request turned into values: base64 payloads (camera frames, adapter files) -> bytes, and
+decimal counters (cursors, lengths) -> ints, or a 422 naming the field.
 
 pybase64 (SIMD) instead of the standard library: a 224x224 raw frame (200 kB of base64) decoded in
 0.02 ms against 4.6 ms with `base64.b64decode` on this machine, a quarter of a /v1/act round trip.
@@ -21,3 +22,9 @@ def decode_base64(data: str, field: str, pad: bool = False) -> bytes:
         return pybase64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as exc:
         raise InvalidInputError(field, f"not valid base64 ({exc})") from exc
+
+
+def decimal(text: str) -> int | None:
+    """The value of a plain ASCII decimal (`"42"`), else None. `str.isdigit` alone is not enough: it is
+    true for "²" or Arabic-Indic digits, which `int` then refuses or reads as another number."""
+    return int(text) if text.isascii() and text.isdigit() else None

@@ -17,6 +17,7 @@ from typing import Any
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from services.common.encoding import decimal
 from services.common.logs import current_request_id, reset_request_id, set_request_id
 from services.common.metrics import HttpMetrics
 
@@ -115,7 +116,8 @@ class BodySizeLimitMiddleware:
             return
         limit = self.limit_for(scope.get("path", ""))
         declared = _header(scope, b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > limit:
+        length = None if declared is None else decimal(declared)
+        if length is not None and length > limit:
             await _send_json(send, 413, _too_large(limit))
             return
         received = 0

@@ -17,7 +17,7 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
-from schemas.common import Page
+from schemas.common import SQLITE_INT_MAX, Page
 from schemas.jobs import (
     FINISHED_JOB_STATES,
     AdaptationSpec,
@@ -30,6 +30,7 @@ from schemas.jobs import (
     JobProgress,
     JobState,
 )
+from services.common.encoding import decimal
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from services.memory.db import jobs
 
@@ -149,9 +150,10 @@ class JobQueue:
         """Newest first; `cursor` is the next_cursor of the previous page."""
         offset = 0
         if cursor is not None:
-            if not cursor.isdigit():
+            position = decimal(cursor)
+            if position is None or position > SQLITE_INT_MAX:  # SQLite's OFFSET is a 64-bit integer
                 raise InvalidInputError("cursor", "expected the next_cursor of a previous page")
-            offset = int(cursor)
+            offset = position
         with self._lock, self.engine.begin() as connection:
             self._requeue_expired(connection, self.clock())
             query = select(jobs)

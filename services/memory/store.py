@@ -29,6 +29,7 @@ from schemas.memory import (
     Placement,
     StatsResponse,
 )
+from services.common.encoding import decimal
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from services.common.rwlock import ReadWriteLock
 from services.memory.config import MemorySettings
@@ -443,9 +444,10 @@ class ExperienceStore:
             ]
         after = 0
         if cursor is not None:
-            if not cursor.isdigit() or int(cursor) > SQLITE_INT_MAX:
+            position = decimal(cursor)
+            if position is None or position > SQLITE_INT_MAX:
                 raise InvalidInputError("cursor", "expected the next_cursor of a previous page")
-            after = int(cursor)
+            after = position
         where = and_(*conditions) if conditions else None
         with self.engine.connect() as connection:
             count_query = select(func.count()).select_from(experiences)

@@ -227,3 +227,13 @@ def test_integers_beyond_storage_are_422_naming_the_field(client, method, path, 
     response = client.request(method.upper(), path, json=body)
     assert response.status_code == 422, response.text
     assert field in response.json()["detail"]
+
+
+@pytest.mark.parametrize("cursor", ["²", "١٢", "-1", "1.5", " 7", str(2**63)])
+def test_a_cursor_that_is_not_a_plain_decimal_is_a_422(client, cursor):
+    # "²".isdigit() is True and int("²") raises (found by the long fuzz run as a 500); 2**63 overflowed
+    # SQLite's OFFSET in the job listing
+    for path in ("/v1/experiences", "/v1/jobs"):
+        answer = client.get(path, params={"cursor": cursor})
+        assert answer.status_code == 422, (path, cursor, answer.text)
+        assert answer.json()["errors"][0]["field"] == "cursor"
