@@ -295,7 +295,11 @@ class InferenceService:
             raise InvalidInputError(
                 field, f"expected {expected} values (the policy's proprio state), got {len(state)}"
             )
-        return np.asarray(state, dtype=np.float32)
+        with np.errstate(over="ignore"):
+            values = np.asarray(state, dtype=np.float32)
+        if not np.all(np.isfinite(values)):  # finite as JSON numbers, beyond float32 (~3.4e38) here
+            raise InvalidInputError(field, "values must fit a 32-bit float (|x| < 3.4e38)")
+        return values
 
     async def _experience(
         self,

@@ -96,6 +96,7 @@ def test_decompression_bomb_is_refused_before_decoding(make_inference):
         ({"instruction": "   "}, "instruction"),
         ({"image": None}, "image"),
         ({"state": [0.0] * (STATE_DIM + 1)}, "state"),
+        ({"state": [1e39] * STATE_DIM}, "state"),  # finite JSON, infinite as float32 (the long fuzz run)
         ({"episode_id": "ep-1"}, "step_index"),
         ({"episode_id": "bad/id", "step_index": 0}, "episode_id"),
         ({"step_index": -1}, "step_index"),
