@@ -15,6 +15,7 @@ from starlette.concurrency import run_in_threadpool
 from schemas.memory import BufferName
 from services.common.app import create_service_app
 from services.common.errors import error_response
+from services.common.exceptions import StorageFullError
 from services.memory.adapter_registry import AdapterRegistry
 from services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
 from services.memory.config import MemorySettings
@@ -67,7 +68,8 @@ async def _on_storage_error(_: Request, exc: Exception) -> JSONResponse:
     text = str(exc).lower()
     full = (isinstance(exc, OSError) and exc.errno == errno.ENOSPC) or "disk is full" in text
     if full:
-        return error_response(507, "the memory service's data directory is full: nothing was stored")
+        refused = StorageFullError("the memory service's data directory is full: nothing was stored")
+        return error_response(refused.status_code, refused.detail)
     if isinstance(exc, OperationalError):
         return error_response(503, "the database is busy: nothing was stored", headers={"Retry-After": "1"})
     raise exc
