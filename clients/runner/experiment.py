@@ -28,6 +28,7 @@ from clients.runner.ledger import Ledger
 from clients.runner.retrieval_quality import buffer_contents, measure
 from clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
 from clients.runner.seeds import SeedPlan, demo_assignment
+from clients.runtime import EpisodeRecord
 
 Progress = Callable[[str], None]  # called once per unit, done or skipped, with a short description
 
@@ -154,11 +155,7 @@ class Experiment:
         """The serving policy of round `cycle` on the same target layouts every round (the single-shot
         evaluation's in-distribution layouts), stored nowhere: the curve then compares policies, not
         the luck of each round's layouts."""
-        serving = self._online_serving(prefix, cycle)
-        if serving is None:
-            self.inference.deactivate_adapter()
-        else:
-            self.inference.activate_adapter(serving)
+        serving = self._serve(self._online_serving(prefix, cycle))
         for episode in range(self.config.counts.eval_in_distribution):
             for task_index, task in enumerate(self.config.tasks):
                 key = f"{prefix}/c{cycle}/eval/{task}/{episode}"
@@ -166,18 +163,7 @@ class Experiment:
                     self.progress(f"skip {key}")
                     continue
                 env_seed = plan.evaluation("in_distribution", task_index, episode)
-                record = rollout(
-                    self.inference,
-                    self.pool,
-                    task,
-                    TARGET_DOMAIN,
-                    env_seed,
-                    self.episode_id(key),
-                    self.config.replan_every,
-                    store=False,
-                )
-                if {a for a in record.adapter_ids} != {serving}:
-                    raise ExperimentError(f"{key}: expected every chunk from adapter {serving}")
+                record = self._unstored_rollout(key, task, TARGET_DOMAIN, env_seed, serving)
                 self.ledger.finish(
                     key,
                     {
@@ -195,11 +181,7 @@ class Experiment:
 
     def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
         per_task = self.config.counts.attempts_per_task
-        serving = self._online_serving(prefix, cycle)
-        if serving is None:
-            self.inference.deactivate_adapter()
-        else:
-            self.inference.activate_adapter(serving)  # a resumed run serves what the round served
+        serving = self._serve(self._online_serving(prefix, cycle))  # a resumed run serves what it served
         for episode in range(per_task):
             for task_index, task in enumerate(self.config.tasks):
                 key = f"{prefix}/c{cycle}/attempt/{task}/{episode}"
@@ -296,6 +278,42 @@ class Experiment:
                         plan.evaluation(split, task_index, episode),
                     )
 
+    def _serve(self, adapter_id: str | None) -> str | None:
+        """Makes `adapter_id` (None: the base policy) serve; returns it."""
+        if adapter_id is None:
+            self.inference.deactivate_adapter()
+        else:
+            self.inference.activate_adapter(adapter_id)
+        return adapter_id
+
+    def _unstored_rollout(
+        self,
+        key: str,
+        task: str,
+        domain: str,
+        env_seed: int,
+        adapter_id: str | None,
+        record_frames: bool = False,
+    ) -> EpisodeRecord:
+        """An episode the memory keeps nothing of, every chunk of it checked to come from `adapter_id`."""
+        record = rollout(
+            self.inference,
+            self.pool,
+            task,
+            domain,
+            env_seed,
+            self.episode_id(key),
+            self.config.replan_every,
+            store=False,
+            record_frames=record_frames,
+        )
+        served = set(record.adapter_ids)
+        if served != {adapter_id}:
+            raise ExperimentError(
+                f"{key}: expected every chunk from adapter {adapter_id}, the service answered with {sorted(map(str, served))}"
+            )
+        return record
+
     def _evaluate_one(
         self,
         key: str,
@@ -312,22 +330,9 @@ class Experiment:
             return
         domain = domain_of(task, split)
         video_path = self._video_path(seed, model, split, task, episode)
-        record = rollout(
-            self.inference,
-            self.pool,
-            task,
-            domain,
-            env_seed,
-            self.episode_id(key),
-            self.config.replan_every,
-            store=False,
-            record_frames=video_path is not None,
+        record = self._unstored_rollout(
+            key, task, domain, env_seed, adapter_id, record_frames=video_path is not None
         )
-        served = {a for a in record.adapter_ids}
-        if served != {adapter_id}:
-            raise ExperimentError(
-                f"{key}: expected every chunk from adapter {adapter_id}, the service answered with {sorted(map(str, served))}"
-            )
         video = None
         if video_path is not None and record.frames:
             video = str(save_video(record.frames, video_path).relative_to(self.run_dir))

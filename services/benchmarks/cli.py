@@ -11,15 +11,10 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from services.common.serve import set_torch_threads
+
 if TYPE_CHECKING:
     from clients.cli import CommandTree
-
-
-def _set_threads(threads: int | None) -> None:
-    import torch
-
-    if threads:
-        torch.set_num_threads(threads)
 
 
 def _bench_memory(args: argparse.Namespace) -> int:
@@ -41,7 +36,7 @@ def _bench_trainer(args: argparse.Namespace) -> int:
 
 
 def _bench_policy(args: argparse.Namespace) -> int:
-    _set_threads(args.threads)
+    set_torch_threads(args.threads)
     from services.benchmarks.policy import format_policy_benchmark, run_policy_benchmark
 
     result = run_policy_benchmark(

@@ -45,3 +45,11 @@ def run_service(
         timeout_graceful_shutdown=10,
     )
     return 0
+
+
+def set_torch_threads(threads: int | None) -> None:
+    """`--threads N` of a command: torch's intra-op threads for this process (None or 0: torch's choice)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)

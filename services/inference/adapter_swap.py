@@ -178,6 +178,7 @@ class AdapterManager:
             await self.engine.unload_adapter(adapter_id)
             loaded.remove(adapter_id)
             logger.info("adapter unloaded", extra={"adapter_id": adapter_id})
+        self._served = [a for a in self._served if a in loaded]  # bounded by max_loaded, not by history
 
     async def _download(self, adapter_id: str, directory: Path) -> None:
         staging = self.directory / f".download-{adapter_id}"

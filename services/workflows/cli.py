@@ -8,15 +8,10 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from services.common.serve import set_torch_threads
+
 if TYPE_CHECKING:
     from clients.cli import CommandTree
-
-
-def _set_threads(threads: int | None) -> None:
-    import torch
-
-    if threads:
-        torch.set_num_threads(threads)
 
 
 class _Bars:
@@ -46,7 +41,7 @@ class _Bars:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    _set_threads(args.threads)
+    set_torch_threads(args.threads)
     from services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
     from services.workflows.pretrain.train import Pretrainer
 
@@ -87,7 +82,7 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    _set_threads(args.threads)
+    set_torch_threads(args.threads)
     from clients.sim.tasks import task_names
     from services.workflows.evaluation import evaluate, format_summary
 

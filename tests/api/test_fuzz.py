@@ -47,23 +47,25 @@ FUZZ = _budget(25, derandomize=True)
 LONG = _budget(int(os.environ.get("EXPRES_FUZZ_EXAMPLES", "1000")), derandomize=False)
 
 
-# Built at import (schemathesis parametrizes from the schema at collection); started by the fixtures.
+# Built at import (schemathesis parametrizes from the schema at collection), without a policy: the
+# schema needs none, and loading one here would charge every collection of the suite for it. The
+# fixtures hand each app its policy and start it.
 _DATA = Path(tempfile.mkdtemp(prefix="expres-fuzz-"))
 MEMORY_APP = memory_app(_DATA / "memory")
 memory = schemathesis.openapi.from_dict(MEMORY_APP.openapi())
-_CHECKPOINT = make_tiny_checkpoint(_DATA / "checkpoint")
 INFERENCE_APP = create_inference_app(
     InferenceSettings(data_dir=_DATA / "inference", adapter_poll_s=3600.0),
-    policy=load_policy(_CHECKPOINT),
     memory_client=asgi_memory_client(MEMORY_APP),
 )
 inference = schemathesis.openapi.from_dict(INFERENCE_APP.openapi())
 # The trainer's HTTP face is its health and status app; its worker polls a memory URL nothing answers.
-TRAINER_APP = create_trainer_app(
-    TrainerSettings(data_dir=_DATA / "trainer", memory_url="http://127.0.0.1:9"),
-    policy=load_policy(_CHECKPOINT),
-)
+TRAINER_APP = create_trainer_app(TrainerSettings(data_dir=_DATA / "trainer", memory_url="http://127.0.0.1:9"))
 trainer = schemathesis.openapi.from_dict(TRAINER_APP.openapi())
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint() -> Path:
+    return make_tiny_checkpoint(_DATA / "checkpoint")
 
 
 def _wait_ready(client: TestClient, timeout_s: float = 120.0) -> None:
@@ -117,7 +119,8 @@ def test_memory_service(case: schemathesis.Case, memory_client: TestClient) -> N
 
 
 @pytest.fixture(scope="module")
-def inference_client(memory_client: TestClient) -> Iterator[TestClient]:
+def inference_client(memory_client: TestClient, tiny_checkpoint: Path) -> Iterator[TestClient]:
+    INFERENCE_APP.state.policy = load_policy(tiny_checkpoint)
     with TestClient(INFERENCE_APP) as client:  # memory's lifespan runs first: inference calls it
         _wait_ready(client)
         yield client
@@ -130,7 +133,8 @@ def test_inference_service(case: schemathesis.Case, inference_client: TestClient
 
 
 @pytest.fixture(scope="module")
-def trainer_client() -> Iterator[TestClient]:
+def trainer_client(tiny_checkpoint: Path) -> Iterator[TestClient]:
+    TRAINER_APP.state.policy = load_policy(tiny_checkpoint)
     with TestClient(TRAINER_APP) as client:
         yield client
 

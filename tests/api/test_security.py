@@ -20,7 +20,13 @@ from services.inference.main import create_app as create_inference_app
 from services.policy.embedded import load_policy
 from services.trainer.config import TrainerSettings
 from services.trainer.main import create_app as create_trainer_app
-from tests.inference.support import adapter_metadata, make_tiny_checkpoint, memory_app, write_lora_adapter
+from tests.inference.support import (
+    adapter_metadata,
+    asgi_memory_client,
+    make_tiny_checkpoint,
+    memory_app,
+    write_lora_adapter,
+)
 
 KEY = "s3cret-key-8f1d2c"
 
@@ -30,8 +36,6 @@ def apps(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, TestCli
     root = tmp_path_factory.mktemp("secure")
     checkpoint = make_tiny_checkpoint(root / "checkpoint")
     memory = memory_app(root / "memory", api_key=KEY)
-    from tests.inference.support import asgi_memory_client
-
     built: dict[str, FastAPI] = {
         "memory": memory,
         "inference": create_inference_app(
