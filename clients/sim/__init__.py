@@ -32,6 +32,7 @@ _EXPORTS = {
     "domain_names": "clients.sim.domains",
     "load_domain": "clients.sim.domains",
     "DomainSpec": "clients.sim.domains",
+    "CameraRandomization": "clients.sim.domains",
     "DomainError": "clients.sim.domains",
     "FrankaTabletopEnv": "clients.sim.env",
     "STATE_LAYOUT": "clients.sim.env",

@@ -12,9 +12,11 @@ Which fields need a recompile: `table.texture`, `background.texture`, object `va
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 PRESET_DIR = Path(__file__).parent / "domains"
@@ -158,6 +160,49 @@ def _texture_key(surface: Surface) -> tuple[object, ...]:
     if surface.texture == "plain":
         return ("plain",)
     return (surface.texture, surface.texture_repeat, surface.colour, surface.texture_colour)
+
+
+@dataclass(frozen=True)
+class CameraRandomization:
+    """Uniform jitter of the camera pose around a domain's own offsets (domain randomisation).
+
+    Each episode draws its own pose: every position axis in +-`position_m`, pan, tilt and roll in
+    +-`angle_deg`. Pre-training uses it so that the frozen encoder learns where objects are in the robot's
+    frame whatever the exact mounting of the camera, which a deployed camera never matches.
+    """
+
+    position_m: float = 0.0
+    angle_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.position_m <= 0.1:
+            raise ValueError(f"position_m must be in [0, 0.1], got {self.position_m!r}")
+        if not 0.0 <= self.angle_deg <= 10.0:
+            raise ValueError(f"angle_deg must be in [0, 10], got {self.angle_deg!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.position_m > 0.0 or self.angle_deg > 0.0
+
+    def sample(self, domain: DomainSpec, rng: np.random.Generator) -> DomainSpec:
+        """`domain` with its camera moved by one draw (the same domain when nothing is randomised)."""
+        if not self.enabled:
+            return domain
+        cam = domain.camera
+        position = rng.uniform(-self.position_m, self.position_m, 3)
+        pan, tilt, roll = rng.uniform(-self.angle_deg, self.angle_deg, 3)
+        camera = Camera(
+            pos_offset=(
+                cam.pos_offset[0] + float(position[0]),
+                cam.pos_offset[1] + float(position[1]),
+                cam.pos_offset[2] + float(position[2]),
+            ),
+            pan_deg=cam.pan_deg + float(pan),
+            tilt_deg=cam.tilt_deg + float(tilt),
+            roll_deg=cam.roll_deg + float(roll),
+            fovy=cam.fovy,
+        )
+        return domain.model_copy(update={"camera": camera})
 
 
 class DomainError(ValueError):

@@ -66,6 +66,14 @@ def _pretrain(args: argparse.Namespace) -> int:
         }.items()
         if value is not None
     }
+    if args.camera_jitter_m is not None or args.camera_jitter_deg is not None:
+        from clients.sim.domains import CameraRandomization
+
+        default = PretrainConfig().camera
+        overrides["camera"] = CameraRandomization(
+            default.position_m if args.camera_jitter_m is None else args.camera_jitter_m,
+            default.angle_deg if args.camera_jitter_deg is None else args.camera_jitter_deg,
+        )
     config = tiny_pretrain_config(**overrides) if args.tiny else PretrainConfig(**overrides)
     demonstrations = Path(args.demonstrations) if args.demonstrations else None
     init = Path(args.init) if args.init else None
@@ -128,6 +136,12 @@ def register(tree: CommandTree) -> None:
         "--dagger-minutes", type=float, help="wall-time budget of each DAgger round's training"
     )
     pretrain.add_argument("--learning-rate", type=float, help="peak learning rate of the end-to-end stages")
+    pretrain.add_argument(
+        "--camera-jitter-m", type=float, help="per-episode camera position jitter, +- metres per axis (0: off)"
+    )
+    pretrain.add_argument(
+        "--camera-jitter-deg", type=float, help="per-episode camera pan/tilt/roll jitter, +- degrees (0: off)"
+    )
     pretrain.add_argument(
         "--init", help="start from this checkpoint (weights and statistics) instead of scratch"
     )

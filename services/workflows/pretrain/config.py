@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from clients.sim.domains import CameraRandomization
 from services.policy.config import PolicyConfig
 from services.workflows.pretrain.augment import AugmentConfig
 
@@ -19,6 +20,9 @@ class PretrainConfig:
     clean_episodes_per_task: int = 140  # scripted expert, seeds [0, n)
     noisy_episodes_per_task: int = 60  # DART: executed-motion noise, clean labels, seeds after the clean ones
     noise: float = 0.1  # std of the executed-motion noise, fraction of each action bound
+    # Each training episode's camera pose jittered around the domain's (issue 15, item 4): the camera
+    # offset was the costliest part of the `target` shift for an encoder that only ever saw one pose.
+    camera: CameraRandomization = field(default_factory=lambda: CameraRandomization(0.04, 4.0))
     architecture: PolicyConfig = field(default_factory=PolicyConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     # Stage A: encoder + trunk + auxiliary object-position head, end to end on augmented frames.

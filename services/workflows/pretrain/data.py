@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import zlib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from clients.sim.domains import CameraRandomization, load_domain
 
 CAMERA_SIZE = 224  # the deployment camera; frames are rendered at this size and resized like at serving
 
@@ -29,6 +32,7 @@ class EpisodeJob:
     noise: float = 0.0
     policy_dir: str | None = None  # drive with this checkpoint (DAgger) instead of the expert
     execute_steps: int = 4
+    camera: CameraRandomization = CameraRandomization()  # the episode's camera pose, drawn from its seed
 
 
 @dataclass
@@ -131,6 +135,9 @@ def _run_job(args: tuple[EpisodeJob, int, int]) -> dict[str, Any]:
     if key not in _worker_envs:
         _worker_envs[key] = make_env(task=job.task, domain=job.domain, image_size=CAMERA_SIZE)
     env = _worker_envs[key]
+    # Every job sets its own pose, so a randomised episode never leaks its camera into the next one.
+    rng = np.random.default_rng([job.seed, zlib.crc32(job.task.encode())])
+    env.set_domain(job.camera.sample(load_domain(job.domain), rng))
     driver = _receding_horizon_driver(job) if job.policy_dir else None
     episode = (
         run_episode(env, job.seed, noise=job.noise)
@@ -155,6 +162,7 @@ def _run_job(args: tuple[EpisodeJob, int, int]) -> dict[str, Any]:
             "driver": "policy" if job.policy_dir else "expert",
             "success": bool(episode.success),
             "steps": int(episode.steps),
+            "camera": env.domain.camera.model_dump(),
         },
     }
 

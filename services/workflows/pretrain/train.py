@@ -15,7 +15,7 @@ import math
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -77,10 +77,13 @@ class PreparedData:
 def episode_jobs(config: PretrainConfig, tasks: list[str]) -> list[EpisodeJob]:
     jobs = []
     for task in tasks:
-        jobs += [EpisodeJob(task, config.domain, seed) for seed in range(config.clean_episodes_per_task)]
+        jobs += [
+            EpisodeJob(task, config.domain, seed, camera=config.camera)
+            for seed in range(config.clean_episodes_per_task)
+        ]
         start = config.clean_episodes_per_task
         jobs += [
-            EpisodeJob(task, config.domain, start + i, noise=config.noise)
+            EpisodeJob(task, config.domain, start + i, noise=config.noise, camera=config.camera)
             for i in range(config.noisy_episodes_per_task)
         ]
     return jobs
@@ -323,6 +326,7 @@ class Pretrainer:
                 first_seed + i,
                 policy_dir=str(self.best["path"]),
                 execute_steps=self.config.execute_steps,
+                camera=self.config.camera,
             )
             for task in self.tasks
             for i in range(self.config.dagger_episodes_per_task)
@@ -404,6 +408,7 @@ class Pretrainer:
                     self.config.clean_episodes_per_task + self.config.noisy_episodes_per_task,
                 ],
                 "noise": self.config.noise,
+                "camera_randomization": asdict(self.config.camera),
                 "dagger_rounds": self.config.dagger_rounds,
             },
             "seed": self.config.seed,
