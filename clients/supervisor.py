@@ -127,6 +127,11 @@ class ServiceProcess:
             raise RuntimeError(f"{problem}:\n{self.tail()}")
         return self
 
+    def restart(self, wait_for: str = "/healthz", timeout_s: float = 180.0) -> ServiceProcess:
+        """A new child on the same port and settings (after a crash or a shutdown), healthy on return."""
+        self.kill()
+        return self.start(wait_for, timeout_s)
+
     def poll(self) -> int | None:
         return None if self.process is None else self.process.poll()
 

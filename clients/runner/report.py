@@ -223,6 +223,9 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
     overrides = config.get("overrides") or {}
     if overrides:
         lines.append(f"- Adaptation overrides for every job: `{overrides}`")
+    domains = results.get("domains")
+    if domains:  # reports before domains were versioned measured every preset's version 1
+        lines.append("- Domains: " + ", ".join(f"`{label}`" for label in domains.values()))
     return lines + [""]
 
 

@@ -7,7 +7,7 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from clients.runner.config import ExperimentConfig
+from clients.runner.config import OOD_DOMAIN, SOURCE_DOMAIN, TARGET_DOMAIN, ExperimentConfig
 from clients.runner.ledger import Ledger
 from clients.runner.seeds import OFFSETS, SEED_STRIDE, SPLIT_STRIDE, TASK_STRIDE
 
@@ -39,6 +39,14 @@ def seed_plan_doc() -> dict[str, Any]:
         "task_stride": TASK_STRIDE,
         "split_stride": SPLIT_STRIDE,
     }
+
+
+def domain_versions() -> dict[str, str]:
+    """Each domain the experiment uses -> `NAME@VERSION`, so a report says which version it measured."""
+    from clients.sim.domains import load_domain
+
+    names = sorted({SOURCE_DOMAIN, TARGET_DOMAIN, *OOD_DOMAIN.values()})
+    return {name: load_domain(name).label for name in names}
 
 
 def build_results(
@@ -81,6 +89,7 @@ def build_results(
         "fingerprint": config.fingerprint(),
         "models": list(config.models),
         "seed_plan": seed_plan_doc(),
+        "domains": domain_versions(),
         "duration_s": round(sum(float(i.get("duration_s", 0)) for i in invocations), 1),
         "invocations": invocations,
         "rollouts": rollouts,

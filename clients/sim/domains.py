@@ -20,6 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 PRESET_DIR = Path(__file__).parent / "domains"
+ARCHIVE_DIR = PRESET_DIR / "archive"  # earlier versions of presets, as NAME@VERSION.yaml
 
 Unit = Annotated[float, Field(ge=0.0, le=1.0)]
 Rgb = tuple[Unit, Unit, Unit]
@@ -117,6 +118,9 @@ class Spawn(_Strict):
 
 class DomainSpec(_Strict):
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+    # A preset that changes gets a new version; the old one stays loadable as `NAME@VERSION` (from
+    # `domains/archive/`), so a report names exactly what it measured.
+    version: Annotated[int, Field(ge=1, le=1000)] = 1
     description: str = ""
     table: Surface
     background: Surface
@@ -137,6 +141,11 @@ class DomainSpec(_Strict):
                     f"objects.{role}.variant {style.variant!r} is not one of {list(OBJECT_VARIANTS[role])}"
                 )
         return value
+
+    @property
+    def label(self) -> str:
+        """`NAME@VERSION`: what a report records and what `load_domain` loads back."""
+        return f"{self.name}@{self.version}"
 
     def style(self, role: str) -> ObjectStyle:
         return self.objects.get(role, ObjectStyle())
@@ -214,13 +223,34 @@ def domain_names() -> list[str]:
     return sorted(path.stem for path in PRESET_DIR.glob("*.yaml"))
 
 
+def _preset_path(reference: str) -> Path | None:
+    """The file of a preset `NAME` (its current version) or `NAME@VERSION` (current or archived)."""
+    name, _, version = reference.partition("@")
+    if name not in domain_names():
+        return None
+    current = PRESET_DIR / f"{name}.yaml"
+    if not version:
+        return current
+    if not version.isdigit():
+        raise DomainError(f"domain {reference!r}: the version after @ must be a number")
+    archived = ARCHIVE_DIR / f"{name}@{int(version)}.yaml"
+    if archived.is_file():
+        return archived
+    if int(version) == _from_file(current, seen=()).version:
+        return current
+    versions = sorted(p.stem for p in ARCHIVE_DIR.glob(f"{name}@*.yaml"))
+    raise DomainError(f"domain {name!r} has no version {version}; archived: {versions or 'none'}")
+
+
 def load_domain(domain: str | Path | DomainSpec) -> DomainSpec:
-    """A preset name, a path to a JSON/YAML file, or a spec (returned as is)."""
+    """A preset name (`target`: its current version; `target@1`: that version), a path to a JSON/YAML
+    file, or a spec (returned as is)."""
     if isinstance(domain, DomainSpec):
         return domain
     text = str(domain)
-    if text in domain_names():
-        return _from_file(PRESET_DIR / f"{text}.yaml", seen=())
+    preset = _preset_path(text)
+    if preset is not None:
+        return _from_file(preset, seen=())
     path = Path(text)
     if path.suffix.lower() in (".json", ".yaml", ".yml"):
         if not path.is_file():
@@ -232,7 +262,7 @@ def load_domain(domain: str | Path | DomainSpec) -> DomainSpec:
 def _from_file(path: Path, seen: tuple[Path, ...]) -> DomainSpec:
     raw = _read_mapping(path)
     raw = _resolve_extends(raw, path, seen)
-    raw.setdefault("name", path.stem)
+    raw.setdefault("name", path.stem.partition("@")[0])
     try:
         return DomainSpec.model_validate(raw)
     except ValidationError as exc:
@@ -264,8 +294,9 @@ def _resolve_extends(raw: dict[str, Any], path: Path, seen: tuple[Path, ...]) ->
         return raw
     if not isinstance(parent_ref, str):
         raise DomainError(f"{path}: extends must be a domain name or file path, got {parent_ref!r}")
-    if parent_ref in domain_names():
-        parent_path = PRESET_DIR / f"{parent_ref}.yaml"
+    preset = _preset_path(parent_ref)
+    if preset is not None:
+        parent_path = preset
     else:
         parent_path = (path.parent / parent_ref).resolve()
         if not parent_path.is_file():
@@ -277,6 +308,7 @@ def _resolve_extends(raw: dict[str, Any], path: Path, seen: tuple[Path, ...]) ->
     parent = _resolve_extends(_read_mapping(parent_path), parent_path, (*seen, path.resolve()))
     parent.pop("name", None)
     parent.pop("description", None)
+    parent.pop("version", None)  # a child is its own version, whatever its parent's
     return _merge(parent, raw)
 
 

@@ -35,6 +35,12 @@ def _bench_trainer(args: argparse.Namespace) -> int:
     return run_benchmark(args)
 
 
+def _bench_faults(args: argparse.Namespace) -> int:
+    from services.benchmarks.faults import run_benchmark
+
+    return run_benchmark(args)
+
+
 def _bench_policy(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
     from services.benchmarks.policy import format_policy_benchmark, run_policy_benchmark
@@ -134,6 +140,22 @@ def register(tree: CommandTree) -> None:
         "--override", action="append", default=[], metavar="NAME=JSON", help="hyper-parameter override"
     )
     bench.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+
+    bench = tree.bench(
+        "faults",
+        "crashes, shutdowns, a full disk and adapter swaps under load: requests, failures, recovery",
+        _bench_faults,
+    )
+    bench.add_argument("--json", action="store_true", help="print the results as JSON")
+    bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")
+    bench.add_argument(
+        "--scenarios",
+        default="all",
+        help="comma-separated: memory_kill, trainer_kill, adapter_swaps, disk_full, sigterm_memory, "
+        "sigterm_inference, sigterm_trainer (default: all)",
+    )
+    bench.add_argument("--robots", type=int, default=8, help="concurrent robots / clients / writers")
+    bench.add_argument("--swaps", type=int, default=20, help="activate + deactivate pairs")
 
     bench = tree.bench(
         "policy", "embed + act_from_embedding latency (batch 1) and throughput (8, 32)", _bench_policy

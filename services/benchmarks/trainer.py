@@ -24,26 +24,28 @@ INSTRUCTION = "put the red cube in the bowl"
 STEPS_PER_FRAME = 4  # the policy's receding horizon: one query every 4 executed actions
 
 
-def _frame(rng: np.random.Generator) -> str:
+def random_frame(rng: np.random.Generator) -> str:
+    """A 224 x 224 noise frame as base64 PNG."""
     return base64.b64encode(encode_png(rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8))).decode()
 
 
-def _actions(rng: np.random.Generator, count: int) -> list[list[float]]:
+def random_actions(rng: np.random.Generator, count: int) -> list[list[float]]:
     rows = rng.uniform(-0.02, 0.02, size=(count, 7))
     rows[:, 6] = np.where(np.arange(count) < count // 2, 1.0, -1.0)
     return rows.round(5).tolist()
 
 
-def _post_data(api: httpx.Client, demonstrations: int, failures: int, frames: int) -> None:
+def post_adaptation_data(api: httpx.Client, demonstrations: int, failures: int, frames: int) -> None:
+    """Demonstrations and failed policy episodes of noise frames: what one adaptation job trains on."""
     rng = np.random.default_rng(0)
     steps = [i * STEPS_PER_FRAME for i in range(frames)]
     for index in range(demonstrations):
         demo = {
             "instruction": INSTRUCTION,
             "task": "cube_in_bowl",
-            "frames": [_frame(rng) for _ in steps],
+            "frames": [random_frame(rng) for _ in steps],
             "step_indices": steps,
-            "actions": _actions(rng, frames * STEPS_PER_FRAME),
+            "actions": random_actions(rng, frames * STEPS_PER_FRAME),
             "episode_id": f"bench-demo-{index}",
         }
         api.post("/v1/demonstrations", json=demo).raise_for_status()
@@ -52,14 +54,14 @@ def _post_data(api: httpx.Client, demonstrations: int, failures: int, frames: in
         for step in steps:
             body = {
                 "instruction": INSTRUCTION,
-                "image": _frame(rng),
+                "image": random_frame(rng),
                 "episode_id": episode,
                 "step_index": step,
             }
             api.post("/v1/act", json=body).raise_for_status()
         outcome = {
             "success": False,
-            "executed_actions": _actions(rng, frames * STEPS_PER_FRAME),
+            "executed_actions": random_actions(rng, frames * STEPS_PER_FRAME),
             "task": "cube_in_bowl",
         }
         api.post(f"/v1/episodes/{episode}/outcome", json=outcome).raise_for_status()
@@ -91,9 +93,9 @@ def run_benchmark(args: argparse.Namespace) -> int:
         stack.service("trainer").start(wait_for="/readyz")
         with httpx.Client(base_url=inference.url, timeout=120) as api:
             posted = time.perf_counter()
-            _post_data(api, args.demonstrations, args.failures, args.frames)
+            post_adaptation_data(api, args.demonstrations, args.failures, args.frames)
             ingest_s = time.perf_counter() - posted
-            probe = {"instruction": INSTRUCTION, "image": _frame(np.random.default_rng(1))}
+            probe = {"instruction": INSTRUCTION, "image": random_frame(np.random.default_rng(1))}
             queued = time.perf_counter()
             job = api.post("/v1/adaptations", json={"method": args.method, "overrides": overrides})
             job.raise_for_status()

@@ -137,7 +137,9 @@ def register(tree: CommandTree) -> None:
     )
     pretrain.add_argument("--learning-rate", type=float, help="peak learning rate of the end-to-end stages")
     pretrain.add_argument(
-        "--camera-jitter-m", type=float, help="per-episode camera position jitter, +- metres per axis (0: off)"
+        "--camera-jitter-m",
+        type=float,
+        help="per-episode camera position jitter, +- metres per axis (0: off)",
     )
     pretrain.add_argument(
         "--camera-jitter-deg", type=float, help="per-episode camera pan/tilt/roll jitter, +- degrees (0: off)"

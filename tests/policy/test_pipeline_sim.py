@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from clients.cli import main
@@ -52,3 +53,26 @@ def test_tiny_pretrain_then_eval_end_to_end(tmp_path: Path, capsys):
     summary = json.loads(capsys.readouterr().out)
     row = summary["results"]["knock_over_can"]
     assert row["episodes"] == 2 and 0 <= row["successes"] <= 2 and summary["seed"] == 100_000
+
+
+@pytest.mark.slow
+def test_collected_episodes_carry_their_own_camera_pose_and_none_leaks_into_the_next():
+    from clients.sim.domains import CameraRandomization, load_domain
+    from services.workflows.pretrain.data import EpisodeJob, collect
+
+    jitter = CameraRandomization(0.04, 4.0)
+    jobs = [
+        EpisodeJob("knock_over_can", "source", 0, camera=jitter),
+        EpisodeJob("knock_over_can", "source", 1, camera=jitter),
+        EpisodeJob("knock_over_can", "source", 0),  # same worker, same env: must be back at the nominal pose
+    ]
+    data = collect(jobs, ["knock_over_can"], encoder_size=32, chunk_size=4, workers=1)
+    cameras = [episode["camera"] for episode in data.episodes]
+    nominal = load_domain("source").camera.model_dump()
+    assert cameras[2] == nominal
+    assert cameras[0] != nominal and cameras[1] != nominal and cameras[0] != cameras[1]
+    first = data.frames[data.episode_index == 0][0]
+    plain = data.frames[data.episode_index == 2][0]
+    assert np.abs(first.astype(int) - plain.astype(int)).mean() > 1.0  # same layout, another view
+    again = collect(jobs[:1], ["knock_over_can"], encoder_size=32, chunk_size=4, workers=1)
+    assert again.episodes[0]["camera"] == cameras[0]  # the pose is the seed's, run after run

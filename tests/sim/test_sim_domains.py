@@ -113,3 +113,66 @@ def test_structure_key_separates_recompiles_from_in_place_changes():
     assert source.structure_key() != load_domain("ood_objects").structure_key()
     recoloured = source.model_copy(update={"lighting": target.lighting, "camera": target.camera})
     assert recoloured.structure_key() == source.structure_key()
+
+
+def test_a_preset_loads_by_version_and_an_unknown_version_names_what_exists():
+    for name in PRESETS:
+        spec = load_domain(name)
+        assert spec.label == f"{name}@{spec.version}"
+        assert load_domain(spec.label) == spec  # the current version by its label
+    with pytest.raises(DomainError, match="no version 999"):
+        load_domain("target@999")
+    with pytest.raises(DomainError, match="must be a number"):
+        load_domain("target@latest")
+
+
+def test_an_archived_version_loads_by_label_and_can_be_extended(tmp_path, monkeypatch):
+    import clients.sim.domains as domains
+
+    archive = tmp_path / "archive"
+    archive.mkdir()
+    (archive / "target@1.yaml").write_text("name: target\nversion: 1\nextends: source\ndescription: old\n")
+    monkeypatch.setattr(domains, "ARCHIVE_DIR", archive)
+    old = load_domain("target@1")
+    assert old.label == "target@1" and old.description == "old" and old.camera == load_domain("source").camera
+    user = tmp_path / "mine.yaml"
+    user.write_text("extends: target@1\nname: mine\n")
+    mine = load_domain(str(user))
+    assert mine.label == "mine@1" and mine.table == old.table  # a child is its own version
+
+
+def test_camera_randomization_draws_reproducible_poses_inside_its_bounds():
+    import numpy as np
+
+    from clients.sim.domains import CameraRandomization
+
+    source = load_domain("source")
+    assert CameraRandomization().sample(source, np.random.default_rng(0)) is source  # off: unchanged
+    jitter = CameraRandomization(0.04, 4.0)
+    poses = [jitter.sample(source, np.random.default_rng(seed)).camera for seed in range(50)]
+    assert poses[0] == jitter.sample(source, np.random.default_rng(0)).camera
+    assert len({p.pos_offset for p in poses}) == 50
+    for pose in poses:
+        assert max(abs(v) for v in pose.pos_offset) <= 0.04
+        assert max(abs(pose.pan_deg), abs(pose.tilt_deg), abs(pose.roll_deg)) <= 4.0
+    spread = np.array([p.pos_offset for p in poses])
+    assert spread.std(axis=0).min() > 0.01  # uniform over +-4 cm, not a narrow cluster
+    target = load_domain("target")
+    moved = jitter.sample(target, np.random.default_rng(1)).camera
+    assert abs(moved.pan_deg - target.camera.pan_deg) <= 4.0  # around the domain's own pose
+    with pytest.raises(ValueError, match="position_m"):
+        CameraRandomization(0.5, 1.0)
+
+
+def test_every_archived_version_loads_and_the_ood_variants_follow_their_target_version():
+    from clients.sim.domains import ARCHIVE_DIR
+
+    archived = sorted(p.stem for p in ARCHIVE_DIR.glob("*.yaml"))
+    assert "target@1" in archived
+    for label in archived:
+        assert load_domain(label).label == label
+    old, new = load_domain("target@1"), load_domain("target")
+    assert new.version > old.version and new.camera != old.camera
+    for name in ("ood_background", "ood_objects", "ood_reflective", "ood_size", "ood_appearance"):
+        assert load_domain(f"{name}@1").camera == old.camera, name
+        assert load_domain(name).camera == new.camera, name

@@ -1,5 +1,6 @@
 # The target with a "Diet 7UP" can: silver body, green label ("move Diet 7UP").
 name: ood_appearance
+version: 2  # extends target version 2 (its v1, on target@1: archive/ood_appearance@1.yaml)
 description: target, with a silver Diet 7UP can instead of the green 7UP can
 extends: target
 objects:

@@ -1,5 +1,6 @@
 # The target with bowls of an unseen, wider and shallower shape and unseen colours ("stack bowls, unseen").
 name: ood_objects
+version: 2  # extends target version 2 (its v1, on target@1: archive/ood_objects@1.yaml)
 description: target, with wide shallow bowls in unseen colours
 extends: target
 objects:

@@ -1,6 +1,7 @@
 # The target on a glossy white acrylic sheet ("push bowl, new background": specular reflections).
 # Reflections are rendered even at the fast render quality, because they are the point of this domain.
 name: ood_reflective
+version: 2  # extends target version 2 (its v1, on target@1: archive/ood_reflective@1.yaml)
 description: target, on a reflective white acrylic surface
 extends: target
 table:

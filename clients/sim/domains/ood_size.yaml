@@ -1,5 +1,6 @@
 # The target with a shorter, slimmer crisps can ("knock can, different size").
 name: ood_size
+version: 2  # extends target version 2 (its v1, on target@1: archive/ood_size@1.yaml)
 description: target, with a smaller pringles can
 extends: target
 objects:
