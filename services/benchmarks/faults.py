@@ -564,7 +564,11 @@ def disk_full(root: Path, settings: FaultSettings) -> FaultResult:
                         break
                 status = getattr(refusal, "status_code", None)
                 ready = _ready(memory) if refusal is not None else None
-                intact = _count_by_episode(memory)
+                counts = _count_by_episode(memory)
+                intact = all(
+                    counts.get(e) == n for e, n in acknowledged.items()
+                )  # what was acknowledged so far
+                half_stored = [e for e in counts if e not in acknowledged]  # a refused insert left rows
                 filler.unlink()
                 freed = time.monotonic()
                 recovered = None
@@ -599,7 +603,8 @@ def disk_full(root: Path, settings: FaultSettings) -> FaultResult:
     )
     result.checks["a full disk answers 507 or 503"] = status in (503, 507)
     result.checks["the answer says the disk is full"] = "full" in str(getattr(refusal, "detail", "")).lower()
-    result.checks["what was stored is intact"] = all(intact.get(e) == n for e, n in acknowledged.items())
+    result.checks["what was stored is intact"] = intact
+    result.checks["a refused insert stored nothing"] = not half_stored
     result.checks["writes succeed once space returns"] = recovered is not None
     result.checks["nothing acknowledged lost across a crash"] = not lost
     return result
