@@ -312,24 +312,37 @@ def _wait(condition: Callable[[], Any], timeout_s: float, poll_s: float = 0.1) -
     return None
 
 
+def _under_robots(
+    stack: LocalStack, inference_url: str, settings: FaultSettings, fault: Callable[[], None]
+) -> tuple[RobotTally, dict[str, Any], float, float]:
+    """Robots acting through `inference_url`; `fault` runs after `warm_s` and returns once the service
+    is back; the load goes on for `after_s`. Returns the merged tally, what is stored, when the service
+    was back and how long the fault took."""
+    with _robots(inference_url, settings.robots) as robots:
+        time.sleep(settings.warm_s)
+        started = time.monotonic()
+        fault()
+        back = time.monotonic()
+        time.sleep(settings.after_s)
+    tally = _merge([robot.tally for robot in robots])
+    return tally, _stored_once(stack.memory.url, tally), back, back - started
+
+
 # --- scenarios -----------------------------------------------------------------------------------------
 def memory_kill(root: Path, settings: FaultSettings) -> FaultResult:
     result = FaultResult("memory_kill", f"kill -9 of the memory service, {settings.robots} robots acting")
     with _stack(root, settings) as stack:
         services = _start(stack, "inference")
-        with _robots(services["inference"].url, settings.robots) as robots:
-            time.sleep(settings.warm_s)
-            killed = time.monotonic()
+
+        def crash() -> None:
             stack.memory.kill()
             time.sleep(settings.down_s)
             stack.memory.restart(wait_for="/readyz")
-            back = time.monotonic()
-            time.sleep(settings.after_s)
-        tally = _merge([robot.tally for robot in robots])
-        stored = _stored_once(stack.memory.url, tally)
+
+        tally, stored, back, outage_s = _under_robots(stack, services["inference"].url, settings, crash)
     _robot_result(result, tally, stored)
     result.recovery_s = _first_after(tally.ack_times, back)
-    result.figures.update(outage_s=back - killed)
+    result.figures.update(outage_s=outage_s)
     result.checks["/v1/act answered throughout"] = not tally.act_failures and tally.act_refused == 0
     result.checks["refusals carried Retry-After"] = tally.refusals_without_retry_after == 0
     result.checks["outcomes refused while down"] = tally.refusals > 0
@@ -692,16 +705,14 @@ def sigterm_inference(root: Path, settings: FaultSettings) -> FaultResult:
     with _stack(root, settings) as stack:
         services = _start(stack, "inference")
         inference = services["inference"]
-        with _robots(inference.url, settings.robots) as robots:
-            time.sleep(settings.warm_s)
+
+        def shutdown() -> None:
             terminated = time.monotonic()
             inference.stop()
             result.figures["shutdown_s"] = time.monotonic() - terminated
             inference.restart(wait_for="/readyz")
-            back = time.monotonic()
-            time.sleep(settings.after_s)
-        tally = _merge([robot.tally for robot in robots])
-        stored = _stored_once(stack.memory.url, tally)
+
+        tally, stored, back, _ = _under_robots(stack, inference.url, settings, shutdown)
     _robot_result(result, tally, stored)
     result.recovery_s = _first_after(tally.ack_times, back)
     result.checks["acts answered again after the restart"] = result.recovery_s is not None
