@@ -27,7 +27,7 @@ from services.workflows.sweep import dataset_records  # noqa: E402
 
 TASK = "push_bowl_to_glass"  # the shipped policy's weakest on `target` that demonstrations lift
 DEMO_SEED = 300_000  # disjoint from pre-training (< 100000), evaluation (100000+) and the sweep (200000+)
-EPISODES = 10
+EPISODES = 20  # closed-loop episodes per measurement: 10 left a 20-point gain to the luck of the layouts
 
 
 def _episodes(policy, domain: str, count: int, seed: int) -> list[list[TrainingRecord]]:
@@ -67,7 +67,7 @@ def test_adaptation_learns_from_demonstrations_and_the_gate_tells_good_from_harm
     assert change.mean() < -2 * change.std(ddof=1) / np.sqrt(len(change)), change.mean()
     base = _successes(evaluate([TASK], "target", EPISODES, workers=1))
     adapted = _successes(evaluate([TASK], "target", EPISODES, adapter=cloned.adapter_dir, workers=1))
-    assert adapted >= base + 3, (base, adapted)
+    assert adapted >= base + 4, (base, adapted)  # at least 20 points
 
     # 2. With replay of the earlier site (as the trainer's batches carry it) the gate lets it through.
     source = _episodes(policy, "source", 7, DEMO_SEED + 100)
