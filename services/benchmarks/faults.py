@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import tempfile
@@ -236,10 +235,8 @@ def _robots(inference_url: str, count: int) -> Iterator[list[Robot]]:
 
 def _stored_once(memory_url: str, tally: RobotTally) -> dict[str, Any]:
     """Every acknowledged outcome stored with the experiences its answer listed, no (episode, step) twice."""
-    by_episode: dict[str, list[int]] = {}
     with MemoryClient(memory_url, timeout=30.0) as memory:
-        for item in memory.iter_experiences():
-            by_episode.setdefault(item.episode_id, []).append(item.step_index)
+        by_episode = _steps_by_episode(memory)
     duplicated = [e for e, steps in by_episode.items() if len(steps) != len(set(steps))]
     missing = [e for e, n in tally.acknowledged.items() if len(by_episode.get(e, [])) != n]
     missing += [e for e in tally.stored_earlier if e not in by_episode]
@@ -520,11 +517,16 @@ def _experiences(episode: str, count: int, dim: int, rng: np.random.Generator) -
     ]
 
 
-def _count_by_episode(memory: MemoryClient) -> dict[str, int]:
-    counts: dict[str, int] = {}
+def _steps_by_episode(memory: MemoryClient) -> dict[str, list[int]]:
+    """Every stored experience's step index, by episode (one pass over the memory)."""
+    steps: dict[str, list[int]] = {}
     for item in memory.iter_experiences():
-        counts[item.episode_id] = counts.get(item.episode_id, 0) + 1
-    return counts
+        steps.setdefault(item.episode_id, []).append(item.step_index)
+    return steps
+
+
+def _count_by_episode(memory: MemoryClient) -> dict[str, int]:
+    return {episode: len(steps) for episode, steps in _steps_by_episode(memory).items()}
 
 
 def _ready(memory: MemoryClient) -> bool:
@@ -770,7 +772,6 @@ def run_benchmark(args: argparse.Namespace) -> int:
         swaps=args.swaps,
         job_overrides={},
     )
-    os.environ.setdefault("MUJOCO_GL", "egl")
     results = run_scenarios(names, settings)
     if args.json:
         print(json.dumps([{**asdict(r), "passed": r.passed} for r in results], indent=2, default=str))
