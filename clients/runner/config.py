@@ -74,13 +74,17 @@ class EpisodeCounts:
     retrieval_probes_per_task: int  # OOD episodes stored briefly to measure retrieval quality
 
 
+# The quick run adapts from the full protocol's data (the adaptation defaults were tuned on it: 4 source
+# demonstrations per task behind replay, 4 attempts per task) and spends its evaluation budget on the
+# target domain: 10 episodes per task (50 per model, a standard error of ~7 points on one rate; 4 per task
+# left +-11 points, more than the gain it exists to show).
 QUICK_COUNTS = EpisodeCounts(
-    source_demos_per_task=2,
+    source_demos_per_task=4,
     target_demos=12,
-    attempts_per_task=2,
-    eval_in_distribution=4,
+    attempts_per_task=4,
+    eval_in_distribution=10,
     eval_ood=2,
-    eval_source=2,
+    eval_source=4,
     retrieval_probes_per_task=1,
 )
 FULL_COUNTS = EpisodeCounts(

@@ -17,6 +17,7 @@ from clients.runner.ledger import Ledger
 from clients.runner.report import write_report
 from clients.runner.results import build_results
 from clients.runner.stack import RunStack, ServiceError
+from clients.supervisor import sigterm_as_interrupt
 
 
 def default_run_id(config: ExperimentConfig) -> str:
@@ -70,8 +71,22 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
     owned = False
     status = 1
     try:
-        with stack as endpoints, _clients(endpoints, args.api_key) as (inference, memory):
+        with (
+            sigterm_as_interrupt(),
+            stack as endpoints,
+            _clients(endpoints, args.api_key) as (
+                inference,
+                memory,
+            ),
+        ):
             owned = endpoints.owned
+            if not owned:  # --services auto found a stack already running: say whose services these are
+                print(
+                    f"[experiment] using the services already running at {endpoints.inference_url} and "
+                    f"{endpoints.memory_url} (not started by this run; --services always starts its own)",
+                    file=sys.stderr,
+                    flush=True,
+                )
             experiment = Experiment(config, run_id, run_dir, inference, memory, ledger)
             experiment.timings["service_start_s"] = round(stack.startup_s, 2)
             _check_memory_holds_run(ledger, memory)

@@ -44,7 +44,7 @@ from services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
 from services.policy.protocol import AdaptablePolicy
 from services.policy.records import TrainingBatch, TrainingRecord, check_record
 from services.policy.thcl import THCLConfig, thcl_loss
-from services.policy.trunk import bc_loss
+from services.policy.trunk import bc_loss, distillation_loss
 
 Method = Literal["full", "no_contrastive", "no_retrieval", "no_replay", "naive"]
 METHODS: tuple[str, ...] = ADAPTATION_METHODS
@@ -75,6 +75,12 @@ class AdaptationConfig:
     # step count. A number w: L_BC = mean over anchor + retrieved successes + w * mean over the replayed
     # ones, i.e. replay becomes a rehearsal term beside the site's loss instead of diluting it.
     replay_weight: float | None = None
+    # Weight of a distillation term on the replayed rows: KL(base || adapted) of their action-bin
+    # distributions, with the base read from the same trunk with the adapter switched off. Hard labels
+    # on replayed frames say only what the expert did; the base's full distribution says how the policy
+    # behaved there, which is what closed-loop source success rests on (replay of logits, as in "dark
+    # experience replay"). 0 = off (the paper: labels only). Only rows that replay earlier cycles get it.
+    replay_distill: float = 0.0
     lora_rank: int = 32
     lora_alpha: int = 16  # OpenVLA's fine-tuning recipe: alpha = min(rank, 16)
     lora_dropout: float = 0.0
@@ -102,6 +108,8 @@ class AdaptationConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.replay_weight is not None and not 0 <= self.replay_weight <= 100:
             raise ValueError(f"replay_weight must be in [0, 100] or null, got {self.replay_weight!r}")
+        if not 0 <= self.replay_distill <= 100:
+            raise ValueError(f"replay_distill must be in [0, 100], got {self.replay_distill!r}")
         if not self.target_modules:
             raise ValueError("target_modules must name at least one module (e.g. q_proj, v_proj)")
         THCLConfig(self.margin, self.threshold, self.temperature)  # validates alpha and tau
@@ -170,7 +178,14 @@ def adapt(
     total_steps = config.optimizer_steps(len(batches))
     thcl_config = THCLConfig(config.margin, config.threshold, config.temperature, config.thcl_normalize)
     groups = _step_groups(len(batches), config, total_steps)
-    log: dict[str, list[Any]] = {"loss": [], "bc": [], "thcl": [], "branch": [], "step_loss": []}
+    log: dict[str, list[Any]] = {
+        "loss": [],
+        "bc": [],
+        "thcl": [],
+        "distill": [],
+        "branch": [],
+        "step_loss": [],
+    }
     model.train()
     for step, group in enumerate(groups):
         if should_stop is not None and should_stop():
@@ -324,6 +339,8 @@ def _group_losses(
         per_row[success_rows] = bc_loss(
             logits[success_rows], _targets(policy, [records[i] for i in success_rows]), reduction="none"
         )
+    replay_rows = [i for (_, _, _, n), end in zip(layouts, ends, strict=True) for i in range(end - n, end)]
+    per_row_kl = _replay_distillation(policy, model, records, replay_rows, logits, config)
     weight = config.effective_contrastive_weight
     losses = []
     for batch, (start, n_pos, n_neg, n_replay), end in zip(group, layouts, ends, strict=True):
@@ -335,11 +352,15 @@ def _group_losses(
             replay = _mean_of(per_row, list(range(replay_start, end)))  # replayed rows are successes
             bc = site + config.replay_weight * replay
         loss = bc
+        if per_row_kl is not None and n_replay:
+            distill = _mean_of(per_row_kl, list(range(end - n_replay, end)))
+            loss = loss + config.replay_distill * distill
+            log["distill"].append(float(distill.item()))
         branch = "none"
         if weight > 0 and batch.anchor.success and n_pos and n_neg:
             negatives = h[start + 1 + n_pos : start + 1 + n_pos + n_neg]
             out = thcl_loss(h[start], h[start + 1], negatives, thcl_config)
-            loss = bc + weight * out.loss
+            loss = loss + weight * out.loss
             branch = out.branch
             log["thcl"].append(float(out.loss.item()))
         log["loss"].append(float(loss.item()))
@@ -347,6 +368,24 @@ def _group_losses(
         log["branch"].append(branch)
         losses.append(loss)
     return losses
+
+
+def _replay_distillation(
+    policy: AdaptablePolicy,
+    model: Any,
+    records: Sequence[TrainingRecord],
+    replay_rows: list[int],
+    logits: torch.Tensor,
+    config: AdaptationConfig,
+) -> torch.Tensor | None:
+    """KL(base || adapted) per row (zero outside `replay_rows`), or None when the term is off."""
+    if config.replay_distill <= 0 or not replay_rows:
+        return None
+    with torch.no_grad(), model.disable_adapter():  # the base trunk: the same weights, LoRA bypassed
+        teacher, _ = _forward_records(policy, model, [records[i] for i in replay_rows])
+    per_row = torch.zeros(len(records), device=logits.device)
+    per_row[replay_rows] = distillation_loss(logits[replay_rows], teacher, reduction="none")
+    return per_row
 
 
 def _mean_of(values: torch.Tensor, rows: list[int]) -> torch.Tensor:
@@ -430,6 +469,7 @@ def _metrics(
         "loss": log["loss"],
         "bc_loss": log["bc"],
         "thcl_loss": log["thcl"],
+        "distill_loss": log["distill"],
         "step_loss": log["step_loss"],
         "branches": branches,
         "triplet_batches": branches.count("triplet"),
@@ -438,5 +478,7 @@ def _metrics(
         # Of the batches that had a contrastive term, the share that took the triplet branch.
         "triplet_fraction": (branches.count("triplet") / len(contrastive)) if contrastive else None,
         "final_loss": float(np.mean(log["loss"][-8:])),
+        # How far the adapter has drifted from the base on replayed rows at the end (None: no term).
+        "final_distill_loss": float(np.mean(log["distill"][-8:])) if log["distill"] else None,
         "wall_time_s": wall,
     }

@@ -136,3 +136,22 @@ def bc_loss(logits: torch.Tensor, target_bins: torch.Tensor, reduction: str = "m
     if reduction != "mean":
         raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
     return per_sample.mean()
+
+
+def distillation_loss(
+    logits: torch.Tensor, teacher_logits: torch.Tensor, reduction: str = "mean"
+) -> torch.Tensor:
+    """KL(teacher || student) over bins, averaged over steps and dimensions (nats, >= 0).
+
+    logits, teacher_logits (B, H, A, bins); the teacher is a constant (no gradient reaches it).
+    reduction "none" gives one value per sample.
+    """
+    student = F.log_softmax(logits.float(), -1)
+    teacher = F.log_softmax(teacher_logits.detach().float(), -1)
+    per_entry = (teacher.exp() * (teacher - student)).sum(-1)  # (B, H, A)
+    per_sample = per_entry.flatten(1).mean(1)
+    if reduction == "none":
+        return per_sample
+    if reduction != "mean":
+        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+    return per_sample.mean()

@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 from schemas.jobs import JobProgress
-from tests.inference.support import INSTRUCTION, actions, png_b64, random_frame
+from tests.inference.support import (
+    INSTRUCTION,
+    actions,
+    adapter_metadata,
+    png_b64,
+    random_frame,
+    write_lora_adapter,
+)
 
 
 def finish_episode(client, episode_id, success):
@@ -102,6 +109,25 @@ def test_trigger_needs_a_full_window_and_a_rate_below_theta(make_inference, regi
     assert registry.list_jobs().items == []
     assert finish_episode(client, "e-last", False)["adaptation_job_id"] is None  # [T T F F] = 0.5
     assert finish_episode(client, "e-below", False)["adaptation_job_id"] is not None  # [T F F F] = 0.25
+
+
+def test_trigger_window_restarts_when_the_serving_adapter_changes(make_inference, registry, policy, tmp_path):
+    client = make_inference(adapt_window=3, adapt_threshold=0.8)
+    directory = write_lora_adapter(policy, tmp_path / "adapter")
+    adapter_id = registry.upload_adapter(directory, adapter_metadata(policy)).id
+    for name, change in (
+        ("activate", f"/v1/adapters/{adapter_id}/activate"),
+        ("off", "/v1/adapters/deactivate"),
+    ):
+        for index in range(2):
+            assert finish_episode(client, f"{name}-{index}", False)["adaptation_job_id"] is None
+        assert client.get("/v1/adaptation-trigger").json()["outcomes_in_window"] == 2
+        assert client.post(change).status_code == 200
+        assert client.get("/v1/adaptation-trigger").json()["outcomes_in_window"] == 0
+    # Had the window kept the old adapter's two failures, this third one would queue a job.
+    answer = finish_episode(client, "after", False)
+    assert answer["adaptation_job_id"] is None and answer["trigger"]["outcomes_in_window"] == 1
+    assert registry.list_jobs().items == []
 
 
 def test_trigger_can_be_switched_off(make_inference, registry):

@@ -117,12 +117,17 @@ def test_batcher_workers_overlap_batches_and_control_calls_run_alone():
 
 def test_with_several_workers_a_control_call_keeps_its_place_in_the_queue():
     order: list[str] = []
-    gate = threading.Event()
+    overtaken = threading.Event()  # item 1 ran: with the control call still queued, it must not have
 
     def run(items):
         if items[0] == 0:
-            gate.wait(1)  # long enough for another worker to run item 1 first, were it allowed to
+            # Holds this batch, and the control call queued behind it, for 0.5 s from its start: were
+            # another worker allowed to overtake the control call, it would run item 1 meanwhile, and
+            # that ends the wait at once.
+            overtaken.wait(0.5)
         order.extend(str(item) for item in items)
+        if items[0] == 1:
+            overtaken.set()
         return list(items)
 
     batcher: DynamicBatcher[int, int] = DynamicBatcher(run, max_batch=2, max_wait_s=1.0, workers=2)
@@ -132,8 +137,6 @@ def test_with_several_workers_a_control_call_keeps_its_place_in_the_queue():
     later = batcher.submit(1)
     batcher.start()
     try:
-        time.sleep(0.2)
-        gate.set()
         for future in (first, control, later):
             future.result(5)
         assert order == ["0", "control", "1"]
@@ -208,6 +211,26 @@ def test_trigger_rule():
     trigger.job_finished("job-1")
     assert not trigger.should_adapt()  # ... and only with data not adapted on yet
     trigger.record_experiences(1)
+    assert trigger.should_adapt()
+
+
+def test_trigger_window_restarts_when_the_serving_adapter_changes(tmp_path):
+    """Outcomes of the previous adapter no longer count: the window empties (on disk too) and must fill
+    again with the new adapter's outcomes; the experiences not yet adapted on are kept."""
+    path = tmp_path / "trigger.json"
+    trigger = AdaptationTrigger(window=3, threshold=0.8, path=path)
+    for _ in range(3):
+        trigger.record_outcome(False, experiences=2)
+    assert trigger.should_adapt()
+    trigger.adapter_changed()
+    state = trigger.state()
+    assert state.outcomes_in_window == 0 and state.success_rate is None and not state.fires
+    assert state.new_experiences == 6 and not trigger.should_adapt()
+    assert AdaptationTrigger(window=3, threshold=0.8, path=path).state() == state
+    trigger.record_outcome(False)
+    trigger.record_outcome(False)
+    assert not trigger.should_adapt()  # two outcomes of the new adapter: not a full window
+    trigger.record_outcome(False)
     assert trigger.should_adapt()
 
 

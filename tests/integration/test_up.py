@@ -13,28 +13,9 @@ from pathlib import Path
 import pytest
 
 from clients.supervisor import free_port, http_status
+from tests.processes import alive, children_of
 
 pytestmark = pytest.mark.integration
-
-
-def _children_of(pid: int) -> list[int]:
-    children = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            children.append(int(stat.parent.name))
-    return children
-
-
-def _alive(pid: int) -> bool:
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return False
-    return fields[0] != "Z"
 
 
 class UpProcess:
@@ -98,21 +79,21 @@ def test_up_starts_three_healthy_services_and_ctrl_c_stops_them_all(up: UpProces
     for name, port in up.ports.items():
         assert http_status(f"http://127.0.0.1:{port}/healthz") == 200, name
     assert any(line.startswith("memory   | ") for line in up.lines), "service logs are streamed with a prefix"
-    children = _children_of(up.process.pid)
+    children = children_of(up.process.pid)
     assert len(children) == 3
 
     up.process.send_signal(signal.SIGINT)
     assert up.process.wait(timeout=60) == 0
-    assert not any(_alive(pid) for pid in children)
+    assert not any(alive(pid) for pid in children)
     for port in up.ports.values():
         assert http_status(f"http://127.0.0.1:{port}/healthz", timeout=1.0) is None
 
 
 def test_up_stops_everything_when_one_service_dies(up: UpProcess):
     up.wait_for_line("all services healthy")
-    children = _children_of(up.process.pid)
+    children = children_of(up.process.pid)
     trainer = next(pid for pid in children if "trainer" in Path(f"/proc/{pid}/cmdline").read_text())
     os.kill(trainer, signal.SIGKILL)
     assert up.process.wait(timeout=60) != 0
     assert any("trainer exited" in line for line in up.lines)
-    assert not any(_alive(pid) for pid in children)
+    assert not any(alive(pid) for pid in children)

@@ -67,6 +67,7 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
     acknowledged: dict[int, tuple[list[float], bool]] = {}
     lock = threading.Lock()
     stop = threading.Event()
+    enough = threading.Event()  # 400 inserts acknowledged: time to kill the service
 
     def stream(worker: int) -> None:
         rng = np.random.default_rng(worker)
@@ -89,14 +90,14 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
                 with lock:
                     for item, experience_id in zip(items, response.json()["ids"], strict=True):
                         acknowledged[experience_id] = (item["embedding"], item["success"])
+                    if len(acknowledged) >= 400:
+                        enough.set()
 
     threads = [threading.Thread(target=stream, args=(worker,)) for worker in range(3)]
     try:
         for thread in threads:
             thread.start()
-        deadline = time.monotonic() + 30
-        while len(acknowledged) < 400 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        enough.wait(30)
         process.send_signal(signal.SIGKILL)  # mid-stream: the writers are still sending
         process.wait(10)
     finally:

@@ -136,6 +136,90 @@ def test_retrieval_draws_only_from_the_top_k(make_store, make_item):
         assert {s.record.id for s in batch.successes} <= allowed
 
 
+def _inline_anchor(embedding, **labels):
+    return {
+        "embedding": embedding,
+        "instruction": "x",
+        "instruction_tokens": [],
+        "task": "mug",
+        "domain": "target",
+        "episode_id": "query",
+        "step_index": 0,
+        "action_chunk": [[0.0] * 7],
+        "success": True,
+        **labels,
+    }
+
+
+def test_retrieve_and_batches_weigh_hits_by_recency(make_store, make_item):
+    """p_i = sim_i * w_i / sum_j sim_j * w_j with w = exp(-lambda * age in cycles): of two hits equally
+    similar to the query, the one three cycles old has weight e^-0.3 and the lower probability, in the
+    hits of /v1/retrieve and in the draws of /v1/batches alike."""
+    store = make_store(success_capacity=50, failure_capacity=50, decay_lambda=0.1)
+    old = store.insert(
+        [make_item(basis(0), episode_id="old"), make_item(basis(0), episode_id="old", success=False)]
+    ).ids
+    for _ in range(3):
+        store.advance_cycle()
+    new = store.insert(
+        [make_item(basis(0), episode_id="new"), make_item(basis(0), episode_id="new", success=False)]
+    ).ids
+    w_old = float(np.exp(-0.3))
+    weight = {old[0]: w_old, old[1]: w_old, new[0]: 1.0, new[1]: 1.0}
+    probability = {i: w / (1.0 + w_old) for i, w in weight.items()}
+    (result,) = retrieve(store, RetrieveRequest(queries=[basis(0)], encoder_id=ENCODER, k=2)).results
+    for hits in (result.success.hits, result.failure.hits):
+        assert len(hits) == 2 and all(h.similarity == pytest.approx(1.0) for h in hits)
+        assert {h.id: h.weight for h in hits} == pytest.approx({h.id: weight[h.id] for h in hits})
+        assert {h.id: h.probability for h in hits} == pytest.approx({h.id: probability[h.id] for h in hits})
+    request = BatchRequest(
+        encoder_id=ENCODER, anchors=[_inline_anchor(basis(0))], k=2, n_success=2, n_failure=2, seed=0
+    )
+    (batch,) = build_batches(store, request).batches
+    for drawn in (batch.successes, batch.failures):
+        ids = [d.record.id for d in drawn]
+        assert len(set(ids)) == 2  # both hits, without replacement
+        assert {d.record.id: d.weight for d in drawn} == pytest.approx({i: weight[i] for i in ids})
+        assert {d.record.id: d.probability for d in drawn} == pytest.approx({i: probability[i] for i in ids})
+
+
+def test_default_k_counts_only_what_the_request_may_draw(make_store, make_item):
+    """k = min(5, |B|/10) with B the filtered buffer: 20 successes of the anchor's task outside its own
+    episode give k = 2, although the buffer holds 131 (k = 5) and the task 31 (k = 3)."""
+    store = make_store(success_capacity=200, failure_capacity=10)
+    store.insert([make_item(basis(0), task="push", episode_id="push") for _ in range(100)])
+    own = store.insert([make_item(basis(0), task="stack", episode_id="own") for _ in range(11)]).ids
+    # Episode "other": similarity to basis(0) falls with i, so its top-2 are its first two.
+    other = store.insert(
+        [
+            make_item([1.0, 0.05 * (i + 1)] + [0.0] * (DIM - 2), task="stack", episode_id="other")
+            for i in range(20)
+        ]
+    ).ids
+
+    def hits(**filters):
+        request = RetrieveRequest(
+            queries=[basis(0)], encoder_id=ENCODER, buffers=["success"], filters=RetrievalFilters(**filters)
+        )
+        return retrieve(store, request).results[0].success
+
+    assert (hits().k, hits().size) == (5, 131)
+    assert (hits(task="stack").k, hits(task="stack").size) == (3, 31)
+    narrowed = hits(task="stack", exclude_episode_ids=["own"])
+    assert (narrowed.k, narrowed.size) == (2, 20) and [h.id for h in narrowed.hits] == other[:2]
+    request = BatchRequest(
+        encoder_id=ENCODER,
+        anchor_ids=[own[0]],
+        n_success=3,
+        n_failure=0,
+        same_task=True,
+        exclude_same_episode=True,
+    )
+    for seed in range(5):
+        (batch,) = build_batches(store, request.model_copy(update={"seed": seed})).batches
+        assert {s.record.id for s in batch.successes} == set(other[:2])  # 3 draws from the top-2
+
+
 def test_retrieval_off_samples_uniformly_from_the_whole_buffer(make_store, make_item):
     store = make_store(success_capacity=50, failure_capacity=50)
     successes, _ = _fill(store, make_item)

@@ -262,3 +262,14 @@ def test_new_episodes_insert_is_written_once_under_concurrency(make_store, make_
     assert sorted(outcomes) == ["conflict"] * 5 + ["stored"]
     assert store.buffer_size("success") == 4
     store.insert([make_item(episode_id="race")])  # without the flag an episode may grow
+
+
+@pytest.mark.parametrize(("setting", "synchronous"), [(None, 2), ("NORMAL", 1)])
+def test_every_store_connection_commits_durably_in_wal_mode(make_store, setting, synchronous):
+    """Read back from the store's own connections: WAL, and synchronous FULL (2) by default or NORMAL (1)
+    where asked (safe with WAL: a crash loses at most the last commits, never the database); never OFF."""
+    store = make_store() if setting is None else make_store(sqlite_synchronous=setting)
+    with store.engine.connect() as first, store.engine.connect() as second:  # two pooled connections
+        for connection in (first, second):
+            assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == synchronous

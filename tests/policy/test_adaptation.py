@@ -198,3 +198,96 @@ def test_replay_weight_makes_replay_a_term_beside_the_sites_loss(tiny_policy: Em
     assert first_bc[0.5] == pytest.approx(per_record[:2].mean() + 0.5 * per_record[2:].mean(), rel=1e-4)
     with pytest.raises(ValueError, match="replay_weight"):
         AdaptationConfig(replay_weight=-1.0)
+
+
+def test_distillation_loss_is_the_kl_from_the_teacher():
+    from services.policy.trunk import distillation_loss
+
+    g = torch.Generator().manual_seed(0)
+    student, teacher = torch.randn(3, 2, 4, 9, generator=g), torch.randn(3, 2, 4, 9, generator=g)
+    expected = torch.nn.functional.kl_div(
+        student.log_softmax(-1), teacher.log_softmax(-1), log_target=True, reduction="none"
+    ).sum(-1)
+    per_row = distillation_loss(student, teacher, reduction="none")
+    assert torch.allclose(per_row, expected.flatten(1).mean(1), atol=1e-6)
+    assert float(distillation_loss(teacher, teacher)) == pytest.approx(0.0, abs=1e-6)
+    assert float(distillation_loss(student, teacher)) > 0.01
+
+
+def test_replay_distillation_keeps_the_replayed_rows_near_the_base(
+    tiny_policy: EmbeddedPolicy, tmp_path: Path
+):
+    """With replay_distill the adapter is pulled towards the base's action distribution on replayed
+    rows: it starts at 0 (LoRA starts at the base), and after training the replayed rows' KL from the
+    base is far smaller than without the term, while the site's rows still move."""
+    from peft import PeftModel
+
+    from services.policy.trunk import distillation_loss
+
+    rng = np.random.default_rng(5)
+    replayed = [random_record(tiny_policy, rng, True) for _ in range(4)]
+    batches = [
+        TrainingBatch(anchor=random_record(tiny_policy, rng, True), replayed=replayed) for _ in range(4)
+    ]
+
+    def replay_kl(adapter_dir: Path) -> float:
+        base = tiny_policy.fresh_base_trunk().eval()
+        adapted = PeftModel.from_pretrained(tiny_policy.fresh_base_trunk(), str(adapter_dir)).eval()
+        args = (np.stack([r.embedding for r in replayed]), [r.instruction for r in replayed], None)
+        with torch.inference_mode():
+            teacher, _ = tiny_policy.trunk_forward(base, *args)
+            student, _ = tiny_policy.trunk_forward(adapted, *args)
+        return float(distillation_loss(student, teacher))
+
+    kl, metrics = {}, {}
+    for weight in (0.0, 20.0):
+        config = AdaptationConfig(
+            method="no_contrastive",
+            learning_rate=2e-2,
+            steps=30,
+            grad_accumulation=2,
+            lora_rank=4,
+            bf16_autocast=False,
+            replay_distill=weight,
+        )
+        result = adapt(tiny_policy, batches, config, output_dir=tmp_path / str(weight))
+        kl[weight], metrics[weight] = replay_kl(result.adapter_dir), result.metrics
+    assert metrics[0.0]["distill_loss"] == []  # off: never computed
+    assert metrics[20.0]["distill_loss"][0] == pytest.approx(0.0, abs=1e-6)
+    assert kl[20.0] < 0.5 * kl[0.0]
+    site = [b.anchor for b in batches]
+    assert score_bc(tiny_policy, site, tmp_path / "20.0") < score_bc(
+        tiny_policy, site
+    )  # the site still learns
+    with pytest.raises(ValueError, match="replay_distill"):
+        AdaptationConfig(replay_distill=-1.0)
+
+
+def test_total_loss_is_bc_plus_thcl_plus_replay_distillation(tiny_policy: EmbeddedPolicy, tmp_path: Path):
+    """Every logged batch loss is L_BC + lambda * L_THCL + replay_distill * KL: no term drops another."""
+    rng = np.random.default_rng(7)
+    batches = [
+        TrainingBatch(
+            anchor=random_record(tiny_policy, rng, True),
+            successes=[random_record(tiny_policy, rng, True)],
+            failures=[random_record(tiny_policy, rng, False)],
+            replayed=[random_record(tiny_policy, rng, True) for _ in range(2)],
+        )
+        for _ in range(3)
+    ]
+    config = AdaptationConfig(
+        learning_rate=5e-2,
+        steps=4,
+        grad_accumulation=3,
+        lora_rank=4,
+        bf16_autocast=False,
+        thcl_normalize=True,
+        replay_distill=2.0,
+    )
+    m = adapt(tiny_policy, batches, config, output_dir=tmp_path / "a").metrics
+    assert len(m["loss"]) == len(m["thcl_loss"]) == len(m["distill_loss"]) == 12
+    assert max(m["distill_loss"][3:]) > 1e-4  # the adapter moved, so the term is live after step 1
+    for loss, bc, thcl, distill in zip(
+        m["loss"], m["bc_loss"], m["thcl_loss"], m["distill_loss"], strict=True
+    ):
+        assert loss == pytest.approx(bc + 0.3 * thcl + 2.0 * distill, rel=1e-5, abs=1e-6)

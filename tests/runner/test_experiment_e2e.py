@@ -6,11 +6,15 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+
+from tests.processes import alive, children_of
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -26,8 +30,8 @@ TASK = "knock_over_can"
 METHODS = "naive,full"
 
 
-def _experiment(tmp_path: Path, run_id: str) -> subprocess.CompletedProcess[str]:
-    command = [
+def _command(tmp_path: Path, run_id: str) -> list[str]:
+    return [
         sys.executable,
         "-m",
         "clients.cli",
@@ -65,10 +69,41 @@ def _experiment(tmp_path: Path, run_id: str) -> subprocess.CompletedProcess[str]
         str(tmp_path / "runs"),
         "--no-progress",
     ]
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"}
+
+
+ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"}
+ROOT = Path(__file__).parents[2]
+
+
+def _experiment(tmp_path: Path, run_id: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        command, capture_output=True, text=True, timeout=900, env=env, cwd=Path(__file__).parents[2]
+        _command(tmp_path, run_id), capture_output=True, text=True, timeout=900, env=ENV, cwd=ROOT
     )
+
+
+def test_sigterm_stops_the_services_the_experiment_started(tmp_path: Path) -> None:
+    """`kill` of a running experiment is an interrupt: the services it started (each in its own session,
+    so they would outlive it) are stopped, not left holding their ports and the run's data directory."""
+    log = tmp_path / "experiment.log"
+    with open(log, "w") as out:
+        process = subprocess.Popen(
+            _command(tmp_path, "killed"), stdout=out, stderr=subprocess.STDOUT, text=True, env=ENV, cwd=ROOT
+        )
+    try:
+        deadline = time.monotonic() + 300
+        while "all services healthy" not in log.read_text():
+            assert process.poll() is None and time.monotonic() < deadline, log.read_text()[-4000:]
+            time.sleep(0.2)
+        services = children_of(process.pid)
+        assert len(services) == 3
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=120) == 130, log.read_text()[-4000:]
+        assert not any(alive(pid) for pid in services)
+        assert "interrupted; rerun with --run-id killed to resume" in log.read_text()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
 
 
 def test_toy_experiment_through_live_services_and_resume(tmp_path: Path) -> None:

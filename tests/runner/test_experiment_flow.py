@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from clients.runner import experiment as experiment_module
-from clients.runner.config import EpisodeCounts, preset
+from clients.runner.config import SPLITS, EpisodeCounts, preset
 from clients.runner.experiment import Experiment, ExperimentError
 from clients.runner.ledger import Ledger
 from clients.runner.rollouts import DemoResult
+from clients.runner.seeds import SeedPlan
 from clients.runtime import EpisodeRecord
 
 COUNTS = EpisodeCounts(
@@ -209,6 +210,38 @@ def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapt
     adaptations = [d for k, d in experiment.ledger.items("s0/adapt/")]
     assert [a["triplet_fraction"] for a in adaptations] == [0.75, 0.75]
     assert "losses" not in adaptations[0]["metrics"]
+
+
+@pytest.mark.parametrize("online_cycles", [0, 1])
+def test_each_experiment_seed_is_evaluated_on_its_own_layouts(
+    tmp_path: Path, fakes: dict[str, Any], online_cycles: int
+) -> None:
+    """Seed s evaluates on SeedPlan(s)'s layouts (shared by its models), not on another seed's."""
+    experiment = _experiment(tmp_path, fakes, seeds=2, online_cycles=online_cycles)
+    experiment.run()
+    tasks, counts = experiment.config.tasks, experiment.config.counts
+    splits = ("in_distribution",) if online_cycles else SPLITS  # the online loop: fixed target layouts
+
+    def layouts(seed: int) -> set[int]:
+        plan = SeedPlan(seed)
+        return {
+            plan.evaluation(split, task_index, episode)
+            for split in splits
+            for task_index in range(len(tasks))
+            for episode in range(
+                counts.eval_in_distribution if online_cycles else experiment.config.eval_count(split)
+            )
+        }
+
+    evaluated = {
+        seed: {
+            r["env_seed"]
+            for r in fakes["calls"]["rollouts"]
+            if not r["store"] and r["episode_id"].startswith(f"t-s{seed}.")
+        }
+        for seed in (0, 1)
+    }
+    assert evaluated == {0: layouts(0), 1: layouts(1)} and not layouts(0) & layouts(1)
 
 
 def test_memory_that_changed_between_methods_stops_the_run(tmp_path: Path, fakes: dict[str, Any]) -> None:

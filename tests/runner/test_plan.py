@@ -85,11 +85,49 @@ def test_seed_plan_refuses_indices_that_would_collide() -> None:
         SeedPlan(0).seed("eval", 0, 0)
 
 
+def test_seeds_follow_the_documented_formula() -> None:
+    """seed = OFFSET + experiment_seed * 10_000 + task_index * 1_000 + i, eval + split_index * 100_000
+    (the module docstring), as integers; the shared source memory has no experiment-seed block."""
+    plan = SeedPlan(3)
+    seeds = {
+        "source_demo": plan.source_demo(2, 7),
+        "target_demo": plan.target_demo(2, 7),
+        "attempt": plan.attempt(9, 999),
+        "probe": plan.probe(0, 0),
+        **{split: plan.evaluation(split, 1, 5) for split in SPLITS},
+    }
+    assert seeds == {
+        "source_demo": 1_002_007,
+        "target_demo": 2_032_007,
+        "attempt": 3_039_999,
+        "probe": 4_030_000,
+        "in_distribution": 5_031_005,
+        "ood": 5_131_005,
+        "source": 5_231_005,
+    }
+    assert all(type(seed) is int for seed in seeds.values())
+    with pytest.raises(ValueError, match=r"task index must be in \[0, 10\), got 10"):
+        plan.attempt(10, 0)
+    with pytest.raises(ValueError, match="^a split is given for evaluation seeds and only for them$"):
+        plan.seed("attempt", 0, 0, "ood")
+
+
+def test_the_validation_plan_moves_every_purpose_but_the_shared_source_memory() -> None:
+    evaluation, validation = SeedPlan(1), SeedPlan(1, "validation")
+    assert validation.source_demo(2, 3) == evaluation.source_demo(2, 3)
+    for purpose in ("target_demo", "attempt", "probe"):
+        assert getattr(validation, purpose)(2, 3) == getattr(evaluation, purpose)(2, 3) + 10_000_000
+    assert validation.evaluation("ood", 2, 3) == evaluation.evaluation("ood", 2, 3) + 10_000_000
+    with pytest.raises(ValueError, match="seed plan must be 'evaluation' or 'validation', got 'tuning'"):
+        SeedPlan(0, "tuning")  # type: ignore[arg-type]
+
+
 def test_twelve_demonstrations_cover_the_five_tasks() -> None:
     plan = demo_assignment(12, 5)
     per_task = [sum(1 for t, _ in plan if t == task) for task in range(5)]
     assert per_task == [3, 3, 2, 2, 2]
     assert len(set(plan)) == 12
+    assert demo_assignment(7, 3) == [(0, 0), (1, 0), (2, 0), (0, 1), (1, 1), (2, 1), (0, 2)]
 
 
 def test_presets_and_pairing() -> None:

@@ -1,3 +1,6 @@
+import dataclasses
+from types import SimpleNamespace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -5,7 +8,8 @@ from gymnasium.utils.env_checker import check_env
 
 from clients.sim import ACTION_HIGH, ACTION_LOW, STATE_LAYOUT, load_domain, make_env
 from clients.sim.env import ENV_ID, STATE_DIM
-from clients.sim.tasks import TaskError
+from clients.sim.tasks import TASKS, TaskError
+from clients.sim.world import WorldState
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +125,29 @@ def test_truncated_at_t_max():
     flags = [environment.step(np.zeros(7, dtype=np.float32))[3] for _ in range(3)]
     assert flags == [False, False, True]
     environment.close()
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_success_rule_is_within_5_cm_within_2_n_and_before_t_max(name):
+    """The paper's success detector at its edges, for every task: goal distance < 5 cm, |grip force -
+    expected| < 2 N, step < t_max (each strict)."""
+    task = dataclasses.replace(TASKS[name], goal=lambda world: np.zeros(3), goal_point=None)
+
+    def world(distance: float = 0.0, extra_force: float = 0.0, step: int = 10) -> WorldState:
+        force = task.expected_force + extra_force
+        return WorldState(
+            step=step,
+            ee_pos=np.zeros(3),
+            ee_mat=np.eye(3),
+            gripper_width=0.08,
+            objects={task.goal_role: SimpleNamespace(pos=np.array([distance, 0.0, 0.0]))},
+            finger_forces={task.goal_role: (force / 2, force / 2)},
+        )
+
+    assert task.is_success(world(), t_max=100)
+    assert [task.is_success(world(distance=d), 100) for d in (0.049, 0.05, 0.051)] == [True, False, False]
+    assert [task.is_success(world(extra_force=f), 100) for f in (1.9, 2.0, 2.1)] == [True, False, False]
+    assert [task.is_success(world(step=s), 100) for s in (99, 100, 101)] == [True, False, False]
 
 
 def test_unknown_task_lists_the_valid_ones():

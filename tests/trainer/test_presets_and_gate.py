@@ -3,6 +3,8 @@ and the forgetting gate's noise-calibrated margin."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -125,3 +127,25 @@ def test_gate_refuses_an_adapter_trained_on_wrong_actions_and_passes_a_good_one(
     earlier = {"earlier": ids["held_out"]}
     against = gate.evaluate(policy, harmful.adapter_dir, good.adapter_dir, "good", [], held, 0.05, earlier)
     assert not against["passed"] and against["current_adapter_id"] == "good"
+
+
+def test_both_held_out_sets_must_pass_whichever_comes_last(policy, monkeypatch) -> None:
+    """The new-cycle set and the earlier set each judge the candidate: one failing set refuses it, be it
+    the first or the last one scored."""
+    rng = np.random.default_rng(5)
+    forgotten, kept = [_record(policy, rng) for _ in range(4)], [_record(policy, rng) for _ in range(4)]
+    candidate = Path("candidate")
+    # L_BC per record: the candidate is 0.5 nats worse than the serving adapter on `forgotten`, as good on
+    # `kept`; every record differs alike, so there is no spread and epsilon alone is the margin.
+    rise = {id(r): 0.5 for r in forgotten} | {id(r): 0.0 for r in kept}
+
+    def scores(_policy, records, adapter_dir):
+        return np.array([1.0 + (rise[id(r)] if adapter_dir == candidate else 0.0) for r in records])
+
+    monkeypatch.setattr(gate, "score_bc_per_record", scores)
+    for held_out, earlier in ((forgotten, kept), (kept, forgotten)):
+        verdict = gate.evaluate(policy, candidate, Path("serving"), "serving", held_out, earlier, 0.05)
+        judged = {name: scores["passed"] for name, scores in verdict["sets"].items()}
+        assert judged == {"held_out": held_out is kept, "earlier": earlier is kept}
+        assert not verdict["passed"] and "the current adapter stays" in verdict["reason"]
+    assert gate.evaluate(policy, candidate, Path("serving"), "serving", kept, kept, 0.05)["passed"]

@@ -3,13 +3,17 @@ gate, publication and cycle."""
 
 from __future__ import annotations
 
+import inspect
+
 import pytest
 
 from clients.sdk import Conflict
 from schemas.jobs import AdapterMetadata, JobCreate
-from services.policy.adaptation import AdaptationCancelled
+from services.policy.adaptation import AdaptationCancelled, score_bc
+from services.trainer import gate
 from services.trainer.data import NoTrainingData
 from services.trainer.runner import run_job
+from tests.inference.support import write_lora_adapter
 from tests.trainer.conftest import FAST, RecordingReporter, store_episodes
 
 
@@ -81,10 +85,13 @@ class SpyMemory:
     def __init__(self, memory):
         self._memory = memory
         self.batch_requests = []
+        self.batch_responses = []
 
     def batches(self, request):
         self.batch_requests.append(request)
-        return self._memory.batches(request)
+        response = self._memory.batches(request)
+        self.batch_responses.append(response)
+        return response
 
     def __getattr__(self, name):
         return getattr(self._memory, name)
@@ -151,6 +158,71 @@ def test_earlier_cycles_form_the_forgetting_set(memory, policy, reporter, tmp_pa
     # One of the two earlier episodes is the forgetting set (3 records), kept out of every batch.
     assert reporter.values["anchors"] == 9 and gate["sets"]["earlier"]["records"] == 3
     assert outcome.result["cycle"] == 1 and memory.stats().cycle == 2
+
+
+class GateSpy:
+    """`gate.evaluate` as the runner calls it, with its arguments recorded by name."""
+
+    def __init__(self, monkeypatch):
+        self.calls = []
+        real = gate.evaluate
+        signature = inspect.signature(real)
+
+        def evaluate(*args, **kwargs):
+            call = signature.bind(*args, **kwargs).arguments
+            if call["current_dir"] is not None:  # the runner's scratch copy is gone once the gate returns
+                call["current_bc"] = {
+                    name: score_bc(call["policy"], call[name], call["current_dir"])
+                    for name in ("held_out", "earlier")
+                    if call[name]
+                }
+            self.calls.append(call)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(gate, "evaluate", evaluate)
+
+
+def test_no_gate_episode_reaches_a_training_batch(memory, policy, reporter, tmp_path, monkeypatch):
+    """Held-out episodes of this cycle and the earlier episodes the gate scores stay out of every batch:
+    not anchors, not retrieved (k covers the whole buffer here), not replayed."""
+    store_episodes(memory, policy, successes=4, failures=1, seed=1, task="old")
+    memory.advance_cycle()
+    store_episodes(memory, policy, successes=6, failures=3, seed=2)
+    spy, gate_spy = SpyMemory(memory), GateSpy(monkeypatch)
+    run_job(policy, spy, queued(memory, k=100, n_replay=3), reporter, tmp_path)
+    (call,) = gate_spy.calls
+    held_out, earlier = set(call["episodes"]["held_out"]), set(call["episodes"]["earlier"])
+    assert len(held_out) == 1 and len(earlier) == 1  # one of 6 new, one of 4 earlier success episodes
+    trained = {
+        experience.episode_id
+        for response in spy.batch_responses
+        for batch in response.batches
+        for experience in [
+            batch.anchor,
+            *(s.record for s in batch.successes + batch.failures + batch.replayed),
+        ]
+    }
+    assert len(trained) == 14 - 2 and not trained & (held_out | earlier)
+
+
+def test_a_later_job_is_gated_against_the_serving_adapter(memory, policy, reporter, tmp_path, monkeypatch):
+    store_episodes(memory, policy, successes=4, failures=1, seed=1, task="old")
+    memory.advance_cycle()
+    store_episodes(memory, policy, successes=6, failures=3, seed=2)
+    # The serving adapter: one that visibly moves L_BC away from the base's.
+    serving = memory.upload_adapter(
+        write_lora_adapter(policy, tmp_path / "serving"),
+        AdapterMetadata(base_checkpoint_id=policy.checkpoint_id, encoder_id=policy.encoder_id),
+    ).id
+    memory.activate_adapter(serving)
+    gate_spy = GateSpy(monkeypatch)
+    verdict = run_job(policy, memory, queued(memory), reporter, tmp_path).result["gate"]
+    assert verdict["current_adapter_id"] == serving
+    (call,) = gate_spy.calls
+    assert call["current_dir"] is not None and set(verdict["sets"]) == {"held_out", "earlier"}
+    for name, scores in verdict["sets"].items():
+        assert scores["current_bc"] == pytest.approx(call["current_bc"][name], rel=1e-6)
+        assert abs(scores["current_bc"] - scores["base_bc"]) > 0.01  # the serving adapter's, not the base's
 
 
 def test_no_data_and_cancellation(memory, policy, tmp_path):
