@@ -406,3 +406,261 @@ def test_hit_summaries_match_the_stored_records_before_and_after_a_restart(make_
     assert before[0][3:] == ("e4", 4)
     store.close()
     assert hits(make_store(**settings)) == before
+
+
+def test_retrieve_returns_records_only_when_asked(make_store, make_item):
+    store = make_store()
+    _fill(store, make_item, 3, 3)
+    request = RetrieveRequest(queries=[basis(0)], encoder_id=ENCODER, k=2)
+    (plain,) = retrieve(store, request).results
+    assert [h.record for h in plain.success.hits + plain.failure.hits] == [None] * 4
+    (full,) = retrieve(store, request.model_copy(update={"include_records": True})).results
+    assert all(h.record is not None and h.record.id == h.id for h in full.success.hits + full.failure.hits)
+
+
+def _corrupt_encoder(store, experience_id, encoder_id):
+    """A row written under another encoder (an old database): only a direct SQL write can make one."""
+    from sqlalchemy import update
+
+    from services.memory.db import experiences
+
+    with store.engine.begin() as connection:
+        connection.execute(
+            update(experiences).where(experiences.c.id == experience_id).values(encoder_id=encoder_id)
+        )
+
+
+@pytest.mark.parametrize(
+    ("case", "error", "field", "message"),
+    [
+        ("no anchors", InvalidInputError, "anchor_ids", "give at least one anchor (anchor_ids or anchors)"),
+        ("unknown anchor", NotFoundError, None, "anchor_ids: experience(s) [999] not found"),
+        (
+            "other encoder",
+            ConflictError,
+            None,
+            "encoder_id: this store holds embeddings of encoder 'test-encoder', got 'other'; "
+            "embedding spaces of different encoders cannot be mixed",
+        ),
+        ("stored anchor of another encoder", InvalidInputError, "anchor_ids.1", "encoded by 'legacy'"),
+        ("zero inline anchor", InvalidInputError, "anchors.1.embedding", "is a zero vector"),
+        ("short inline anchor", InvalidInputError, "anchors.0.embedding", "expected 8 values, got 3"),
+    ],
+)
+def test_batch_errors_name_the_field_and_the_cause(make_store, make_item, case, error, field, message):
+    store = make_store()
+    ids, _ = _fill(store, make_item, 2, 2)
+    request = {
+        "no anchors": {},
+        "unknown anchor": {"anchor_ids": [ids[0], 999]},
+        "other encoder": {"anchor_ids": ids[:1], "encoder_id": "other"},
+        "stored anchor of another encoder": {"anchor_ids": ids},
+        "zero inline anchor": {"anchors": [_inline_anchor(basis(0)), _inline_anchor([0.0] * DIM)]},
+        "short inline anchor": {"anchors": [_inline_anchor([1.0, 0.0, 0.0])]},
+    }[case]
+    if case == "stored anchor of another encoder":
+        _corrupt_encoder(store, ids[1], "legacy")
+    with pytest.raises(error) as raised:
+        build_batches(store, BatchRequest(**{"encoder_id": ENCODER, "seed": 0, **request}))
+    if field is None:
+        assert raised.value.detail == message
+    else:
+        assert raised.value.field == field
+        assert raised.value.message.startswith(message)
+        assert raised.value.detail.startswith(f"{field}: {message}")
+
+
+@pytest.mark.parametrize(
+    ("queries", "encoder_id", "error", "detail"),
+    [
+        (
+            [basis(0)],
+            "other",
+            ConflictError,
+            "encoder_id: this store holds embeddings of encoder 'test-encoder', got 'other'; "
+            "embedding spaces of different encoders cannot be mixed",
+        ),
+        ([basis(0), [0.0] * DIM], ENCODER, InvalidInputError, "queries.1: is a zero vector"),
+        ([[1.0] * 3], ENCODER, InvalidInputError, "queries.0: expected 8 values, got 3"),
+    ],
+)
+def test_retrieve_errors_name_the_field_and_the_cause(
+    make_store, make_item, queries, encoder_id, error, detail
+):
+    store = make_store()
+    _fill(store, make_item, 2, 2)
+    with pytest.raises(error) as raised:
+        retrieve(store, RetrieveRequest(queries=queries, encoder_id=encoder_id))
+    assert raised.value.detail.startswith(detail)
+
+
+def test_stored_and_inline_anchors_are_batched_together_stored_first(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    successes, _ = _fill(store, make_item)
+    request = BatchRequest(
+        encoder_id=ENCODER, anchor_ids=successes[:2], anchors=[_inline_anchor(basis(0))], k=5, seed=0
+    )
+    batches = build_batches(store, request).batches
+    assert [b.anchor.id if b.anchor else None for b in batches] == [*successes[:2], None]
+    assert all(len(b.successes) == 3 and len(b.failures) == 2 for b in batches)
+
+
+def test_inline_anchor_labels_drive_same_task_and_same_episode(make_store, make_item):
+    """An inline anchor's task and episode id filter its draws as a stored anchor's do."""
+    store = make_store(success_capacity=50, failure_capacity=50)
+    store.insert([make_item(basis(0), task="stack", episode_id="mine") for _ in range(4)])
+    store.insert([make_item(basis(0), task="push", episode_id="other") for _ in range(4)])
+    store.insert([make_item(basis(0), task="stack", episode_id="other") for _ in range(2)])
+    anchor = _inline_anchor(basis(0), task="stack", episode_id="mine")
+    for seed in range(5):
+        same_task = BatchRequest(
+            encoder_id=ENCODER, anchors=[anchor], k=10, n_success=6, n_failure=0, same_task=True, seed=seed
+        )
+        (batch,) = build_batches(store, same_task).batches
+        assert len(batch.successes) == 6 and {s.record.task for s in batch.successes} == {"stack"}
+        other_episode = same_task.model_copy(update={"same_task": False, "exclude_same_episode": True})
+        (batch,) = build_batches(store, other_episode).batches
+        assert len(batch.successes) == 6 and {s.record.episode_id for s in batch.successes} == {"other"}
+
+
+def test_batch_draws_report_their_similarity_to_the_anchor(make_store, make_item):
+    """Retrieval draws carry sim(anchor, experience): exact for an inline anchor, and a stored anchor is
+    searched as the float32 vector the index holds (the similarity is a float32 inner product)."""
+    store = make_store(success_capacity=50, failure_capacity=50)
+    near = [1.0, 0.5] + [0.0] * (DIM - 2)
+    store.insert([make_item(near), make_item(near, success=False)])
+    request = BatchRequest(
+        encoder_id=ENCODER, anchors=[_inline_anchor(basis(0))], k=1, n_success=1, n_failure=1, seed=0
+    )
+    (batch,) = build_batches(store, request).batches
+    for sample in batch.successes + batch.failures:
+        assert sample.similarity == pytest.approx(1.0 / np.sqrt(1.25), abs=1e-6)
+    successes, _ = _fill(store, make_item)
+    stored = BatchRequest(encoder_id=ENCODER, anchor_ids=successes[:3], k=5, seed=0)
+    drawn = [d for b in build_batches(store, stored).batches for d in b.successes + b.failures]
+    similarities = [d.similarity for d in drawn if d.similarity is not None]
+    assert len(similarities) == 15 and all(-1.0 <= s <= 1.0 for s in similarities)
+    assert all(float(np.float32(s)) == s for s in similarities)
+
+
+def test_replay_draws_before_the_given_replay_cycle_or_else_the_current_cycle(make_store, make_item):
+    store = make_store(success_capacity=100, failure_capacity=50)
+    cycle0 = store.insert([make_item(episode_id="c0") for _ in range(4)]).ids
+    store.advance_cycle()
+    cycle1 = store.insert([make_item(episode_id="c1") for _ in range(4)]).ids
+    store.advance_cycle()
+    cycle2 = store.insert([make_item(episode_id="c2") for _ in range(4)]).ids
+    base = BatchRequest(
+        encoder_id=ENCODER, anchor_ids=cycle2[:1], n_success=0, n_failure=0, n_replay=12, seed=0
+    )
+
+    def replayed(**update):
+        (batch,) = build_batches(store, base.model_copy(update=update)).batches
+        assert len(batch.replayed) == 12
+        return {r.record.id for r in batch.replayed}, {r.probability for r in batch.replayed}
+
+    ids, probabilities = replayed()  # default: before the store's cycle 2
+    assert ids == set(cycle0 + cycle1) and probabilities == {1 / 8}
+    ids, probabilities = replayed(replay_cycle=1)
+    assert ids == set(cycle0) and probabilities == {1 / 4}
+    ids, _ = replayed(replay_cycle=2)
+    assert ids == set(cycle0 + cycle1)
+
+
+def test_uniform_sampling_of_an_empty_buffer_draws_nothing(make_store, make_item):
+    store = make_store()
+    ids = store.insert([make_item(success=True)]).ids
+    for seed in range(5):
+        request = BatchRequest(
+            encoder_id=ENCODER, anchor_ids=ids, retrieval=False, n_success=2, n_failure=2, seed=seed
+        )
+        (batch,) = build_batches(store, request).batches
+        assert batch.successes == [] and batch.failures == [] and batch.replayed == []
+    # replay with nothing from earlier cycles: no replayed draws either
+    (batch,) = build_batches(store, request.model_copy(update={"n_replay": 3})).batches
+    assert batch.replayed == []
+
+
+def test_an_unseeded_request_draws_a_31_bit_seed_that_reproduces_it(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    successes, _ = _fill(store, make_item)
+    request = BatchRequest(encoder_id=ENCODER, anchor_ids=successes[:2], k=8)
+    seeds = []
+    for _ in range(32):
+        response = build_batches(store, request)
+        assert isinstance(response.seed, int) and 0 <= response.seed < 2**31
+        seeds.append(response.seed)
+    assert max(seeds) >= 2**16  # drawn from the whole 31-bit range
+    again = build_batches(store, request.model_copy(update={"seed": response.seed}))
+    assert again.seed == response.seed
+    assert [[s.record.id for s in b.successes + b.failures] for b in again.batches] == [
+        [s.record.id for s in b.successes + b.failures] for b in response.batches
+    ]
+
+
+def test_probabilities_of_no_hits_are_empty():
+    p = sampling_probabilities(np.empty(0), np.empty(0))
+    assert p.shape == (0,)
+
+
+def test_draw_returns_integer_indices_even_when_empty():
+    rng = np.random.default_rng(0)
+    candidates = np.asarray([10, 20, 30])
+    for probabilities, n in ((np.asarray([0.5, 0.5, 0.0]), 0), (np.zeros(3), 2), (np.empty(0), 1)):
+        drawn = draw(rng, probabilities, n)
+        assert drawn.shape == (0,) and drawn.dtype == np.int64
+        assert candidates[drawn].tolist() == []  # usable as an index
+
+
+def test_draw_of_exactly_as_many_as_the_positive_candidates_draws_in_probability_order():
+    """n equal to the positive candidates: all of them, the first drawn by p (not a uniform shuffle)."""
+    p = np.asarray([0.96, 0.02, 0.02, 0.0])
+    firsts = []
+    for seed in range(200):
+        drawn = draw(np.random.default_rng(seed), p, 3)
+        assert sorted(drawn.tolist()) == [0, 1, 2]
+        firsts.append(int(drawn[0]))
+    assert firsts.count(0) > 170  # ~96% by p; a uniform shuffle would give ~33%
+
+
+def test_draw_refills_only_by_the_probabilities():
+    """Beyond the positive candidates, the extra draws follow p too: a zero-probability one never comes."""
+    p = np.asarray([0.7, 0.3, 0.0, 0.0])
+    extras = []
+    for seed in range(100):
+        drawn = draw(np.random.default_rng(seed), p, 6)
+        assert len(drawn) == 6 and set(drawn[:2].tolist()) == {0, 1}
+        extras += drawn[2:].tolist()
+    assert set(extras) == {0, 1}
+    assert 0.6 < extras.count(0) / len(extras) < 0.8
+
+
+def test_domain_and_source_filters_restrict_retrieval_and_batches(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    for domain in ("sim", "real"):
+        for source in ("demonstration", "policy"):
+            store.insert(
+                [make_item(basis(0), domain=domain, source=source, success=s) for s in (True, True, False)]
+            )
+    cases = [({"domain": "real"}, {("real", "demonstration"), ("real", "policy")})]
+    cases += [({"source": "demonstration"}, {("sim", "demonstration"), ("real", "demonstration")})]
+    cases += [({"domain": "sim", "source": "policy"}, {("sim", "policy")})]
+    for filters, allowed in cases:
+        request = RetrieveRequest(
+            queries=[basis(0)], encoder_id=ENCODER, k=50, filters=RetrievalFilters(**filters)
+        )
+        (result,) = retrieve(store, request).results
+        assert result.success.size == 2 * len(allowed) and result.failure.size == len(allowed)
+        assert {h.domain for h in result.success.hits} == {d for d, _ in allowed}
+        batch_request = BatchRequest(
+            encoder_id=ENCODER,
+            anchors=[_inline_anchor(basis(0))],
+            k=50,
+            n_success=8,
+            n_failure=4,
+            filters=RetrievalFilters(**filters),
+            seed=0,
+        )
+        (batch,) = build_batches(store, batch_request).batches
+        drawn = batch.successes + batch.failures
+        assert len(drawn) == 12 and {(d.record.domain, d.record.source) for d in drawn} == allowed

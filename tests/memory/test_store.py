@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.index import RowFilter
-from services.memory.store import default_k
+from services.memory.config import MemorySettings
+from services.memory.index import RowFilter, RowMeta, RowSummary
+from services.memory.store import ExperienceStore, default_k
 from tests.memory.conftest import DIM, basis
 
 
@@ -273,3 +274,407 @@ def test_every_store_connection_commits_durably_in_wal_mode(make_store, setting,
         for connection in (first, second):
             assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
             assert connection.exec_driver_sql("PRAGMA synchronous").scalar() == synchronous
+
+
+@pytest.mark.parametrize(
+    ("call", "detail"),
+    [
+        (lambda store: store.delete(999), "experience 999 not found"),
+        (lambda store: store.delete_episode("nope"), "episode 'nope' has no experiences"),
+        (lambda store: store.get(999), "id: experience(s) [999] not found"),
+        (lambda store: store.get_many([1, 999, 998]), "ids: experience(s) [999, 998] not found"),
+        (
+            lambda store: store.get_many([1, *range(1000, 1025)], field="anchor_ids"),
+            f"anchor_ids: experience(s) {list(range(1000, 1020))} not found",  # the first 20 only
+        ),
+    ],
+)
+def test_not_found_errors_name_the_field_and_the_ids(make_store, make_item, call, detail):
+    store = make_store()
+    assert store.insert([make_item()]).ids == [1]
+    with pytest.raises(NotFoundError) as raised:
+        call(store)
+    assert raised.value.detail == detail and str(raised.value) == detail
+
+
+def test_get_and_get_many_embedding_defaults(make_store, make_item):
+    store = make_store()
+    (stored,) = store.insert([make_item(basis(2))]).ids
+    assert store.get_many([stored])[0].embedding == basis(2)  # default: with the embedding
+    assert store.get(stored).embedding == basis(2)
+    assert store.get(stored, include_embedding=False).embedding is None
+    assert store.get_many([stored], include_embedding=False)[0].embedding is None
+
+
+def test_get_many_reads_every_id_across_its_900_id_chunks(make_store, make_item):
+    """Ids are read 900 at a time (SQLite's bound-parameter limit); positions 900 and 1800 start chunks."""
+    store = make_store()
+    a, b, c = store.insert([make_item() for _ in range(3)]).ids
+    wanted = [a] * 1801
+    wanted[900], wanted[1800] = b, c
+    assert [record.id for record in store.get_many(wanted, include_embedding=False)] == wanted
+
+
+def test_summaries_of_ids_evicted_since_the_search_come_from_sqlite(make_store, make_item):
+    store = make_store(success_capacity=2)
+    first = store.insert([make_item(task="stack", domain="sim", episode_id="e1", step_index=3)]).ids[0]
+    kept = store.insert(
+        [make_item(task="push", domain="real", episode_id=f"e{i}", step_index=i) for i in (2, 4)]
+    ).ids
+    assert store.get(first).placement == "archived"
+    summaries = store.summaries("success", [kept[1], first, kept[0], first])
+    assert summaries == {
+        first: RowSummary("stack", "sim", "e1", 3),
+        kept[0]: RowSummary("push", "real", "e2", 2),
+        kept[1]: RowSummary("push", "real", "e4", 4),
+    }
+    assert store.summaries("success", []) == {}
+    with pytest.raises(NotFoundError):
+        store.summaries("success", [999])
+
+
+def test_stats_of_an_empty_store(make_store):
+    stats = make_store().stats()
+    assert (stats.encoder_id, stats.total, stats.archived, stats.cycle) == (None, 0, 0, 0)
+    assert {b: (s.count, s.capacity) for b, s in stats.buffers.items()} == {
+        "success": (0, 5),
+        "failure": (0, 4),
+    }
+    assert stats.bytes_per_experience == 0.0
+    assert stats.raw_bytes_per_experience == float(224 * 224 * 3)
+    assert stats.compression_ratio is None
+    assert stats.embedding_compression_ratio == 224 * 224 * 3 / (DIM * 4)
+
+
+def test_stats_average_over_every_stored_row_archived_included(make_store, make_item):
+    store = make_store(success_capacity=2)
+    store.insert([make_item(), make_item(state=None), make_item(), make_item(success=False, state=None)])
+    stats = store.stats()
+    assert stats.encoder_id == "test-encoder"
+    assert (stats.total, stats.archived) == (4, 1)
+    assert {b: s.count for b, s in stats.buffers.items()} == {"success": 2, "failure": 1}
+    # 8 float32 + 4x7 float32 actions + 3 int32 tokens, and 9 float32 state on two of the four rows
+    labels = 28 * 4 + 3 * 4 + (2 * 9 * 4) / 4
+    assert stats.bytes_per_experience == 8 * 4 + labels
+    assert stats.raw_bytes_per_experience == 224 * 224 * 3 + labels
+    assert stats.compression_ratio == pytest.approx((224 * 224 * 3 + labels) / (8 * 4 + labels))
+
+
+def test_an_in_memory_store_has_no_bytes_on_disk(tmp_path, make_item):
+    store = ExperienceStore(MemorySettings(data_dir=tmp_path, embedding_dim=DIM), None)
+    try:
+        store.insert([make_item()])
+        assert store.bytes_on_disk() == 0 and store.stats().bytes_on_disk == 0
+    finally:
+        store.close()
+
+
+def test_created_at_is_an_aware_utc_time(make_store, make_item):
+    import time
+    from datetime import timedelta
+
+    store = make_store()
+    before = time.time()
+    record = store.get(store.insert([make_item()]).ids[0])
+    assert record.created_at.utcoffset() == timedelta(0)
+    assert before - 1 <= record.created_at.timestamp() <= time.time() + 1
+
+
+def _listing_store(make_store, make_item):
+    """Cycle 0: mug successes 0, 1 and mug failure 2; cycle 1: can success 3, mug failure 4, can success 5
+    (positions in `ids`); the two can successes push both mug successes into the archive."""
+    store = make_store(success_capacity=2, failure_capacity=4)
+    ids = store.insert(
+        [make_item(task="mug"), make_item(task="mug"), make_item(task="mug", success=False)]
+    ).ids
+    store.advance_cycle()
+    ids += store.insert(
+        [make_item(task="can"), make_item(task="mug", success=False), make_item(task="can")]
+    ).ids
+    return store, ids
+
+
+@pytest.mark.parametrize(
+    ("filters", "positions"),
+    [
+        ({}, [0, 1, 2, 3, 4, 5]),
+        ({"placement": "success"}, [3, 5]),
+        ({"placement": "failure"}, [2, 4]),
+        ({"placement": "archived"}, [0, 1]),
+        ({"success": True}, [0, 1, 3, 5]),
+        ({"task": "mug", "placement": "success"}, []),
+        ({"task": "mug", "placement": "failure"}, [2, 4]),
+        ({"task": "can", "placement": "success"}, [3, 5]),
+        ({"min_cycle": 1, "placement": "failure"}, [4]),
+        ({"min_cycle": 1}, [3, 4, 5]),
+        ({"min_cycle": 0}, [0, 1, 2, 3, 4, 5]),
+        ({"cycle": 0, "task": "mug"}, [0, 1, 2]),
+    ],
+)
+def test_listing_filters_combine(make_store, make_item, filters, positions):
+    store, ids = _listing_store(make_store, make_item)
+    page = store.list(**filters)
+    assert [item.id for item in page.items] == [ids[p] for p in positions]
+    assert page.total == len(positions) and page.next_cursor is None
+
+
+def test_listing_pages_hold_100_by_default(make_store, make_item):
+    store = make_store(success_capacity=200)
+    ids = store.insert([make_item() for _ in range(101)]).ids
+    page = store.list()
+    assert [item.id for item in page.items] == ids[:100] and page.next_cursor == str(ids[99])
+    assert [item.id for item in store.list(cursor=page.next_cursor).items] == ids[100:]
+
+
+def test_search_and_candidates_give_integer_cycles_even_without_hits(make_store, make_item):
+    store = make_store()
+    store.insert([make_item()])
+    nothing = RowFilter(task="nothing")
+    found = store.search("success", np.ones((2, DIM), dtype=np.float32), 3, nothing)
+    assert found.ids.shape == found.cycles.shape == (2, 0) and found.cycles.dtype == np.int64
+    ids, cycles = store.candidates("failure", RowFilter())
+    assert ids.size == cycles.size == 0 and cycles.dtype == np.int64
+
+
+def test_ivf_padding_of_unprobed_hits_is_dropped_with_cycle_0(make_store, make_item):
+    """IVF probing one of two cells returns fewer than k hits: FAISS pads with id -1, whose cycle reads
+    0, and retrieval reports only the real hits."""
+    from schemas.memory import RetrieveRequest
+    from services.memory.retrieval import retrieve
+    from tests.memory.conftest import ENCODER
+
+    store = make_store(index_kind="ivf", ivf_nlist=2, ivf_nprobe=1, success_capacity=100)
+    rng = np.random.default_rng(6)
+    near = [(np.asarray(basis(0)) + 0.05 * rng.normal(size=DIM)).tolist() for _ in range(40)]
+    far = [(-np.asarray(basis(0)) + 0.05 * rng.normal(size=DIM)).tolist() for _ in range(40)]
+    store.advance_cycle()
+    ids = store.insert([make_item(v) for v in near + far]).ids
+    assert store.indexes["success"].trained
+    found = store.search("success", np.asarray([basis(0)], dtype=np.float32), 80, RowFilter())
+    padded = found.ids[0] < 0
+    assert found.k == 80 and padded.sum() == 40 and set(found.ids[0][~padded].tolist()) == set(ids[:40])
+    assert found.cycles[0][padded].tolist() == [0] * 40 and found.cycles[0][~padded].tolist() == [1] * 40
+    hits = retrieve(store, RetrieveRequest(queries=[basis(0)], encoder_id=ENCODER, k=80, buffers=["success"]))
+    success = hits.results[0].success
+    assert success is not None and {h.id for h in success.hits} == set(ids[:40])
+    assert sum(h.probability for h in success.hits) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("cursor", ["abc", "-1", "1.5", "²", str(2**63)])
+def test_a_bad_cursor_is_refused_naming_it(make_store, cursor):
+    with pytest.raises(InvalidInputError) as raised:
+        make_store().list(cursor=cursor)
+    assert raised.value.field == "cursor"
+    assert raised.value.message == "expected the next_cursor of a previous page"
+
+
+def test_the_largest_cursor_is_an_empty_last_page(make_store, make_item):
+    store = make_store()
+    store.insert([make_item()])
+    page = store.list(cursor=str(2**63 - 1))
+    assert page.items == [] and page.next_cursor is None and page.total == 1
+
+
+@pytest.mark.parametrize(
+    ("limit", "pages"), [(5, [[0, 1, 2, 3, 4], [5]]), (6, [[0, 1, 2, 3, 4, 5]]), (3, [[0, 1, 2], [3, 4, 5]])]
+)
+def test_a_listing_ends_exactly_at_its_last_item(make_store, make_item, limit, pages):
+    store = make_store(success_capacity=10)
+    ids = store.insert([make_item() for _ in range(6)]).ids
+    seen, cursor = [], None
+    for expected in pages:
+        page = store.list(limit=limit, cursor=cursor)
+        seen.append([item.id for item in page.items])
+        assert seen[-1] == [ids[p] for p in expected]
+        cursor = page.next_cursor
+        assert cursor == (str(seen[-1][-1]) if expected is not pages[-1] else None)
+
+
+def test_an_unfiltered_listing_builds_no_deprecated_query(make_store, make_item):
+    """No filter means no WHERE clause (an empty `and_()` is deprecated in SQLAlchemy 2 and will fail)."""
+    import warnings
+
+    store = make_store()
+    ids = store.insert([make_item(), make_item()]).ids
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        page = store.list(limit=1)
+    assert [item.id for item in page.items] == ids[:1] and page.total == 2
+
+
+def test_one_request_uses_one_encoder(make_store, make_item):
+    store = make_store()
+    items = [make_item(encoder_id="enc-b"), make_item(encoder_id="enc-a"), make_item(encoder_id="enc-b")]
+    with pytest.raises(InvalidInputError) as raised:
+        store.insert(items)
+    assert raised.value.field == "items.encoder_id"
+    assert raised.value.message == "one request must use one encoder; got ['enc-a', 'enc-b']"
+    assert store.list().total == 0 and store.encoder_id is None
+
+
+def test_archive_retention_purges_the_oldest_archived_of_either_buffer(make_store, make_item):
+    store = make_store(success_capacity=1, failure_capacity=1, archive_retention=2)
+    ids = store.insert(
+        [make_item(success=s) for s in (True, False, True, False, True, False)]
+    ).ids  # archives 0, 1, 2, 3; keeps the newest two of them
+    assert [e.id for e in store.list(placement="archived").items] == ids[2:4]
+    ids += store.insert([make_item(success=False)]).ids  # archives 5: purges 2
+    assert [e.id for e in store.list(placement="archived").items] == [ids[3], ids[5]]
+
+
+def test_the_store_refusals_at_open_say_what_and_where(make_store, make_item, tmp_path):
+    make_store(encoder_id="test-encoder").insert([make_item()])
+    path = tmp_path / "memory" / "memory.sqlite3"
+    with pytest.raises(ValueError) as raised:
+        make_store(embedding_dim=16)
+    assert str(raised.value) == (
+        f"embedding_dim: the store at {path} holds 8-dimensional embeddings but EXPRES_EMBEDDING_DIM is 16; "
+        "use another data directory for another encoder"
+    )
+    with pytest.raises(ValueError) as raised:
+        make_store(encoder_id="something-else")
+    assert str(raised.value) == (
+        f"encoder_id: the store at {path} holds embeddings of encoder 'test-encoder' but EXPRES_ENCODER_ID is "
+        "'something-else'; embedding spaces cannot be mixed"
+    )
+
+
+def test_a_configured_encoder_binds_a_new_store(make_store, make_item):
+    store = make_store(encoder_id="test-encoder")
+    assert store.encoder_id == "test-encoder"  # before any insert
+    with pytest.raises(
+        ConflictError, match="^items.encoder_id: this store holds embeddings of encoder 'test-"
+    ):
+        store.insert([make_item(encoder_id="other-encoder")])
+    store.close()
+    assert make_store().encoder_id == "test-encoder"  # persisted, also for a reopening without the setting
+
+
+def test_verify_reports_each_buffer_out_of_step(make_store, make_item):
+    store = make_store()
+    ids = store.insert([make_item(success=True) for _ in range(3)] + [make_item(success=False)]).ids
+    assert store.verify() == {}
+    store.indexes["success"].remove([ids[0]])
+    assert store.verify() == {"success": "3 rows in SQLite, 2 in the index, 1 differ"}
+    store.indexes["failure"].remove([ids[3]])
+    store.indexes["failure"].add(
+        [ids[0]], np.ones((1, DIM), dtype=np.float32), [RowMeta("t", "d", "policy", "e", 0)]
+    )
+    assert store.verify() == {
+        "success": "3 rows in SQLite, 2 in the index, 1 differ",
+        "failure": "1 rows in SQLite, 1 in the index, 2 differ",
+    }
+
+
+def test_an_empty_insert_is_refused(make_store):
+    with pytest.raises(InvalidInputError) as raised:
+        make_store().insert([])
+    assert (raised.value.field, raised.value.message) == ("items", "expected at least one experience")
+
+
+def test_insert_reports_ids_evictions_and_the_cycle(make_store, make_item):
+    store = make_store(success_capacity=2)
+    store.advance_cycle()
+    store.advance_cycle()
+    first = store.insert([make_item(), make_item(success=False)])
+    assert (first.ids, first.archived_ids, first.cycle) == ([1, 2], [], 2)
+    second = store.insert([make_item(), make_item()])
+    assert (second.ids, second.archived_ids, second.cycle) == ([3, 4], [1], 2)
+    assert [store.get(i).cycle for i in (1, 2, 3, 4)] == [2, 2, 2, 2]
+
+
+def test_restart_keeps_every_label_filters_and_weights_look_at(make_store, make_item):
+    settings = {"success_capacity": 20, "failure_capacity": 20, "decay_lambda": 0.5}
+    store = make_store(**settings)
+    store.insert([make_item(basis(0), task="a", domain="x", source="demonstration", episode_id="e0")])
+    store.advance_cycle()
+    store.insert([make_item(basis(0), task="b", domain="y", source="policy", episode_id="e1", step_index=7)])
+    query = np.asarray([basis(0)], dtype=np.float32)
+    filters = [
+        RowFilter(task="a"),
+        RowFilter(domain="y"),
+        RowFilter(source="demonstration"),
+        RowFilter(since_cycle=1),
+        RowFilter(before_cycle=1),
+        RowFilter(exclude_episode_ids=frozenset({"e0"})),
+    ]
+
+    def answers(current):
+        found = [current.search("success", query, 5, f) for f in filters]
+        return [
+            (r.ids[0].tolist(), r.cycles[0].tolist(), current.weights(r.cycles[0]).tolist()) for r in found
+        ]
+
+    before = answers(store)
+    assert [ids for ids, _, _ in before] == [[1], [2], [1], [2], [1], [2]]
+    assert before[0][2] == pytest.approx([math.exp(-0.5)])
+    store.close()
+    reopened = make_store(**settings)
+    assert answers(reopened) == before
+    assert reopened.summaries("success", [2]) == {2: RowSummary("b", "y", "e1", 7)}
+
+
+def test_archiving_records_when_in_the_database(make_store, make_item):
+    """`archived_at` (unix seconds) is written when a row leaves its buffer, at insert or at a restart with a
+    smaller capacity; rows still in a buffer have none."""
+    import time
+
+    from sqlalchemy import select
+
+    from services.memory.db import experiences
+
+    def archived_at(current):
+        with current.engine.connect() as connection:
+            rows = connection.execute(
+                select(experiences.c.id, experiences.c.archived_at).order_by(experiences.c.id)
+            )
+            return {row.id: row.archived_at for row in rows}
+
+    store = make_store(success_capacity=3)
+    start = time.time()
+    ids = store.insert([make_item() for _ in range(4)]).ids
+    stamps = archived_at(store)
+    assert stamps[ids[0]] is not None and start <= stamps[ids[0]] <= time.time()
+    assert [stamps[i] for i in ids[1:]] == [None, None, None]
+    store.close()
+    restart = time.time()
+    reopened = make_store(success_capacity=2)
+    stamps = archived_at(reopened)
+    assert stamps[ids[1]] is not None and restart <= stamps[ids[1]] <= time.time()
+    assert stamps[ids[0]] < restart and [stamps[i] for i in ids[2:]] == [None, None]
+
+
+def test_a_rebuild_out_of_step_with_sqlite_refuses_to_start(make_store, make_item, monkeypatch):
+    make_store().insert([make_item()])
+    monkeypatch.setattr(
+        ExperienceStore, "verify", lambda self: {"success": "1 rows in SQLite, 0 in the index"}
+    )
+    with pytest.raises(RuntimeError) as raised:
+        make_store()
+    assert str(raised.value) == (
+        "index out of step with SQLite after rebuild: {'success': '1 rows in SQLite, 0 in the index'}"
+    )
+
+
+def test_updating_one_meta_fact_leaves_the_others(make_store, make_item):
+    """The cycle counter and a configured encoder are rewritten in place; the other facts stay as they were."""
+    from sqlalchemy import select
+
+    from services.memory.db import store_meta
+
+    store = make_store(encoder_id="test-encoder")
+    store.insert([make_item()])
+    for _ in range(3):
+        store.advance_cycle()  # the first inserts the counter, the next two update it
+    store.close()
+    for settings in ({"encoder_id": "test-encoder"}, {}):  # reopening with the setting rewrites it
+        reopened = make_store(**settings)
+        assert (reopened.cycle, reopened.encoder_id, reopened.dim) == (3, "test-encoder", DIM)
+        with reopened.engine.connect() as connection:
+            meta = {row.key: row.value for row in connection.execute(select(store_meta))}
+        assert {k: meta[k] for k in ("embedding_dim", "encoder_id", "cycle")} == {
+            "embedding_dim": str(DIM),
+            "encoder_id": "test-encoder",
+            "cycle": "3",
+        }
+        reopened.close()

@@ -1,4 +1,5 @@
 import math
+import re
 
 import pytest
 import torch
@@ -88,3 +89,51 @@ def test_normalized_thcl_is_scale_free_and_bounded():
     # triplet on unit vectors: ||h - h+|| = 2, ||h - h-|| = 0 -> 2 + 0.5
     assert big.triplet == pytest.approx(2.5)
     assert thcl_loss(h, pos, neg).loss.item() == pytest.approx(2e5, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"margin": 0.0}, None),  # the smallest valid alpha
+        ({"margin": -1e-6}, r"THCL margin \(alpha\) must be >= 0, got -1e-06"),
+        ({"temperature": 1e-6}, None),
+        ({"temperature": 0.0}, r"THCL temperature \(tau\) must be > 0, got 0.0"),
+        ({"temperature": -0.5}, r"THCL temperature \(tau\) must be > 0, got -0.5"),
+    ],
+)
+def test_config_bounds_are_exact_and_name_the_setting(settings: dict, message: str | None) -> None:
+    if message is None:
+        THCLConfig(**settings)
+    else:
+        with pytest.raises(ValueError, match=f"^{message}$"):
+            THCLConfig(**settings)
+
+
+@pytest.mark.parametrize("negatives", [torch.zeros(0, 2), torch.zeros(2), torch.zeros(1, 2, 1)])
+def test_negatives_must_be_k_by_d_with_k_at_least_one(negatives: torch.Tensor) -> None:
+    shape = re.escape(str(tuple(negatives.shape)))
+    with pytest.raises(ValueError, match=rf"^negatives must have shape \(K >= 1, D\), got {shape}$"):
+        thcl_loss(t(0, 0), t(1, 0), negatives)
+
+
+def test_each_branch_reports_the_triplet_value_and_only_infonce_its_own():
+    # triplet: ||(0,0)-(1,0)|| - ||(0,0)-(0,0.8)|| + 0.5 = 0.7 <= 1
+    out = thcl_loss(t(0, 0), t(1, 0), torch.stack([t(0, 0.8)]))
+    assert (out.branch, out.infonce) == ("triplet", None)
+    assert out.triplet == pytest.approx(0.7) and out.loss.item() == pytest.approx(0.7)
+    # the hand-computed InfoNCE case above: its value is both the loss and `infonce`
+    out = thcl_loss(t(1, 0), t(-1, 0), torch.stack([t(1, 0.5), t(0, 1)]))
+    expected = 20.0 + math.log(1 + math.exp(-10) + math.exp(-20))
+    assert out.branch == "infonce" and out.triplet == pytest.approx(2.0)
+    assert out.infonce == pytest.approx(expected, rel=1e-6)
+    assert out.loss.item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_normalize_scales_each_negative_to_unit_length_on_its_own():
+    # (3, 0) and (0, 4) become (1, 0) and (0, 1) (not the matrix over its norm 5).
+    # triplet: ||h - h+|| = sqrt 2, ||h - n1|| = 0 -> sqrt 2 + 0.5 > 1 -> InfoNCE
+    # logits / tau: h.h+ = 0, h.n1 = 1 -> 10, h.n2 = 0: L = log(1 + e^10 + 1)
+    out = thcl_loss(t(1, 0), t(0, 2), torch.stack([t(3, 0), t(0, 4)]), THCLConfig(normalize=True))
+    assert out.branch == "infonce"
+    assert out.triplet == pytest.approx(math.sqrt(2) + 0.5, rel=1e-6)
+    assert out.loss.item() == pytest.approx(math.log(2 + math.exp(10)), rel=1e-6)
