@@ -103,11 +103,14 @@ class RunStack:
         self._thread = threading.Thread(target=self._stack.run, name="expres-stack", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.startup_timeout_s * len(services)
-        while not all(is_healthy(s.url) for s in services):
-            if not self._thread.is_alive() or time.monotonic() > deadline:
-                self._shutdown()
-                raise ServiceError("the services did not all become healthy; see their output above")
-            time.sleep(0.5)
+        try:
+            while not all(is_healthy(s.url) for s in services):
+                if not self._thread.is_alive() or time.monotonic() > deadline:
+                    raise ServiceError("the services did not all become healthy; see their output above")
+                time.sleep(0.5)
+        except BaseException:  # a failed start or an interrupt here: `with` calls no __exit__ for us
+            self._shutdown()
+            raise
         self.startup_s = time.monotonic() - started
         print(
             f"[experiment] services started in {self.startup_s:.1f} s: "

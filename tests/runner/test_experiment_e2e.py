@@ -81,9 +81,11 @@ def _experiment(tmp_path: Path, run_id: str) -> subprocess.CompletedProcess[str]
     )
 
 
-def test_sigterm_stops_the_services_the_experiment_started(tmp_path: Path) -> None:
+@pytest.mark.parametrize("moment", ["[up] memory    healthy", "[experiment] services started"])
+def test_sigterm_stops_the_services_the_experiment_started(tmp_path: Path, moment: str) -> None:
     """`kill` of a running experiment is an interrupt: the services it started (each in its own session,
-    so they would outlive it) are stopped, not left holding their ports and the run's data directory."""
+    so they would outlive it) are stopped, not left holding their ports and the run's data directory;
+    in the middle of their start-up (the stack's __enter__, which `with` does not unwind) and after it."""
     log = tmp_path / "experiment.log"
     with open(log, "w") as out:
         process = subprocess.Popen(
@@ -91,14 +93,17 @@ def test_sigterm_stops_the_services_the_experiment_started(tmp_path: Path) -> No
         )
     try:
         deadline = time.monotonic() + 300
-        while "all services healthy" not in log.read_text():
+        while moment not in log.read_text():
             assert process.poll() is None and time.monotonic() < deadline, log.read_text()[-4000:]
-            time.sleep(0.2)
-        services = children_of(process.pid)
-        assert len(services) == 3
+            time.sleep(0.05)
+        services = set(children_of(process.pid))
+        assert services
         process.send_signal(signal.SIGTERM)
+        while process.poll() is None:  # a child spawned while the stop is under way counts too
+            services |= set(children_of(process.pid))
+            time.sleep(0.05)
         assert process.wait(timeout=120) == 130, log.read_text()[-4000:]
-        assert not any(alive(pid) for pid in services)
+        assert not any(alive(pid) for pid in services), log.read_text()[-4000:]
         assert "interrupted; rerun with --run-id killed to resume" in log.read_text()
     finally:
         if process.poll() is None:
