@@ -339,8 +339,7 @@ def _group_losses(
         per_row[success_rows] = bc_loss(
             logits[success_rows], _targets(policy, [records[i] for i in success_rows]), reduction="none"
         )
-    replay_rows = [i for (_, _, _, n), end in zip(layouts, ends, strict=True) for i in range(end - n, end)]
-    per_row_kl = _replay_distillation(policy, model, records, replay_rows, logits, config)
+    per_row_kl = _replay_distillation(policy, model, records, layouts, ends, logits, config)
     weight = config.effective_contrastive_weight
     losses = []
     for batch, (start, n_pos, n_neg, n_replay), end in zip(group, layouts, ends, strict=True):
@@ -374,12 +373,17 @@ def _replay_distillation(
     policy: AdaptablePolicy,
     model: Any,
     records: Sequence[TrainingRecord],
-    replay_rows: list[int],
+    layouts: Sequence[tuple[int, int, int, int]],
+    ends: Sequence[int],
     logits: torch.Tensor,
     config: AdaptationConfig,
 ) -> torch.Tensor | None:
-    """KL(base || adapted) per row (zero outside `replay_rows`), or None when the term is off."""
-    if config.replay_distill <= 0 or not replay_rows:
+    """KL(base || adapted) per row (zero outside each batch's replayed rows, its last n_replay), or None
+    when the term is off."""
+    if config.replay_distill <= 0:
+        return None
+    replay_rows = [i for (_, _, _, n), end in zip(layouts, ends, strict=True) for i in range(end - n, end)]
+    if not replay_rows:
         return None
     with torch.no_grad(), model.disable_adapter():  # the base trunk: the same weights, LoRA bypassed
         teacher, _ = _forward_records(policy, model, [records[i] for i in replay_rows])
