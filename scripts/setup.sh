@@ -10,6 +10,9 @@ if command -v apt-get >/dev/null 2>&1; then
   for pkg in libegl1 libgl1 libgles2 libegl-mesa0 libgl1-mesa-dri; do
     dpkg -s "$pkg" >/dev/null 2>&1 || missing="$missing $pkg"
   done
+  # PostgreSQL server binaries: the memory suite's second backend starts a private throw-away cluster
+  # (tests/conftest.py); nothing runs as a system service.
+  ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || missing="$missing postgresql"
   if [ -n "$missing" ]; then
     sudo_cmd=""
     [ "$(id -u)" = 0 ] || sudo_cmd="sudo"

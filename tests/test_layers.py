@@ -68,6 +68,7 @@ PREFIX_LAYERS = (  # the first match wins
     ("clients.sim", "sim"),
     ("clients.runtime", "runtime"),
     ("clients.supervisor", "supervisor"),
+    ("clients.pg_cluster", "supervisor"),  # a throw-away PostgreSQL, like the services: a child process
     ("clients.runner", "runner"),
     ("services.common", "common"),
     ("services.policy", "model"),

@@ -41,6 +41,12 @@ def _bench_faults(args: argparse.Namespace) -> int:
     return run_benchmark(args)
 
 
+def _bench_fleet(args: argparse.Namespace) -> int:
+    from services.benchmarks.fleet import run_benchmark
+
+    return run_benchmark(args)
+
+
 def _bench_policy(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
     from services.benchmarks.policy import format_policy_benchmark, run_policy_benchmark
@@ -87,6 +93,25 @@ def register(tree: CommandTree) -> None:
         "--inserts", type=int, default=2048, help="experiences inserted for the throughput figure"
     )
     bench.add_argument("--seed", type=int, default=0)
+
+    bench = tree.bench(
+        "fleet",
+        "PostgreSQL + 2 memory, 2 inference, 2 trainer replicas under robot processes, beside one SQLite "
+        "node; then the memory's scale figures on PostgreSQL",
+        _bench_fleet,
+    )
+    bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    bench.add_argument("--robots", type=int, default=16, help="robot processes (the real SDK)")
+    bench.add_argument("--seconds", type=float, default=30.0, help="load duration per layout")
+    bench.add_argument("--jobs", type=int, default=4, help="adaptation jobs queued during the load")
+    bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")
+    bench.add_argument(
+        "--scale",
+        default="10000,100000,1000000",
+        help="experience counts for the PostgreSQL scale figures (comma-separated; empty skips; 10^6 "
+        "takes several minutes and ~5 GB of disk)",
+    )
+    bench.add_argument("--dim", type=int, default=1024, help="embedding dimension of the scale figures")
 
     bench = tree.bench(
         "inference",

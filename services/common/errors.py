@@ -90,4 +90,4 @@ def declared(codes: dict[int, str]) -> dict[int | str, dict[str, Any]]:
 
 
 # What every write that reaches the disk can answer (services.common.exceptions.StorageFullError).
-STORAGE_FULL: dict[int, str] = {507: "The data directory is full: nothing was stored."}
+STORAGE_FULL: dict[int, str] = {507: "The storage (data directory or database) is full: nothing was stored."}

@@ -33,7 +33,7 @@ from schemas.jobs import (
     AdapterMetadata,
 )
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.db import adapters, store_meta
+from services.memory.db import ADAPTER_LOCK, adapters, lock_transaction, store_meta
 
 MAX_ADAPTER_FILES = 16
 _ACTIVE_KEY = "active_adapter"
@@ -107,6 +107,10 @@ def _fsync_directory(path: Path) -> None:
         os.close(descriptor)
 
 
+# An uncommitted adapter directory younger than this may be another replica's upload in flight.
+ORPHAN_AGE_S = 600.0
+
+
 class AdapterRegistry:
     def __init__(self, engine: Engine, root: Path) -> None:
         self.engine = engine
@@ -116,10 +120,13 @@ class AdapterRegistry:
         self._remove_orphans()
 
     def _remove_orphans(self) -> None:
+        """Directories of uploads that never committed (a crash between the files and the row). With
+        replicas sharing the directory, another one's upload may be in flight: only old ones go."""
         with self.engine.connect() as connection:
             known = set(connection.execute(select(adapters.c.id)).scalars())
+        cutoff = time.time() - ORPHAN_AGE_S
         for entry in self.root.iterdir():
-            if entry.is_dir() and entry.name not in known:
+            if entry.is_dir() and entry.name not in known and entry.stat().st_mtime < cutoff:
                 shutil.rmtree(entry, ignore_errors=True)
 
     def _adapter(self, row: Any, active_id: str | None) -> Adapter:
@@ -166,6 +173,13 @@ class AdapterRegistry:
             os.replace(staging, self.root / adapter_id)
             _fsync_directory(self.root)
             with self.engine.begin() as connection:
+                lock_transaction(connection, ADAPTER_LOCK)
+                if metadata.job_id is not None:
+                    try:  # again, under the lock: another replica may have published it meanwhile
+                        self._refuse_second_adapter_of(metadata.job_id, connection)
+                    except ConflictError:
+                        shutil.rmtree(self.root / adapter_id, ignore_errors=True)
+                        raise
                 connection.execute(
                     insert(adapters).values(
                         id=adapter_id,
@@ -177,20 +191,22 @@ class AdapterRegistry:
                 active = self._active(connection)
                 return self._adapter(self._row(connection, adapter_id), _active_id(active))
 
-    def of_job(self, job_id: str) -> Adapter | None:
-        return next((adapter for adapter in self.list() if adapter.job_id == job_id), None)
+    def of_job(self, job_id: str, connection: Connection | None = None) -> Adapter | None:
+        return next((adapter for adapter in self.list(connection) if adapter.job_id == job_id), None)
 
-    def _refuse_second_adapter_of(self, job_id: str) -> None:
-        existing = self.of_job(job_id)
+    def _refuse_second_adapter_of(self, job_id: str, connection: Connection | None = None) -> None:
+        existing = self.of_job(job_id, connection)
         if existing is not None:
             raise ConflictError(f"job {job_id} already published adapter {existing.id}")
 
-    def list(self) -> list[Adapter]:
+    def list(self, connection: Connection | None = None) -> list[Adapter]:
         """Newest first."""
-        with self.engine.connect() as connection:
-            active = self._active(connection)
-            rows = connection.execute(select(adapters).order_by(adapters.c.created_at.desc(), adapters.c.id))
-            return [self._adapter(row, _active_id(active)) for row in rows]
+        if connection is None:
+            with self.engine.connect() as fresh:
+                return self.list(fresh)
+        active = self._active(connection)
+        rows = connection.execute(select(adapters).order_by(adapters.c.created_at.desc(), adapters.c.id))
+        return [self._adapter(row, _active_id(active)) for row in rows]
 
     def get(self, adapter_id: str) -> Adapter:
         with self.engine.connect() as connection:
@@ -205,6 +221,7 @@ class AdapterRegistry:
 
     def delete(self, adapter_id: str) -> None:
         with self._lock, self.engine.begin() as connection:
+            lock_transaction(connection, ADAPTER_LOCK)
             self._row(connection, adapter_id)
             active = self._active(connection)
             if active is not None and active["id"] == adapter_id:
@@ -221,7 +238,12 @@ class AdapterRegistry:
             return ActiveAdapter(adapter=adapter, activated_at=_utc(active["activated_at"]))
 
     def _set_active(self, value: dict[str, Any] | None) -> None:
+        """Sets (or clears) the active adapter; the adapter must exist in the same transaction, so a
+        replica deleting it concurrently cannot leave the registry pointing at nothing."""
         with self.engine.begin() as connection:
+            lock_transaction(connection, ADAPTER_LOCK)
+            if value is not None:
+                self._row(connection, value["id"])
             exists = connection.execute(
                 select(store_meta.c.key).where(store_meta.c.key == _ACTIVE_KEY)
             ).scalar()
@@ -236,7 +258,6 @@ class AdapterRegistry:
 
     def activate(self, adapter_id: str) -> ActiveAdapter:
         with self._lock:
-            self.get(adapter_id)
             self._set_active({"id": adapter_id, "activated_at": time.time()})
         return self.active()
 

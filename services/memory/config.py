@@ -12,6 +12,7 @@ from schemas.memory import DEFAULT_EMBEDDING_DIM
 from services.common.settings import ServiceSettings
 
 MEMORY_PORT = defaults.MEMORY_PORT
+DB_FILE_NAME = "memory.sqlite3"  # in memory_dir, when database_url is unset
 
 
 class MemorySettings(ServiceSettings):
@@ -44,6 +45,20 @@ class MemorySettings(ServiceSettings):
         ge=0,
         description="Keep at most this many archived experiences (oldest purged); unset: keep all.",
     )
+    database_url: str | None = Field(
+        default=None,
+        pattern=r"^(sqlite:///.+|postgresql(\+psycopg)?://.*)$",
+        description=(
+            "SQLAlchemy URL of the memory's database. Unset: the SQLite file in EXPRES_DATA_DIR (one "
+            "machine). `postgresql+psycopg://user:pass@host/db`: a database several replicas share."
+        ),
+    )
+    replication_poll_s: float = Field(
+        default=1.0,
+        gt=0,
+        le=60,
+        description="PostgreSQL replicas: catch up on the change feed at least this often (NOTIFY wakes sooner).",
+    )
     sqlite_synchronous: Literal["FULL", "NORMAL", "EXTRA"] = Field(
         default="FULL",
         description="SQLite `synchronous`; FULL makes every acknowledged write survive power loss.",
@@ -70,3 +85,10 @@ class MemorySettings(ServiceSettings):
     @property
     def memory_dir(self) -> Path:
         return self.data_dir / "memory"
+
+    @property
+    def store_url(self) -> str:
+        """`database_url`, or the SQLite file of the data directory when it is unset."""
+        if self.database_url is not None:
+            return self.database_url
+        return f"sqlite:///{self.memory_dir / DB_FILE_NAME}"

@@ -1,7 +1,11 @@
-"""The SQLite schema (SQLAlchemy Core) and the engine with the durability pragmas.
+"""The memory's tables (SQLAlchemy Core) and the engine for either backend.
 
-SQLite is the source of truth; the vector index is rebuilt from it at start-up. WAL lets readers run
-while one writer commits; `synchronous=FULL` makes a commit durable before it is acknowledged.
+The database is the source of truth; each process's vector index is rebuilt from it at start-up.
+SQLite (the embedded default, one file in the data directory): WAL lets readers run while one writer
+commits, and `synchronous=FULL` makes a commit durable before it is acknowledged. PostgreSQL
+(`EXPRES_DATABASE_URL=postgresql+psycopg://...`): shared by several memory replicas, which keep their
+indexes current from `experience_changes` (services/memory/replication.py). The schema itself is
+owned by the Alembic migrations (services/memory/migrations.py); these tables are what they create.
 """
 
 from __future__ import annotations
@@ -10,8 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import (
+    BigInteger,
     Boolean,
     Column,
+    Connection,
     Engine,
     Float,
     Index,
@@ -23,16 +29,20 @@ from sqlalchemy import (
     Text,
     create_engine,
     event,
+    text,
 )
 from sqlalchemy.pool import StaticPool
 
 metadata = MetaData()
 
+# 64-bit ids on PostgreSQL; on SQLite the column must be exactly INTEGER to be the rowid alias.
+_ROW_ID = BigInteger().with_variant(Integer, "sqlite")
+
 experiences = Table(
     "experiences",
     metadata,
     # AUTOINCREMENT: ids are never reused after deletes, so id order is insertion order (FIFO).
-    Column("id", Integer, primary_key=True),
+    Column("id", _ROW_ID, primary_key=True),
     Column("encoder_id", String(200), nullable=False),
     Column("embedding", LargeBinary, nullable=False),
     Column("instruction", Text, nullable=False),
@@ -53,6 +63,18 @@ experiences = Table(
     Index("ix_experiences_episode", "episode_id"),
     Index("ix_experiences_task", "task"),
     Index("ix_experiences_cycle", "cycle"),
+    sqlite_autoincrement=True,
+)
+
+# The change feed of the buffers (PostgreSQL only; migration 0002): one row per experience inserted,
+# archived or deleted, written in the same transaction. Writers hold one advisory lock until they
+# commit, so `seq` order is commit order and a replica that has applied every seq <= s has missed nothing.
+experience_changes = Table(
+    "experience_changes",
+    metadata,
+    Column("seq", _ROW_ID, primary_key=True),
+    Column("experience_id", BigInteger, nullable=False),
+    Column("created_at", Float, nullable=False),
     sqlite_autoincrement=True,
 )
 
@@ -96,32 +118,58 @@ adapters = Table(
 )
 
 _SYNCHRONOUS_MODES = frozenset({"OFF", "NORMAL", "FULL", "EXTRA"})
+IN_MEMORY_URL = "sqlite://"
 
 
-def create_store_engine(db_path: Path | None, synchronous: str = "FULL") -> Engine:
-    """An engine on `db_path` (None: a private in-memory database, for tests) with the tables created."""
+def sqlite_url(db_path: Path) -> str:
+    return f"sqlite:///{db_path}"
+
+
+def is_postgresql(engine: Engine) -> bool:
+    return engine.dialect.name == "postgresql"
+
+
+# Keys of the transaction-level advisory locks (PostgreSQL), one per thing that is serialised.
+WRITE_LOCK = 0x45585052_57524954  # "EXPRWRIT": every write of experiences, archive and cycle counter
+MIGRATION_LOCK = 0x45585052_4D494752  # "EXPRMIGR": schema migrations of replicas starting together
+JOB_CREATION_LOCK = 0x45585052_4A4F4253  # "EXPRJOBS": the exclusive-job check and its insert
+ADAPTER_LOCK = 0x45585052_41444150  # "EXPRADAP": the registry's one-per-job rule and the active adapter
+
+
+def lock_transaction(connection: Connection, key: int) -> None:
+    """Holds `key` until the transaction ends (PostgreSQL); a no-op on SQLite, whose single writer
+    and the process's own locks already serialise what this lock does across replicas."""
+    if connection.dialect.name == "postgresql":
+        connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": key})
+
+
+def create_store_engine(url: str, synchronous: str = "FULL") -> Engine:
+    """An engine on `url` (`sqlite://`: a private in-memory database, for tests); it creates no tables
+    (the migrations do: services/memory/migrations.py)."""
     if synchronous not in _SYNCHRONOUS_MODES:
         raise ValueError(f"synchronous: expected one of {sorted(_SYNCHRONOUS_MODES)}, got {synchronous!r}")
-    if db_path is None:
+    if url.startswith("postgresql"):
+        # pre_ping: a replica outlives a database restart without handing out dead connections.
+        return create_engine(url, pool_size=8, max_overflow=8, pool_pre_ping=True)
+    if not url.startswith("sqlite"):
+        raise ValueError(f"database_url: expected sqlite:///PATH or postgresql+psycopg://..., got {url!r}")
+    in_memory = url == IN_MEMORY_URL
+    if in_memory:
         # One shared connection: each new connection to `sqlite://` would be a different empty database.
-        engine = create_engine("sqlite://", connect_args={"check_same_thread": False}, poolclass=StaticPool)
+        engine = create_engine(url, connect_args={"check_same_thread": False}, poolclass=StaticPool)
     else:
-        db_path.parent.mkdir(parents=True, exist_ok=True)
+        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(
-            f"sqlite:///{db_path}",
-            connect_args={"check_same_thread": False, "timeout": 30},
-            pool_size=8,
-            max_overflow=8,
+            url, connect_args={"check_same_thread": False, "timeout": 30}, pool_size=8, max_overflow=8
         )
 
     @event.listens_for(engine, "connect")
     def _set_pragmas(connection: Any, _: Any) -> None:
         cursor = connection.cursor()
-        if db_path is not None:
+        if not in_memory:
             cursor.execute("PRAGMA journal_mode=WAL")
         cursor.execute(f"PRAGMA synchronous={synchronous}")
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.close()
 
-    metadata.create_all(engine)
     return engine

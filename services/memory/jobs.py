@@ -32,7 +32,7 @@ from schemas.jobs import (
 )
 from services.common.encoding import decimal
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.db import jobs
+from services.memory.db import JOB_CREATION_LOCK, jobs, lock_transaction
 
 _ACTIVE_STATES = ("queued", "running")
 
@@ -91,21 +91,25 @@ class JobQueue:
                 }
             else:
                 values = {"state": "queued"}
+            # Still expired: another replica may have requeued it and a trainer claimed it since.
             connection.execute(
                 update(jobs)
-                .where(jobs.c.id == row.id, jobs.c.state == "running")
+                .where(jobs.c.id == row.id, jobs.c.state == "running", jobs.c.lease_expires_at < now)
                 .values(worker_id=None, lease_expires_at=None, updated_at=now, **values)
             )
 
-    def _row(self, connection: Connection, job_id: str) -> Any:
-        row = connection.execute(select(jobs).where(jobs.c.id == job_id)).one_or_none()
+    def _row(self, connection: Connection, job_id: str, for_update: bool = False) -> Any:
+        """`for_update`: the row stays locked until the transaction ends (PostgreSQL, where another
+        replica could otherwise update it between this read and our write; SQLite ignores it)."""
+        query = select(jobs).where(jobs.c.id == job_id)
+        row = connection.execute(query.with_for_update() if for_update else query).one_or_none()
         if row is None:
             raise NotFoundError(f"job {job_id!r} not found")
         return row
 
     def _held_row(self, connection: Connection, job_id: str, worker_id: str) -> Any:
         """The job's row if `worker_id` holds its lease; a ConflictError saying why not otherwise."""
-        row = self._row(connection, job_id)
+        row = self._row(connection, job_id, for_update=True)
         if row.state == "cancelled":
             raise ConflictError(f"job {job_id} was cancelled; stop working on it")
         if row.state != "running" or row.worker_id != worker_id:
@@ -122,6 +126,7 @@ class JobQueue:
         with self._lock, self.engine.begin() as connection:
             self._requeue_expired(connection, now)
             if request.exclusive:
+                lock_transaction(connection, JOB_CREATION_LOCK)  # two replicas: one check at a time
                 busy = connection.execute(select(jobs.c.id).where(jobs.c.state.in_(_ACTIVE_STATES))).scalar()
                 if busy is not None:
                     raise ConflictError(f"job {busy} is already queued or running (exclusive=true)")
@@ -176,8 +181,14 @@ class JobQueue:
         now = self.clock()
         with self._lock, self.engine.begin() as connection:
             self._requeue_expired(connection, now)
+            # SKIP LOCKED: trainers racing on PostgreSQL each take a different job instead of queueing
+            # behind one another's row lock; the conditional UPDATE below is what makes a claim unique.
             candidates = connection.execute(
-                select(jobs.c.id).where(jobs.c.state == "queued").order_by(jobs.c.created_at, jobs.c.id)
+                select(jobs.c.id)
+                .where(jobs.c.state == "queued")
+                .order_by(jobs.c.created_at, jobs.c.id)
+                .limit(8)
+                .with_for_update(skip_locked=True)
             ).scalars()
             for job_id in list(candidates):
                 claimed = connection.execute(
@@ -202,7 +213,7 @@ class JobQueue:
         now = self.clock()
         with self._lock, self.engine.begin() as connection:
             self._requeue_expired(connection, now)
-            row = self._row(connection, job_id)
+            row = self._row(connection, job_id, for_update=True)
             if row.state == "cancelled":
                 return HeartbeatResponse(state="cancelled", stop=True, lease_expires_at=None)
             row = self._held_row(connection, job_id, request.worker_id)
@@ -268,7 +279,7 @@ class JobQueue:
         now = self.clock()
         with self._lock, self.engine.begin() as connection:
             self._requeue_expired(connection, now)
-            row = self._row(connection, job_id)
+            row = self._row(connection, job_id, for_update=True)
             if row.state in FINISHED_JOB_STATES - {"cancelled"}:
                 raise ConflictError(
                     f"job {job_id} already {row.state}; only queued or running jobs can be cancelled"

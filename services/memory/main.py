@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import time
 from collections.abc import AsyncIterator, Callable, Mapping
 from contextlib import asynccontextmanager
 
@@ -13,7 +14,7 @@ from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 
 from schemas.memory import BufferName
-from services.common.app import create_service_app
+from services.common.app import DEGRADED, create_service_app
 from services.common.errors import error_response
 from services.common.exceptions import StorageFullError
 from services.memory.adapter_registry import AdapterRegistry
@@ -35,6 +36,11 @@ ExpReS (paper sections 4.1-4.3). It also holds the adaptation job queue and the 
 
 def _open_state(app: FastAPI, settings: MemorySettings) -> None:
     store = ExperienceStore.open(settings)
+    app.state.change_feed = None
+    if store.replicated:
+        from services.memory.replication import ChangeFeed  # psycopg: only with PostgreSQL
+
+        app.state.change_feed = ChangeFeed(store, settings.replication_poll_s).start()
     app.state.store = store
     app.state.jobs = JobQueue(store.engine, default_max_attempts=settings.job_max_attempts)
     app.state.adapters = AdapterRegistry(store.engine, settings.memory_dir / "adapters")
@@ -57,27 +63,48 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
     finally:
         store: ExperienceStore = app.state.store
-        app.state.store = app.state.jobs = app.state.adapters = None
+        if app.state.change_feed is not None:
+            app.state.change_feed.stop()
+        app.state.store = app.state.jobs = app.state.adapters = app.state.change_feed = None
         store.close()
 
 
 async def _on_storage_error(_: Request, exc: Exception) -> JSONResponse:
-    """SQLite's "database or disk is full" and a file write's ENOSPC: 507 (the transaction was rolled
-    back, what was stored before is intact, writes succeed again once space returns). Any other
-    operational error of the database (a lock held too long) is transient: 503 with Retry-After."""
+    """SQLite's "database or disk is full", PostgreSQL's disk_full (SQLSTATE 53100) and a file write's
+    ENOSPC: 507 (the transaction was rolled back, what was stored before is intact, writes succeed
+    again once space returns). Any other operational error of the database (a lock held too long,
+    PostgreSQL restarting) is transient: 503 with Retry-After."""
     text = str(exc).lower()
-    full = (isinstance(exc, OSError) and exc.errno == errno.ENOSPC) or "disk is full" in text
+    sqlstate = getattr(getattr(exc, "orig", None), "sqlstate", None)
+    full = (
+        (isinstance(exc, OSError) and exc.errno == errno.ENOSPC)
+        or "disk is full" in text
+        or sqlstate == "53100"
+    )
     if full:
-        refused = StorageFullError("the memory service's data directory is full: nothing was stored")
+        refused = StorageFullError("the memory service's storage is full: nothing was stored")
         return error_response(refused.status_code, refused.detail)
     if isinstance(exc, OperationalError):
-        return error_response(503, "the database is busy: nothing was stored", headers={"Retry-After": "1"})
+        return error_response(
+            503, "the database is busy or unreachable: nothing was stored", headers={"Retry-After": "1"}
+        )
     raise exc
 
 
 def _readiness(app: FastAPI) -> Mapping[str, str]:
-    loaded = getattr(app.state, "store", None) is not None
-    return {"store": "ok" if loaded else "loading"}
+    store: ExperienceStore | None = getattr(app.state, "store", None)
+    checks = {"store": "ok" if store is not None else "loading"}
+    if store is not None and store.replicated:
+        # How far this replica's indexes trail the shared database (a figure, not a gate: a replica a
+        # few changes behind still answers; retrieval sees those changes within the feed's poll).
+        state = store.replication()
+        assert state is not None
+        lag = (
+            f"{state.behind} change(s) behind (applied {state.applied_seq} of {state.head_seq}, "
+            f"last catch-up {time.time() - state.last_catch_up:.1f} s ago)"
+        )
+        checks["replication"] = "ok" if state.behind == 0 else f"{DEGRADED}: {lag}"
+    return checks
 
 
 def create_app(settings: MemorySettings | None = None) -> FastAPI:

@@ -1,22 +1,32 @@
-"""The experience store: SQLite rows (source of truth), two FIFO buffers and their vector indexes.
+"""The experience store: database rows (source of truth), two FIFO buffers and their vector indexes.
 
-Writes are serialised by one lock (SQLite has one writer and FAISS/numpy indexes are not safe to
-mutate concurrently) and commit before the indexes change; searches share a readers-writer lock and
-run concurrently. At start-up the indexes are rebuilt from SQLite and checked against it.
+Writes are serialised by one lock (FAISS/numpy indexes are not safe to mutate concurrently) and commit
+before the indexes change; searches share a readers-writer lock and run concurrently. At start-up the
+indexes are rebuilt from the database and checked against it.
+
+On SQLite one process owns the file and applies its own writes to its indexes. On PostgreSQL several
+replicas share the database: every write transaction first takes one advisory lock (so the FIFO
+counts, the cycle counter and the episode checks see every other replica's committed writes) and
+records the ids it touched in `experience_changes`; each replica, its own writes included, brings its
+indexes up to date by reading that feed in `seq` order (`catch_up`), prompted by NOTIFY
+(services/memory/replication.py).
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Integer, and_, delete, func, insert, select, update
+from sqlalchemy import Connection, Integer, and_, delete, func, insert, make_url, select, text, update
+from sqlalchemy.exc import SQLAlchemyError
 
 from schemas.common import SQLITE_INT_MAX, Page
 from schemas.memory import (
@@ -33,8 +43,18 @@ from services.common.encoding import decimal
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from services.common.rwlock import ReadWriteLock
 from services.memory.config import MemorySettings
-from services.memory.db import create_store_engine, experiences, store_meta
+from services.memory.db import (
+    IN_MEMORY_URL,
+    WRITE_LOCK,
+    create_store_engine,
+    experience_changes,
+    experiences,
+    is_postgresql,
+    lock_transaction,
+    store_meta,
+)
 from services.memory.index import ExactIndex, RowFilter, RowMeta, RowSummary, make_index
+from services.memory.migrations import ensure_schema
 from services.memory.vectors import (
     decode_actions,
     decode_embedding,
@@ -47,8 +67,10 @@ from services.memory.vectors import (
     unit_embeddings,
 )
 
+_log = logging.getLogger("expres.memory")
+
 BUFFERS: tuple[BufferName, ...] = ("success", "failure")
-DB_FILE_NAME = "memory.sqlite3"
+CHANGES_CHANNEL = "expres_experience_changes"
 _LOAD_CHUNK = 10_000
 _SUMMARY_COLUMNS = (
     experiences.c.id,
@@ -95,13 +117,41 @@ def _buffer_of(success: bool) -> BufferName:
     return "success" if success else "failure"
 
 
+@dataclass
+class ReplicationState:
+    """How far this replica's indexes are behind the database's change feed (PostgreSQL only)."""
+
+    applied_seq: int
+    head_seq: int
+    last_catch_up: float  # unix seconds
+
+    @property
+    def behind(self) -> int:
+        return max(0, self.head_seq - self.applied_seq)
+
+
 class ExperienceStore:
-    def __init__(self, settings: MemorySettings, db_path: Path | None) -> None:
-        """Opens (or creates) the store at `db_path`; None keeps it in memory (tests)."""
+    def __init__(self, settings: MemorySettings, url: str) -> None:
+        """Opens (or creates) the store at the SQLAlchemy `url` (`sqlite://`: in memory, for tests)."""
         self.settings = settings
         self.dim = settings.embedding_dim
-        self.db_path = db_path
-        self.engine = create_store_engine(db_path, settings.sqlite_synchronous)
+        self.url = url
+        parsed = make_url(url)
+        # What messages name: the file for SQLite, the URL without its password for PostgreSQL.
+        self.where = (
+            parsed.database or ":memory:"
+            if parsed.get_backend_name() == "sqlite"
+            else parsed.render_as_string(hide_password=True)
+        )
+        self.engine = create_store_engine(url, settings.sqlite_synchronous)
+        self.replicated = is_postgresql(self.engine)
+        self.applied_seq = 0  # last change-feed seq applied to the indexes (PostgreSQL)
+        self.last_catch_up = time.time()
+        try:
+            ensure_schema(self.engine, self.where)
+        except BaseException:
+            self.engine.dispose()
+            raise
         self._write_lock = threading.Lock()
         self._index_lock = ReadWriteLock()
         self._capacity: dict[BufferName, int] = {
@@ -112,20 +162,106 @@ class ExperienceStore:
             buffer: make_index(settings.index_kind, self.dim, settings.ivf_nlist, settings.ivf_nprobe)
             for buffer in BUFFERS
         }
-        with self.engine.begin() as connection:
+        self.cycle = 0
+        self.encoder_id: str | None = None
+        with self._writing() as connection:
             self._check_identity(connection)
-            self.cycle = int(self._meta(connection, "cycle") or 0)
-            self.encoder_id: str | None = self._meta(connection, "encoder_id")
-            for buffer in BUFFERS:
-                self._archive_overflow(connection, buffer, time.time())
+            self._refresh_meta(connection)
+            archived = [
+                i for buffer in BUFFERS for i in self._archive_overflow(connection, buffer, time.time())
+            ]
+            self._log_changes(connection, archived)
         self._load_indexes()
 
     @classmethod
     def open(cls, settings: MemorySettings) -> ExperienceStore:
-        return cls(settings, settings.memory_dir / DB_FILE_NAME)
+        return cls(settings, settings.store_url)
 
     def close(self) -> None:
         self.engine.dispose()
+
+    # ---- transactions --------------------------------------------------------------------------
+
+    @contextmanager
+    def _writing(self) -> Iterator[Connection]:
+        """A write transaction; on PostgreSQL it holds the store-wide write lock until it commits."""
+        with self.engine.begin() as connection:
+            lock_transaction(connection, WRITE_LOCK)
+            yield connection
+
+    def _refresh_meta(self, connection: Connection) -> None:
+        """The cycle counter and encoder id as committed (another replica may have moved them)."""
+        self.cycle = int(self._meta(connection, "cycle") or 0)
+        self.encoder_id = self._meta(connection, "encoder_id")
+
+    def _log_changes(self, connection: Connection, ids: Sequence[int]) -> None:
+        """Records touched ids in the change feed and wakes the other replicas (on commit)."""
+        if not self.replicated or not ids:
+            return
+        now = time.time()
+        connection.execute(
+            insert(experience_changes), [{"experience_id": int(i), "created_at": now} for i in ids]
+        )
+        connection.execute(text("SELECT pg_notify(:channel, '')"), {"channel": CHANGES_CHANNEL})
+
+    def catch_up(self) -> int:
+        """Brings the indexes up to the change feed's head (PostgreSQL); returns the changes applied.
+
+        Idempotent and order-free: each touched id is removed from both indexes and re-added where the
+        database now holds it live, so an id seen twice, or a local write already applied, is harmless.
+        It runs under the write lock, so no local write interleaves with the read and the apply."""
+        if not self.replicated:
+            return 0
+        with self._write_lock:
+            return self._catch_up_locked()
+
+    def _catch_up_locked(self) -> int:
+        with self.engine.connect() as connection:
+            changes = list(
+                connection.execute(
+                    select(experience_changes.c.seq, experience_changes.c.experience_id)
+                    .where(experience_changes.c.seq > self.applied_seq)
+                    .order_by(experience_changes.c.seq)
+                )
+            )
+            touched = sorted({int(row.experience_id) for row in changes})
+            live: list[Any] = []
+            for start in range(0, len(touched), 1000):
+                live.extend(
+                    connection.execute(
+                        select(*_SUMMARY_COLUMNS, experiences.c.success).where(
+                            experiences.c.id.in_(touched[start : start + 1000]),
+                            experiences.c.archived.is_(False),
+                        )
+                    )
+                )
+            self._refresh_meta(connection)
+        with self._index_lock.writing():
+            for buffer in BUFFERS:
+                self.indexes[buffer].remove(touched)
+                rows = [row for row in live if _buffer_of(row.success) == buffer]
+                if rows:
+                    self._add_rows(buffer, rows)
+        if changes:
+            self.applied_seq = int(changes[-1].seq)
+        self.last_catch_up = time.time()
+        return len(changes)
+
+    def _catch_up_after_commit(self) -> None:
+        """The write is committed and acknowledged whatever happens here: if reading the feed fails
+        (the database just went away), the change feed's next catch-up applies it."""
+        try:
+            self._catch_up_locked()
+        except SQLAlchemyError as error:
+            _log.warning("catch-up after a committed write failed (the feed will retry): %s", error)
+
+    def replication(self) -> ReplicationState | None:
+        """None on SQLite (one process); on PostgreSQL how far this replica is behind."""
+        if not self.replicated:
+            return None
+        with self.engine.connect() as connection:
+            head = connection.execute(select(func.max(experience_changes.c.seq))).scalar()
+        return ReplicationState(self.applied_seq, int(head or 0), self.last_catch_up)
 
     # ---- start-up ------------------------------------------------------------------------------
 
@@ -148,7 +284,7 @@ class ExperienceStore:
             self._set_meta(connection, "embedding_dim", str(self.dim))
         elif int(stored_dim) != self.dim:
             raise ValueError(
-                f"embedding_dim: the store at {self.db_path} holds {stored_dim}-dimensional embeddings but "
+                f"embedding_dim: the store at {self.where} holds {stored_dim}-dimensional embeddings but "
                 f"EXPRES_EMBEDDING_DIM is {self.dim}; use another data directory for another encoder"
             )
         stored_encoder = self._meta(connection, "encoder_id")
@@ -156,14 +292,28 @@ class ExperienceStore:
         if configured is not None:
             if stored_encoder is not None and stored_encoder != configured:
                 raise ValueError(
-                    f"encoder_id: the store at {self.db_path} holds embeddings of encoder {stored_encoder!r} "
+                    f"encoder_id: the store at {self.where} holds embeddings of encoder {stored_encoder!r} "
                     f"but EXPRES_ENCODER_ID is {configured!r}; embedding spaces cannot be mixed"
                 )
             self._set_meta(connection, "encoder_id", configured)
 
+    def _add_rows(self, buffer: BufferName, rows: Sequence[Any]) -> None:
+        """Adds database rows (the _SUMMARY_COLUMNS) to a buffer's index."""
+        vectors = np.stack([decode_embedding(row.embedding, self.dim) for row in rows])
+        metas = [
+            RowMeta(row.task, row.domain, row.source, row.episode_id, row.cycle, row.step_index)
+            for row in rows
+        ]
+        self.indexes[buffer].add([row.id for row in rows], vectors, metas)
+
     def _load_indexes(self) -> None:
-        """Rebuilds each buffer's index from SQLite, then verifies it holds exactly the buffer's rows."""
-        with self.engine.connect() as connection:
+        """Rebuilds each buffer's index from the database, then verifies it holds exactly the buffer's
+        rows. On PostgreSQL rows, verification and the feed's head come from one snapshot (REPEATABLE
+        READ), so replicas writing meanwhile are picked up by the first catch-up, not missed."""
+        options: dict[str, Any] = {"isolation_level": "REPEATABLE READ"} if self.replicated else {}
+        with self.engine.connect().execution_options(**options) as connection:
+            if self.replicated:
+                head = connection.execute(select(func.max(experience_changes.c.seq))).scalar()
             for buffer in BUFFERS:
                 query = (
                     select(*_SUMMARY_COLUMNS)
@@ -172,20 +322,22 @@ class ExperienceStore:
                 )
                 result = connection.execution_options(yield_per=_LOAD_CHUNK).execute(query)
                 for rows in result.partitions():
-                    vectors = np.stack([decode_embedding(row.embedding, self.dim) for row in rows])
-                    metas = [
-                        RowMeta(row.task, row.domain, row.source, row.episode_id, row.cycle, row.step_index)
-                        for row in rows
-                    ]
-                    self.indexes[buffer].add([row.id for row in rows], vectors, metas)
-        problems = self.verify()
+                    self._add_rows(buffer, rows)
+            problems = self._verify(connection)
+            if self.replicated:
+                self.applied_seq = int(head or 0)
         if problems:
-            raise RuntimeError(f"index out of step with SQLite after rebuild: {problems}")
+            raise RuntimeError(f"index out of step with the database after rebuild: {problems}")
 
     def verify(self) -> dict[str, str]:
-        """Compares each index with SQLite (counts and id sets); returns the mismatches (empty: in step)."""
+        """Compares each index with the database (counts and id sets); returns the mismatches (empty: in
+        step). On a PostgreSQL replica a mismatch can be the catch-up lag: call `catch_up` first."""
+        with self.engine.connect() as connection:
+            return self._verify(connection)
+
+    def _verify(self, connection: Connection) -> dict[str, str]:
         problems: dict[str, str] = {}
-        with self.engine.connect() as connection, self._index_lock.reading():
+        with self._index_lock.reading():
             for buffer in BUFFERS:
                 stored = connection.execute(
                     select(experiences.c.id).where(
@@ -196,7 +348,7 @@ class ExperienceStore:
                 indexed_ids = set(self.indexes[buffer].rows.row_of)
                 if stored_ids != indexed_ids:
                     problems[buffer] = (
-                        f"{len(stored_ids)} rows in SQLite, {len(indexed_ids)} in the index, "
+                        f"{len(stored_ids)} rows in the database, {len(indexed_ids)} in the index, "
                         f"{len(stored_ids ^ indexed_ids)} differ"
                     )
         return problems
@@ -268,29 +420,31 @@ class ExperienceStore:
         blobs = [encode_embedding(vector, dtype) for vector in vectors]
         vectors = decode_embeddings(blobs, self.dim)
         with self._write_lock:
-            encoder_id = self.check_encoder([item.encoder_id for item in items], "items.encoder_id")
-            now = time.time()
-            rows = [
-                {
-                    "encoder_id": encoder_id,
-                    "embedding": blobs[index],
-                    "instruction": item.instruction,
-                    "instruction_tokens": encode_tokens(item.instruction_tokens),
-                    "task": item.task,
-                    "domain": item.domain,
-                    "episode_id": item.episode_id,
-                    "step_index": item.step_index,
-                    "action_chunk": encode_floats(item.action_chunk),
-                    "state": encode_floats(item.state),
-                    "success": item.success,
-                    "source": item.source,
-                    "cycle": self.cycle,
-                    "created_at": now,
-                    "archived": False,
-                }
-                for index, item in enumerate(items)
-            ]
-            with self.engine.begin() as connection:
+            with self._writing() as connection:
+                if self.replicated:
+                    self._refresh_meta(connection)  # under the lock: another replica's cycle and encoder
+                encoder_id = self.check_encoder([item.encoder_id for item in items], "items.encoder_id")
+                now = time.time()
+                rows = [
+                    {
+                        "encoder_id": encoder_id,
+                        "embedding": blobs[index],
+                        "instruction": item.instruction,
+                        "instruction_tokens": encode_tokens(item.instruction_tokens),
+                        "task": item.task,
+                        "domain": item.domain,
+                        "episode_id": item.episode_id,
+                        "step_index": item.step_index,
+                        "action_chunk": encode_floats(item.action_chunk),
+                        "state": encode_floats(item.state),
+                        "success": item.success,
+                        "source": item.source,
+                        "cycle": self.cycle,
+                        "created_at": now,
+                        "archived": False,
+                    }
+                    for index, item in enumerate(items)
+                ]
                 if new_episodes:
                     self._refuse_stored_episodes(connection, {item.episode_id for item in items})
                 if self.encoder_id is None:
@@ -301,9 +455,14 @@ class ExperienceStore:
                 ids = [row.id for row in returned]
                 archived = {buffer: self._archive_overflow(connection, buffer, now) for buffer in BUFFERS}
                 self._purge_archive(connection)
+                archived_ids = {i for buffer_ids in archived.values() for i in buffer_ids}
+                self._log_changes(connection, ids + sorted(archived_ids))
+                cycle = self.cycle
             # Committed (durable): only now does the in-memory state follow.
             self.encoder_id = encoder_id
-            archived_ids = {i for buffer_ids in archived.values() for i in buffer_ids}
+            if self.replicated:
+                self._catch_up_after_commit()
+                return InsertExperiencesResponse(ids=ids, archived_ids=sorted(archived_ids), cycle=cycle)
             with self._index_lock.writing():
                 for buffer in BUFFERS:
                     self.indexes[buffer].remove(archived[buffer])
@@ -332,10 +491,14 @@ class ExperienceStore:
 
     def _delete_where(self, condition: Any) -> int:
         with self._write_lock:
-            with self.engine.begin() as connection:
+            with self._writing() as connection:
                 doomed = list(connection.execute(select(experiences.c.id).where(condition)).scalars())
                 if doomed:
                     connection.execute(delete(experiences).where(experiences.c.id.in_(doomed)))
+                    self._log_changes(connection, doomed)
+            if self.replicated:
+                self._catch_up_after_commit()
+                return len(doomed)
             with self._index_lock.writing():
                 for buffer in BUFFERS:
                     self.indexes[buffer].remove(doomed)
@@ -355,13 +518,14 @@ class ExperienceStore:
     def advance_cycle(self, expected_cycle: int | None = None) -> int:
         """Counts one more adaptation cycle (the trainer calls it once per adaptation)."""
         with self._write_lock:
-            if expected_cycle is not None and expected_cycle != self.cycle:
-                raise ConflictError(
-                    f"expected_cycle: the counter is at {self.cycle}, not {expected_cycle} (already advanced?)"
-                )
-            with self.engine.begin() as connection:
-                self._set_meta(connection, "cycle", str(self.cycle + 1))
-            self.cycle += 1
+            with self._writing() as connection:
+                cycle = int(self._meta(connection, "cycle") or 0)  # another replica may have advanced it
+                if expected_cycle is not None and expected_cycle != cycle:
+                    raise ConflictError(
+                        f"expected_cycle: the counter is at {cycle}, not {expected_cycle} (already advanced?)"
+                    )
+                self._set_meta(connection, "cycle", str(cycle + 1))
+            self.cycle = cycle + 1
             return self.cycle
 
     # ---- reads ---------------------------------------------------------------------------------
@@ -554,10 +718,17 @@ class ExperienceStore:
         )
 
     def bytes_on_disk(self) -> int:
-        if self.db_path is None:
+        """The database's size: the SQLite file with its WAL, or the PostgreSQL database."""
+        if self.replicated:
+            with self.engine.connect() as connection:
+                return int(
+                    connection.execute(text("SELECT pg_database_size(current_database())")).scalar_one()
+                )
+        if self.url == IN_MEMORY_URL:
             return 0
+        db_path = Path(make_url(self.url).database or "")
         return sum(
             path.stat().st_size
-            for path in (self.db_path, Path(f"{self.db_path}-wal"), Path(f"{self.db_path}-shm"))
+            for path in (db_path, Path(f"{db_path}-wal"), Path(f"{db_path}-shm"))
             if path.exists()
         )

@@ -1,4 +1,9 @@
-"""Small stores and experiences for the memory tests (dimension 8, tiny buffers)."""
+"""Small stores and experiences for the memory tests (dimension 8, tiny buffers), on both backends.
+
+Every test of this directory runs twice: on SQLite (the embedded default: EXPRES_DATABASE_URL unset,
+the file in the test's data directory) and on a fresh database of the session's PostgreSQL cluster
+(EXPRES_DATABASE_URL set, so every MemorySettings the test builds, in process or in a child service,
+uses it). A test about the SQLite file itself says so with `@pytest.mark.sqlite_only`."""
 
 from __future__ import annotations
 
@@ -8,9 +13,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sqlalchemy import Engine
 
 from schemas.memory import ExperienceIn
 from services.memory.config import MemorySettings
+from services.memory.db import create_store_engine
+from services.memory.migrations import ensure_schema
 from services.memory.store import ExperienceStore
 
 DIM = 8
@@ -34,6 +42,37 @@ def experience_payload(embedding: list[float], **overrides: Any) -> dict[str, An
     }
     payload.update(overrides)
     return payload
+
+
+@pytest.fixture(autouse=True, params=["sqlite", "postgresql"])
+def database_url(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str | None:
+    """The backend of this run of the test: None for SQLite, else the PostgreSQL database's URL."""
+    monkeypatch.delenv("EXPRES_DATABASE_URL", raising=False)
+    if request.param == "sqlite":
+        return None
+    if request.node.get_closest_marker("sqlite_only"):
+        pytest.skip("about the SQLite file itself")
+    url: str = request.getfixturevalue("new_postgres_database")()
+    monkeypatch.setenv("EXPRES_DATABASE_URL", url)
+    return url
+
+
+@pytest.fixture
+def make_engine(database_url: str | None, tmp_path: Path) -> Callable[[str], Engine]:
+    """An engine on the test's database with the schema (`name`: the SQLite file; on PostgreSQL every
+    name is the test's one database, so a second engine is the same database after a restart)."""
+    engines: list[Engine] = []
+
+    def make(name: str = "memory.sqlite3") -> Engine:
+        url = database_url or f"sqlite:///{tmp_path / name}"
+        engine = create_store_engine(url)
+        ensure_schema(engine, url)
+        engines.append(engine)
+        return engine
+
+    yield make  # type: ignore[misc]
+    for engine in engines:
+        engine.dispose()
 
 
 @pytest.fixture

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
 import struct
+import time
 
 import pytest
 
 from schemas.jobs import AdapterMetadata
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.adapter_registry import AdapterRegistry
-from services.memory.db import create_store_engine
+from services.memory.adapter_registry import ORPHAN_AGE_S, AdapterRegistry
 
 
 def safetensors_bytes() -> bytes:
@@ -30,8 +31,8 @@ METADATA = AdapterMetadata(job_id="job1", base_checkpoint_id="base-v1", encoder_
 
 
 @pytest.fixture
-def registry(tmp_path) -> AdapterRegistry:
-    return AdapterRegistry(create_store_engine(tmp_path / "db.sqlite3"), tmp_path / "adapters")
+def registry(tmp_path, make_engine) -> AdapterRegistry:
+    return AdapterRegistry(make_engine("db.sqlite3"), tmp_path / "adapters")
 
 
 def test_upload_lists_and_reads_back_files(registry):
@@ -65,14 +66,14 @@ def test_invalid_uploads_name_the_file(registry, files, field):
     assert registry.list() == []
 
 
-def test_activation_is_persisted_across_restarts(tmp_path):
-    engine = create_store_engine(tmp_path / "db.sqlite3")
+def test_activation_is_persisted_across_restarts(tmp_path, make_engine):
+    engine = make_engine("db.sqlite3")
     registry = AdapterRegistry(engine, tmp_path / "adapters")
     adapter = registry.create(METADATA, peft_files())
     assert registry.active().adapter is None
     assert registry.activate(adapter.id).adapter.id == adapter.id
     engine.dispose()
-    restarted = AdapterRegistry(create_store_engine(tmp_path / "db.sqlite3"), tmp_path / "adapters")
+    restarted = AdapterRegistry(make_engine("db.sqlite3"), tmp_path / "adapters")
     active = restarted.active()
     assert active.adapter.id == adapter.id and active.adapter.active and active.activated_at is not None
     with pytest.raises(ConflictError, match="active"):
@@ -84,7 +85,13 @@ def test_activation_is_persisted_across_restarts(tmp_path):
         restarted.activate(adapter.id)
 
 
-def test_orphan_directories_are_removed_at_start(tmp_path):
-    (tmp_path / "adapters" / ".staging-dead").mkdir(parents=True)
-    AdapterRegistry(create_store_engine(tmp_path / "db.sqlite3"), tmp_path / "adapters")
-    assert list((tmp_path / "adapters").iterdir()) == []
+def test_old_orphan_directories_are_removed_at_start_and_fresh_ones_kept(tmp_path, make_engine):
+    """A fresh uncommitted directory may be another replica's upload in flight (shared directory)."""
+    root = tmp_path / "adapters"
+    dead, in_flight = root / ".staging-dead", root / ".staging-in-flight"
+    dead.mkdir(parents=True)
+    in_flight.mkdir()
+    old = time.time() - ORPHAN_AGE_S - 1
+    os.utime(dead, (old, old))
+    AdapterRegistry(make_engine("db.sqlite3"), root)
+    assert list(root.iterdir()) == [in_flight]

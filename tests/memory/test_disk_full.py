@@ -5,6 +5,7 @@ disk gives, without a loop mount."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import event
 
@@ -22,6 +23,7 @@ def _items(rng: np.random.Generator, episode: str, count: int) -> dict:
     }
 
 
+@pytest.mark.sqlite_only  # SQLite's page limit stands in for the full disk
 def test_a_full_disk_answers_507_and_loses_nothing(tmp_path):
     settings = MemorySettings(data_dir=tmp_path, embedding_dim=DIM, success_capacity=10_000)
     rng = np.random.default_rng(0)

@@ -8,7 +8,6 @@ import pytest
 
 from schemas.jobs import CompleteRequest, FailRequest, HeartbeatRequest, JobCreate, JobProgress
 from services.common.exceptions import ConflictError, NotFoundError
-from services.memory.db import create_store_engine
 from services.memory.jobs import JobQueue
 
 
@@ -26,8 +25,8 @@ def clock() -> FakeClock:
 
 
 @pytest.fixture
-def queue(tmp_path, clock) -> JobQueue:
-    return JobQueue(create_store_engine(tmp_path / "jobs.sqlite3"), default_max_attempts=2, clock=clock)
+def queue(make_engine, clock) -> JobQueue:
+    return JobQueue(make_engine("jobs.sqlite3"), default_max_attempts=2, clock=clock)
 
 
 def test_lifecycle_queued_running_succeeded(queue):
@@ -82,8 +81,8 @@ def test_a_job_that_keeps_losing_its_worker_fails(queue, clock):
     assert failed.state == "failed" and "lease expired 2" in failed.error
 
 
-def test_two_workers_never_get_the_same_job(tmp_path):
-    queue = JobQueue(create_store_engine(tmp_path / "race.sqlite3"))
+def test_two_workers_never_get_the_same_job(make_engine):
+    queue = JobQueue(make_engine("race.sqlite3"))
     for _ in range(10):
         queue.create(JobCreate())
     claimed: list[str] = []

@@ -10,6 +10,7 @@ import pytest
 
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from services.memory.config import MemorySettings
+from services.memory.db import IN_MEMORY_URL
 from services.memory.index import RowFilter, RowMeta, RowSummary
 from services.memory.store import ExperienceStore, default_k
 from tests.memory.conftest import DIM, basis
@@ -265,6 +266,7 @@ def test_new_episodes_insert_is_written_once_under_concurrency(make_store, make_
     store.insert([make_item(episode_id="race")])  # without the flag an episode may grow
 
 
+@pytest.mark.sqlite_only
 @pytest.mark.parametrize(("setting", "synchronous"), [(None, 2), ("NORMAL", 1)])
 def test_every_store_connection_commits_durably_in_wal_mode(make_store, setting, synchronous):
     """Read back from the store's own connections: WAL, and synchronous FULL (2) by default or NORMAL (1)
@@ -361,7 +363,7 @@ def test_stats_average_over_every_stored_row_archived_included(make_store, make_
 
 
 def test_an_in_memory_store_has_no_bytes_on_disk(tmp_path, make_item):
-    store = ExperienceStore(MemorySettings(data_dir=tmp_path, embedding_dim=DIM), None)
+    store = ExperienceStore(MemorySettings(data_dir=tmp_path, embedding_dim=DIM), IN_MEMORY_URL)
     try:
         store.insert([make_item()])
         assert store.bytes_on_disk() == 0 and store.stats().bytes_on_disk == 0
@@ -522,9 +524,10 @@ def test_archive_retention_purges_the_oldest_archived_of_either_buffer(make_stor
     assert [e.id for e in store.list(placement="archived").items] == [ids[3], ids[5]]
 
 
-def test_the_store_refusals_at_open_say_what_and_where(make_store, make_item, tmp_path):
+def test_the_store_refusals_at_open_say_what_and_where(make_store, make_item, tmp_path, database_url):
     make_store(encoder_id="test-encoder").insert([make_item()])
-    path = tmp_path / "memory" / "memory.sqlite3"
+    # The file on SQLite; on PostgreSQL the URL (these tests' has no password to hide).
+    path = database_url or tmp_path / "memory" / "memory.sqlite3"
     with pytest.raises(ValueError) as raised:
         make_store(embedding_dim=16)
     assert str(raised.value) == (
@@ -555,14 +558,14 @@ def test_verify_reports_each_buffer_out_of_step(make_store, make_item):
     ids = store.insert([make_item(success=True) for _ in range(3)] + [make_item(success=False)]).ids
     assert store.verify() == {}
     store.indexes["success"].remove([ids[0]])
-    assert store.verify() == {"success": "3 rows in SQLite, 2 in the index, 1 differ"}
+    assert store.verify() == {"success": "3 rows in the database, 2 in the index, 1 differ"}
     store.indexes["failure"].remove([ids[3]])
     store.indexes["failure"].add(
         [ids[0]], np.ones((1, DIM), dtype=np.float32), [RowMeta("t", "d", "policy", "e", 0)]
     )
     assert store.verify() == {
-        "success": "3 rows in SQLite, 2 in the index, 1 differ",
-        "failure": "1 rows in SQLite, 1 in the index, 2 differ",
+        "success": "3 rows in the database, 2 in the index, 1 differ",
+        "failure": "1 rows in the database, 1 in the index, 2 differ",
     }
 
 
@@ -644,15 +647,18 @@ def test_archiving_records_when_in_the_database(make_store, make_item):
     assert stamps[ids[0]] < restart and [stamps[i] for i in ids[2:]] == [None, None]
 
 
-def test_a_rebuild_out_of_step_with_sqlite_refuses_to_start(make_store, make_item, monkeypatch):
+def test_a_rebuild_out_of_step_with_the_database_refuses_to_start(make_store, make_item, monkeypatch):
     make_store().insert([make_item()])
     monkeypatch.setattr(
-        ExperienceStore, "verify", lambda self: {"success": "1 rows in SQLite, 0 in the index"}
+        ExperienceStore,
+        "_verify",
+        lambda self, connection: {"success": "1 rows in the database, 0 in the index"},
     )
     with pytest.raises(RuntimeError) as raised:
         make_store()
     assert str(raised.value) == (
-        "index out of step with SQLite after rebuild: {'success': '1 rows in SQLite, 0 in the index'}"
+        "index out of step with the database after rebuild: "
+        "{'success': '1 rows in the database, 0 in the index'}"
     )
 
 

@@ -1,0 +1,274 @@
+"""Several memory replicas on one PostgreSQL database (issue 17): what one replica acknowledges, every
+replica retrieves; the FIFO buffers, the cycle counter, the job queue and the adapter registry stay
+correct with writers in several processes' worth of stores; a replica restarted mid-load catches up.
+
+Each replica here is a whole memory app (its own engine, indexes and change feed) in this process, as
+in `expres serve memory` run twice against one EXPRES_DATABASE_URL; the database is a fresh one of the
+session's throw-away cluster."""
+
+from __future__ import annotations
+
+import base64
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from schemas.jobs import JobCreate
+from services.memory.config import MemorySettings
+from services.memory.jobs import JobQueue
+from services.memory.main import create_app
+from services.memory.store import ExperienceStore
+from tests.memory.conftest import DIM, ENCODER, basis, experience_payload
+
+SPEC = {"spec": {"episode_ids": ["ep-0"]}}
+
+
+def wait_for(condition: Callable[[], bool], timeout: float = 10.0) -> float:
+    """Seconds until `condition` held; fails the test after `timeout`."""
+    start = time.monotonic()
+    while not condition():
+        if time.monotonic() - start > timeout:
+            pytest.fail(f"not within {timeout} s")
+        time.sleep(0.01)
+    return time.monotonic() - start
+
+
+@pytest.fixture
+def database(new_postgres_database: Callable[[], str]) -> str:
+    return new_postgres_database()
+
+
+@pytest.fixture
+def replicas(database: str, tmp_path) -> Iterator[Callable[..., TestClient]]:
+    """`replica(**settings)` starts one more memory app on the shared database."""
+    with ExitStack() as stack:
+
+        def start(**settings: object) -> TestClient:
+            values = {
+                "data_dir": tmp_path,  # shared, as a volume: the adapter files
+                "database_url": database,
+                "embedding_dim": DIM,
+                "replication_poll_s": 0.2,
+                **settings,
+            }
+            return stack.enter_context(TestClient(create_app(MemorySettings(**values))))
+
+        yield start
+
+
+def post(client: TestClient, episode: str, vectors: list[list[float]], **fields: object) -> list[int]:
+    items = [
+        experience_payload(vector, episode_id=episode, step_index=step, **fields)
+        for step, vector in enumerate(vectors)
+    ]
+    answer = client.post("/v1/experiences", json={"items": items})
+    assert answer.status_code == 201, answer.text
+    return answer.json()["ids"]
+
+
+def retrieved_ids(client: TestClient, query: list[float], buffer: str = "success") -> list[int]:
+    answer = client.post(
+        "/v1/retrieve", json={"queries": [query], "encoder_id": ENCODER, "k": 1000, "buffers": [buffer]}
+    )
+    assert answer.status_code == 200, answer.text
+    return [hit["id"] for hit in answer.json()["results"][0][buffer]["hits"]]
+
+
+def store_of(client: TestClient) -> ExperienceStore:
+    return client.app.state.store
+
+
+def test_a_write_through_one_replica_is_retrieved_through_the_other(replicas):
+    first, second = replicas(), replicas()
+    (written,) = post(first, "ep-a", [basis(3)])
+    delay = wait_for(lambda: written in retrieved_ids(second, basis(3)))
+    assert retrieved_ids(second, basis(3))[0] == written  # the best hit, similarity 1
+    assert delay < 5.0  # NOTIFY-driven; the 0.2 s poll is only the safety net
+    # Deletion travels the same way.
+    assert first.delete(f"/v1/experiences/{written}").status_code == 200
+    wait_for(lambda: written not in retrieved_ids(second, basis(3)))
+    assert store_of(second).verify() == {}
+
+
+def test_fifo_capacity_holds_across_replicas_writing_at_once(replicas):
+    """Each replica's FIFO count reads every replica's committed rows (one advisory lock per write)."""
+    first, second = replicas(success_capacity=20), replicas(success_capacity=20)
+    rng = np.random.default_rng(0)
+
+    def write(client: TestClient, name: str) -> None:
+        for episode in range(15):
+            post(client, f"{name}-{episode}", rng.normal(size=(2, DIM)).tolist())
+
+    writers = ((first, "a"), (second, "b"), (first, "c"), (second, "d"))
+    threads = [threading.Thread(target=write, args=(client, name)) for client, name in writers]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    live = first.get("/v1/experiences", params={"placement": "success", "limit": 1000}).json()
+    assert live["total"] == 20  # 120 written, 100 archived, oldest first
+    for client in (first, second):
+        store = store_of(client)
+        store.catch_up()
+        assert store.verify() == {}
+        assert store.buffer_size("success") == 20
+
+
+def test_the_cycle_counter_is_shared(replicas):
+    first, second = replicas(), replicas()
+    assert first.post("/v1/cycles", json={"expected_cycle": 0}).json()["cycle"] == 1
+    # The other replica's stale in-memory counter is refreshed under the write lock.
+    refused = second.post("/v1/cycles", json={"expected_cycle": 0})
+    assert refused.status_code == 409
+    assert "counter is at 1" in refused.json()["detail"]
+    stored = second.post(
+        "/v1/experiences", json={"items": [experience_payload(basis(0), episode_id="after")]}
+    ).json()
+    assert stored["cycle"] == 1
+
+
+def test_an_episode_is_written_once_across_replicas(replicas):
+    first, second = replicas(), replicas()
+    body = {"items": [experience_payload(basis(1), episode_id="once")], "new_episodes": True}
+    answers = []
+
+    def write(client: TestClient) -> None:
+        answers.append(client.post("/v1/experiences", json=body).status_code)
+
+    threads = [threading.Thread(target=write, args=(client,)) for client in (first, second)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(answers) == [201, 409]
+
+
+def test_a_replica_restarted_mid_load_catches_up_with_nothing_missing(replicas, database, tmp_path):
+    writer = replicas(success_capacity=100_000)  # nothing archived: every acknowledged id stays live
+    acknowledged: list[int] = []
+    stop = threading.Event()
+    rng = np.random.default_rng(1)
+
+    def load() -> None:
+        episode = 0
+        while not stop.is_set():
+            acknowledged.extend(post(writer, f"load-{episode}", rng.normal(size=(3, DIM)).tolist()))
+            episode += 1
+
+    thread = threading.Thread(target=load)
+    thread.start()
+    try:
+        settings = MemorySettings(
+            data_dir=tmp_path,
+            database_url=database,
+            embedding_dim=DIM,
+            replication_poll_s=0.2,
+            success_capacity=100_000,
+        )
+        for _ in range(3):  # start, serve a moment under load, stop: a restart each round
+            with TestClient(create_app(settings)) as reader:
+                wait_for(lambda: len(acknowledged) > 0)
+                time.sleep(0.3)
+        with TestClient(create_app(settings)) as reader:
+            time.sleep(0.3)
+            stop.set()
+            thread.join()
+            final = set(acknowledged)
+            wait_for(lambda: final <= set(store_of(reader).indexes["success"].rows.row_of))
+            assert store_of(reader).verify() == {}
+            health = reader.get("/readyz").json()
+            wait_for(lambda: reader.get("/readyz").json()["checks"]["replication"] == "ok")
+            assert health["ready"] is True
+    finally:
+        stop.set()
+        thread.join()
+    assert len(acknowledged) > 30  # the load really ran across the restarts
+
+
+def test_two_trainers_racing_claim_each_job_exactly_once(database):
+    """Two queues on two engines (two replicas' worth), four workers, 40 jobs: every job claimed once."""
+    from services.memory.db import create_store_engine
+    from services.memory.migrations import ensure_schema
+
+    engines = [create_store_engine(database) for _ in range(2)]
+    ensure_schema(engines[0], database)
+    queues = [JobQueue(engine) for engine in engines]
+    try:
+        for _ in range(40):
+            queues[0].create(JobCreate.model_validate(SPEC))
+        claims: dict[str, list[str]] = {}
+        lock = threading.Lock()
+
+        def work(worker: str, queue: JobQueue) -> None:
+            while (job := queue.claim(worker, lease_s=60)) is not None:
+                with lock:
+                    claims.setdefault(job.id, []).append(worker)
+
+        threads = [threading.Thread(target=work, args=(f"trainer-{n}", queues[n % 2])) for n in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert len(claims) == 40
+        assert all(len(workers) == 1 for workers in claims.values())
+        assert len({worker for workers in claims.values() for worker in workers}) > 1  # really raced
+    finally:
+        for engine in engines:
+            engine.dispose()
+
+
+def test_the_active_adapter_is_the_same_on_every_replica(replicas):
+    from tests.memory.test_adapters import peft_files
+
+    first, second = replicas(), replicas()
+    body = {
+        "metadata": {"job_id": "j1", "base_checkpoint_id": "b", "encoder_id": ENCODER},
+        "files": {name: base64.b64encode(content).decode() for name, content in peft_files().items()},
+    }
+    created = first.post("/v1/adapters", json=body)
+    assert created.status_code == 201, created.text
+    adapter_id = created.json()["id"]
+    assert second.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
+    assert first.get("/v1/adapters/active").json()["adapter"]["id"] == adapter_id
+    # Files are on the replicas' shared directory: the other replica serves them.
+    download = second.get(f"/v1/adapters/{adapter_id}/files/adapter_model.safetensors")
+    assert download.content == peft_files()["adapter_model.safetensors"]
+    # A second adapter of the same job is refused through the other replica too.
+    assert second.post("/v1/adapters", json=body).status_code == 409
+    assert first.delete(f"/v1/adapters/{adapter_id}").status_code == 409  # active: refused
+    assert first.post("/v1/adapters/deactivate").status_code == 200
+    assert second.get("/v1/adapters/active").json()["adapter"] is None
+
+
+@pytest.mark.parametrize("write", ["insert", "delete", "advance_cycle"])
+def test_every_write_waits_for_another_replicas_open_write(replicas, database, write):
+    """The mechanism behind the FIFO, cycle and episode guarantees: a replica's write transaction holds
+    the store-wide advisory lock, and every write of every other replica waits for it to commit."""
+    from sqlalchemy import create_engine
+
+    from services.memory.db import WRITE_LOCK, lock_transaction
+
+    client = replicas()
+    (written,) = post(client, "first", [basis(0)])
+    calls = {
+        "insert": lambda: post(client, "second", [basis(1)]),
+        "delete": lambda: client.delete(f"/v1/experiences/{written}"),
+        "advance_cycle": lambda: client.post("/v1/cycles", json={}),
+    }
+    other_replica = create_engine(database)
+    done = threading.Event()
+    try:
+        with other_replica.begin() as connection:
+            lock_transaction(connection, WRITE_LOCK)  # another replica, mid-write
+            thread = threading.Thread(target=lambda: (calls[write](), done.set()))
+            thread.start()
+            assert not done.wait(0.5)  # blocked behind the other replica's transaction
+        assert done.wait(10)  # and through once it committed
+        thread.join()
+    finally:
+        other_replica.dispose()

@@ -1,0 +1,90 @@
+"""The schema is owned by the Alembic migrations, on both backends: a fresh database is created at the
+head revision and equals the tables the code uses; anything else is refused at start-up with what to
+do, and `expres db upgrade` brings an older store (one made before migrations included) to the head."""
+
+from __future__ import annotations
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import insert, select, text
+
+from clients.cli import main as expres
+from services.memory.db import create_store_engine, experiences, metadata, store_meta
+from services.memory.migrations import SchemaError, ensure_schema, head_revision, schema_state, upgrade
+from tests.memory.conftest import DIM
+
+
+@pytest.fixture
+def url(database_url, tmp_path) -> str:
+    # The file the memory service of the test's data directory opens (make_store's).
+    return database_url or f"sqlite:///{tmp_path / 'memory' / 'memory.sqlite3'}"
+
+
+@pytest.fixture
+def engine(url):
+    engine = create_store_engine(url)
+    yield engine
+    engine.dispose()
+
+
+def test_a_fresh_database_is_created_at_head_and_matches_the_code_tables(engine, url):
+    assert schema_state(engine).current is None
+    state = ensure_schema(engine, url)
+    assert (state.current, state.at_head) == (head_revision(), True)
+    with engine.connect() as connection:
+        differences = compare_metadata(MigrationContext.configure(connection), metadata)
+    assert differences == []
+    assert ensure_schema(engine, url).at_head  # opening again changes nothing
+
+
+def _legacy_store(engine) -> None:
+    """A store as `create_all` made it before migrations: revision 0001's tables, no alembic_version."""
+    tables = [table for name, table in metadata.tables.items() if name != "experience_changes"]
+    metadata.create_all(engine, tables=tables)
+    with engine.begin() as connection:
+        connection.execute(insert(store_meta).values(key="cycle", value="7"))
+
+
+def test_a_store_made_before_migrations_is_refused_until_upgraded_and_keeps_its_rows(engine, url):
+    _legacy_store(engine)
+    with pytest.raises(SchemaError) as refused:
+        ensure_schema(engine, url)
+    assert "made before migrations" in str(refused.value) and "expres db upgrade" in str(refused.value)
+    before, after = upgrade(engine)
+    assert (before.current, before.unversioned, after.current) == ("0001", True, head_revision())
+    assert ensure_schema(engine, url).at_head
+    with engine.connect() as connection:
+        assert (
+            connection.execute(select(store_meta.c.value).where(store_meta.c.key == "cycle")).scalar() == "7"
+        )
+        assert connection.execute(select(experiences.c.id)).first() is None
+
+
+def test_an_older_revision_is_refused_and_the_command_upgrades_it(engine, url, monkeypatch, capsys):
+    ensure_schema(engine, url)
+    with engine.begin() as connection:  # back to 0001, as a store of the previous release
+        connection.execute(text("DROP TABLE experience_changes"))
+        connection.execute(text("UPDATE alembic_version SET version_num = '0001'"))
+    with pytest.raises(SchemaError) as refused:
+        ensure_schema(engine, url)
+    assert "revision '0001'" in str(refused.value) and "expres db upgrade" in str(refused.value)
+    assert expres(["db", "current", "--database-url", url]) == 1
+    assert expres(["db", "upgrade", "--database-url", url]) == 0
+    assert "upgraded from 0001 to 0002" in capsys.readouterr().out
+    assert expres(["db", "current", "--database-url", url]) == 0
+    assert ensure_schema(engine, url).at_head
+
+
+def test_an_unknown_revision_is_refused_and_never_changed(engine, url, make_store):
+    ensure_schema(engine, url)
+    with engine.begin() as connection:  # written by a newer version
+        connection.execute(text("UPDATE alembic_version SET version_num = '0099'"))
+    with pytest.raises(SchemaError) as refused:
+        ensure_schema(engine, url)
+    assert "'0099', which this version of ExpReS does not know" in str(refused.value)
+    with pytest.raises(SchemaError):
+        upgrade(engine)
+    assert schema_state(engine).current == "0099"
+    with pytest.raises(SchemaError):  # and the service refuses to start on it
+        make_store(embedding_dim=DIM)
