@@ -26,7 +26,7 @@ COPY services /src/services
 COPY clients /src/clients
 # Non-editable install; build isolation takes setuptools/wheel from the wheelhouse too. Files keep
 # their mode from the source tree: make everything readable by the non-root runtime user.
-RUN /opt/expres/bin/pip install "/src[client,server,sim]" \
+RUN /opt/expres/bin/pip install "/src[client,server,sim,postgres]" \
     && chmod -R a+rX /opt/expres \
     && /opt/expres/bin/expres --help >/dev/null \
     && if [ -d /src/services/policy/checkpoints/default ]; then \

@@ -9,7 +9,7 @@
 #   docker/build-wheelhouse.sh                      # -> build/wheelhouse/*.whl
 #
 # Environment: PYTHON (python3; use the project's venv), WHEELHOUSE (build/wheelhouse),
-# EXTRAS (client,server,sim), IMAGE_PYTHON (3.11).
+# EXTRAS (client,server,sim,postgres), IMAGE_PYTHON (3.11).
 # torch is pinned by pyproject.toml (torch==2.13.0); pip's normal configuration decides which build of it
 # is fetched (the CPU wheel where find-links points at one, see README "GPU install").
 set -euo pipefail
@@ -17,7 +17,7 @@ set -euo pipefail
 REPO_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
 WHEELHOUSE="${WHEELHOUSE:-${REPO_ROOT}/build/wheelhouse}"
-EXTRAS="${EXTRAS:-client,server,sim}"
+EXTRAS="${EXTRAS:-client,server,sim,postgres}"
 IMAGE_PYTHON="${IMAGE_PYTHON:-3.11}"
 
 host_python="$("${PYTHON}" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"

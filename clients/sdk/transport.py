@@ -3,6 +3,12 @@ request building, response interpretation, and the two small send loops that app
 
 Endpoint modules only build `Call`s; the clients only send them. So a method exists once as a builder,
 and the sync and async clients are thin mirrors over the same builders.
+
+Several base URLs (replicas of one service: `MemoryClient(["http://m1:8001", "http://m2:8001"])`, or
+one comma-separated string as a setting gives it) make the client fail over: a call whose attempt the
+retry policy would retry goes at once to the next replica (then, after a whole round, with backoff),
+and the replica that last answered is tried first next time. A call that is not idempotent moves on
+only when its connection was refused (nothing was sent), never after it may have been received.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ import asyncio
 import random
 import time
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, ClassVar, Generic, TypeVar
@@ -23,7 +29,7 @@ from pydantic import BaseModel, TypeAdapter
 from typing_extensions import Self
 
 from clients.sdk.errors import REQUEST_ID_HEADER, RequestTimeout, TransportError, api_error
-from clients.sdk.retry import RetryPolicy, parse_retry_after, retry_delay
+from clients.sdk.retry import RETRYABLE_STATUSES, RetryPolicy, parse_retry_after, retry_delay
 from schemas import defaults
 from schemas.common import HealthResponse, ReadinessResponse
 
@@ -122,6 +128,41 @@ def readyz() -> Call[ReadinessResponse]:
     return Call("GET", "/readyz", parse_as(ReadinessResponse), answer_statuses=frozenset({503}))
 
 
+def base_urls_of(base_url: str | Sequence[str] | None) -> tuple[str | None, ...]:
+    """The replicas' base URLs: a sequence, or one string with comma-separated URLs; (None,): the
+    http client's own base URL."""
+    if base_url is None:
+        return (None,)
+    urls = base_url.split(",") if isinstance(base_url, str) else list(base_url)
+    cleaned = tuple(url.strip().rstrip("/") for url in urls if url.strip())
+    if not cleaned:
+        raise ValueError(f"base_url: expected at least one URL, got {base_url!r}")
+    return cleaned
+
+
+class Replicas:
+    """The order in which a call tries the base URLs: the one that answered last first, then the rest."""
+
+    def __init__(self, urls: tuple[str | None, ...]) -> None:
+        self.urls = urls
+        self._preferred = 0
+
+    def rotation(self) -> list[str | None]:
+        first = self._preferred
+        return [self.urls[(first + i) % len(self.urls)] for i in range(len(self.urls))]
+
+    def answered(self, url: str | None) -> None:
+        self._preferred = self.urls.index(url)
+
+
+def may_fail_over(call: Call[Any], exc: httpx.TransportError | None, status_code: int | None) -> bool:
+    """Whether the next replica may get this call: what the retry policy would retry, or, for a call
+    that is not idempotent, a connection that was never made (so the request never left)."""
+    if call.retryable:
+        return exc is not None or status_code in RETRYABLE_STATUSES
+    return isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout)
+
+
 @dataclass(frozen=True)
 class ClientOptions:
     base_url: str | None
@@ -135,16 +176,23 @@ class ClientOptions:
 
 
 def build_request(
-    http: httpx.Client | httpx.AsyncClient, options: ClientOptions, call: Call[Any]
+    http: httpx.Client | httpx.AsyncClient,
+    options: ClientOptions,
+    call: Call[Any],
+    base_url: str | None = None,
+    request_id: str | None = None,
 ) -> httpx.Request:
-    """The request of a call; it is sent again unchanged on retries, so its request id stays the same."""
-    request_id = (options.request_id() if options.request_id else None) or uuid.uuid4().hex
+    """The request of a call to `base_url` (default: the options'); retries and fail-overs send it
+    again with the same request id, so one id names the call in every replica's logs."""
+    if request_id is None:
+        request_id = (options.request_id() if options.request_id else None) or uuid.uuid4().hex
     headers = {"User-Agent": USER_AGENT, REQUEST_ID_HEADER: request_id, **options.headers}
     if options.api_key:
         headers["Authorization"] = f"Bearer {options.api_key}"
     if call.content is not None:
         headers["Content-Type"] = call.content_type
-    url = call.path if options.base_url is None else options.base_url.rstrip("/") + call.path
+    base_url = options.base_url if base_url is None else base_url
+    url = call.path if base_url is None else base_url.rstrip("/") + call.path
     timeout = options.timeout if call.timeout is None else httpx.Timeout(call.timeout)
     return http.build_request(
         call.method, url, params=call.params, content=call.content, headers=headers, timeout=timeout
@@ -205,7 +253,7 @@ class _ClientBase(Generic[HttpT]):
 
     def __init__(
         self,
-        base_url: str | None = None,
+        base_url: str | Sequence[str] | None = None,
         *,
         api_key: str | None = None,
         timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT_S,
@@ -223,8 +271,9 @@ class _ClientBase(Generic[HttpT]):
             )
         if http_client is None and base_url is None:
             base_url = self.DEFAULT_BASE_URL
+        self._replicas = Replicas(base_urls_of(base_url))
         self._options = ClientOptions(
-            base_url=base_url,
+            base_url=self._replicas.urls[0],
             api_key=api_key or None,
             timeout=timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout),
             retry=retry or RetryPolicy(max_retries=retries),
@@ -236,7 +285,19 @@ class _ClientBase(Generic[HttpT]):
 
     @property
     def base_url(self) -> str:
-        return self._options.base_url or str(self._http.base_url)
+        """The base URL the next call tries first."""
+        return self._replicas.rotation()[0] or str(self._http.base_url)
+
+    @property
+    def base_urls(self) -> tuple[str, ...]:
+        return tuple(url or str(self._http.base_url) for url in self._replicas.urls)
+
+    def _next_attempt(
+        self, call: Call[Any], request: httpx.Request, rotation: list[str | None], hop: int
+    ) -> httpx.Request:
+        """The same request (same id) to the replica after `rotation[hop - 1]`."""
+        request_id = request.headers.get(REQUEST_ID_HEADER)
+        return build_request(self._http, self._options, call, rotation[hop % len(rotation)], request_id)
 
     def _open(self) -> HttpT:
         raise NotImplementedError
@@ -249,21 +310,35 @@ class SyncClientBase(_ClientBase[httpx.Client]):
         return httpx.Client(timeout=self._options.timeout)
 
     def _send(self, call: Call[T]) -> T:
-        request = build_request(self._http, self._options, call)
-        retry = 0
+        rotation = self._replicas.rotation()
+        request = build_request(self._http, self._options, call, rotation[0])
+        retry = hop = sent = 0
         while True:
+            sent += 1
             try:
                 response = self._http.send(request)
             except httpx.TransportError as exc:
+                if hop + 1 < len(rotation) and may_fail_over(call, exc, None):
+                    hop += 1  # the first round through the replicas: no wait
+                    request = self._next_attempt(call, request, rotation, hop)
+                    continue
                 delay = delay_after_failure(self._options, call, retry)
                 if delay is None:
-                    raise transport_failure(request, exc, retry + 1) from exc
+                    raise transport_failure(request, exc, sent) from exc
             else:
+                if hop + 1 < len(rotation) and may_fail_over(call, None, response.status_code):
+                    hop += 1
+                    request = self._next_attempt(call, request, rotation, hop)
+                    continue
                 delay = delay_after_answer(self._options, call, retry, response)
                 if delay is None:
+                    self._replicas.answered(rotation[hop % len(rotation)])
                     return finish(call, response)
             time.sleep(delay)
             retry += 1
+            if len(rotation) > 1:
+                hop += 1
+                request = self._next_attempt(call, request, rotation, hop)
 
     def close(self) -> None:
         if self._owns_http:
@@ -285,21 +360,35 @@ class AsyncClientBase(_ClientBase[httpx.AsyncClient]):
         return httpx.AsyncClient(timeout=self._options.timeout)
 
     async def _send(self, call: Call[T]) -> T:
-        request = build_request(self._http, self._options, call)
-        retry = 0
+        rotation = self._replicas.rotation()
+        request = build_request(self._http, self._options, call, rotation[0])
+        retry = hop = sent = 0
         while True:
+            sent += 1
             try:
                 response = await self._http.send(request)
             except httpx.TransportError as exc:
+                if hop + 1 < len(rotation) and may_fail_over(call, exc, None):
+                    hop += 1  # the first round through the replicas: no wait
+                    request = self._next_attempt(call, request, rotation, hop)
+                    continue
                 delay = delay_after_failure(self._options, call, retry)
                 if delay is None:
-                    raise transport_failure(request, exc, retry + 1) from exc
+                    raise transport_failure(request, exc, sent) from exc
             else:
+                if hop + 1 < len(rotation) and may_fail_over(call, None, response.status_code):
+                    hop += 1
+                    request = self._next_attempt(call, request, rotation, hop)
+                    continue
                 delay = delay_after_answer(self._options, call, retry, response)
                 if delay is None:
+                    self._replicas.answered(rotation[hop % len(rotation)])
                     return finish(call, response)
             await asyncio.sleep(delay)
             retry += 1
+            if len(rotation) > 1:
+                hop += 1
+                request = self._next_attempt(call, request, rotation, hop)
 
     async def aclose(self) -> None:
         if self._owns_http:

@@ -16,7 +16,10 @@ INFERENCE_PORT = defaults.INFERENCE_PORT
 
 class InferenceSettings(ServiceSettings):
     port: int = Field(INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve inference` listens on.")
-    memory_url: str = Field(defaults.MEMORY_URL, description="Base URL of the memory service.")
+    memory_url: str = Field(
+        defaults.MEMORY_URL,
+        description="Base URL of the memory service; several replicas comma-separated (the SDK fails over).",
+    )
     memory_timeout_s: float = Field(10.0, gt=0, description="Timeout of each call to the memory service.")
     checkpoint: Path | None = Field(
         None, description="Base checkpoint directory; unset: the shipped default."

@@ -21,7 +21,10 @@ def _default_worker_id() -> str:
 
 class TrainerSettings(ServiceSettings):
     port: int = Field(TRAINER_PORT, ge=1, le=65535, description="Port of the worker's health server.")
-    memory_url: str = Field(defaults.MEMORY_URL, description="Base URL of the memory service (queue, data).")
+    memory_url: str = Field(
+        defaults.MEMORY_URL,
+        description="Base URL of the memory service (queue, data); several replicas comma-separated.",
+    )
     memory_timeout_s: float = Field(30.0, gt=0, description="Timeout of each call to the memory service.")
     checkpoint: Path | None = Field(
         None, description="Base checkpoint directory; unset: the shipped default."

@@ -48,7 +48,14 @@ def _compose() -> dict[str, Any]:
 
 
 COMPOSE = _compose()
-SERVICES: dict[str, dict[str, Any]] = COMPOSE["services"]
+ALL_SERVICES: dict[str, dict[str, Any]] = COMPOSE["services"]
+# The services that run an `expres` command from the project's image (all but the fleet's PostgreSQL).
+SERVICES: dict[str, dict[str, Any]] = {
+    name: service
+    for name, service in ALL_SERVICES.items()
+    if service.get("build", {}).get("dockerfile") == "docker/Dockerfile"
+}
+FLEET = {name for name, service in ALL_SERVICES.items() if "fleet" in service.get("profiles", [])}
 
 
 def _parse_command(service: dict[str, Any]) -> argparse.Namespace:
@@ -170,19 +177,88 @@ def test_port_command_settings_and_healthcheck_agree(name):
     assert {"interval", "timeout", "retries"} <= set(healthcheck)
 
 
+def _serve_target(name: str) -> str:
+    return _parse_command(SERVICES[name]).serve_target
+
+
 def test_memory_url_points_at_the_memory_service():
+    """Outside the fleet: the one `memory`. In the fleet: every memory replica of the fleet, each of
+    them waited for (the SDK fails over between them)."""
     memory_port = _parse_command(SERVICES["memory"]).port
+    fleet_memories = {name for name in FLEET & set(SERVICES) if _serve_target(name) == "memory"}
     for name, service in SERVICES.items():
-        url = _environment(service).get("EXPRES_MEMORY_URL")
-        if name == "memory":
+        if _serve_target(name) == "memory":
             continue
+        url = _environment(service).get("EXPRES_MEMORY_URL")
         assert url is not None, f"{name} needs EXPRES_MEMORY_URL"
-        parts = urlsplit(interpolate(url))
-        assert (parts.hostname, parts.port) == ("memory", memory_port), f"{name}: {url}"
+        targets = [urlsplit(part.strip()) for part in interpolate(url).split(",")]
+        expected = fleet_memories if name in FLEET else {"memory"}
+        assert {parts.hostname for parts in targets} == expected, f"{name}: {url}"
+        assert len(targets) == len(expected) and all(parts.port == memory_port for parts in targets), url
         depends = service.get("depends_on", {})
-        assert (
-            isinstance(depends, dict) and depends.get("memory", {}).get("condition") == "service_healthy"
-        ), f"{name} must wait for memory to be healthy"
+        for memory in expected:
+            assert (
+                isinstance(depends, dict) and depends.get(memory, {}).get("condition") == "service_healthy"
+            ), f"{name} must wait for {memory} to be healthy"
+
+
+def test_the_fleet_profile_is_postgres_and_two_of_each_service_on_it():
+    assert "postgres" in FLEET
+    targets = sorted(_serve_target(name) for name in FLEET - {"postgres"})
+    assert targets == ["inference", "inference", "memory", "memory", "trainer", "trainer"]
+    postgres = ALL_SERVICES["postgres"]
+    assert postgres["build"]["dockerfile"] == "docker/postgres.Dockerfile"
+    assert (REPO_ROOT / "docker" / "postgres.Dockerfile").exists()
+    assert "pg_isready" in postgres["healthcheck"]["test"]
+    password = postgres["environment"]["POSTGRES_PASSWORD"]
+    assert re.fullmatch(r"\$\{EXPRES_POSTGRES_PASSWORD:\?[^}]+\}", password), "the password must be required"
+    memories = [name for name in FLEET - {"postgres"} if _serve_target(name) == "memory"]
+    urls = {_environment(SERVICES[name])["EXPRES_DATABASE_URL"] for name in memories}
+    assert len(urls) == 1, "every memory replica on the same database"
+    (url,) = urls
+    assert interpolate(url).startswith("postgresql+psycopg://expres:@postgres:5432/expres")
+    assert "${EXPRES_POSTGRES_PASSWORD:?" in url  # the same secret, never a default
+    data = {_mounts(SERVICES[name])["/data"] for name in memories}
+    assert len(data) == 1, "the memory replicas share the adapter files' volume"
+    for name in memories:
+        depends = SERVICES[name]["depends_on"]
+        assert depends["postgres"]["condition"] == "service_healthy", name
+    published = [
+        interpolate(str(port)).rsplit(":", 1)[0] for s in ALL_SERVICES.values() for port in s.get("ports", [])
+    ]
+    assert len(published) == len(set(published)), "no two services publish the same host port"
+
+
+def test_compose_itself_accepts_the_file():
+    """`docker compose config` (or docker-compose v1), where a compose binary is installed."""
+    import shutil
+    import subprocess
+
+    if shutil.which("docker-compose"):
+        command = ["docker-compose"]
+    elif (
+        shutil.which("docker")
+        and subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
+    ):
+        command = ["docker", "compose"]
+    else:
+        pytest.skip("no docker compose / docker-compose binary")
+    env = {"PATH": "/usr/bin:/bin:/usr/local/bin", "EXPRES_API_KEY": "k", "EXPRES_POSTGRES_PASSWORD": "p"}
+    for profile in ([], ["--profile", "fleet"], ["--profile", "gpu"]):
+        result = subprocess.run(
+            [*command, "-f", str(COMPOSE_FILE), *profile, "config", "-q"],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
+        assert result.returncode == 0, result.stderr
+    missing = subprocess.run(
+        [*command, "-f", str(COMPOSE_FILE), "config", "-q"],
+        capture_output=True,
+        text=True,
+        env={"PATH": env["PATH"]},
+    )
+    assert missing.returncode != 0 and "EXPRES_API_KEY" in missing.stderr
 
 
 def _mounts(service: dict[str, Any]) -> dict[str, str]:
@@ -199,7 +275,7 @@ def _mounts(service: dict[str, Any]) -> dict[str, str]:
 
 def test_volumes_are_declared_and_wired():
     declared = set(COMPOSE.get("volumes") or {})
-    used = set()
+    used = {source for source in _mounts(ALL_SERVICES["postgres"]).values()}
     for name, service in SERVICES.items():
         for target, source in _mounts(service).items():
             if not source.startswith((".", "/", "~")):
