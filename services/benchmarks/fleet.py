@@ -243,10 +243,15 @@ def _run_layout(
         job_ids = []
         # Each job names its data (the demonstrations and failures posted above): a job that ran
         # advances the cycle, and a later one would find nothing new in the next.
-        episodes = [f"bench-demo-{i}" for i in range(settings.demonstrations)] + ["bench-fail-0", "bench-fail-1"]
+        episodes = [f"bench-demo-{i}" for i in range(settings.demonstrations)] + [
+            "bench-fail-0",
+            "bench-fail-1",
+        ]
         for j in range(settings.jobs):
             with ExpresClient(node.inferences[j % replicas].url, timeout=60.0) as client:
-                job = client.create_adaptation(method="full", episode_ids=episodes, overrides=settings.job_overrides)
+                job = client.create_adaptation(
+                    method="full", episode_ids=episodes, overrides=settings.job_overrides
+                )
                 job_ids.append(job.id)
         tallies = [results.get(timeout=settings.seconds + 300) for _ in robots]
         elapsed = time.monotonic() - started
