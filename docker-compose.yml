@@ -76,7 +76,7 @@ services:
     restart: unless-stopped
 
   # The same service on a GPU: its own image, built from a wheelhouse holding a CUDA build of torch
-  # (README "Docker deployment"); needs the NVIDIA container toolkit. Publishes on 8010 so it can run
+  # (docs/deployment.md); needs the NVIDIA container toolkit. Publishes on 8010 so it can run
   # beside the CPU one; `docker compose --profile gpu up -d memory trainer inference-gpu` runs it alone.
   inference-gpu:
     <<: *expres-image

@@ -11,7 +11,7 @@
 # Environment: PYTHON (python3; use the project's venv), WHEELHOUSE (build/wheelhouse),
 # EXTRAS (client,server,sim,postgres), IMAGE_PYTHON (3.11).
 # torch is pinned by pyproject.toml (torch==2.13.0); pip's normal configuration decides which build of it
-# is fetched (the CPU wheel where find-links points at one, see README "GPU install").
+# is fetched (the CPU wheel where find-links points at one, see docs/deployment.md "Installs").
 set -euo pipefail
 
 REPO_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -24,7 +24,7 @@ fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
 . .venv/bin/activate
 python -m pip install -q --upgrade pip
-# CPU build first so no dependency pulls the multi-GB CUDA build (GPU users: see README "GPU install").
+# CPU build first so no dependency pulls the multi-GB CUDA build (GPU users: see docs/deployment.md "Installs").
 python -m pip install -q torch==2.13.0
 python -m pip install -q -e ".[dev]"
 deactivate

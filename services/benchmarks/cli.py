@@ -112,6 +112,7 @@ def register(tree: CommandTree) -> None:
         "takes several minutes and ~5 GB of disk)",
     )
     bench.add_argument("--dim", type=int, default=1024, help="embedding dimension of the scale figures")
+    bench.add_argument("--scale-only", action="store_true", help="only the scale figures, no fleet load")
 
     bench = tree.bench(
         "inference",

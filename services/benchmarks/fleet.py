@@ -24,6 +24,7 @@ import statistics
 import tempfile
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -343,7 +344,6 @@ def scale_figures(
     """Per count: insert throughput, start-up rebuild time and index memory, retrieval p50 (exact, IVF)."""
     from schemas.memory import ExperienceIn
     from services.memory.config import MemorySettings
-    from services.memory.index import RowFilter
     from services.memory.store import ExperienceStore
 
     rows = []
@@ -381,37 +381,58 @@ def scale_figures(
             ]
             store.insert(items)
         insert_s = time.perf_counter() - start
+        figures: dict[str, Any] = {
+            "experiences": count,
+            "inserts_per_s": count / insert_s,
+            "database_mb": store.bytes_on_disk() / 2**20,
+        }
         store.close()
-        figures: dict[str, Any] = {"experiences": count, "inserts_per_s": count / insert_s}
+        # Each start-up in a fresh process, so its memory growth is the index's alone.
+        context = multiprocessing.get_context("spawn")
         for kind in ("exact", "ivf"):
-            before = _rss_mb()
-            start = time.perf_counter()
-            opened = ExperienceStore(settings.model_copy(update={"index_kind": kind}), url)
-            figures[f"rebuild_{kind}_s"] = time.perf_counter() - start
-            figures[f"index_{kind}_mb"] = _rss_mb() - before
-            probes = rng.normal(size=(queries, dim)).astype(np.float32)
-            probes /= np.linalg.norm(probes, axis=1, keepdims=True)
-            times = []
-            for q in probes:
-                start = time.perf_counter()
-                opened.search("success", q[None, :], 5, RowFilter())
-                times.append(1000 * (time.perf_counter() - start))
-            figures[f"retrieve_{kind}_p50_ms"] = statistics.median(times)
-            if kind == "exact":
-                figures["database_mb"] = opened.bytes_on_disk() / 2**20
-            opened.close()
+            with ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+                opened = pool.submit(_start_up_figures, settings.model_dump_json(), kind, queries).result()
+            figures.update({f"{name}_{kind}": value for name, value in opened.items()})
         rows.append(figures)
     return rows
 
 
+def _start_up_figures(settings_json: str, kind: str, queries: int) -> dict[str, float]:
+    """In a fresh process: the start-up rebuild of a replica (seconds, memory growth), then the p50
+    of one top-5 query into the success buffer."""
+    from services.memory.config import MemorySettings
+    from services.memory.index import RowFilter
+    from services.memory.store import ExperienceStore
+
+    settings = MemorySettings.model_validate_json(settings_json).model_copy(update={"index_kind": kind})
+    assert settings.database_url is not None
+    before = _rss_mb()
+    start = time.perf_counter()
+    store = ExperienceStore(settings, settings.database_url)
+    rebuild_s = time.perf_counter() - start
+    grown_mb = _rss_mb() - before
+    probes = np.random.default_rng(1).normal(size=(queries, settings.embedding_dim)).astype(np.float32)
+    probes /= np.linalg.norm(probes, axis=1, keepdims=True)
+    times = []
+    for query in probes:
+        start = time.perf_counter()
+        store.search("success", query[None, :], 5, RowFilter())
+        times.append(1000 * (time.perf_counter() - start))
+    store.close()
+    return {"rebuild_s": rebuild_s, "rss_mb": grown_mb, "retrieve_p50_ms": statistics.median(times)}
+
+
 # --- the command ---------------------------------------------------------------------------------------
 def run_fleet(
-    settings: FleetSettings, scale: list[int], dim: int, root: Path | None = None
+    settings: FleetSettings, scale: list[int], dim: int, root: Path | None = None, load: bool = True
 ) -> dict[str, Any]:
+    """`load` False: the scale figures only."""
     root = root or Path(tempfile.mkdtemp(prefix="expres-fleet-"))
+    fleet = single = None
     with PostgresCluster() as cluster:
-        fleet = _run_layout(root / "fleet", settings, 2, cluster.create_database("fleet"))
-        single = _run_layout(root / "single", settings, 1, None)
+        if load:
+            fleet = _run_layout(root / "fleet", settings, 2, cluster.create_database("fleet"))
+            single = _run_layout(root / "single", settings, 1, None)
         scaled = scale_figures(cluster, scale, dim) if scale else []
     return {"fleet": fleet, "single": single, "scale": scaled, "root": str(root)}
 
@@ -443,12 +464,14 @@ ROWS = (
 
 def format_fleet(report: dict[str, Any]) -> str:
     fleet, single = report["fleet"], report["single"]
-    lines = [
-        f"{fleet['robots']} robot processes, {fleet['seconds']:.0f} s / {single['seconds']:.0f} s of load",
-        f"| | {fleet['layout']} | {single['layout']} |",
-        "|---|---|---|",
-    ]
-    for label, keys in ROWS:
+    lines: list[str] = []
+    if fleet is not None and single is not None:
+        lines += [
+            f"{fleet['robots']} robot processes, {fleet['seconds']:.0f} s / {single['seconds']:.0f} s of load",
+            f"| | {fleet['layout']} | {single['layout']} |",
+            "|---|---|---|",
+        ]
+    for label, keys in ROWS if fleet is not None and single is not None else ():
         cells = []
         for side in (fleet, single):
             if isinstance(keys, tuple):
@@ -459,17 +482,18 @@ def format_fleet(report: dict[str, Any]) -> str:
     if report["scale"]:
         lines += [
             "",
-            "Memory on PostgreSQL per experience count (in process; index memory = RSS growth of a fresh open):",
-            "| experiences | inserts/s | database MB | rebuild exact / IVF (s) | index MB exact / IVF "
-            "| retrieve p50 exact / IVF (ms) |",
+            "Memory on PostgreSQL per experience count (in process; a replica's start-up in a fresh process "
+            "each, its RSS growth = the indexes; IVF is trained once a buffer holds 40 per cell, exact before):",
+            "| experiences | inserts/s | database MB | start-up rebuild exact / IVF (s) | RSS growth exact / IVF "
+            "(MB) | retrieve top-5 p50 exact / IVF (ms) |",
             "|---|---|---|---|---|---|",
         ]
         for row in report["scale"]:
             lines.append(
                 f"| {row['experiences']:,} | {row['inserts_per_s']:.0f} | {row['database_mb']:.0f} "
-                f"| {row['rebuild_exact_s']:.1f} / {row['rebuild_ivf_s']:.1f} "
-                f"| {row['index_exact_mb']:.0f} / {row['index_ivf_mb']:.0f} "
-                f"| {row['retrieve_exact_p50_ms']:.2f} / {row['retrieve_ivf_p50_ms']:.2f} |"
+                f"| {row['rebuild_s_exact']:.1f} / {row['rebuild_s_ivf']:.1f} "
+                f"| {row['rss_mb_exact']:.0f} / {row['rss_mb_ivf']:.0f} "
+                f"| {row['retrieve_p50_ms_exact']:.2f} / {row['retrieve_p50_ms_ivf']:.2f} |"
             )
     return "\n".join(lines)
 
@@ -482,8 +506,10 @@ def run_benchmark(args: argparse.Namespace) -> int:
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
     )
     scale = [int(n) for n in args.scale.split(",") if n.strip()]
-    report = run_fleet(settings, scale, args.dim)
+    report = run_fleet(settings, scale, args.dim, load=not args.scale_only)
     print(json.dumps(report, indent=2) if args.json else format_fleet(report))
+    if args.scale_only:
+        return 0
     healthy = all(
         side["failed_requests"] == 0
         and side["missing"] == 0

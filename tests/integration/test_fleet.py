@@ -34,6 +34,6 @@ def test_the_fleet_benchmark_keeps_its_invariants(tmp_path, postgres_cluster):
     assert fleet["replication_probes"] > 0 and fleet["replication_missed"] == 0
     assert report["single"]["replication_probes"] == 0
     (scale,) = report["scale"]
-    assert scale["experiences"] == 1500 and scale["retrieve_exact_p50_ms"] > 0
+    assert scale["experiences"] == 1500 and scale["retrieve_p50_ms_exact"] > 0 and scale["rss_mb_exact"] > 0
     table = format_fleet(report)
     assert "on PostgreSQL" in table and "on SQLite" in table and "1,500" in table
