@@ -157,7 +157,10 @@ class Replicas:
 
 def may_fail_over(call: Call[Any], exc: httpx.TransportError | None, status_code: int | None) -> bool:
     """Whether the next replica may get this call: what the retry policy would retry, or, for a call
-    that is not idempotent, a connection that was never made (so the request never left)."""
+    that is not idempotent, a connection that was never made (so the request never left). A status
+    that is the call's answer (`/readyz` saying 503, not ready) is that replica's answer: no fail-over."""
+    if status_code in call.answer_statuses:
+        return False
     if call.retryable:
         return exc is not None or status_code in RETRYABLE_STATUSES
     return isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout)

@@ -33,7 +33,7 @@ from schemas.jobs import (
     AdapterMetadata,
 )
 from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.db import ADAPTER_LOCK, adapters, lock_transaction, store_meta
+from services.memory.db import ADAPTER_LOCK, adapters, is_postgresql, lock_transaction, store_meta
 
 MAX_ADAPTER_FILES = 16
 _ACTIVE_KEY = "active_adapter"
@@ -124,7 +124,8 @@ class AdapterRegistry:
         replicas sharing the directory, another one's upload may be in flight: only old ones go."""
         with self.engine.connect() as connection:
             known = set(connection.execute(select(adapters.c.id)).scalars())
-        cutoff = time.time() - ORPHAN_AGE_S
+        # One process owns a SQLite store's directory: there every uncommitted directory is an orphan.
+        cutoff = time.time() - (ORPHAN_AGE_S if is_postgresql(self.engine) else 0.0)
         for entry in self.root.iterdir():
             if entry.is_dir() and entry.name not in known and entry.stat().st_mtime < cutoff:
                 shutil.rmtree(entry, ignore_errors=True)

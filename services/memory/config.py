@@ -47,7 +47,8 @@ class MemorySettings(ServiceSettings):
     )
     database_url: str | None = Field(
         default=None,
-        pattern=r"^(sqlite:///.+|postgresql(\+psycopg)?://.*)$",
+        # psycopg (3) is the driver the `postgres` extra installs: `postgresql://` would mean psycopg2.
+        pattern=r"^(sqlite:///.+|postgresql\+psycopg://.+)$",
         description=(
             "SQLAlchemy URL of the memory's database. Unset: the SQLite file in EXPRES_DATA_DIR (one "
             "machine). `postgresql+psycopg://user:pass@host/db`: a database several replicas share."

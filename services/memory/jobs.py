@@ -75,11 +75,14 @@ class JobQueue:
     # ---- helpers -------------------------------------------------------------------------------
 
     def _requeue_expired(self, connection: Connection, now: float) -> None:
+        # Locked in id order, skipping rows another replica is requeueing: no deadlock between two
+        # replicas doing this at once, and `attempts` is read under the row lock it is updated with.
         expired = list(
             connection.execute(
-                select(jobs.c.id, jobs.c.attempts, jobs.c.max_attempts).where(
-                    jobs.c.state == "running", jobs.c.lease_expires_at < now
-                )
+                select(jobs.c.id, jobs.c.attempts, jobs.c.max_attempts)
+                .where(jobs.c.state == "running", jobs.c.lease_expires_at < now)
+                .order_by(jobs.c.id)
+                .with_for_update(skip_locked=True)
             )
         )
         for row in expired:

@@ -95,15 +95,18 @@ def _readiness(app: FastAPI) -> Mapping[str, str]:
     store: ExperienceStore | None = getattr(app.state, "store", None)
     checks = {"store": "ok" if store is not None else "loading"}
     if store is not None and store.replicated:
-        # How far this replica's indexes trail the shared database (a figure, not a gate: a replica a
-        # few changes behind still answers; retrieval sees those changes within the feed's poll).
-        state = store.replication()
-        assert state is not None
-        lag = (
-            f"{state.behind} change(s) behind (applied {state.applied_seq} of {state.head_seq}, "
-            f"last catch-up {time.time() - state.last_catch_up:.1f} s ago)"
+        # How far behind the shared database this replica's indexes may be, in time: the change feed
+        # catches up at least every poll, so an older last catch-up means the feed is not keeping up
+        # or the database is unreachable. From memory: a readiness probe never waits on the database.
+        settings: MemorySettings = app.state.settings
+        age = time.time() - store.last_catch_up
+        limit = 3 * settings.replication_poll_s + 2.0
+        checks["replication"] = (
+            "ok"
+            if age <= limit
+            else f"{DEGRADED}: last caught up with the database {age:.1f} s ago (applied change "
+            f"{store.applied_seq}); the change feed is behind or the database unreachable"
         )
-        checks["replication"] = "ok" if state.behind == 0 else f"{DEGRADED}: {lag}"
     return checks
 
 

@@ -116,6 +116,7 @@ def retrieve(store: ExperienceStore, request: RetrieveRequest) -> RetrieveRespon
                         record=records.get(int(i)),
                     )
                     for i, similarity, weight, probability in zip(*hits, strict=True)
+                    if int(i) in summaries  # deleted since the search: not a hit any more
                 ],
             )
             for hits in hits_per_query
@@ -128,8 +129,10 @@ def retrieve(store: ExperienceStore, request: RetrieveRequest) -> RetrieveRespon
 
 
 def _records(store: ExperienceStore, ids: Sequence[int], embeddings: bool = True) -> dict[int, Experience]:
+    """The records of search hits; a hit deleted since the search (within a replica's lag) is absent."""
     unique = sorted({int(i) for i in ids})
-    return {record.id: record for record in store.get_many(unique, include_embedding=embeddings)}
+    records = store.get_many(unique, include_embedding=embeddings, missing_ok=True)
+    return {record.id: record for record in records}
 
 
 @dataclass
@@ -282,6 +285,7 @@ def build_batches(store: ExperienceStore, request: BatchRequest) -> BatchRespons
                 probability=d.probability,
             )
             for d in group
+            if d.experience_id in records  # deleted since the draw: left out, never a 404
         ]
 
     batches = [

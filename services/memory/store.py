@@ -525,6 +525,8 @@ class ExperienceStore:
                         f"expected_cycle: the counter is at {cycle}, not {expected_cycle} (already advanced?)"
                     )
                 self._set_meta(connection, "cycle", str(cycle + 1))
+                if self.replicated:  # the other replicas refresh their counter on the wake-up
+                    connection.execute(text("SELECT pg_notify(:channel, '')"), {"channel": CHANGES_CHANNEL})
             self.cycle = cycle + 1
             return self.cycle
 
@@ -552,9 +554,10 @@ class ExperienceStore:
         )
 
     def get_many(
-        self, ids: Sequence[int], include_embedding: bool = True, field: str = "ids"
+        self, ids: Sequence[int], include_embedding: bool = True, field: str = "ids", missing_ok: bool = False
     ) -> list[Experience]:
-        """Records in the order of `ids`; an unknown id is a NotFoundError naming it."""
+        """Records in the order of `ids`; an unknown id is a NotFoundError naming it, or, with
+        `missing_ok`, left out (a search hit deleted since: by another replica, within its lag)."""
         wanted = [int(i) for i in ids]
         found: dict[int, Experience] = {}
         with self.engine.connect() as connection:
@@ -563,9 +566,9 @@ class ExperienceStore:
                 for row in connection.execute(select(experiences).where(experiences.c.id.in_(chunk))):
                     found[row.id] = self._experience(row, include_embedding)
         missing = [i for i in wanted if i not in found]
-        if missing:
+        if missing and not missing_ok:
             raise NotFoundError(f"{field}: experience(s) {missing[:20]} not found")
-        return [found[i] for i in wanted]
+        return [found[i] for i in wanted if i in found]
 
     def get(self, experience_id: int, include_embedding: bool = True) -> Experience:
         return self.get_many([experience_id], include_embedding, field="id")[0]
@@ -659,8 +662,10 @@ class ExperienceStore:
             for experience_id in map(int, ids):
                 if experience_id in rows.row_of:
                     found[experience_id] = rows.summary(experience_id)
-        missing = sorted(set(map(int, ids)) - found.keys())  # evicted since the search: still in SQLite
-        for record in self.get_many(missing, include_embedding=False) if missing else []:
+        # Evicted since the search: still in the database (archived). Deleted since (by this or, within
+        # its replication lag, another replica): left out, the caller drops the hit.
+        missing = sorted(set(map(int, ids)) - found.keys())
+        for record in self.get_many(missing, include_embedding=False, missing_ok=True) if missing else []:
             found[record.id] = RowSummary(record.task, record.domain, record.episode_id, record.step_index)
         return found
 

@@ -272,3 +272,40 @@ def test_every_write_waits_for_another_replicas_open_write(replicas, database, w
         thread.join()
     finally:
         other_replica.dispose()
+
+
+def test_a_lagging_replica_drops_hits_deleted_elsewhere_instead_of_failing(replicas):
+    """Replica B still indexes an experience replica A deleted (its feed is stopped here, as if the
+    notification were lost): B's retrieval and batches leave the hit out, they never answer 404."""
+    first, second = replicas(), replicas()
+    kept, doomed = post(first, "ep-kept", [basis(0)]), post(first, "ep-doomed", [basis(1)])
+    wait_for(lambda: set(kept + doomed) <= set(retrieved_ids(second, basis(0))))
+    second.app.state.change_feed.stop()
+    assert first.delete(f"/v1/experiences/{doomed[0]}").status_code == 200
+    assert doomed[0] in store_of(second).indexes["success"].rows.row_of  # B has not caught up
+    # Ids only: answered from B's index, the stale hit included (it is the lag, not an error).
+    query = {"queries": [basis(0)], "encoder_id": ENCODER, "k": 10}
+    answer = second.post("/v1/retrieve", json=query)
+    assert [hit["id"] for hit in answer.json()["results"][0]["success"]["hits"]] == kept + doomed
+    # With records: read from the database, where the row is gone: the hit is left out.
+    answer = second.post("/v1/retrieve", json={**query, "include_records": True})
+    assert answer.status_code == 200, answer.text
+    assert [hit["id"] for hit in answer.json()["results"][0]["success"]["hits"]] == kept
+    batch = second.post(
+        "/v1/batches", json={"anchor_ids": kept, "n_success": 3, "n_failure": 0, "encoder_id": ENCODER}
+    )
+    assert batch.status_code == 200, batch.text
+    successes = batch.json()["batches"][0]["successes"]
+    assert doomed[0] not in [s["record"]["id"] for s in successes]
+
+
+def test_readiness_reports_a_replica_whose_feed_fell_behind(replicas):
+    client = replicas()
+    assert client.get("/readyz").json()["checks"]["replication"] == "ok"
+    client.app.state.change_feed.stop()
+    store_of(client).last_catch_up -= 60  # no catch-up for a minute
+    answer = client.get("/readyz")
+    body = answer.json()
+    assert answer.status_code == 200 and body["ready"] is True  # degraded, still serving
+    assert body["checks"]["replication"].startswith("degraded: last caught up with the database 6")
+    assert body["degraded"] == ["replication"]

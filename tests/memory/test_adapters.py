@@ -85,8 +85,9 @@ def test_activation_is_persisted_across_restarts(tmp_path, make_engine):
         restarted.activate(adapter.id)
 
 
-def test_old_orphan_directories_are_removed_at_start_and_fresh_ones_kept(tmp_path, make_engine):
-    """A fresh uncommitted directory may be another replica's upload in flight (shared directory)."""
+def test_orphan_directories_are_removed_at_start(tmp_path, make_engine, database_url):
+    """On SQLite one process owns the directory: every uncommitted directory is an orphan. On
+    PostgreSQL replicas share it, and a fresh one may be another replica's upload in flight."""
     root = tmp_path / "adapters"
     dead, in_flight = root / ".staging-dead", root / ".staging-in-flight"
     dead.mkdir(parents=True)
@@ -94,4 +95,4 @@ def test_old_orphan_directories_are_removed_at_start_and_fresh_ones_kept(tmp_pat
     old = time.time() - ORPHAN_AGE_S - 1
     os.utime(dead, (old, old))
     AdapterRegistry(make_engine("db.sqlite3"), root)
-    assert list(root.iterdir()) == [in_flight]
+    assert list(root.iterdir()) == ([] if database_url is None else [in_flight])

@@ -88,3 +88,15 @@ def test_an_unknown_revision_is_refused_and_never_changed(engine, url, make_stor
     assert schema_state(engine).current == "0099"
     with pytest.raises(SchemaError):  # and the service refuses to start on it
         make_store(embedding_dim=DIM)
+
+
+@pytest.mark.parametrize("url", ["postgresql://u@h/db", "mysql://u@h/db", "sqlite://", "memory.sqlite3"])
+def test_database_urls_other_than_the_two_backends_are_refused_naming_the_setting(url, tmp_path):
+    """`postgresql://` alone would select psycopg2, which is not installed: `+psycopg` is required."""
+    from pydantic import ValidationError
+
+    from services.memory.config import MemorySettings
+
+    with pytest.raises(ValidationError) as refused:
+        MemorySettings(data_dir=tmp_path, database_url=url)
+    assert refused.value.errors()[0]["loc"] == ("database_url",)

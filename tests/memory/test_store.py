@@ -331,8 +331,12 @@ def test_summaries_of_ids_evicted_since_the_search_come_from_sqlite(make_store, 
         kept[1]: RowSummary("push", "real", "e4", 4),
     }
     assert store.summaries("success", []) == {}
+    # Deleted since the search (here, or by another replica within its lag): left out, not a 404;
+    # a lookup by id still is one.
+    assert store.summaries("success", [999, kept[0]]) == {kept[0]: RowSummary("push", "real", "e2", 2)}
     with pytest.raises(NotFoundError):
-        store.summaries("success", [999])
+        store.get_many([999, kept[0]])
+    assert [e.id for e in store.get_many([999, kept[0]], missing_ok=True)] == [kept[0]]
 
 
 def test_stats_of_an_empty_store(make_store):

@@ -100,3 +100,12 @@ def test_base_urls_are_parsed_and_checked():
     assert base_urls_of(None) == (None,)
     with pytest.raises(ValueError, match="at least one URL"):
         base_urls_of(" , ")
+
+
+def test_a_not_ready_answer_is_that_replicas_answer(script, sleeps):
+    """`/readyz` answering 503 is the replica's state, not a failure: it is returned, not failed over."""
+    not_ready = {"ready": False, "service": "memory", "degraded": [], "checks": {"store": "loading"}}
+    transport = script(reply(503, not_ready), reply(200, {**not_ready, "ready": True}))
+    memory = MemoryClient([A, B], http_client=transport.sync_client())
+    assert memory.readyz().ready is False
+    assert hosts(transport) == ["replica-a"] and memory.base_url == A
