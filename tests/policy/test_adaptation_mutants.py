@@ -698,3 +698,54 @@ def test_each_batch_distills_the_mean_kl_of_its_own_replayed_rows_from_the_base(
     for position in range(3, 6):
         expected = metrics["bc_loss"][position] + 0.5 * metrics["distill_loss"][position]
         assert metrics["loss"][position] == pytest.approx(expected, rel=1e-6)
+
+
+def _losses(policy: EmbeddedPolicy, group: list[TrainingBatch], config: AdaptationConfig) -> list[float]:
+    """`_group_losses` of one group on a fresh (zero-update) LoRA trunk: the per-batch losses."""
+    model = adaptation._fresh_lora_trunk(policy, config)
+    thcl = THCLConfig(config.margin, config.threshold, config.temperature, config.thcl_normalize)
+    log: dict[str, list[Any]] = {name: [] for name in ("loss", "bc", "thcl", "branch", "distill")}
+    return [
+        float(loss.detach()) for loss in adaptation._group_losses(policy, model, group, config, thcl, log)
+    ]
+
+
+def test_naive_clones_the_anchors_alone_whatever_the_batches_carry(tiny_policy: EmbeddedPolicy) -> None:
+    """`naive` is the anchors alone: retrieved successes, failures and replayed rows that a batch
+    happens to carry change nothing in its loss (replayed rows would otherwise enter L_BC)."""
+    rng = np.random.default_rng(31)
+    anchor = random_record(tiny_policy, rng, True)
+    full = TrainingBatch(
+        anchor=anchor,
+        successes=[random_record(tiny_policy, rng, True) for _ in range(2)],
+        failures=[random_record(tiny_policy, rng, False) for _ in range(2)],
+        replayed=[random_record(tiny_policy, rng, True) for _ in range(3)],
+    )
+    config = AdaptationConfig(method="naive", steps=1, grad_accumulation=1, bf16_autocast=False)
+    alone = _losses(tiny_policy, [TrainingBatch(anchor=anchor)], config)
+    assert _losses(tiny_policy, [full], config) == pytest.approx(alone, rel=1e-6)
+    # ...and the same batch under `full` does use them (the check above can fail).
+    with_all = _losses(tiny_policy, [full], dataclasses.replace(config, method="full"))
+    assert with_all != pytest.approx(alone, rel=1e-3)
+
+
+def test_with_replay_weight_each_batch_weighs_its_own_site_rows_and_its_own_replay(
+    tiny_policy: EmbeddedPolicy,
+) -> None:
+    """replay_weight set: a batch's loss = mean L_BC of its own site rows + w * mean of its own replayed
+    rows; batches grouped into one forward give the same losses as each alone."""
+    rng = np.random.default_rng(37)
+    group = [
+        TrainingBatch(
+            anchor=random_record(tiny_policy, rng, True),
+            successes=[random_record(tiny_policy, rng, True) for _ in range(n)],
+            replayed=[random_record(tiny_policy, rng, True) for _ in range(2)],
+        )
+        for n in (1, 3)
+    ]
+    config = AdaptationConfig(
+        method="no_contrastive", steps=1, grad_accumulation=2, replay_weight=1.0, bf16_autocast=False
+    )
+    together = _losses(tiny_policy, group, config)
+    alone = [_losses(tiny_policy, [batch], config)[0] for batch in group]
+    assert together == pytest.approx(alone, rel=1e-5)
