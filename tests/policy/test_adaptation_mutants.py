@@ -749,3 +749,8 @@ def test_with_replay_weight_each_batch_weighs_its_own_site_rows_and_its_own_repl
     together = _losses(tiny_policy, group, config)
     alone = [_losses(tiny_policy, [batch], config)[0] for batch in group]
     assert together == pytest.approx(alone, rel=1e-5)
+
+
+def test_adapting_on_nothing_is_refused_with_a_reason(tiny_policy: EmbeddedPolicy, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"^adapt needs at least one training batch$"):
+        adapt(tiny_policy, [], AdaptationConfig(steps=1), output_dir=tmp_path / "adapter")
