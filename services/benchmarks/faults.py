@@ -525,7 +525,8 @@ def _steps_by_episode(memory: MemoryClient) -> dict[str, list[int]]:
     return steps
 
 
-def _count_by_episode(memory: MemoryClient) -> dict[str, int]:
+def count_by_episode(memory: MemoryClient) -> dict[str, int]:
+    """Stored experiences per episode (one pass over the memory; the fleet benchmark uses it too)."""
     return {episode: len(steps) for episode, steps in _steps_by_episode(memory).items()}
 
 
@@ -579,7 +580,7 @@ def disk_full(root: Path, settings: FaultSettings) -> FaultResult:
                         break
                 status = getattr(refusal, "status_code", None)
                 ready = _ready(memory) if refusal is not None else None
-                counts = _count_by_episode(memory)
+                counts = count_by_episode(memory)
                 intact = all(
                     counts.get(e) == n for e, n in acknowledged.items()
                 )  # what was acknowledged so far
@@ -599,7 +600,7 @@ def disk_full(root: Path, settings: FaultSettings) -> FaultResult:
             stack.memory.kill()
             stack.memory.restart(wait_for="/readyz")
             with MemoryClient(stack.memory.url, timeout=30.0) as memory:
-                survived = _count_by_episode(memory)
+                survived = count_by_episode(memory)
                 verified = _ready(memory)
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
@@ -681,7 +682,7 @@ def sigterm_memory(root: Path, settings: FaultSettings) -> FaultResult:
         for thread in threads:
             thread.join(timeout=60)
         with MemoryClient(stack.memory.url, timeout=30.0) as memory:
-            stored = _count_by_episode(memory)
+            stored = count_by_episode(memory)
     lost = [e for e, n in acknowledged.items() if stored.get(e) != n]
     cut_after_running = [e for e in unanswered if e in stored]  # stored, but its answer never came
     result.requests = counts["sent"]

@@ -19,7 +19,6 @@ import argparse
 import json
 import multiprocessing
 import os
-import resource
 import statistics
 import tempfile
 import threading
@@ -35,6 +34,7 @@ import numpy as np
 from clients.pg_cluster import PostgresCluster
 from clients.sdk import ExpresClient, ExpresError, MemoryClient, ServiceUnavailable, TransportError
 from clients.supervisor import ServiceProcess
+from services.benchmarks.faults import count_by_episode
 from services.benchmarks.trainer import INSTRUCTION, STEPS_PER_FRAME, post_adaptation_data
 
 FLEET_SERVICE_ENV = {
@@ -315,11 +315,8 @@ def _jobs_outcome(node: Node, job_ids: list[str], timeout_s: float = 600.0) -> d
 
 def _stored_once(memory_url: str, tallies: list[dict[str, Any]]) -> dict[str, Any]:
     acknowledged = {episode: n for t in tallies for episode, n in t["acknowledged"].items()}
-    counts: dict[str, int] = {}
     with MemoryClient(memory_url, timeout=60.0) as memory:
-        for experience in memory.iter_experiences():
-            if experience.episode_id in acknowledged:
-                counts[experience.episode_id] = counts.get(experience.episode_id, 0) + 1
+        counts = count_by_episode(memory)
     missing = [episode for episode, n in acknowledged.items() if counts.get(episode, 0) < n]
     duplicated = [episode for episode, n in acknowledged.items() if counts.get(episode, 0) > n]
     return {
@@ -331,11 +328,12 @@ def _stored_once(memory_url: str, tallies: list[dict[str, Any]]) -> dict[str, An
 
 # --- scale figures on PostgreSQL -----------------------------------------------------------------------
 def _rss_mb() -> float:
+    """This process's resident memory now (Linux), not its peak."""
     with open("/proc/self/status") as status:
         for line in status:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    raise RuntimeError("no VmRSS in /proc/self/status")
 
 
 def scale_figures(

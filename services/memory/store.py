@@ -117,19 +117,6 @@ def _buffer_of(success: bool) -> BufferName:
     return "success" if success else "failure"
 
 
-@dataclass
-class ReplicationState:
-    """How far this replica's indexes are behind the database's change feed (PostgreSQL only)."""
-
-    applied_seq: int
-    head_seq: int
-    last_catch_up: float  # unix seconds
-
-    @property
-    def behind(self) -> int:
-        return max(0, self.head_seq - self.applied_seq)
-
-
 class ExperienceStore:
     def __init__(self, settings: MemorySettings, url: str) -> None:
         """Opens (or creates) the store at the SQLAlchemy `url` (`sqlite://`: in memory, for tests)."""
@@ -254,14 +241,6 @@ class ExperienceStore:
             self._catch_up_locked()
         except SQLAlchemyError as error:
             _log.warning("catch-up after a committed write failed (the feed will retry): %s", error)
-
-    def replication(self) -> ReplicationState | None:
-        """None on SQLite (one process); on PostgreSQL how far this replica is behind."""
-        if not self.replicated:
-            return None
-        with self.engine.connect() as connection:
-            head = connection.execute(select(func.max(experience_changes.c.seq))).scalar()
-        return ReplicationState(self.applied_seq, int(head or 0), self.last_catch_up)
 
     # ---- start-up ------------------------------------------------------------------------------
 
