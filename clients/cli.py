@@ -15,15 +15,15 @@ from collections.abc import Callable, Sequence
 # Packages that contribute commands. A module that is missing from a partial install (for example the
 # server packages on a robot that installed only `expres-vla[client,sim]`) is skipped.
 COMMAND_MODULES = (
-    "clients.sim.cli",
-    "services.common.cli",
-    "services.memory.cli",
-    "services.inference.cli",
-    "services.trainer.cli",
-    "services.workflows.cli",
-    "services.benchmarks.cli",
-    "clients.runner.cli",
-    "clients.up",
+    "expres.clients.sim.cli",
+    "expres.services.common.cli",
+    "expres.services.memory.cli",
+    "expres.services.inference.cli",
+    "expres.services.trainer.cli",
+    "expres.services.workflows.cli",
+    "expres.services.benchmarks.cli",
+    "expres.clients.runner.cli",
+    "expres.clients.up",
 )
 
 Handler = Callable[[argparse.Namespace], int | None]

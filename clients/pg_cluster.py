@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 from types import TracebackType
 
-from clients.supervisor import LOOPBACK, free_port
+from expres.clients.supervisor import LOOPBACK, free_port
 
 
 class PostgresUnavailable(RuntimeError):

@@ -1,6 +1,6 @@
 """The robot runtime: any gymnasium-style env driven by the inference service, with a receding horizon.
 
-    from clients.runtime import RobotRuntime, client_act
+    from expres.clients.runtime import RobotRuntime, client_act
     runtime = RobotRuntime(client_act(client), replan_every=4)
     record = runtime.run_episode(env, episode_id="ep-1", seed=7, report=client_report(client))
 

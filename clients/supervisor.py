@@ -1,6 +1,6 @@
 """Services as supervised child processes: the one home of starting, health-checking and stopping them.
 
-Each service runs as `python -m clients.cli serve NAME --host H --port P` in its own process group, so
+Each service runs as `python -m expres.clients.cli serve NAME --host H --port P` in its own process group, so
 stopping it stops whatever it spawned. Two users:
 - `Supervisor`: the whole stack in order, each healthy before the next starts, watched until one dies
   or a stop is requested, then stopped together (`expres up`, the experiment's own stack). A
@@ -104,7 +104,7 @@ class ServiceProcess:
 
     def spawn(self) -> ServiceProcess:
         """Starts the child and returns at once; `wait_healthy` or `start` waits for it."""
-        command = [sys.executable, "-m", "clients.cli", "serve", self.name]
+        command = [sys.executable, "-m", "expres.clients.cli", "serve", self.name]
         command += ["--host", self.host, "--port", str(self.port)]
         env = {**os.environ, **self.env}
         if self.log_path is None:

@@ -1,6 +1,6 @@
 """`expres up`: the whole stack as child processes, healthy before it says so, stopped together.
 
-Each service runs as `expres serve NAME` in its own process (`clients.supervisor`) so a crash in one is
+Each service runs as `expres serve NAME` in its own process (`expres.clients.supervisor`) so a crash in one is
 visible and the others are stopped with it.
 """
 
@@ -10,8 +10,8 @@ import argparse
 import signal
 from pathlib import Path
 
-from clients.supervisor import SERVICE_ORDER, ServiceProcess, Supervisor
-from schemas.defaults import DEFAULT_PORTS
+from expres.clients.supervisor import SERVICE_ORDER, ServiceProcess, Supervisor
+from expres.schemas.defaults import DEFAULT_PORTS
 
 
 def register(cli) -> None:

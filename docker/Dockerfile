@@ -30,7 +30,7 @@ RUN /opt/expres/bin/pip install "/src[client,server,sim,postgres]" \
     && chmod -R a+rX /opt/expres \
     && /opt/expres/bin/expres --help >/dev/null \
     && if [ -d /src/services/policy/checkpoints/default ]; then \
-        installed="$(/opt/expres/bin/python -c 'from services.policy.checkpoint import default_checkpoint_dir as d; print(d())')" \
+        installed="$(/opt/expres/bin/python -c 'from expres.services.policy.checkpoint import default_checkpoint_dir as d; print(d())')" \
         && (cd /src/services/policy/checkpoints/default && find . -type f ! -name '*.pyc' ! -path '*/__pycache__/*') \
             | while read -r file; do \
                 cmp "/src/services/policy/checkpoints/default/${file}" "${installed}/${file}" \

@@ -19,9 +19,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, StrictBool, field_validator, model_validator
 
-from schemas.common import StrictModel
-from schemas.jobs import AdaptationMethod, AdaptationPreset, JobState
-from schemas.memory import ACTION_COLUMNS, ACTION_DIM
+from expres.schemas.common import StrictModel
+from expres.schemas.jobs import AdaptationMethod, AdaptationPreset, JobState
+from expres.schemas.memory import ACTION_COLUMNS, ACTION_DIM
 
 ImageFormat = Literal["auto", "png", "jpeg", "raw"]
 BufferName = Literal["success", "failure"]

@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field, StrictBool, field_validator
 
-from schemas.common import CYCLE_MAX, SQLITE_INT_MAX, StoredId, StrictModel
+from expres.schemas.common import CYCLE_MAX, SQLITE_INT_MAX, StoredId, StrictModel
 
 ACTION_DIM = 7
 ACTION_COLUMNS = "dx, dy, dz, droll, dpitch, dyaw, gripper"

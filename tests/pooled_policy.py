@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.lora import AdapterSet
+from expres.services.policy.lora import AdapterSet
 
 GRID = 4
 INSTRUCTION_DIM = 16

@@ -1,7 +1,7 @@
 import subprocess
 import sys
 
-from clients.cli import build_parser, main
+from expres.clients.cli import build_parser, main
 
 
 def test_every_registered_command_has_a_handler():
@@ -16,6 +16,8 @@ def test_no_command_prints_usage_and_fails(capsys):
 
 
 def test_console_script_help_runs():
-    done = subprocess.run([sys.executable, "-m", "clients.cli", "--help"], capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, "-m", "expres.clients.cli", "--help"], capture_output=True, text=True
+    )
     assert done.returncode == 0, done.stderr
     assert "serve" in done.stdout and "bench" in done.stdout

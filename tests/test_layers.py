@@ -13,8 +13,10 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "clients", "services")
-MODULE_NAME = re.compile(r"^(schemas|clients|services)(\.[a-z_][a-z0-9_]*)+$")
+PACKAGES = ("schemas", "clients", "services")  # the folders; installed as expres.schemas, ...
+NAMESPACE = "expres"
+PROJECT_ROOTS = [[NAMESPACE, package] for package in PACKAGES]
+MODULE_NAME = re.compile(r"^expres\.(schemas|clients|services)(\.[a-z_][a-z0-9_]*)+$")
 
 # layer -> the layers it may import (its own included). Lowest first.
 ALLOWED: dict[str, set[str]] = {
@@ -24,7 +26,7 @@ ALLOWED: dict[str, set[str]] = {
     "runtime": {"runtime", "sdk", "schemas"},  # the robot side: receding horizon, the SDK binding
     "supervisor": {"supervisor", "schemas"},  # child processes, standard library only
     "common": {"common", "schemas"},
-    "model": {"model", "common", "schemas"},  # services.policy: neither the simulator nor a service
+    "model": {"model", "common", "schemas"},  # expres.services.policy: neither the simulator nor a service
     "memory": {"memory", "common", "schemas"},
     "inference": {"inference", "model", "common", "sdk", "schemas"},
     "trainer": {"trainer", "model", "common", "sdk", "schemas"},
@@ -63,31 +65,34 @@ ALLOWED: dict[str, set[str]] = {
 }
 
 PREFIX_LAYERS = (  # the first match wins
-    ("schemas", "schemas"),
-    ("clients.sdk", "sdk"),
-    ("clients.sim", "sim"),
-    ("clients.runtime", "runtime"),
-    ("clients.supervisor", "supervisor"),
-    ("clients.pg_cluster", "supervisor"),  # a throw-away PostgreSQL, like the services: a child process
-    ("clients.runner", "runner"),
-    ("services.common", "common"),
-    ("services.policy", "model"),
-    ("services.memory", "memory"),
-    ("services.inference", "inference"),
-    ("services.trainer", "trainer"),
-    ("services.workflows", "workflows"),
-    ("services.benchmarks", "benchmarks"),
+    ("expres.schemas", "schemas"),
+    ("expres.clients.sdk", "sdk"),
+    ("expres.clients.sim", "sim"),
+    ("expres.clients.runtime", "runtime"),
+    ("expres.clients.supervisor", "supervisor"),
+    (
+        "expres.clients.pg_cluster",
+        "supervisor",
+    ),  # a throw-away PostgreSQL, like the services: a child process
+    ("expres.clients.runner", "runner"),
+    ("expres.services.common", "common"),
+    ("expres.services.policy", "model"),
+    ("expres.services.memory", "memory"),
+    ("expres.services.inference", "inference"),
+    ("expres.services.trainer", "trainer"),
+    ("expres.services.workflows", "workflows"),
+    ("expres.services.benchmarks", "benchmarks"),
 )
 
 
-# Strings that name a module without importing it: the supervisor runs `python -m clients.cli serve` in
+# Strings that name a module without importing it: the supervisor runs `python -m expres.clients.cli serve` in
 # a child process.
-NOT_IMPORTS = {("clients.supervisor", "clients.cli")}
+NOT_IMPORTS = {("expres.clients.supervisor", "expres.clients.cli")}
 
 
 def layer_of(module: str) -> str:
     """The CLI layer holds every `cli` module (argparse registrations and their handlers) and `expres up`."""
-    if module in ("clients.cli", "clients.up") or module.endswith(".cli"):
+    if module in ("expres.clients.cli", "expres.clients.up") or module.endswith(".cli"):
         return "cli"
     for prefix, layer in PREFIX_LAYERS:
         if module == prefix or module.startswith(prefix + "."):
@@ -96,7 +101,7 @@ def layer_of(module: str) -> str:
 
 
 def module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    parts = [NAMESPACE, *path.relative_to(ROOT).with_suffix("").parts]
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
@@ -116,10 +121,11 @@ def project_imports() -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for package in PACKAGES:
         for path in sorted((ROOT / package).rglob("*.py")):
-            # A bare top-level package (`clients`, `services`) is a namespace, not a layer.
-            ours = {name for name in imports_of(path.read_text()) if name.split(".")[0] in PACKAGES}
-            if module_name(path) not in ("clients", "services"):
-                graph[module_name(path)] = ours - {"clients", "services"}
+            # A bare package (`expres.clients`, `expres.services`) is a namespace, not a layer.
+            bare = {f"{NAMESPACE}.clients", f"{NAMESPACE}.services"}
+            ours = {name for name in imports_of(path.read_text()) if name.split(".")[:2] in PROJECT_ROOTS}
+            if module_name(path) not in bare:
+                graph[module_name(path)] = ours - bare
     return graph
 
 
@@ -144,19 +150,21 @@ def test_every_import_follows_the_layers() -> None:
 
 def test_a_bad_import_is_caught() -> None:
     graph = project_imports()
-    graph["services.policy.model"] = graph["services.policy.model"] | {"clients.sim.env"}
-    graph["services.inference.service"] = graph["services.inference.service"] | {"services.trainer.gate"}
-    graph["clients.sim.env"] = graph["clients.sim.env"] | {"schemas.memory"}
+    graph["expres.services.policy.model"] = graph["expres.services.policy.model"] | {"expres.clients.sim.env"}
+    graph["expres.services.inference.service"] = graph["expres.services.inference.service"] | {
+        "expres.services.trainer.gate"
+    }
+    graph["expres.clients.sim.env"] = graph["expres.clients.sim.env"] | {"expres.schemas.memory"}
     assert violations(graph) == [
-        "clients.sim.env (sim) imports schemas.memory (schemas)",
-        "services.inference.service (inference) imports services.trainer.gate (trainer)",
-        "services.policy.model (model) imports clients.sim.env (sim)",
+        "expres.clients.sim.env (sim) imports expres.schemas.memory (schemas)",
+        "expres.services.inference.service (inference) imports expres.services.trainer.gate (trainer)",
+        "expres.services.policy.model (model) imports expres.clients.sim.env (sim)",
     ]
 
 
 def test_string_imports_count() -> None:
-    source = 'import importlib\nimportlib.import_module("services.trainer.gate")\n'
-    assert "services.trainer.gate" in set(imports_of(source))
+    source = 'import importlib\nimportlib.import_module("expres.services.trainer.gate")\n'
+    assert "expres.services.trainer.gate" in set(imports_of(source))
 
 
 def test_nothing_imports_a_workflow_or_a_benchmark_from_below() -> None:

@@ -2,7 +2,7 @@
 
 Modules: `config` (presets, tasks, OOD pairing, methods, sweeps), `seeds` (the seed plan: evaluation
 layouts never used as data), `ledger` (resumable units), `stack` (running services, or a stack started
-for the run), `episodes` (demonstrations and rollouts through `clients.runtime`), `experiment` (the
+for the run), `episodes` (demonstrations and rollouts through `expres.clients.runtime`), `experiment` (the
 protocol, steps 0-4), `retrieval` (retrieval quality), `results` / `stats` / `report` / `figures`
 (results.json -> results.md and PNGs; pure functions of the results dict), `run` and `cli`.
 

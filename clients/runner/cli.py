@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from schemas import defaults
+from expres.schemas import defaults
 
 DEFAULT_INFERENCE_URL = defaults.INFERENCE_URL
 DEFAULT_MEMORY_URL = defaults.MEMORY_URL
@@ -144,7 +144,7 @@ def _overrides(pairs: list[str]) -> dict[str, Any]:
 def config_from_args(args: argparse.Namespace) -> Any:
     import dataclasses
 
-    from clients.runner.config import preset
+    from expres.clients.runner.config import preset
 
     changes: dict[str, Any] = {
         "replan_every": args.replan_every,
@@ -181,7 +181,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from clients.runner.run import report_only, run_experiment
+    from expres.clients.runner.run import report_only, run_experiment
 
     try:
         config = config_from_args(args)

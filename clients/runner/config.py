@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from schemas.jobs import ADAPTATION_METHODS, AdaptationPreset
+from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationPreset
 
 TASKS: tuple[str, ...] = (
     "place_mug_in_bowl",
@@ -57,7 +57,9 @@ METHOD_LABELS: dict[str, str] = {
 }
 SweepName = Literal["beta", "k"]
 OnlineAnchors = Literal["site", "cycle"]
-SeedPlanName = Literal["evaluation", "validation"]  # `validation`: the tuning layouts (clients.runner.seeds)
+SeedPlanName = Literal[
+    "evaluation", "validation"
+]  # `validation`: the tuning layouts (expres.clients.runner.seeds)
 # Paper Table 2 grids, and the adaptation setting each one overrides.
 SWEEP_VALUES: dict[str, tuple[float, ...]] = {"beta": (0.5, 0.75, 1.0, 1.25, 1.5), "k": (1, 3, 5, 7, 10)}
 SWEEP_OVERRIDE: dict[str, str] = {"beta": "threshold", "k": "k"}

@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from clients.runner.config import BASE, TARGET_DOMAIN, ExperimentConfig, Split, domain_of
-from clients.runner.ledger import Ledger
-from clients.runner.retrieval_quality import buffer_contents, measure
-from clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
-from clients.runner.seeds import SeedPlan, demo_assignment
-from clients.runtime import EpisodeRecord
+from expres.clients.runner.config import BASE, TARGET_DOMAIN, ExperimentConfig, Split, domain_of
+from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.retrieval_quality import buffer_contents, measure
+from expres.clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
+from expres.clients.runner.seeds import SeedPlan, demo_assignment
+from expres.clients.runtime import EpisodeRecord
 
 Progress = Callable[[str], None]  # called once per unit, done or skipped, with a short description
 
@@ -524,7 +524,7 @@ class Experiment:
         interrupted = self.ledger.interrupted(key)
         if interrupted is None:
             return None
-        from clients.sdk import NotFound
+        from expres.clients.sdk import NotFound
 
         try:
             job = self.inference.get_adaptation(interrupted["job_id"])

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from clients.runner import stats
-from clients.runner.config import SPLITS
-from clients.runner.report import SPLIT_SHORT, label
+from expres.clients.runner import stats
+from expres.clients.runner.config import SPLITS
+from expres.clients.runner.report import SPLIT_SHORT, label
 
 CURVE_WINDOW = 10  # the paper's Figure 3 smoothing
 

@@ -1,7 +1,7 @@
 """results.md from a results dict: the paper's tables in form, from what was measured.
 
 `render_markdown(results)` is a pure function; `write_report(results, out_dir)` writes results.md and
-the figures (`clients.runner.figures`) next to it.
+the figures (`expres.clients.runner.figures`) next to it.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from clients.runner import stats
-from clients.runner.config import METHOD_LABELS, OOD_DOMAIN, SPLITS, TASK_LABELS
+from expres.clients.runner import stats
+from expres.clients.runner.config import METHOD_LABELS, OOD_DOMAIN, SPLITS, TASK_LABELS
 
 SPLIT_TITLES = {
     "in_distribution": "In-Distribution Tasks (target domain)",
@@ -310,7 +310,7 @@ def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> 
 
 def write_report(results: Mapping[str, Any], out_dir: Path) -> list[Path]:
     """results.md and the figures in `out_dir`; returns the paths written."""
-    from clients.runner.figures import write_figures
+    from expres.clients.runner.figures import write_figures
 
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = write_figures(results, out_dir)

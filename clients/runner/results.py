@@ -1,4 +1,4 @@
-"""results.json from the ledger: flat lists the report writer aggregates (see `clients.runner.stats`)."""
+"""results.json from the ledger: flat lists the report writer aggregates (see `expres.clients.runner.stats`)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from clients.runner.config import OOD_DOMAIN, SOURCE_DOMAIN, TARGET_DOMAIN, ExperimentConfig
-from clients.runner.ledger import Ledger
-from clients.runner.seeds import OFFSETS, SEED_STRIDE, SPLIT_STRIDE, TASK_STRIDE
+from expres.clients.runner.config import OOD_DOMAIN, SOURCE_DOMAIN, TARGET_DOMAIN, ExperimentConfig
+from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.seeds import OFFSETS, SEED_STRIDE, SPLIT_STRIDE, TASK_STRIDE
 
 
 def machine() -> dict[str, Any]:
@@ -43,7 +43,7 @@ def seed_plan_doc() -> dict[str, Any]:
 
 def domain_versions() -> dict[str, str]:
     """Each domain the experiment uses -> `NAME@VERSION`, so a report says which version it measured."""
-    from clients.sim.domains import load_domain
+    from expres.clients.sim.domains import load_domain
 
     names = sorted({SOURCE_DOMAIN, TARGET_DOMAIN, *OOD_DOMAIN.values()})
     return {name: load_domain(name).label for name in names}

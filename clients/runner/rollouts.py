@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.runtime import EpisodeRecord, RobotRuntime, client_act, client_report, subsample_steps
+from expres.clients.runtime import EpisodeRecord, RobotRuntime, client_act, client_report, subsample_steps
 
 DEMO_RETRIES = 3  # expert seeds tried (i, i + 100, i + 200) before a demonstration is given up
 RETRY_STRIDE = 100
@@ -26,7 +26,7 @@ class EnvPool:
     def get(self, task: str, domain: str) -> Any:
         key = (task, domain)
         if key not in self._envs:
-            from clients.sim import make_env
+            from expres.clients.sim import make_env
 
             self._envs[key] = make_env(task=task, domain=domain, image_size=self.image_size)
         return self._envs[key]
@@ -56,7 +56,7 @@ def post_demonstration(
 ) -> DemoResult:
     """Runs the scripted expert from `env_seed` (retrying a failed one on the next seeds of its block)
     and posts the successful demonstration: frames and states every `frame_every` steps, every action."""
-    from clients.sim import run_expert_episode
+    from expres.clients.sim import run_expert_episode
 
     env = pool.get(task, domain)
     demo: dict[str, Any] = {}
@@ -107,6 +107,6 @@ def rollout(
 
 
 def save_video(frames: list[np.ndarray], path: Path) -> Path:
-    from clients.sim import write_video
+    from expres.clients.sim import write_video
 
     return Path(write_video(frames, path))

@@ -11,13 +11,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from clients.runner.config import ExperimentConfig
-from clients.runner.experiment import Experiment, ExperimentError
-from clients.runner.ledger import Ledger
-from clients.runner.report import write_report
-from clients.runner.results import build_results
-from clients.runner.stack import RunStack, ServiceError
-from clients.supervisor import sigterm_as_interrupt
+from expres.clients.runner.config import ExperimentConfig
+from expres.clients.runner.experiment import Experiment, ExperimentError
+from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.report import write_report
+from expres.clients.runner.results import build_results
+from expres.clients.runner.stack import RunStack, ServiceError
+from expres.clients.supervisor import sigterm_as_interrupt
 
 
 def default_run_id(config: ExperimentConfig) -> str:
@@ -145,8 +145,8 @@ def _check_memory_holds_run(ledger: Ledger, memory: Any) -> None:
 
 class _clients:
     def __init__(self, endpoints: Any, api_key: str | None) -> None:
-        from clients.sdk import MemoryClient
-        from clients.sdk.inference import ExpresClient
+        from expres.clients.sdk import MemoryClient
+        from expres.clients.sdk.inference import ExpresClient
 
         # Adaptations and PNG-encoded frame batches take longer than the SDK's default 10 s.
         # Raw pixels: on loopback, PNG compression would cost more CPU than the bytes it saves.

@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from clients.runner.config import SPLITS, SeedPlanName, Split
+from expres.clients.runner.config import SPLITS, SeedPlanName, Split
 
 Purpose = Literal["source_demo", "target_demo", "attempt", "probe", "eval"]
 OFFSETS: dict[Purpose, int] = {

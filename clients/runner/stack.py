@@ -1,6 +1,6 @@
 """The services an experiment talks to: the running ones, or a stack started for the run and stopped after.
 
-A stack started here (`clients.supervisor.Supervisor`, the same one `expres up` runs) keeps its state under the run's
+A stack started here (`expres.clients.supervisor.Supervisor`, the same one `expres up` runs) keeps its state under the run's
 state directory, serves on the requested ports (free ones when those are taken), never adapts on its
 own (`EXPRES_AUTO_ADAPT=false`: the runner decides every adaptation) and has buffers large enough that
 nothing the run stores is evicted, so that deleting a seed's episodes returns the memory to what it was.
@@ -17,8 +17,8 @@ from types import TracebackType
 from typing import Literal
 from urllib.parse import urlparse
 
-from clients.supervisor import SERVICE_ORDER, ServiceProcess, Supervisor, free_port, is_healthy
-from schemas import defaults
+from expres.clients.supervisor import SERVICE_ORDER, ServiceProcess, Supervisor, free_port, is_healthy
+from expres.schemas import defaults
 
 StartMode = Literal["auto", "never", "always"]
 RUN_BUFFER_CAPACITY = 20_000  # per buffer; the full preset stores a few thousand experiences at most

@@ -1,6 +1,6 @@
 """Typed HTTP clients of the ExpReS services (httpx + pydantic + numpy only: no torch, no FastAPI).
 
-    from clients.sdk import ExpresClient
+    from expres.clients.sdk import ExpresClient
     with ExpresClient("http://127.0.0.1:8000", api_key=key) as robot:
         chunk = robot.act("put the mug on the plate", frame, episode_id="ep-1", step_index=0).actions
 
@@ -8,7 +8,7 @@ Sync and async clients share their request builders, error mapping and retry pol
 hierarchy under `ExpresError` whose messages carry the server's `detail`, the status and request id.
 """
 
-from clients.sdk.errors import (
+from expres.clients.sdk.errors import (
     APIError,
     BadRequest,
     Conflict,
@@ -25,9 +25,9 @@ from clients.sdk.errors import (
     ValidationFailed,
     WaitTimeout,
 )
-from clients.sdk.inference import AsyncExpresClient, ExpresClient
-from clients.sdk.memory import AsyncMemoryClient, MemoryClient
-from clients.sdk.retry import RetryPolicy
+from expres.clients.sdk.inference import AsyncExpresClient, ExpresClient
+from expres.clients.sdk.memory import AsyncMemoryClient, MemoryClient
+from expres.clients.sdk.retry import RetryPolicy
 
 __all__ = [
     "APIError",

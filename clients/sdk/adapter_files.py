@@ -14,7 +14,7 @@ import os
 import re
 from pathlib import Path
 
-from schemas.jobs import (
+from expres.schemas.jobs import (
     ADAPTER_FILE_NAME_PATTERN,
     REQUIRED_ADAPTER_FILES,
     AdapterFile,

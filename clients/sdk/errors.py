@@ -11,7 +11,7 @@
             └── ServiceUnavailable (502, 503, 504)
 
 Every `APIError` carries what the service said (`detail`, the per-field `errors` of
-`schemas.common.ErrorResponse`), the status, the request id and the request line, and puts them all in
+`expres.schemas.common.ErrorResponse`), the status, the request id and the request line, and puts them all in
 its message so that a log line of the exception is enough to find the server-side log line.
 """
 
@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import httpx
 from pydantic import ValidationError
 
-from schemas.common import ErrorResponse, FieldError
+from expres.schemas.common import ErrorResponse, FieldError
 
 REQUEST_ID_HEADER = "X-Request-ID"
 

@@ -13,7 +13,7 @@ from typing import Literal
 
 import numpy as np
 
-from schemas.inference import ImageIn
+from expres.schemas.inference import ImageIn
 
 Frame = np.ndarray | bytes | str | ImageIn
 WireFormat = Literal["png", "raw"]

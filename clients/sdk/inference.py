@@ -10,14 +10,14 @@ from typing import Any
 import numpy as np
 from typing_extensions import Unpack
 
-from clients.sdk import inference_api, transport
-from clients.sdk.errors import WaitTimeout
-from clients.sdk.images import Frame, WireFormat
-from clients.sdk.inference_api import Array, Demonstration, Vector
-from clients.sdk.transport import AsyncClientBase, SyncClientBase
-from schemas import defaults
-from schemas.common import HealthResponse, ReadinessResponse
-from schemas.inference import (
+from expres.clients.sdk import inference_api, transport
+from expres.clients.sdk.errors import WaitTimeout
+from expres.clients.sdk.images import Frame, WireFormat
+from expres.clients.sdk.inference_api import Array, Demonstration, Vector
+from expres.clients.sdk.transport import AsyncClientBase, SyncClientBase
+from expres.schemas import defaults
+from expres.schemas.common import HealthResponse, ReadinessResponse
+from expres.schemas.inference import (
     ActivationResponse,
     ActResponse,
     AdaptationJob,
@@ -28,7 +28,7 @@ from schemas.inference import (
     OutcomeResponse,
     TriggerState,
 )
-from schemas.jobs import FINISHED_JOB_STATES
+from expres.schemas.jobs import FINISHED_JOB_STATES
 
 INFERENCE_URL = defaults.INFERENCE_URL
 DEFAULT_POLL_S = 1.0

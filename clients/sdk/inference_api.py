@@ -15,9 +15,9 @@ import httpx
 import numpy as np
 from typing_extensions import Required, TypedDict
 
-from clients.sdk.images import Frame, WireFormat, encode_frame
-from clients.sdk.transport import Call, json_body, parse_as, path_segment, plain, request_model
-from schemas.inference import (
+from expres.clients.sdk.images import Frame, WireFormat, encode_frame
+from expres.clients.sdk.transport import Call, json_body, parse_as, path_segment, plain, request_model
+from expres.schemas.inference import (
     ActivationResponse,
     ActRequest,
     ActResponse,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from clients.sdk.transport import (
+from expres.clients.sdk.transport import (
     Call,
     json_body,
     parse_as,
@@ -19,8 +19,8 @@ from clients.sdk.transport import (
     read_nothing,
     request_model,
 )
-from schemas.common import Page
-from schemas.jobs import (
+from expres.schemas.common import Page
+from expres.schemas.jobs import (
     ActiveAdapter,
     Adapter,
     AdapterUpload,

@@ -13,13 +13,13 @@ from typing import Any
 
 from typing_extensions import Unpack
 
-from clients.sdk import jobs_api, memory_api, transport
-from clients.sdk.adapter_files import adapter_upload, prepare_directory, write_verified
-from clients.sdk.memory_api import ExperienceQuery
-from clients.sdk.transport import AsyncClientBase, SyncClientBase
-from schemas import defaults
-from schemas.common import HealthResponse, Page, ReadinessResponse
-from schemas.jobs import (
+from expres.clients.sdk import jobs_api, memory_api, transport
+from expres.clients.sdk.adapter_files import adapter_upload, prepare_directory, write_verified
+from expres.clients.sdk.memory_api import ExperienceQuery
+from expres.clients.sdk.transport import AsyncClientBase, SyncClientBase
+from expres.schemas import defaults
+from expres.schemas.common import HealthResponse, Page, ReadinessResponse
+from expres.schemas.jobs import (
     ActiveAdapter,
     Adapter,
     AdapterMetadata,
@@ -30,7 +30,7 @@ from schemas.jobs import (
     JobProgress,
     JobState,
 )
-from schemas.memory import (
+from expres.schemas.memory import (
     BatchRequest,
     BatchResponse,
     CycleResponse,

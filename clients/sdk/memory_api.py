@@ -11,9 +11,9 @@ from typing import Any
 
 from typing_extensions import TypedDict
 
-from clients.sdk.transport import Call, json_body, parse_as, plain, query, request_model
-from schemas.common import Page
-from schemas.memory import (
+from expres.clients.sdk.transport import Call, json_body, parse_as, plain, query, request_model
+from expres.schemas.common import Page
+from expres.schemas.memory import (
     AdvanceCycleRequest,
     BatchRequest,
     BatchResponse,

@@ -28,10 +28,10 @@ import numpy as np
 from pydantic import BaseModel, TypeAdapter
 from typing_extensions import Self
 
-from clients.sdk.errors import REQUEST_ID_HEADER, RequestTimeout, TransportError, api_error
-from clients.sdk.retry import RETRYABLE_STATUSES, RetryPolicy, parse_retry_after, retry_delay
-from schemas import defaults
-from schemas.common import HealthResponse, ReadinessResponse
+from expres.clients.sdk.errors import REQUEST_ID_HEADER, RequestTimeout, TransportError, api_error
+from expres.clients.sdk.retry import RETRYABLE_STATUSES, RetryPolicy, parse_retry_after, retry_delay
+from expres.schemas import defaults
+from expres.schemas.common import HealthResponse, ReadinessResponse
 
 T = TypeVar("T")
 HttpT = TypeVar("HttpT", httpx.Client, httpx.AsyncClient)
@@ -248,7 +248,7 @@ def transport_failure(request: httpx.Request, exc: httpx.TransportError, attempt
 
 class _ClientBase(Generic[HttpT]):
     """Options and the httpx client. A client passed in (one over `httpx.ASGITransport`, the
-    `clients.sdk.testing.in_process_client` of a TestClient, or one shared by several SDK clients) is
+    `expres.clients.sdk.testing.in_process_client` of a TestClient, or one shared by several SDK clients) is
     used as is and not closed here; its base URL applies when `base_url` is None."""
 
     DEFAULT_BASE_URL = defaults.INFERENCE_URL
@@ -270,7 +270,7 @@ class _ClientBase(Generic[HttpT]):
             given = f"{type(http_client).__module__}.{type(http_client).__name__}"
             raise TypeError(
                 f"http_client must be an {self._http_type.__module__}.{self._http_type.__name__}, got {given}; "
-                "wrap a Starlette TestClient with clients.sdk.testing.in_process_client(test_client)"
+                "wrap a Starlette TestClient with expres.clients.sdk.testing.in_process_client(test_client)"
             )
         if http_client is None and base_url is None:
             base_url = self.DEFAULT_BASE_URL

@@ -1,6 +1,6 @@
 """MuJoCo Franka Panda tabletop simulator: five tasks, scripted experts, success detection, domains.
 
-Public API (imported lazily, so `import clients.sim` stays cheap for the CLI):
+Public API (imported lazily, so `import expres.clients.sim` stays cheap for the CLI):
 
     make_env(task, domain, image_size=224, seed=None, wrist_camera=False, render_quality="fast")
     task_names(), domain_names(), load_domain(name | path | DomainSpec)
@@ -22,24 +22,24 @@ if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 _EXPORTS = {
-    "make_env": "clients.sim.rollout",
-    "run_expert_episode": "clients.sim.rollout",
-    "run_episode": "clients.sim.rollout",
-    "write_video": "clients.sim.rollout",
-    "task_names": "clients.sim.tasks",
-    "get_task": "clients.sim.tasks",
-    "TaskError": "clients.sim.tasks",
-    "domain_names": "clients.sim.domains",
-    "load_domain": "clients.sim.domains",
-    "DomainSpec": "clients.sim.domains",
-    "CameraRandomization": "clients.sim.domains",
-    "DomainError": "clients.sim.domains",
-    "FrankaTabletopEnv": "clients.sim.env",
-    "STATE_LAYOUT": "clients.sim.env",
-    "STATE_DIM": "clients.sim.env",
-    "ACTION_LOW": "clients.sim.env",
-    "ACTION_HIGH": "clients.sim.env",
-    "ENV_ID": "clients.sim.env",
+    "make_env": "expres.clients.sim.rollout",
+    "run_expert_episode": "expres.clients.sim.rollout",
+    "run_episode": "expres.clients.sim.rollout",
+    "write_video": "expres.clients.sim.rollout",
+    "task_names": "expres.clients.sim.tasks",
+    "get_task": "expres.clients.sim.tasks",
+    "TaskError": "expres.clients.sim.tasks",
+    "domain_names": "expres.clients.sim.domains",
+    "load_domain": "expres.clients.sim.domains",
+    "DomainSpec": "expres.clients.sim.domains",
+    "CameraRandomization": "expres.clients.sim.domains",
+    "DomainError": "expres.clients.sim.domains",
+    "FrankaTabletopEnv": "expres.clients.sim.env",
+    "STATE_LAYOUT": "expres.clients.sim.env",
+    "STATE_DIM": "expres.clients.sim.env",
+    "ACTION_LOW": "expres.clients.sim.env",
+    "ACTION_HIGH": "expres.clients.sim.env",
+    "ENV_ID": "expres.clients.sim.env",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -48,7 +48,7 @@ __all__ = sorted(_EXPORTS)
 def __getattr__(name: str) -> Any:
     module = _EXPORTS.get(name)
     if module is None:
-        raise AttributeError(f"module 'clients.sim' has no attribute {name!r}")
+        raise AttributeError(f"module 'expres.clients.sim' has no attribute {name!r}")
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value
     return value

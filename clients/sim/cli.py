@@ -76,7 +76,7 @@ def _positive_int(text: str) -> int:
 
 
 def _tasks(args: argparse.Namespace) -> int:
-    from clients.sim.tasks import TASKS
+    from expres.clients.sim.tasks import TASKS
 
     rows = {name: {"instruction": t.instruction, "objects": list(t.roles)} for name, t in TASKS.items()}
     if args.json:
@@ -88,7 +88,7 @@ def _tasks(args: argparse.Namespace) -> int:
 
 
 def _domains(args: argparse.Namespace) -> int:
-    from clients.sim.domains import domain_names, load_domain
+    from expres.clients.sim.domains import domain_names, load_domain
 
     rows = {name: load_domain(name).description for name in domain_names()}
     if args.json:
@@ -100,8 +100,8 @@ def _domains(args: argparse.Namespace) -> int:
 
 
 def _rollout(args: argparse.Namespace) -> int:
-    from clients.sim.domains import DomainError, load_domain
-    from clients.sim.tasks import TaskError, get_task, task_names
+    from expres.clients.sim.domains import DomainError, load_domain
+    from expres.clients.sim.tasks import TaskError, get_task, task_names
 
     try:
         tasks = task_names() if args.task == "all" else [get_task(args.task).name]
@@ -112,7 +112,7 @@ def _rollout(args: argparse.Namespace) -> int:
     if args.noise < 0:
         print(f"error: --noise must be >= 0, got {args.noise}", file=sys.stderr)
         return 2
-    from clients.sim.runs import rollout_tasks
+    from expres.clients.sim.runs import rollout_tasks
 
     results = rollout_tasks(
         tasks,
@@ -132,11 +132,11 @@ def _rollout(args: argparse.Namespace) -> int:
 
 
 def _picture(args: argparse.Namespace) -> int:
-    from clients.sim.domains import DomainError
-    from clients.sim.tasks import TaskError
+    from expres.clients.sim.domains import DomainError
+    from expres.clients.sim.tasks import TaskError
 
     try:
-        from clients.sim.runs import save_picture
+        from expres.clients.sim.runs import save_picture
 
         path = save_picture(
             args.task, args.domain, args.seed, args.steps, args.image_size, args.render_quality, args.out

@@ -11,7 +11,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from clients.sim import robot
+from expres.clients.sim import robot
 
 DAMPING = 0.05  # lambda of the DLS solve: keeps joint steps bounded near singularities
 NULLSPACE_GAIN = 0.2

@@ -20,14 +20,21 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from clients.sim import robot
-from clients.sim.control import ArmKinematics, matrix_rpy, rpy_matrix
-from clients.sim.domains import DomainSpec, load_domain
-from clients.sim.layout import sample_layout
-from clients.sim.render import RENDER_QUALITIES, CameraRenderer, RenderQuality
-from clients.sim.scene import FRONT_CAMERA, TABLE_TOP_Z, WRIST_CAMERA, Scene, apply_appearance, build_scene
-from clients.sim.tasks import Task, get_task
-from clients.sim.world import WorldReader, WorldState
+from expres.clients.sim import robot
+from expres.clients.sim.control import ArmKinematics, matrix_rpy, rpy_matrix
+from expres.clients.sim.domains import DomainSpec, load_domain
+from expres.clients.sim.layout import sample_layout
+from expres.clients.sim.render import RENDER_QUALITIES, CameraRenderer, RenderQuality
+from expres.clients.sim.scene import (
+    FRONT_CAMERA,
+    TABLE_TOP_Z,
+    WRIST_CAMERA,
+    Scene,
+    apply_appearance,
+    build_scene,
+)
+from expres.clients.sim.tasks import Task, get_task
+from expres.clients.sim.world import WorldReader, WorldState
 
 ENV_ID = "expres/FrankaTabletop-v0"
 ACTION_LOW = np.array([-0.05, -0.05, -0.05, -0.25, -0.25, -0.25, -1.0], dtype=np.float32)
@@ -281,4 +288,4 @@ def _check_positive_int(name: str, value: int, low: int, high: int) -> None:
         raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
 
 
-gym.register(id=ENV_ID, entry_point="clients.sim.env:FrankaTabletopEnv", max_episode_steps=None)
+gym.register(id=ENV_ID, entry_point="expres.clients.sim.env:FrankaTabletopEnv", max_episode_steps=None)

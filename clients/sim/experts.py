@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.sim.control import matrix_rpy
-from clients.sim.world import WorldState
+from expres.clients.sim.control import matrix_rpy
+from expres.clients.sim.world import WorldState
 
 OPEN, CLOSE = -1.0, 1.0
 SPEED = 0.04  # m per control step at cruise (0.4 m/s at 10 Hz)

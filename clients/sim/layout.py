@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from clients.sim.domains import DomainSpec
-from clients.sim.scene import TABLE_TOP_Z, Scene
-from clients.sim.tasks import SpawnRegion, Task
+from expres.clients.sim.domains import DomainSpec
+from expres.clients.sim.scene import TABLE_TOP_Z, Scene
+from expres.clients.sim.tasks import SpawnRegion, Task
 
 MAX_TRIES = 200
 # Distractors go where no task needs the hand: the far corners of the workspace.

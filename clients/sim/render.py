@@ -14,7 +14,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from clients.sim import robot
+from expres.clients.sim import robot
 
 RenderQuality = Literal["fast", "full"]
 RENDER_QUALITIES: tuple[RenderQuality, ...] = ("fast", "full")

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.domains import DomainSpec
-from clients.sim.env import ACTION_HIGH, FrankaTabletopEnv
-from clients.sim.render import RenderQuality
+from expres.clients.sim.domains import DomainSpec
+from expres.clients.sim.env import ACTION_HIGH, FrankaTabletopEnv
+from expres.clients.sim.render import RenderQuality
 
 Policy = Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]
 NOISE_SEED_OFFSET = 1_000_003  # the executed-motion noise stream is independent of the layout stream

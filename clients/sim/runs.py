@@ -8,16 +8,16 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.domains import DomainSpec
-from clients.sim.render import RenderQuality
-from clients.sim.rollout import Policy, expert_policy, make_env, run_episode, write_video
+from expres.clients.sim.domains import DomainSpec
+from expres.clients.sim.render import RenderQuality
+from expres.clients.sim.rollout import Policy, expert_policy, make_env, run_episode, write_video
 
 
 def random_policy(seed: int) -> Policy:
     rng = np.random.default_rng(seed)
 
     def act(obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
-        from clients.sim.env import ACTION_HIGH, ACTION_LOW
+        from expres.clients.sim.env import ACTION_HIGH, ACTION_LOW
 
         return rng.uniform(ACTION_LOW, ACTION_HIGH).astype(np.float32)
 

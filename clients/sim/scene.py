@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from clients.sim import robot
-from clients.sim.domains import DomainSpec, Surface
-from clients.sim.objects import BUILDERS, ObjectModel, add_distractor, colour_of, label_colour_of
-from clients.sim.textures import texture_rgb
+from expres.clients.sim import robot
+from expres.clients.sim.domains import DomainSpec, Surface
+from expres.clients.sim.objects import BUILDERS, ObjectModel, add_distractor, colour_of, label_colour_of
+from expres.clients.sim.textures import texture_rgb
 
 TABLE_TOP_Z = 0.0  # the robot base stands on the table top, so base frame z = 0 is the table surface
 TABLE_CENTRE = (0.45, 0.0)

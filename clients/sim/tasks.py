@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.sim.experts import PickAndPlace, Push
-from clients.sim.world import WorldState
+from expres.clients.sim.experts import PickAndPlace, Push
+from expres.clients.sim.world import WorldState
 
 GOAL_TOLERANCE = 0.05  # m
 FORCE_TOLERANCE = 2.0  # N

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from clients.sim.domains import Surface
+from expres.clients.sim.domains import Surface
 
 TEXTURE_PIXELS = 256
 

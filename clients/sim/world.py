@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from clients.sim import robot
-from clients.sim.control import ArmKinematics
-from clients.sim.objects import ObjectModel
+from expres.clients.sim import robot
+from expres.clients.sim.control import ArmKinematics
+from expres.clients.sim.objects import ObjectModel
 
 HOLD_FORCE = 0.5  # N on each finger: below this the fingers are only brushing the object
 

@@ -11,45 +11,45 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from services.common.serve import set_torch_threads
+from expres.services.common.serve import set_torch_threads
 
 if TYPE_CHECKING:
-    from clients.cli import CommandTree
+    from expres.clients.cli import CommandTree
 
 
 def _bench_memory(args: argparse.Namespace) -> int:
-    from services.benchmarks.memory import run_benchmark
+    from expres.services.benchmarks.memory import run_benchmark
 
     return run_benchmark(args)
 
 
 def _bench_inference(args: argparse.Namespace) -> int:
-    from services.benchmarks.inference import run_benchmark
+    from expres.services.benchmarks.inference import run_benchmark
 
     return run_benchmark(args)
 
 
 def _bench_trainer(args: argparse.Namespace) -> int:
-    from services.benchmarks.trainer import run_benchmark
+    from expres.services.benchmarks.trainer import run_benchmark
 
     return run_benchmark(args)
 
 
 def _bench_faults(args: argparse.Namespace) -> int:
-    from services.benchmarks.faults import run_benchmark
+    from expres.services.benchmarks.faults import run_benchmark
 
     return run_benchmark(args)
 
 
 def _bench_fleet(args: argparse.Namespace) -> int:
-    from services.benchmarks.fleet import run_benchmark
+    from expres.services.benchmarks.fleet import run_benchmark
 
     return run_benchmark(args)
 
 
 def _bench_policy(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
-    from services.benchmarks.policy import format_policy_benchmark, run_policy_benchmark
+    from expres.services.benchmarks.policy import format_policy_benchmark, run_policy_benchmark
 
     result = run_policy_benchmark(
         Path(args.checkpoint) if args.checkpoint else None, iterations=args.iterations
@@ -61,7 +61,7 @@ def _bench_policy(args: argparse.Namespace) -> int:
 def _bench_sim(args: argparse.Namespace) -> int:
     if args.steps < 1:
         raise SystemExit(f"error: --steps must be >= 1, got {args.steps}")
-    from services.benchmarks.sim import run_benchmark
+    from expres.services.benchmarks.sim import run_benchmark
 
     report = run_benchmark(args.steps, args.expert_seeds, progress=None if args.json else print)
     if args.json:

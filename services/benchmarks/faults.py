@@ -1,6 +1,6 @@
 """`expres bench faults`: the stack's failure modes under load, on the three services as child processes.
 
-Each scenario is a function that starts what it needs (`clients.supervisor.LocalStack`), drives load
+Each scenario is a function that starts what it needs (`expres.clients.supervisor.LocalStack`), drives load
 through the real SDK from threads, injects one fault, and returns a `FaultResult`: what was sent, what
 failed, what was refused and retried, how long recovery took, and the named invariants it checked. The
 integration tests (`tests/integration/test_faults.py`) run the same functions with a tiny checkpoint and
@@ -43,7 +43,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from clients.sdk import (
+from expres.clients.sdk import (
     Conflict,
     ExpresClient,
     ExpresError,
@@ -53,9 +53,9 @@ from clients.sdk import (
     TransportError,
     ValidationFailed,
 )
-from clients.supervisor import LocalStack, ServiceProcess
-from schemas.inference import ActResponse
-from services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
+from expres.clients.supervisor import LocalStack, ServiceProcess
+from expres.schemas.inference import ActResponse
+from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
 STEPS_PER_QUERY = 4  # the robots query every 4 executed actions (the policy's receding horizon)
 FAST_SERVICE_ENV = {  # short polls and leases, so that recovery is measured in seconds

@@ -31,11 +31,11 @@ from typing import Any
 import httpx
 import numpy as np
 
-from clients.pg_cluster import PostgresCluster
-from clients.sdk import ExpresClient, ExpresError, MemoryClient, ServiceUnavailable, TransportError
-from clients.supervisor import ServiceProcess
-from services.benchmarks.faults import count_by_episode
-from services.benchmarks.trainer import INSTRUCTION, STEPS_PER_FRAME, post_adaptation_data
+from expres.clients.pg_cluster import PostgresCluster
+from expres.clients.sdk import ExpresClient, ExpresError, MemoryClient, ServiceUnavailable, TransportError
+from expres.clients.supervisor import ServiceProcess
+from expres.services.benchmarks.faults import count_by_episode
+from expres.services.benchmarks.trainer import INSTRUCTION, STEPS_PER_FRAME, post_adaptation_data
 
 FLEET_SERVICE_ENV = {
     "HF_HUB_OFFLINE": "1",
@@ -340,9 +340,9 @@ def scale_figures(
     cluster: PostgresCluster, counts: list[int], dim: int, queries: int = 100
 ) -> list[dict[str, Any]]:
     """Per count: insert throughput, start-up rebuild time and index memory, retrieval p50 (exact, IVF)."""
-    from schemas.memory import ExperienceIn
-    from services.memory.config import MemorySettings
-    from services.memory.store import ExperienceStore
+    from expres.schemas.memory import ExperienceIn
+    from expres.services.memory.config import MemorySettings
+    from expres.services.memory.store import ExperienceStore
 
     rows = []
     rng = np.random.default_rng(0)
@@ -398,9 +398,9 @@ def scale_figures(
 def _start_up_figures(settings_json: str, kind: str, queries: int) -> dict[str, float]:
     """In a fresh process: the start-up rebuild of a replica (seconds, memory growth), then the p50
     of one top-5 query into the success buffer."""
-    from services.memory.config import MemorySettings
-    from services.memory.index import RowFilter
-    from services.memory.store import ExperienceStore
+    from expres.services.memory.config import MemorySettings
+    from expres.services.memory.index import RowFilter
+    from expres.services.memory.store import ExperienceStore
 
     settings = MemorySettings.model_validate_json(settings_json).model_copy(update={"index_kind": kind})
     assert settings.database_url is not None

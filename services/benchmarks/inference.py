@@ -27,11 +27,11 @@ from typing import Any
 import httpx
 import numpy as np
 
-from clients.supervisor import LocalStack
-from services.benchmarks.http import JSON, KeepAliveClient
-from services.inference.config import InferenceSettings
-from services.inference.images import encode_png, resize
-from services.policy.protocol import Policy
+from expres.clients.supervisor import LocalStack
+from expres.services.benchmarks.http import JSON, KeepAliveClient
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.images import encode_png, resize
+from expres.services.policy.protocol import Policy
 
 INSTRUCTION = "put the red cube in the bowl"
 FRAMES = 16
@@ -183,7 +183,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    from services.policy.embedded import load_policy
+    from expres.services.policy.embedded import load_policy
 
     if args.runs < 1:
         raise SystemExit("--runs: expected at least 1")

@@ -2,7 +2,7 @@
 the IVF index's latency and recall@5 against exact search, all on the same data in one run.
 
 HTTP is timed with the standard library's client on a kept-alive connection (the service's own
-overhead, `services.benchmarks.http`) and, in rotation with it, through httpx, the SDK's client."""
+overhead, `expres.services.benchmarks.http`) and, in rotation with it, through httpx, the SDK's client."""
 
 from __future__ import annotations
 
@@ -17,12 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from clients.supervisor import ServiceProcess
-from schemas.memory import ExperienceIn
-from services.benchmarks.http import JSON, KeepAliveClient
-from services.memory.config import MemorySettings
-from services.memory.index import IvfIndex, RowFilter, RowMeta
-from services.memory.store import ExperienceStore
+from expres.clients.supervisor import ServiceProcess
+from expres.schemas.memory import ExperienceIn
+from expres.services.benchmarks.http import JSON, KeepAliveClient
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.index import IvfIndex, RowFilter, RowMeta
+from expres.services.memory.store import ExperienceStore
 
 ENCODER = "bench-encoder"
 K = 5
@@ -120,8 +120,8 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
     import faiss
     import httpx
 
-    from schemas.memory import RetrieveRequest
-    from services.memory.retrieval import retrieve
+    from expres.schemas.memory import RetrieveRequest
+    from expres.services.memory.retrieval import retrieve
 
     with tempfile.TemporaryDirectory() as directory:
         settings = MemorySettings(

@@ -29,7 +29,7 @@ def run_policy_benchmark(
 ) -> dict[str, Any]:
     import torch
 
-    from services.policy.embedded import load_policy
+    from expres.services.policy.embedded import load_policy
 
     policy = load_policy(checkpoint)
     rng = np.random.default_rng(seed)

@@ -9,10 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.render import CameraRenderer
-from clients.sim.rollout import make_env, run_episode
-from clients.sim.scene import FRONT_CAMERA
-from clients.sim.tasks import task_names
+from expres.clients.sim.render import CameraRenderer
+from expres.clients.sim.rollout import make_env, run_episode
+from expres.clients.sim.scene import FRONT_CAMERA
+from expres.clients.sim.tasks import task_names
 
 BENCH_TASK = "place_mug_in_bowl"
 FRAME_SIZE = 224

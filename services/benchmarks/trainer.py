@@ -17,8 +17,8 @@ from typing import Any
 import httpx
 import numpy as np
 
-from clients.supervisor import LocalStack
-from services.inference.images import encode_png
+from expres.clients.supervisor import LocalStack
+from expres.services.inference.images import encode_png
 
 INSTRUCTION = "put the red cube in the bowl"
 STEPS_PER_FRAME = 4  # the policy's receding horizon: one query every 4 executed actions

@@ -9,12 +9,12 @@ from typing import Any
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.responses import JSONResponse
 
-from schemas.common import ErrorResponse, HealthResponse, ReadinessResponse
-from services.common.auth import bearer_auth
-from services.common.errors import install_error_handlers
-from services.common.metrics import HttpMetrics, metrics_endpoint
-from services.common.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
-from services.common.settings import ServiceSettings
+from expres.schemas.common import ErrorResponse, HealthResponse, ReadinessResponse
+from expres.services.common.auth import bearer_auth
+from expres.services.common.errors import install_error_handlers
+from expres.services.common.metrics import HttpMetrics, metrics_endpoint
+from expres.services.common.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
+from expres.services.common.settings import ServiceSettings
 
 # Returns each component's state; the service is ready when every value is "ok" or degraded.
 ReadinessCheck = Callable[[FastAPI], Mapping[str, str]]

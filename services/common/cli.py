@@ -30,12 +30,12 @@ def api_markdown() -> str:
     import tempfile
     from pathlib import Path
 
-    from services.inference.config import InferenceSettings
-    from services.inference.main import create_app as inference_app
-    from services.memory.config import MemorySettings
-    from services.memory.main import create_app as memory_app
-    from services.trainer.config import TrainerSettings
-    from services.trainer.main import create_app as trainer_app
+    from expres.services.inference.config import InferenceSettings
+    from expres.services.inference.main import create_app as inference_app
+    from expres.services.memory.config import MemorySettings
+    from expres.services.memory.main import create_app as memory_app
+    from expres.services.trainer.config import TrainerSettings
+    from expres.services.trainer.main import create_app as trainer_app
 
     common = {"401", "413", "422", "503"}
     sections = []
@@ -69,9 +69,9 @@ def _print_table(_: argparse.Namespace) -> int:
 
 def settings_classes() -> tuple[tuple[str, type[BaseSettings]], ...]:
     """(service, settings class) in the order docs/configuration.md lists them."""
-    from services.inference.config import InferenceSettings
-    from services.memory.config import MemorySettings
-    from services.trainer.config import TrainerSettings
+    from expres.services.inference.config import InferenceSettings
+    from expres.services.memory.config import MemorySettings
+    from expres.services.trainer.config import TrainerSettings
 
     return (("memory", MemorySettings), ("inference", InferenceSettings), ("trainer", TrainerSettings))
 
@@ -94,7 +94,7 @@ def _default_text(field) -> str:
 def configuration_rows() -> list[tuple[str, str, str, str]]:
     """(variable, services, default, description) per setting; a setting shared by several services
     is one row, with each service's default where they differ."""
-    from services.common.settings import ServiceSettings
+    from expres.services.common.settings import ServiceSettings
 
     shared_descriptions = {name: field.description for name, field in ServiceSettings.model_fields.items()}
     defaults: dict[str, dict[str, str]] = {}

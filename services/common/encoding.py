@@ -11,7 +11,7 @@ import binascii
 
 import pybase64
 
-from services.common.exceptions import InvalidInputError
+from expres.services.common.exceptions import InvalidInputError
 
 
 def decode_base64(data: str, field: str, pad: bool = False) -> bytes:

@@ -14,9 +14,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from schemas.common import ErrorResponse, FieldError
-from services.common.exceptions import InvalidInputError, ServiceError, UnavailableError
-from services.common.logs import current_request_id
+from expres.schemas.common import ErrorResponse, FieldError
+from expres.services.common.exceptions import InvalidInputError, ServiceError, UnavailableError
+from expres.services.common.logs import current_request_id
 
 # Location prefixes FastAPI adds that say where a value came from rather than which field it is.
 _SOURCE_PREFIXES = {"body", "query", "path", "header", "cookie"}
@@ -89,5 +89,5 @@ def declared(codes: dict[int, str]) -> dict[int | str, dict[str, Any]]:
     return {code: {"model": ErrorResponse, "description": description} for code, description in codes.items()}
 
 
-# What every write that reaches the disk can answer (services.common.exceptions.StorageFullError).
+# What every write that reaches the disk can answer (expres.services.common.exceptions.StorageFullError).
 STORAGE_FULL: dict[int, str] = {507: "The storage (data directory or database) is full: nothing was stored."}

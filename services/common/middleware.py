@@ -17,9 +17,9 @@ from typing import Any
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from services.common.encoding import decimal
-from services.common.logs import current_request_id, reset_request_id, set_request_id
-from services.common.metrics import HttpMetrics
+from expres.services.common.encoding import decimal
+from expres.services.common.logs import current_request_id, reset_request_id, set_request_id
+from expres.services.common.metrics import HttpMetrics
 
 access_logger = logging.getLogger("expres.access")
 error_logger = logging.getLogger("expres.errors")

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from fastapi import FastAPI
 
-    from services.common.settings import ServiceSettings
+    from expres.services.common.settings import ServiceSettings
 
 
 def add_serve_arguments(parser: argparse.ArgumentParser, default_port: int) -> None:
@@ -29,7 +29,7 @@ def run_service(
     """Runs the service in the foreground until SIGINT/SIGTERM; command-line host/port win over settings."""
     import uvicorn
 
-    from services.common.logs import configure_logging
+    from expres.services.common.logs import configure_logging
 
     host = getattr(args, "host", None) or settings.host
     port = getattr(args, "port", None) or settings.port

@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from schemas import defaults
+from expres.schemas import defaults
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 

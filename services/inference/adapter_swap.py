@@ -20,13 +20,13 @@ from typing import Any
 
 from starlette.concurrency import run_in_threadpool
 
-from schemas.inference import ActivationResponse, AdapterInfo, AdapterList
-from schemas.jobs import Adapter
-from services.common.exceptions import ConflictError, ServiceError
-from services.common.state_file import read_state, write_state
-from services.inference.engine import PolicyEngine
-from services.inference.memory_link import MemoryLink
-from services.inference.trigger import AdaptationTrigger
+from expres.schemas.inference import ActivationResponse, AdapterInfo, AdapterList
+from expres.schemas.jobs import Adapter
+from expres.services.common.exceptions import ConflictError, ServiceError
+from expres.services.common.state_file import read_state, write_state
+from expres.services.inference.engine import PolicyEngine
+from expres.services.inference.memory_link import MemoryLink
+from expres.services.inference.trigger import AdaptationTrigger
 
 logger = logging.getLogger("expres.inference.adapters")
 STATE_FILE = "state.json"

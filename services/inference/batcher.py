@@ -23,7 +23,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from services.common.rwlock import ReadWriteLock
+from expres.services.common.rwlock import ReadWriteLock
 
 ItemT = TypeVar("ItemT")
 ResultT = TypeVar("ResultT")

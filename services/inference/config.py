@@ -7,9 +7,9 @@ from typing import Any
 
 from pydantic import Field
 
-from schemas import defaults
-from schemas.jobs import AdaptationMethod
-from services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
+from expres.schemas import defaults
+from expres.schemas.jobs import AdaptationMethod
+from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
 INFERENCE_PORT = defaults.INFERENCE_PORT
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
-from services.policy.protocol import Policy
+from expres.services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
+from expres.services.policy.protocol import Policy
 
 EMBED_CHUNK = 32  # frames per encoder pass when embedding a demonstration
 WARM_UP_INSTRUCTION = "warm up"

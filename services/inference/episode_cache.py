@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common.exceptions import ConflictError, NotFoundError
+from expres.services.common.exceptions import ConflictError, NotFoundError
 
 # Rough fixed cost of one step besides its arrays (dict slot, dataclass, instruction reference).
 _STEP_OVERHEAD_BYTES = 200

@@ -11,9 +11,9 @@ import io
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from schemas.inference import ImageField, ImageIn
-from services.common.encoding import decode_base64
-from services.common.exceptions import InvalidInputError
+from expres.schemas.inference import ImageField, ImageIn
+from expres.services.common.encoding import decode_base64
+from expres.services.common.exceptions import InvalidInputError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SIGNATURE = b"\xff\xd8\xff"

@@ -12,19 +12,19 @@ from fastapi import FastAPI
 from prometheus_client import Gauge
 from starlette.concurrency import run_in_threadpool
 
-from clients.sdk import AsyncMemoryClient, RetryPolicy
-from services.common.app import DEGRADED, create_service_app
-from services.common.exceptions import ServiceError
-from services.common.logs import current_request_id
-from services.inference.adapter_swap import AdapterManager
-from services.inference.api.routes import act, adaptations, adapters, episodes
-from services.inference.config import InferenceSettings
-from services.inference.engine import PolicyEngine
-from services.inference.episode_cache import EpisodeCache
-from services.inference.memory_link import MemoryLink
-from services.inference.service import InferenceService
-from services.inference.trigger import AdaptationTrigger
-from services.policy.protocol import Policy
+from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
+from expres.services.common.app import DEGRADED, create_service_app
+from expres.services.common.exceptions import ServiceError
+from expres.services.common.logs import current_request_id
+from expres.services.inference.adapter_swap import AdapterManager
+from expres.services.inference.api.routes import act, adaptations, adapters, episodes
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.engine import PolicyEngine
+from expres.services.inference.episode_cache import EpisodeCache
+from expres.services.inference.memory_link import MemoryLink
+from expres.services.inference.service import InferenceService
+from expres.services.inference.trigger import AdaptationTrigger
+from expres.services.policy.protocol import Policy
 
 SERVICE = "inference"
 VERSION = "0.1.0"
@@ -43,7 +43,7 @@ MEMORY_RETRY = RetryPolicy(max_retries=1, backoff_s=0.1, max_backoff_s=0.5, max_
 
 
 def _load_policy(settings: InferenceSettings) -> Policy:
-    from services.policy.embedded import load_policy
+    from expres.services.policy.embedded import load_policy
 
     return load_policy(settings.checkpoint, device=settings.device, traced=settings.traced_forward)
 

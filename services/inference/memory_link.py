@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Awaitable
 from typing import TypeVar
 
-from clients.sdk import (
+from expres.clients.sdk import (
     APIError,
     AsyncMemoryClient,
     Conflict,
@@ -19,7 +19,7 @@ from clients.sdk import (
     TransportError,
     ValidationFailed,
 )
-from services.common.exceptions import (
+from expres.services.common.exceptions import (
     ConflictError,
     InvalidInputError,
     NotFoundError,

@@ -1,5 +1,5 @@
 """The inference service's core, free of HTTP: act, record outcomes and demonstrations, queue and
-follow adaptations. Errors are `services.common` exceptions, which the app turns into HTTP answers."""
+follow adaptations. Errors are `expres.services.common` exceptions, which the app turns into HTTP answers."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from functools import partial
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
-from schemas.inference import (
+from expres.schemas.inference import (
     ActRequest,
     ActResponse,
     AdaptationJob,
@@ -27,18 +27,18 @@ from schemas.inference import (
     OutcomeResponse,
     StageTimings,
 )
-from schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, Job, JobCreate
-from schemas.memory import ExperienceIn, Source
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceError
-from services.inference.adapter_swap import AdapterManager
-from services.inference.config import InferenceSettings
-from services.inference.engine import ActItem, PolicyEngine
-from services.inference.episode_cache import CachedStep, EpisodeCache
-from services.inference.images import decode_image, resize
-from services.inference.labels import chunk_label
-from services.inference.memory_link import MemoryLink
-from services.inference.trigger import AdaptationTrigger
-from services.policy.job_config import job_config
+from expres.schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, Job, JobCreate
+from expres.schemas.memory import ExperienceIn, Source
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceError
+from expres.services.inference.adapter_swap import AdapterManager
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.engine import ActItem, PolicyEngine
+from expres.services.inference.episode_cache import CachedStep, EpisodeCache
+from expres.services.inference.images import decode_image, resize
+from expres.services.inference.labels import chunk_label
+from expres.services.inference.memory_link import MemoryLink
+from expres.services.inference.trigger import AdaptationTrigger
+from expres.services.policy.job_config import job_config
 
 logger = logging.getLogger("expres.inference")
 # Payloads up to this many base64 characters (a 256x256 frame even as raw pixels or noisy PNG) are

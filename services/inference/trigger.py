@@ -17,8 +17,8 @@ import threading
 from collections import deque
 from pathlib import Path
 
-from schemas.inference import TriggerState
-from services.common.state_file import read_state, write_state
+from expres.schemas.inference import TriggerState
+from expres.services.common.state_file import read_state, write_state
 
 
 class AdaptationTrigger:

@@ -23,7 +23,7 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, delete, insert, select, update
 
-from schemas.jobs import (
+from expres.schemas.jobs import (
     ADAPTER_FILE_NAME_PATTERN,
     ALLOWED_ADAPTER_FILES,
     REQUIRED_ADAPTER_FILES,
@@ -32,8 +32,8 @@ from schemas.jobs import (
     AdapterFile,
     AdapterMetadata,
 )
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.db import ADAPTER_LOCK, adapters, is_postgresql, lock_transaction, store_meta
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from expres.services.memory.db import ADAPTER_LOCK, adapters, is_postgresql, lock_transaction, store_meta
 
 MAX_ADAPTER_FILES = 16
 _ACTIVE_KEY = "active_adapter"

@@ -6,31 +6,31 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from schemas import defaults
-from services.common.serve import add_serve_arguments
+from expres.schemas import defaults
+from expres.services.common.serve import add_serve_arguments
 
 if TYPE_CHECKING:
-    from clients.cli import CommandTree
+    from expres.clients.cli import CommandTree
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from services.common.serve import run_service
-    from services.memory.config import MemorySettings
-    from services.memory.main import SERVICE, create_app
+    from expres.services.common.serve import run_service
+    from expres.services.memory.config import MemorySettings
+    from expres.services.memory.main import SERVICE, create_app
 
     return run_service(SERVICE, MemorySettings(), create_app, args)  # type: ignore[arg-type]
 
 
 def _database_settings(args: argparse.Namespace):  # -> MemorySettings (imported lazily)
-    from services.memory.config import MemorySettings
+    from expres.services.memory.config import MemorySettings
 
     overrides = {"database_url": args.database_url} if args.database_url else {}
     return MemorySettings(**overrides)
 
 
 def _db(args: argparse.Namespace) -> int:
-    from services.memory.db import create_store_engine
-    from services.memory.migrations import SchemaError, schema_state, upgrade
+    from expres.services.memory.db import create_store_engine
+    from expres.services.memory.migrations import SchemaError, schema_state, upgrade
 
     settings = _database_settings(args)
     engine = create_store_engine(settings.store_url, settings.sqlite_synchronous)

@@ -7,9 +7,9 @@ from typing import Literal
 
 from pydantic import Field
 
-from schemas import defaults
-from schemas.memory import DEFAULT_EMBEDDING_DIM
-from services.common.settings import ServiceSettings
+from expres.schemas import defaults
+from expres.schemas.memory import DEFAULT_EMBEDDING_DIM
+from expres.services.common.settings import ServiceSettings
 
 MEMORY_PORT = defaults.MEMORY_PORT
 DB_FILE_NAME = "memory.sqlite3"  # in memory_dir, when database_url is unset

@@ -17,8 +17,8 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
-from schemas.common import SQLITE_INT_MAX, Page
-from schemas.jobs import (
+from expres.schemas.common import SQLITE_INT_MAX, Page
+from expres.schemas.jobs import (
     FINISHED_JOB_STATES,
     AdaptationSpec,
     CompleteRequest,
@@ -30,9 +30,9 @@ from schemas.jobs import (
     JobProgress,
     JobState,
 )
-from services.common.encoding import decimal
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.db import JOB_CREATION_LOCK, jobs, lock_transaction
+from expres.services.common.encoding import decimal
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from expres.services.memory.db import JOB_CREATION_LOCK, jobs, lock_transaction
 
 _ACTIVE_STATES = ("queued", "running")
 

@@ -13,15 +13,15 @@ from prometheus_client import Gauge
 from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 
-from schemas.memory import BufferName
-from services.common.app import DEGRADED, create_service_app
-from services.common.errors import error_response
-from services.common.exceptions import StorageFullError
-from services.memory.adapter_registry import AdapterRegistry
-from services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
-from services.memory.config import MemorySettings
-from services.memory.jobs import JobQueue
-from services.memory.store import BUFFERS, ExperienceStore
+from expres.schemas.memory import BufferName
+from expres.services.common.app import DEGRADED, create_service_app
+from expres.services.common.errors import error_response
+from expres.services.common.exceptions import StorageFullError
+from expres.services.memory.adapter_registry import AdapterRegistry
+from expres.services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.jobs import JobQueue
+from expres.services.memory.store import BUFFERS, ExperienceStore
 
 SERVICE = "memory"
 VERSION = "0.1.0"
@@ -38,7 +38,7 @@ def _open_state(app: FastAPI, settings: MemorySettings) -> None:
     store = ExperienceStore.open(settings)
     app.state.change_feed = None
     if store.replicated:
-        from services.memory.replication import ChangeFeed  # psycopg: only with PostgreSQL
+        from expres.services.memory.replication import ChangeFeed  # psycopg: only with PostgreSQL
 
         app.state.change_feed = ChangeFeed(store, settings.replication_poll_s).start()
     app.state.store = store

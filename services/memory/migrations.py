@@ -18,7 +18,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Connection, Engine, inspect
 
-from services.memory.db import MIGRATION_LOCK, lock_transaction
+from expres.services.memory.db import MIGRATION_LOCK, lock_transaction
 
 _SCRIPTS = Path(__file__).with_name("schema_migrations")
 # Revision of the stores that `metadata.create_all` made before migrations existed.

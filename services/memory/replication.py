@@ -13,7 +13,7 @@ import threading
 import psycopg
 from sqlalchemy import make_url
 
-from services.memory.store import CHANGES_CHANNEL, ExperienceStore
+from expres.services.memory.store import CHANGES_CHANNEL, ExperienceStore
 
 _log = logging.getLogger("expres.memory.replication")
 

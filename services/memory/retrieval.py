@@ -15,7 +15,7 @@ from typing import cast
 
 import numpy as np
 
-from schemas.memory import (
+from expres.schemas.memory import (
     AnchorBatch,
     BatchRequest,
     BatchResponse,
@@ -29,10 +29,10 @@ from schemas.memory import (
     RetrieveResponse,
     SampledExperience,
 )
-from services.common.exceptions import InvalidInputError
-from services.memory.index import RowFilter
-from services.memory.store import ExperienceStore
-from services.memory.vectors import unit_embeddings
+from expres.services.common.exceptions import InvalidInputError
+from expres.services.memory.index import RowFilter
+from expres.services.memory.store import ExperienceStore
+from expres.services.memory.vectors import unit_embeddings
 
 
 def sampling_probabilities(similarities: np.ndarray, weights: np.ndarray) -> np.ndarray:

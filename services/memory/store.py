@@ -28,8 +28,8 @@ import numpy as np
 from sqlalchemy import Connection, Integer, and_, delete, func, insert, make_url, select, text, update
 from sqlalchemy.exc import SQLAlchemyError
 
-from schemas.common import SQLITE_INT_MAX, Page
-from schemas.memory import (
+from expres.schemas.common import SQLITE_INT_MAX, Page
+from expres.schemas.memory import (
     RAW_IMAGE_BYTES,
     BufferName,
     BufferStats,
@@ -39,11 +39,11 @@ from schemas.memory import (
     Placement,
     StatsResponse,
 )
-from services.common.encoding import decimal
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.common.rwlock import ReadWriteLock
-from services.memory.config import MemorySettings
-from services.memory.db import (
+from expres.services.common.encoding import decimal
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from expres.services.common.rwlock import ReadWriteLock
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.db import (
     IN_MEMORY_URL,
     WRITE_LOCK,
     create_store_engine,
@@ -53,9 +53,9 @@ from services.memory.db import (
     lock_transaction,
     store_meta,
 )
-from services.memory.index import ExactIndex, RowFilter, RowMeta, RowSummary, make_index
-from services.memory.migrations import ensure_schema
-from services.memory.vectors import (
+from expres.services.memory.index import ExactIndex, RowFilter, RowMeta, RowSummary, make_index
+from expres.services.memory.migrations import ensure_schema
+from expres.services.memory.vectors import (
     decode_actions,
     decode_embedding,
     decode_embeddings,

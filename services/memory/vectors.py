@@ -6,8 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from schemas.memory import ACTION_DIM
-from services.common.exceptions import InvalidInputError
+from expres.schemas.memory import ACTION_DIM
+from expres.services.common.exceptions import InvalidInputError
 
 # Below this norm a vector has no direction worth comparing (and normalising it would amplify noise).
 MIN_NORM = 1e-12

@@ -39,12 +39,12 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from schemas.jobs import ADAPTATION_METHODS
-from services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
-from services.policy.protocol import AdaptablePolicy
-from services.policy.records import TrainingBatch, TrainingRecord, check_record
-from services.policy.thcl import THCLConfig, thcl_loss
-from services.policy.trunk import bc_loss, distillation_loss
+from expres.schemas.jobs import ADAPTATION_METHODS
+from expres.services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
+from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.policy.records import TrainingBatch, TrainingRecord, check_record
+from expres.services.policy.thcl import THCLConfig, thcl_loss
+from expres.services.policy.trunk import bc_loss, distillation_loss
 
 Method = Literal["full", "no_contrastive", "no_retrieval", "no_replay", "naive"]
 METHODS: tuple[str, ...] = ADAPTATION_METHODS
@@ -68,7 +68,7 @@ class AdaptationConfig:
     margin: float = 0.5  # THCL alpha
     threshold: float = 1.0  # THCL beta
     temperature: float = 0.1  # THCL tau
-    thcl_normalize: bool = False  # THCL on unit-length h (services.policy.thcl); the paper: raw h
+    thcl_normalize: bool = False  # THCL on unit-length h (expres.services.policy.thcl); the paper: raw h
     # How L_BC weighs a batch's replayed successes. None (the paper's batch): one mean over every success
     # row, so with n_replay 5 the anchor and its retrieved successes, the site's data, carry 4/9 of the
     # cloning gradient and the job trains the site ~2x more weakly than naive fine-tuning does at the same

@@ -18,11 +18,11 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.config import ConfigError, PolicyConfig
-from services.policy.encoder import FusedVisionEncoder
-from services.policy.model import ActionSpace, VLAModel
-from services.policy.normalization import ActionNormalizer, StateNormalizer
+from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.config import ConfigError, PolicyConfig
+from expres.services.policy.encoder import FusedVisionEncoder
+from expres.services.policy.model import ActionSpace, VLAModel
+from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 
 FORMAT = "expres-vla-checkpoint"
 FORMAT_VERSION = 1

@@ -16,13 +16,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.common.rwlock import ReadWriteLock
-from services.policy.checkpoint import Checkpoint, load_checkpoint
-from services.policy.encoder import resize_images, to_unit_float
-from services.policy.language import InstructionEncoder, shared_instruction_encoder
-from services.policy.lora import AdapterSet
-from services.policy.traced import TracedForward
-from services.policy.trunk import ActionTrunk
+from expres.services.common.rwlock import ReadWriteLock
+from expres.services.policy.checkpoint import Checkpoint, load_checkpoint
+from expres.services.policy.encoder import resize_images, to_unit_float
+from expres.services.policy.language import InstructionEncoder, shared_instruction_encoder
+from expres.services.policy.lora import AdapterSet
+from expres.services.policy.traced import TracedForward
+from expres.services.policy.trunk import ActionTrunk
 
 MAX_BATCH = 1024  # a guard against accidental giant batches, far above what serving uses
 

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.policy.config import EncoderConfig
+from expres.services.policy.config import EncoderConfig
 
 # Relative weight of the keypoint half: with it the spatial half carries about a third of the norm, so
 # object positions matter in cosine similarity (retrieval) as much as appearance does.

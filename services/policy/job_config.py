@@ -22,8 +22,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from schemas.jobs import AdaptationSpec
-from services.policy.adaptation import AdaptationConfig
+from expres.schemas.jobs import AdaptationSpec
+from expres.services.policy.adaptation import AdaptationConfig
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,9 @@ class TrainerKnobs:
     # the successes retrieved for it to L_BC, most of the batches when the robot mostly fails).
     failure_anchors: bool = True
     gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
-    gate_z: float = 2.0  # ... or z standard errors of the per-episode rise, if larger (services.trainer.gate)
+    gate_z: float = (
+        2.0  # ... or z standard errors of the per-episode rise, if larger (expres.services.trainer.gate)
+    )
     holdout_fraction: float = 0.2  # share of the new success episodes held out of training for the gate
     holdout_min_episodes: int = 5  # fewer new success episodes than this: none held out
     max_gate_records: int = 512  # earlier-cycle successes scored by the gate (a random sample beyond)

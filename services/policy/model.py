@@ -8,11 +8,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.config import PolicyConfig
-from services.policy.encoder import FusedVisionEncoder
-from services.policy.normalization import ActionNormalizer, StateNormalizer
-from services.policy.trunk import ActionTrunk
+from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.config import PolicyConfig
+from expres.services.policy.encoder import FusedVisionEncoder
+from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
+from expres.services.policy.trunk import ActionTrunk
 
 
 class VLAModel(nn.Module):

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from services.policy.config import ConfigError
+from expres.services.policy.config import ConfigError
 
 _MIN_RANGE = 1e-6  # a dimension that never varied in the data still de-normalises to its constant
 

@@ -6,7 +6,7 @@
   base trunk, its forward to logits and h, the targets of L_BC); the trainer and `adaptation` are typed
   on it.
 
-The embedded default (`services.policy.embedded.EmbeddedPolicy`) implements both; a hub backend (OpenVLA,
+The embedded default (`expres.services.policy.embedded.EmbeddedPolicy`) implements both; a hub backend (OpenVLA,
 pi0) implements the same methods without the services changing. `tests/policy/pooled_policy.py` is a
 second, tiny implementation that runs through the inference service and the trainer in the tests.
 """

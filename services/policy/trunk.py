@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.policy.config import ActionConfig, TrunkConfig
+from expres.services.policy.config import ActionConfig, TrunkConfig
 
 
 class SelfAttention(nn.Module):

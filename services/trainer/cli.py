@@ -5,17 +5,17 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from schemas import defaults
-from services.common.serve import add_serve_arguments
+from expres.schemas import defaults
+from expres.services.common.serve import add_serve_arguments
 
 if TYPE_CHECKING:
-    from clients.cli import CommandTree
+    from expres.clients.cli import CommandTree
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from services.common.serve import run_service
-    from services.trainer.config import TrainerSettings
-    from services.trainer.main import SERVICE, create_app
+    from expres.services.common.serve import run_service
+    from expres.services.trainer.config import TrainerSettings
+    from expres.services.trainer.main import SERVICE, create_app
 
     return run_service(SERVICE, TrainerSettings.model_validate({}), create_app, args)  # type: ignore[arg-type]
 

@@ -9,8 +9,8 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
-from schemas import defaults
-from services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
+from expres.schemas import defaults
+from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
 TRAINER_PORT = defaults.TRAINER_PORT
 

@@ -10,11 +10,11 @@ import random
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from clients.sdk import MemoryClient
-from schemas.jobs import AdaptationSpec
-from schemas.memory import BatchRequest, Experience, RetrievalFilters
-from services.policy.job_config import JobConfig
-from services.policy.records import TrainingBatch, TrainingRecord
+from expres.clients.sdk import MemoryClient
+from expres.schemas.jobs import AdaptationSpec
+from expres.schemas.memory import BatchRequest, Experience, RetrievalFilters
+from expres.services.policy.job_config import JobConfig
+from expres.services.policy.records import TrainingBatch, TrainingRecord
 
 MAX_ANCHORS_PER_REQUEST = 512
 

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from services.policy.adaptation import score_bc_per_record
-from services.policy.protocol import AdaptablePolicy
-from services.policy.records import TrainingRecord
+from expres.services.policy.adaptation import score_bc_per_record
+from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.policy.records import TrainingRecord
 
 DEFAULT_Z = 2.0
 

@@ -9,15 +9,15 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
-from clients.sdk import MemoryClient
-from schemas.inference import AdaptationProgress, TrainerStatus
-from services.common.app import create_service_app
-from services.common.exceptions import UnavailableError
-from services.common.routing import api_router
-from services.policy.embedded import EmbeddedPolicy
-from services.policy.protocol import AdaptablePolicy
-from services.trainer.config import TrainerSettings
-from services.trainer.worker import TrainerWorker
+from expres.clients.sdk import MemoryClient
+from expres.schemas.inference import AdaptationProgress, TrainerStatus
+from expres.services.common.app import create_service_app
+from expres.services.common.exceptions import UnavailableError
+from expres.services.common.routing import api_router
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.trainer.config import TrainerSettings
+from expres.services.trainer.worker import TrainerWorker
 
 SERVICE = "trainer"
 VERSION = "0.1.0"
@@ -56,7 +56,7 @@ async def worker_status(request: Request) -> TrainerStatus:
 
 
 def _load_policy(settings: TrainerSettings) -> EmbeddedPolicy:
-    from services.policy.embedded import load_policy
+    from expres.services.policy.embedded import load_policy
 
     return load_policy(settings.checkpoint, device=settings.device)
 

@@ -1,6 +1,6 @@
 """One adaptation job from claim to published adapter (Algorithm 1 plus the gate), free of threads.
 
-Stages: read the cycle, collect the data, build the batches, train (`services.policy.adaptation.adapt`),
+Stages: read the cycle, collect the data, build the batches, train (`expres.services.policy.adaptation.adapt`),
 gate against the serving adapter, publish to the registry, advance the memory's cycle counter. The job
 reports each stage and every training step through `Reporter`; `Reporter.should_stop` is honoured
 between batches and before anything is published.
@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from clients.sdk import Conflict, MemoryClient
-from schemas.jobs import Adapter, AdapterMetadata, Job
-from services.policy.adaptation import AdaptationCancelled, adapt
-from services.policy.job_config import job_config
-from services.policy.protocol import AdaptablePolicy
-from services.trainer import data, gate
+from expres.clients.sdk import Conflict, MemoryClient
+from expres.schemas.jobs import Adapter, AdapterMetadata, Job
+from expres.services.policy.adaptation import AdaptationCancelled, adapt
+from expres.services.policy.job_config import job_config
+from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.trainer import data, gate
 
 logger = logging.getLogger("expres.trainer")
 # Per-batch lists are kept in the adapter's metadata file; the job gets the summary and the curve.

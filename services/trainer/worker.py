@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clients.sdk import APIError, ExpresError, MemoryClient
-from schemas.jobs import Job, JobProgress
-from services.policy.adaptation import AdaptationCancelled
-from services.policy.protocol import AdaptablePolicy
-from services.trainer.config import TrainerSettings
-from services.trainer.data import NoTrainingData
-from services.trainer.runner import run_job
+from expres.clients.sdk import APIError, ExpresError, MemoryClient
+from expres.schemas.jobs import Job, JobProgress
+from expres.services.policy.adaptation import AdaptationCancelled
+from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.trainer.config import TrainerSettings
+from expres.services.trainer.data import NoTrainingData
+from expres.services.trainer.runner import run_job
 
 logger = logging.getLogger("expres.trainer")
 

@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from services.common.serve import set_torch_threads
+from expres.services.common.serve import set_torch_threads
 
 if TYPE_CHECKING:
-    from clients.cli import CommandTree
+    from expres.clients.cli import CommandTree
 
 
 class _Bars:
@@ -42,8 +42,8 @@ class _Bars:
 
 def _pretrain(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
-    from services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
-    from services.workflows.pretrain.train import Pretrainer
+    from expres.services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
+    from expres.services.workflows.pretrain.train import Pretrainer
 
     overrides = {
         name: value
@@ -67,7 +67,7 @@ def _pretrain(args: argparse.Namespace) -> int:
         if value is not None
     }
     if args.camera_jitter_m is not None or args.camera_jitter_deg is not None:
-        from clients.sim.domains import CameraRandomization
+        from expres.clients.sim.domains import CameraRandomization
 
         default = PretrainConfig().camera
         overrides["camera"] = CameraRandomization(
@@ -91,8 +91,8 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     set_torch_threads(args.threads)
-    from clients.sim.tasks import task_names
-    from services.workflows.evaluation import evaluate, format_summary
+    from expres.clients.sim.tasks import task_names
+    from expres.services.workflows.evaluation import evaluate, format_summary
 
     known = list(task_names())
     tasks = known if args.task == "all" else [args.task]

@@ -54,7 +54,7 @@ def _worker_init(spec: EvalSpec) -> None:
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from services.policy.embedded import load_policy
+    from expres.services.policy.embedded import load_policy
 
     policy = load_policy(spec.checkpoint)
     if spec.adapter is not None:
@@ -66,8 +66,8 @@ def _worker_init(spec: EvalSpec) -> None:
 
 
 def _run_eval_job(job: EvalJob) -> dict[str, Any]:
-    from clients.runtime import receding_horizon
-    from clients.sim.rollout import make_env, run_episode
+    from expres.clients.runtime import receding_horizon
+    from expres.clients.sim.rollout import make_env, run_episode
 
     policy = _worker_state["policy"]
     envs = _worker_state["envs"]

@@ -1,6 +1,6 @@
 """Which LoRA targets and learning rate suit the embedded default: a small, rerunnable measurement.
 
-    python -m services.workflows.sweep --demos-per-task 6 --episodes 10 --out runs/adapt_sweep
+    python -m expres.services.workflows.sweep --demos-per-task 6 --episodes 10 --out runs/adapt_sweep
 
 Collects expert demonstrations in the deployment domain (seeds 200000+, disjoint from pre-training and
 evaluation), embeds them with the frozen encoder, trains one fresh LoRA adapter per setting on those
@@ -27,7 +27,7 @@ DEMO_SEED = 200_000
 def demonstration_records(
     policy: Any, tasks: list[str], domain: str, per_task: int, workers: int
 ) -> list[Any]:
-    from services.workflows.pretrain.data import EpisodeJob, collect
+    from expres.services.workflows.pretrain.data import EpisodeJob, collect
 
     jobs = [EpisodeJob(task, domain, DEMO_SEED + i) for task in tasks for i in range(per_task)]
     config = policy.checkpoint.config
@@ -40,7 +40,7 @@ def dataset_records(policy: Any, data: Any) -> list[Any]:
     """Embed a FrameDataset's frames (already at encoder size, so `embed` resizes nothing) into records,
     each labelled with its episode's real outcome (a scripted expert can fail: its frames are failures,
     which behaviour cloning never imitates)."""
-    from services.policy.records import TrainingRecord
+    from expres.services.policy.records import TrainingRecord
 
     embeddings = np.concatenate(
         [policy.embed(data.frames[i : i + 256].transpose(0, 2, 3, 1)) for i in range(0, len(data), 256)]
@@ -84,11 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from clients.sim.tasks import task_names
-    from services.policy.adaptation import AdaptationConfig, Method, adapt
-    from services.policy.embedded import load_policy
-    from services.policy.records import TrainingBatch
-    from services.workflows.evaluation import evaluate
+    from expres.clients.sim.tasks import task_names
+    from expres.services.policy.adaptation import AdaptationConfig, Method, adapt
+    from expres.services.policy.embedded import load_policy
+    from expres.services.policy.records import TrainingBatch
+    from expres.services.workflows.evaluation import evaluate
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     records = demonstration_records(policy, tasks, args.domain, args.demos_per_task, args.workers)
     method: Method = "naive"
     if args.replay:
-        from services.workflows.pretrain.data import FrameDataset
+        from expres.services.workflows.pretrain.data import FrameDataset
 
         source = FrameDataset.load(Path(args.replay))
         rng = np.random.default_rng(0)

@@ -22,11 +22,11 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from services.inference.config import InferenceSettings
-from services.inference.main import create_app as create_inference_app
-from services.policy.embedded import load_policy
-from services.trainer.config import TrainerSettings
-from services.trainer.main import create_app as create_trainer_app
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.main import create_app as create_inference_app
+from expres.services.policy.embedded import load_policy
+from expres.services.trainer.config import TrainerSettings
+from expres.services.trainer.main import create_app as create_trainer_app
 from tests.inference.support import asgi_memory_client, make_tiny_checkpoint, memory_app
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]

@@ -14,12 +14,12 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from services.common.auth import PUBLIC_PATHS
-from services.inference.config import InferenceSettings
-from services.inference.main import create_app as create_inference_app
-from services.policy.embedded import load_policy
-from services.trainer.config import TrainerSettings
-from services.trainer.main import create_app as create_trainer_app
+from expres.services.common.auth import PUBLIC_PATHS
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.main import create_app as create_inference_app
+from expres.services.policy.embedded import load_policy
+from expres.services.trainer.config import TrainerSettings
+from expres.services.trainer.main import create_app as create_trainer_app
 from tests.inference.support import (
     adapter_metadata,
     asgi_memory_client,

@@ -9,11 +9,16 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import BaseModel, Field
 
-from services.common.app import create_service_app
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, UnavailableError
-from services.common.logs import JsonFormatter
-from services.common.routing import api_router
-from services.common.settings import ServiceSettings
+from expres.services.common.app import create_service_app
+from expres.services.common.exceptions import (
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    UnavailableError,
+)
+from expres.services.common.logs import JsonFormatter
+from expres.services.common.routing import api_router
+from expres.services.common.settings import ServiceSettings
 
 
 class Item(BaseModel):
@@ -209,7 +214,7 @@ def test_json_log_line_carries_extras():
 def test_log_lines_are_written_by_the_listener_with_request_id_and_traceback():
     import io
 
-    from services.common.logs import configure_logging, reset_request_id, set_request_id, stop_logging
+    from expres.services.common.logs import configure_logging, reset_request_id, set_request_id, stop_logging
 
     stream = io.StringIO()
     configure_logging("demo", "INFO", stream=stream)

@@ -23,8 +23,8 @@ import pytest
 yaml = pytest.importorskip("yaml")
 pytest.importorskip("pydantic_settings")
 
-from clients.cli import build_parser  # noqa: E402
-from services.common.settings import ServiceSettings  # noqa: E402
+from expres.clients.cli import build_parser  # noqa: E402
+from expres.services.common.settings import ServiceSettings  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
@@ -69,13 +69,13 @@ def _parse_command(service: dict[str, Any]) -> argparse.Namespace:
 
 
 def _settings_class(target: str) -> type[ServiceSettings]:
-    module = importlib.import_module(f"services.{target}.config")
+    module = importlib.import_module(f"expres.services.{target}.config")
     classes = [
         obj
         for obj in vars(module).values()
         if inspect.isclass(obj) and issubclass(obj, ServiceSettings) and obj.__module__ == module.__name__
     ]
-    assert len(classes) == 1, f"services.{target}.config should define one settings class, found {classes}"
+    assert len(classes) == 1, f"expres.services.{target}.config should define one settings class, found {classes}"
     return classes[0]
 
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sdk import MemoryClient
-from clients.supervisor import ServiceProcess
+from expres.clients.sdk import MemoryClient
+from expres.clients.supervisor import ServiceProcess
 from tests.sdk.memory_app import DIM, ENCODER, experience
 
 pytestmark = [pytest.mark.integration]

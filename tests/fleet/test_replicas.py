@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from schemas.jobs import JobCreate
-from services.memory.config import MemorySettings
-from services.memory.jobs import JobQueue
-from services.memory.main import create_app
-from services.memory.store import ExperienceStore
+from expres.schemas.jobs import JobCreate
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.jobs import JobQueue
+from expres.services.memory.main import create_app
+from expres.services.memory.store import ExperienceStore
 from tests.memory.conftest import DIM, ENCODER, basis, experience_payload
 
 SPEC = {"spec": {"episode_ids": ["ep-0"]}}
@@ -192,8 +192,8 @@ def test_a_replica_restarted_mid_load_catches_up_with_nothing_missing(replicas, 
 
 def test_two_trainers_racing_claim_each_job_exactly_once(database):
     """Two queues on two engines (two replicas' worth), four workers, 40 jobs: every job claimed once."""
-    from services.memory.db import create_store_engine
-    from services.memory.migrations import ensure_schema
+    from expres.services.memory.db import create_store_engine
+    from expres.services.memory.migrations import ensure_schema
 
     engines = [create_store_engine(database) for _ in range(2)]
     ensure_schema(engines[0], database)
@@ -251,7 +251,7 @@ def test_every_write_waits_for_another_replicas_open_write(replicas, database, w
     the store-wide advisory lock, and every write of every other replica waits for it to commit."""
     from sqlalchemy import create_engine
 
-    from services.memory.db import WRITE_LOCK, lock_transaction
+    from expres.services.memory.db import WRITE_LOCK, lock_transaction
 
     client = replicas()
     (written,) = post(client, "first", [basis(0)])

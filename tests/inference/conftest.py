@@ -9,11 +9,11 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.sdk import MemoryClient
-from clients.sdk.testing import in_process_client
-from services.inference.config import InferenceSettings
-from services.inference.main import create_app
-from services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.clients.sdk import MemoryClient
+from expres.clients.sdk.testing import in_process_client
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.main import create_app
+from expres.services.policy.embedded import EmbeddedPolicy, load_policy
 from tests.inference.support import asgi_memory_client, make_tiny_checkpoint, memory_app
 
 AppFactory = Callable[..., TestClient]

@@ -12,17 +12,17 @@ import httpx
 import numpy as np
 import torch
 
-from clients.sdk import AsyncMemoryClient
-from services.inference.images import encode_png
-from services.memory.config import MemorySettings
-from services.memory.main import create_app as create_memory_app
-from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.checkpoint import save_checkpoint
-from services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
-from services.policy.embedded import EmbeddedPolicy
-from services.policy.lora import ADAPTER_METADATA_FILE
-from services.policy.model import ActionSpace, VLAModel
-from services.policy.normalization import ActionNormalizer, StateNormalizer
+from expres.clients.sdk import AsyncMemoryClient
+from expres.services.inference.images import encode_png
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.main import create_app as create_memory_app
+from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.checkpoint import save_checkpoint
+from expres.services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.policy.lora import ADAPTER_METADATA_FILE
+from expres.services.policy.model import ActionSpace, VLAModel
+from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 
 STATE_DIM = 5
 CHUNK = 4

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from schemas.jobs import JobProgress
+from expres.schemas.jobs import JobProgress
 from tests.inference.support import (
     INSTRUCTION,
     actions,

@@ -6,8 +6,8 @@ import threading
 
 import numpy as np
 
-from clients.sdk import AsyncMemoryClient, RetryPolicy
-from services.policy.embedded import load_policy
+from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
+from expres.services.policy.embedded import load_policy
 from tests.inference.support import INSTRUCTION, adapter_metadata, png_b64, random_frame, write_lora_adapter
 
 FRAME = png_b64(random_frame(42))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.cli import main
+from expres.clients.cli import main
 from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
 
 
@@ -42,7 +42,7 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
 
 
 def test_repeated_runs_are_summarised_by_median_range_and_runs_meeting_each_target() -> None:
-    from services.benchmarks.inference import summarise
+    from expres.services.benchmarks.inference import summarise
 
     runs = [
         {"http_over_in_process_p50": r, "throughput_gain": g}

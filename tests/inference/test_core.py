@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from services.common.exceptions import ConflictError, NotFoundError
-from services.inference.batcher import BatcherStopped, DynamicBatcher
-from services.inference.episode_cache import CachedStep, EpisodeCache
-from services.inference.labels import chunk_label
-from services.inference.trigger import AdaptationTrigger
+from expres.services.common.exceptions import ConflictError, NotFoundError
+from expres.services.inference.batcher import BatcherStopped, DynamicBatcher
+from expres.services.inference.episode_cache import CachedStep, EpisodeCache
+from expres.services.inference.labels import chunk_label
+from expres.services.inference.trigger import AdaptationTrigger
 
 
 def test_batcher_groups_concurrent_items_and_runs_controls_between_batches():

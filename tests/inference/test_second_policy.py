@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.jobs import JobCreate
-from services.policy.protocol import AdaptablePolicy, Policy
-from services.trainer.runner import run_job
+from expres.schemas.jobs import JobCreate
+from expres.services.policy.protocol import AdaptablePolicy, Policy
+from expres.services.trainer.runner import run_job
 from tests.inference.support import CHUNK, EMBED_DIM, INSTRUCTION, STATE_DIM, png_b64, random_frame
 from tests.pooled_policy import PooledPolicy
 from tests.trainer.conftest import RecordingReporter, store_episodes

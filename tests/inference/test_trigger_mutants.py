@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from services.inference.trigger import AdaptationTrigger
+from expres.services.inference.trigger import AdaptationTrigger
 
 MESSAGE = r"^window must be >= 1 and threshold in \[0, 1\]$"
 

@@ -11,7 +11,7 @@ from typing import Any
 import httpx
 import pytest
 
-from clients.supervisor import LocalStack, ServiceProcess
+from expres.clients.supervisor import LocalStack, ServiceProcess
 from tests.inference.support import (
     EMBED_DIM,
     INSTRUCTION,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.supervisor import LocalStack
+from expres.clients.supervisor import LocalStack
 from tests.inference.support import EMBED_DIM, INSTRUCTION, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration]
@@ -20,7 +20,7 @@ CLIENT_PYTHON = Path(__file__).resolve().parents[2] / ".venv-client" / "bin" / "
 ROBOT = """
 import json, sys
 import numpy as np
-from clients.sdk import Conflict, ExpresClient
+from expres.clients.sdk import Conflict, ExpresClient
 
 url = sys.argv[1]
 with ExpresClient(url, api_key="robot-key") as robot:
@@ -47,7 +47,7 @@ def test_the_client_install_has_no_server_or_simulator_dependency() -> None:
     code = (
         "import importlib.util, json\n"
         "print(json.dumps({m: importlib.util.find_spec(m) is not None "
-        "for m in ('torch', 'faiss', 'mujoco', 'fastapi', 'httpx', 'clients.sdk')}))"
+        "for m in ('torch', 'faiss', 'mujoco', 'fastapi', 'httpx', 'expres.clients.sdk')}))"
     )
     answer = run_client("-c", code)
     assert answer.returncode == 0, answer.stderr
@@ -58,8 +58,22 @@ def test_the_client_install_has_no_server_or_simulator_dependency() -> None:
         "mujoco": False,
         "fastapi": False,
         "httpx": True,
-        "clients.sdk": True,
+        "expres.clients.sdk": True,
     }
+
+
+def test_the_client_install_names_no_common_top_level_package() -> None:
+    """Every module the distribution installs lives under `expres`: a robot's own `schemas`, `clients` or
+    `services` package (common names) is neither shadowed nor overwritten."""
+    code = (
+        "import importlib.metadata, importlib.util, json\n"
+        "tops = {f.parts[0] for f in importlib.metadata.files('expres-vla') if f.suffix == '.py'}\n"
+        "bare = [m for m in ('schemas', 'clients', 'services') if importlib.util.find_spec(m)]\n"
+        "print(json.dumps({'tops': sorted(tops), 'bare': bare}))"
+    )
+    answer = run_client("-c", code)
+    assert answer.returncode == 0, answer.stderr
+    assert json.loads(answer.stdout) == {"tops": ["expres"], "bare": []}
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.benchmarks.faults import SCENARIOS, FaultResult, FaultSettings
+from expres.services.benchmarks.faults import SCENARIOS, FaultResult, FaultSettings
 from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

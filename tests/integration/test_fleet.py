@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.benchmarks.fleet import FleetSettings, format_fleet, run_fleet
+from expres.services.benchmarks.fleet import FleetSettings, format_fleet, run_fleet
 from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

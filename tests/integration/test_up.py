@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.supervisor import free_port, http_status
+from expres.clients.supervisor import free_port, http_status
 from tests.processes import alive, children_of
 
 pytestmark = pytest.mark.integration
@@ -24,7 +24,7 @@ class UpProcess:
         command = [
             sys.executable,
             "-m",
-            "clients.cli",
+            "expres.clients.cli",
             "up",
             "--data-dir",
             str(tmp_path / "data"),

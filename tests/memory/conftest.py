@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from sqlalchemy import Engine
 
-from schemas.memory import ExperienceIn
-from services.memory.config import MemorySettings
-from services.memory.db import create_store_engine
-from services.memory.migrations import ensure_schema
-from services.memory.store import ExperienceStore
+from expres.schemas.memory import ExperienceIn
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.db import create_store_engine
+from expres.services.memory.migrations import ensure_schema
+from expres.services.memory.store import ExperienceStore
 
 DIM = 8
 ENCODER = "test-encoder"

@@ -9,9 +9,9 @@ import time
 
 import pytest
 
-from schemas.jobs import AdapterMetadata
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.adapter_registry import ORPHAN_AGE_S, AdapterRegistry
+from expres.schemas.jobs import AdapterMetadata
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from expres.services.memory.adapter_registry import ORPHAN_AGE_S, AdapterRegistry
 
 
 def safetensors_bytes() -> bytes:

@@ -7,8 +7,8 @@ import base64
 import pytest
 from fastapi.testclient import TestClient
 
-from services.memory.config import MemorySettings
-from services.memory.main import create_app
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.main import create_app
 from tests.memory.conftest import DIM, ENCODER, basis, experience_payload
 from tests.memory.test_adapters import peft_files
 
@@ -192,7 +192,7 @@ def test_health_metrics_openapi_and_auth(tmp_path):
 
 
 def test_default_dimension_compression_is_the_papers():
-    from schemas.memory import RAW_IMAGE_BYTES
+    from expres.schemas.memory import RAW_IMAGE_BYTES
 
     assert RAW_IMAGE_BYTES / (MemorySettings().embedding_dim * 4) == pytest.approx(36.75)
 

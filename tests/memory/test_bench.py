@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.benchmarks.memory import bench_float16, bench_ivf, parse_sizes
+from expres.services.benchmarks.memory import bench_float16, bench_ivf, parse_sizes
 
 
 def test_sizes_parse_and_refuse_nonsense():
@@ -30,7 +30,7 @@ def test_ivf_recall_grows_with_nprobe_and_reaches_exact():
 
 
 def test_retrieve_is_timed_in_process_and_over_http_through_both_clients():
-    from services.benchmarks.memory import bench_retrieve
+    from expres.services.benchmarks.memory import bench_retrieve
 
     figures = bench_retrieve(16, 50, 3, np.random.default_rng(0))
     for name in ("in_process_search", "numpy_brute_force", "http_retrieve", "http_retrieve_httpx"):
@@ -39,7 +39,7 @@ def test_retrieve_is_timed_in_process_and_over_http_through_both_clients():
 
 
 def test_keep_alive_client_refuses_a_url_without_a_port():
-    from services.benchmarks.http import KeepAliveClient
+    from expres.services.benchmarks.http import KeepAliveClient
 
     with pytest.raises(ValueError, match="http://127.0.0.1:8000"):
         KeepAliveClient("http://localhost")

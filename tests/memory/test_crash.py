@@ -40,7 +40,7 @@ def start_service(data_dir: Path, port: int) -> subprocess.Popen:
     }
     env.pop("EXPRES_API_KEY", None)
     process = subprocess.Popen(
-        [sys.executable, "-m", "clients.cli", "serve", "memory", "--port", str(port)],
+        [sys.executable, "-m", "expres.clients.cli", "serve", "memory", "--port", str(port)],
         cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.DEVNULL,

@@ -9,8 +9,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import event
 
-from services.memory.config import MemorySettings
-from services.memory.main import create_app
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.main import create_app
 from tests.memory.conftest import DIM, experience_payload
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.memory.index import ExactIndex, IvfIndex, RowFilter, RowMeta
+from expres.services.memory.index import ExactIndex, IvfIndex, RowFilter, RowMeta
 
 
 def unit(rng, n, dim=8):

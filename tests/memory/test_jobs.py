@@ -6,9 +6,9 @@ import threading
 
 import pytest
 
-from schemas.jobs import CompleteRequest, FailRequest, HeartbeatRequest, JobCreate, JobProgress
-from services.common.exceptions import ConflictError, NotFoundError
-from services.memory.jobs import JobQueue
+from expres.schemas.jobs import CompleteRequest, FailRequest, HeartbeatRequest, JobCreate, JobProgress
+from expres.services.common.exceptions import ConflictError, NotFoundError
+from expres.services.memory.jobs import JobQueue
 
 
 class FakeClock:

@@ -9,9 +9,9 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import insert, select, text
 
-from clients.cli import main as expres
-from services.memory.db import create_store_engine, experiences, metadata, store_meta
-from services.memory.migrations import SchemaError, ensure_schema, head_revision, schema_state, upgrade
+from expres.clients.cli import main as expres
+from expres.services.memory.db import create_store_engine, experiences, metadata, store_meta
+from expres.services.memory.migrations import SchemaError, ensure_schema, head_revision, schema_state, upgrade
 from tests.memory.conftest import DIM
 
 
@@ -95,7 +95,7 @@ def test_database_urls_other_than_the_two_backends_are_refused_naming_the_settin
     """`postgresql://` alone would select psycopg2, which is not installed: `+psycopg` is required."""
     from pydantic import ValidationError
 
-    from services.memory.config import MemorySettings
+    from expres.services.memory.config import MemorySettings
 
     with pytest.raises(ValidationError) as refused:
         MemorySettings(data_dir=tmp_path, database_url=url)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schemas.memory import BatchRequest, RetrievalFilters, RetrieveRequest
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.retrieval import build_batches, draw, retrieve, sampling_probabilities
+from expres.schemas.memory import BatchRequest, RetrievalFilters, RetrieveRequest
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from expres.services.memory.retrieval import build_batches, draw, retrieve, sampling_probabilities
 from tests.memory.conftest import DIM, ENCODER, basis
 
 
@@ -422,7 +422,7 @@ def _corrupt_encoder(store, experience_id, encoder_id):
     """A row written under another encoder (an old database): only a direct SQL write can make one."""
     from sqlalchemy import update
 
-    from services.memory.db import experiences
+    from expres.services.memory.db import experiences
 
     with store.engine.begin() as connection:
         connection.execute(

@@ -8,11 +8,11 @@ import threading
 import numpy as np
 import pytest
 
-from services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from services.memory.config import MemorySettings
-from services.memory.db import IN_MEMORY_URL
-from services.memory.index import RowFilter, RowMeta, RowSummary
-from services.memory.store import ExperienceStore, default_k
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.db import IN_MEMORY_URL
+from expres.services.memory.index import RowFilter, RowMeta, RowSummary
+from expres.services.memory.store import ExperienceStore, default_k
 from tests.memory.conftest import DIM, basis
 
 
@@ -445,8 +445,8 @@ def test_search_and_candidates_give_integer_cycles_even_without_hits(make_store,
 def test_ivf_padding_of_unprobed_hits_is_dropped_with_cycle_0(make_store, make_item):
     """IVF probing one of two cells returns fewer than k hits: FAISS pads with id -1, whose cycle reads
     0, and retrieval reports only the real hits."""
-    from schemas.memory import RetrieveRequest
-    from services.memory.retrieval import retrieve
+    from expres.schemas.memory import RetrieveRequest
+    from expres.services.memory.retrieval import retrieve
     from tests.memory.conftest import ENCODER
 
     store = make_store(index_kind="ivf", ivf_nlist=2, ivf_nprobe=1, success_capacity=100)
@@ -628,7 +628,7 @@ def test_archiving_records_when_in_the_database(make_store, make_item):
 
     from sqlalchemy import select
 
-    from services.memory.db import experiences
+    from expres.services.memory.db import experiences
 
     def archived_at(current):
         with current.engine.connect() as connection:
@@ -670,7 +670,7 @@ def test_updating_one_meta_fact_leaves_the_others(make_store, make_item):
     """The cycle counter and a configured encoder are rewritten in place; the other facts stay as they were."""
     from sqlalchemy import select
 
-    from services.memory.db import store_meta
+    from expres.services.memory.db import store_meta
 
     store = make_store(encoder_id="test-encoder")
     store.insert([make_item()])

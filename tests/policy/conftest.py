@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.adaptation import AdaptationConfig, adapt
-from services.policy.checkpoint import save_checkpoint
-from services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
-from services.policy.embedded import EmbeddedPolicy, load_policy
-from services.policy.model import ActionSpace, VLAModel
-from services.policy.normalization import ActionNormalizer, StateNormalizer
-from services.policy.records import TrainingBatch, TrainingRecord
+from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.adaptation import AdaptationConfig, adapt
+from expres.services.policy.checkpoint import save_checkpoint
+from expres.services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
+from expres.services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.services.policy.model import ActionSpace, VLAModel
+from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
+from expres.services.policy.records import TrainingBatch, TrainingRecord
 
 STATE_DIM = 5
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.normalization import ActionNormalizer, StateNormalizer
+from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 
 
 def test_bin_edges_and_centres_are_uniform_over_minus_one_one():

@@ -5,15 +5,15 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.adaptation import (
+from expres.services.policy.adaptation import (
     AdaptationCancelled,
     AdaptationConfig,
     adapt,
     score_bc,
     score_bc_per_record,
 )
-from services.policy.embedded import EmbeddedPolicy
-from services.policy.records import TrainingBatch, TrainingRecord
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.policy.records import TrainingBatch, TrainingRecord
 
 from .conftest import random_batches, random_record
 
@@ -201,7 +201,7 @@ def test_replay_weight_makes_replay_a_term_beside_the_sites_loss(tiny_policy: Em
 
 
 def test_distillation_loss_is_the_kl_from_the_teacher():
-    from services.policy.trunk import distillation_loss
+    from expres.services.policy.trunk import distillation_loss
 
     g = torch.Generator().manual_seed(0)
     student, teacher = torch.randn(3, 2, 4, 9, generator=g), torch.randn(3, 2, 4, 9, generator=g)
@@ -222,7 +222,7 @@ def test_replay_distillation_keeps_the_replayed_rows_near_the_base(
     base is far smaller than without the term, while the site's rows still move."""
     from peft import PeftModel
 
-    from services.policy.trunk import distillation_loss
+    from expres.services.policy.trunk import distillation_loss
 
     rng = np.random.default_rng(5)
     replayed = [random_record(tiny_policy, rng, True) for _ in range(4)]

@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy import adaptation
-from services.policy.adaptation import (
+from expres.services.policy import adaptation
+from expres.services.policy.adaptation import (
     METHODS,
     AdaptationCancelled,
     AdaptationConfig,
@@ -32,11 +32,11 @@ from services.policy.adaptation import (
     score_bc,
     score_bc_per_record,
 )
-from services.policy.embedded import EmbeddedPolicy
-from services.policy.lora import ADAPTER_METADATA_FILE, AdapterError
-from services.policy.records import TrainingBatch, TrainingRecord
-from services.policy.thcl import THCLConfig
-from services.policy.trunk import bc_loss
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.policy.lora import ADAPTER_METADATA_FILE, AdapterError
+from expres.services.policy.records import TrainingBatch, TrainingRecord
+from expres.services.policy.thcl import THCLConfig
+from expres.services.policy.trunk import bc_loss
 from tests.inference.support import write_lora_adapter
 
 from .conftest import STATE_DIM, random_batches, random_record

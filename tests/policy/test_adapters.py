@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.embedded import EmbeddedPolicy
-from services.policy.lora import AdapterError
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.policy.lora import AdapterError
 
 
 def logits(policy: EmbeddedPolicy, seed: int = 0) -> np.ndarray:

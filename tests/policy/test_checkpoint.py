@@ -5,7 +5,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from services.policy.checkpoint import CheckpointError, load_checkpoint
+from expres.services.policy.checkpoint import CheckpointError, load_checkpoint
 
 from .conftest import TINY, make_tiny_checkpoint
 

@@ -15,15 +15,15 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from schemas.jobs import AdaptationSpec  # noqa: E402
-from services.policy.adaptation import adapt, score_bc_per_record  # noqa: E402
-from services.policy.embedded import load_policy  # noqa: E402
-from services.policy.job_config import job_config  # noqa: E402
-from services.policy.records import TrainingBatch, TrainingRecord  # noqa: E402
-from services.trainer import gate  # noqa: E402
-from services.workflows.evaluation import evaluate  # noqa: E402
-from services.workflows.pretrain.data import EpisodeJob, collect  # noqa: E402
-from services.workflows.sweep import dataset_records  # noqa: E402
+from expres.schemas.jobs import AdaptationSpec  # noqa: E402
+from expres.services.policy.adaptation import adapt, score_bc_per_record  # noqa: E402
+from expres.services.policy.embedded import load_policy  # noqa: E402
+from expres.services.policy.job_config import job_config  # noqa: E402
+from expres.services.policy.records import TrainingBatch, TrainingRecord  # noqa: E402
+from expres.services.trainer import gate  # noqa: E402
+from expres.services.workflows.evaluation import evaluate  # noqa: E402
+from expres.services.workflows.pretrain.data import EpisodeJob, collect  # noqa: E402
+from expres.services.workflows.sweep import dataset_records  # noqa: E402
 
 TASK = "push_bowl_to_glass"  # the shipped policy's weakest on `target` that demonstrations lift
 DEMO_SEED = 300_000  # disjoint from pre-training (< 100000), evaluation (100000+) and the sweep (200000+)

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.cli import main
-from services.policy.embedded import load_policy
+from expres.clients.cli import main
+from expres.services.policy.embedded import load_policy
 
 pytest.importorskip("mujoco")
 
@@ -57,8 +57,8 @@ def test_tiny_pretrain_then_eval_end_to_end(tmp_path: Path, capsys):
 
 @pytest.mark.slow
 def test_collected_episodes_carry_their_own_camera_pose_and_none_leaks_into_the_next():
-    from clients.sim.domains import CameraRandomization, load_domain
-    from services.workflows.pretrain.data import EpisodeJob, collect
+    from expres.clients.sim.domains import CameraRandomization, load_domain
+    from expres.services.workflows.pretrain.data import EpisodeJob, collect
 
     jitter = CameraRandomization(0.04, 4.0)
     jobs = [

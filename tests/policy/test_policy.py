@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from services.policy.embedded import EmbeddedPolicy
-from services.policy.protocol import Policy
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.policy.protocol import Policy
 
 from .conftest import STATE_DIM
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.model import VLAModel
-from services.workflows.pretrain.augment import AugmentConfig, augment
-from services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
-from services.workflows.pretrain.data import FrameDataset, chunk_labels
-from services.workflows.pretrain.train import ObjectPositionHead, Pretrainer, _with_state_dim, prepare
+from expres.services.policy.model import VLAModel
+from expres.services.workflows.pretrain.augment import AugmentConfig, augment
+from expres.services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
+from expres.services.workflows.pretrain.data import FrameDataset, chunk_labels
+from expres.services.workflows.pretrain.train import ObjectPositionHead, Pretrainer, _with_state_dim, prepare
 
 
 def synthetic_dataset(n: int = 64, size: int = 32, chunk: int = 4, seed: int = 0) -> FrameDataset:

@@ -4,10 +4,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.cli import build_parser, main
-from services.policy.checkpoint import default_checkpoint_dir, read_checkpoint_config
-from services.policy.embedded import load_policy
-from services.workflows.evaluation import EvalSpec, format_summary, summarise, wilson_interval
+from expres.clients.cli import build_parser, main
+from expres.services.policy.checkpoint import default_checkpoint_dir, read_checkpoint_config
+from expres.services.policy.embedded import load_policy
+from expres.services.workflows.evaluation import EvalSpec, format_summary, summarise, wilson_interval
 
 
 def test_shipped_checkpoint_loads_acts_and_fits_the_size_budget():

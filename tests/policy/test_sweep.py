@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.policy.embedded import EmbeddedPolicy
-from services.workflows.pretrain.data import FrameDataset
-from services.workflows.sweep import dataset_records
+from expres.services.policy.embedded import EmbeddedPolicy
+from expres.services.workflows.pretrain.data import FrameDataset
+from expres.services.workflows.sweep import dataset_records
 
 
 def test_dataset_records_are_labelled_by_the_experts_outcome(tiny_policy: EmbeddedPolicy) -> None:

@@ -4,7 +4,7 @@ import re
 import pytest
 import torch
 
-from services.policy.thcl import THCLConfig, infonce_loss, thcl_loss, triplet_loss
+from expres.services.policy.thcl import THCLConfig, infonce_loss, thcl_loss, triplet_loss
 
 
 def t(*values: float) -> torch.Tensor:

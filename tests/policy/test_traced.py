@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.embedded import EmbeddedPolicy, load_policy
-from services.policy.traced import TracedForward
+from expres.services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.services.policy.traced import TracedForward
 
 from .conftest import STATE_DIM
 

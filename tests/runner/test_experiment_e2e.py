@@ -19,10 +19,10 @@ from tests.processes import alive, children_of
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 for module in (
-    "services.memory.main",
-    "services.inference.main",
-    "services.trainer.cli",
-    "clients.sim.rollout",
+    "expres.services.memory.main",
+    "expres.services.inference.main",
+    "expres.services.trainer.cli",
+    "expres.clients.sim.rollout",
 ):
     pytest.importorskip(module, reason=f"{module} is not importable yet")
 
@@ -34,7 +34,7 @@ def _command(tmp_path: Path, run_id: str) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "clients.cli",
+        "expres.clients.cli",
         "experiment",
         "--quick",
         "--tasks",

@@ -11,13 +11,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.runner import experiment as experiment_module
-from clients.runner.config import SPLITS, EpisodeCounts, preset
-from clients.runner.experiment import Experiment, ExperimentError
-from clients.runner.ledger import Ledger
-from clients.runner.rollouts import DemoResult
-from clients.runner.seeds import SeedPlan
-from clients.runtime import EpisodeRecord
+from expres.clients.runner import experiment as experiment_module
+from expres.clients.runner.config import SPLITS, EpisodeCounts, preset
+from expres.clients.runner.experiment import Experiment, ExperimentError
+from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.rollouts import DemoResult
+from expres.clients.runner.seeds import SeedPlan
+from expres.clients.runtime import EpisodeRecord
 
 COUNTS = EpisodeCounts(
     source_demos_per_task=1,
@@ -308,8 +308,8 @@ def test_source_memory_ends_its_own_cycle(tmp_path: Path, fakes: dict[str, Any])
 def test_online_loop_on_the_site_adapts_on_each_round_and_serves_the_new_adapter(
     tmp_path: Path, fakes: dict[str, Any]
 ) -> None:
-    from clients.runner.report import online_table
-    from clients.runner.results import build_results
+    from expres.clients.runner.report import online_table
+    from expres.clients.runner.results import build_results
 
     inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
     inference.refuse = {"job-2"}  # naive's second adaptation is refused by the gate
@@ -361,7 +361,7 @@ def test_online_loop_on_the_site_adapts_on_each_round_and_serves_the_new_adapter
     assert "0 (base)" in table and "2 (after 2 cycle(s))" in table
     assert "Fixed evaluation layouts in target" in table and "Round's own attempts in target" in table
     assert "gate passed 1 of 2" in table and "gate passed 2 of 2" in table
-    from clients.runner.figures import online_curves
+    from expres.clients.runner.figures import online_curves
 
     assert online_curves(results, tmp_path / "online.png") == tmp_path / "online.png"
     assert (tmp_path / "online.png").stat().st_size > 1000

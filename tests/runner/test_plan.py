@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.runner.config import (
+from expres.clients.runner.config import (
     FULL_COUNTS,
     METHODS,
     OOD_DOMAIN,
@@ -19,8 +19,8 @@ from clients.runner.config import (
     domain_of,
     preset,
 )
-from clients.runner.ledger import Ledger
-from clients.runner.seeds import MAX_EXPERIMENT_SEEDS, SeedPlan, demo_assignment
+from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.seeds import MAX_EXPERIMENT_SEEDS, SeedPlan, demo_assignment
 
 
 def _all_seeds(seeds: int, counts=FULL_COUNTS, per: int = 50) -> dict[str, set[int]]:

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.runner import stats
-from clients.runner.report import counts_table, render_markdown, summary_table, write_report
+from expres.clients.runner import stats
+from expres.clients.runner.report import counts_table, render_markdown, summary_table, write_report
 
 DATA = Path(__file__).parent / "data" / "small_results.json"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

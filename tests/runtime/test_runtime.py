@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.runtime import ActionChunk, ActQuery, Outcome, RobotRuntime, client_act, client_report
+from expres.clients.runtime import ActionChunk, ActQuery, Outcome, RobotRuntime, client_act, client_report
 
 
 class CounterEnv:

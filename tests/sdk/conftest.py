@@ -57,8 +57,8 @@ def sleeps(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[float]]:
     async def no_async_wait(seconds: float) -> None:
         waited.append(seconds)
 
-    monkeypatch.setattr("clients.sdk.transport.time.sleep", waited.append)
-    monkeypatch.setattr("clients.sdk.transport.asyncio.sleep", no_async_wait)
+    monkeypatch.setattr("expres.clients.sdk.transport.time.sleep", waited.append)
+    monkeypatch.setattr("expres.clients.sdk.transport.asyncio.sleep", no_async_wait)
     yield waited
 
 

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from services.memory.config import MemorySettings
-from services.memory.main import create_app
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.main import create_app
 
 DIM = 4
 ENCODER = "test-encoder"

@@ -11,12 +11,12 @@ from typing import Any
 import httpx
 from fastapi.testclient import TestClient
 
-from clients.sdk import AsyncMemoryClient
-from services.inference.config import InferenceSettings
-from services.inference.main import create_app as create_inference_app
-from services.memory.config import MemorySettings
-from services.memory.main import create_app as create_memory_app
-from services.policy.embedded import EmbeddedPolicy
+from expres.clients.sdk import AsyncMemoryClient
+from expres.services.inference.config import InferenceSettings
+from expres.services.inference.main import create_app as create_inference_app
+from expres.services.memory.config import MemorySettings
+from expres.services.memory.main import create_app as create_memory_app
+from expres.services.policy.embedded import EmbeddedPolicy
 
 IMAGE_SIZE = 32
 

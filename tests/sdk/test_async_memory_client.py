@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from clients.sdk import AsyncMemoryClient, NotFound, ValidationFailed
+from expres.clients.sdk import AsyncMemoryClient, NotFound, ValidationFailed
 from tests.sdk.memory_app import ENCODER, experience, memory_app, write_adapter
 
 pytestmark = pytest.mark.anyio

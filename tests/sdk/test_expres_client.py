@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 from pydantic import ValidationError
 
-from clients.sdk import (
+from expres.clients.sdk import (
     AsyncExpresClient,
     Conflict,
     ExpresClient,
@@ -21,8 +21,8 @@ from clients.sdk import (
     ValidationFailed,
     WaitTimeout,
 )
-from clients.sdk.testing import in_process_client
-from services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.clients.sdk.testing import in_process_client
+from expres.services.policy.embedded import EmbeddedPolicy, load_policy
 from tests.policy.conftest import make_tiny_checkpoint
 from tests.sdk.services import running_services, running_services_sync
 

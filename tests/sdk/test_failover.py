@@ -6,9 +6,9 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from clients.sdk import AsyncMemoryClient, MemoryClient, ServiceUnavailable, TransportError
-from clients.sdk.errors import REQUEST_ID_HEADER
-from clients.sdk.transport import base_urls_of
+from expres.clients.sdk import AsyncMemoryClient, MemoryClient, ServiceUnavailable, TransportError
+from expres.clients.sdk.errors import REQUEST_ID_HEADER
+from expres.clients.sdk.transport import base_urls_of
 from tests.sdk.conftest import reply
 from tests.sdk.memory_app import experience
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients.sdk.images import encode_frame
-from schemas.inference import ImageIn
+from expres.clients.sdk.images import encode_frame
+from expres.schemas.inference import ImageIn
 
 FRAME = np.random.default_rng(0).integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
 

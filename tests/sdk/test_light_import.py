@@ -18,7 +18,7 @@ HEAVY = [
     "sqlalchemy",
     "peft",
     "safetensors",
-    "services",
+    "expres.services",
 ]
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -30,17 +30,17 @@ _PROBE = textwrap.dedent(
 
     class RefuseHeavy(importlib.abc.MetaPathFinder):
         def find_spec(self, name, path=None, target=None):
-            if name.split(".")[0] in HEAVY:
+            if any(name == heavy or name.startswith(heavy + ".") for heavy in HEAVY):
                 raise ImportError(f"the SDK must not import {name}")
             return None
 
     sys.meta_path.insert(0, RefuseHeavy())
-    import clients.sdk
-    from clients.sdk import *  # noqa: F403
-    for name in clients.sdk.__all__:
-        getattr(clients.sdk, name)
-    import clients.sdk.testing
-    print(json.dumps(sorted({m.split(".")[0] for m in sys.modules})))
+    import expres.clients.sdk
+    from expres.clients.sdk import *  # noqa: F403
+    for name in expres.clients.sdk.__all__:
+        getattr(expres.clients.sdk, name)
+    import expres.clients.sdk.testing
+    print(json.dumps(sorted(sys.modules)))
     """
 )
 
@@ -54,7 +54,9 @@ def test_sdk_imports_without_heavy_modules() -> None:
         timeout=60,
     )
     assert result.returncode == 0, result.stderr
-    loaded = set(json.loads(result.stdout.strip().splitlines()[-1]))
+    modules = json.loads(result.stdout.strip().splitlines()[-1])
+    # Top-level names, and for our namespace the package under it (`expres.services`).
+    loaded = {m.split(".")[0] for m in modules} | {".".join(m.split(".")[:2]) for m in modules}
     assert "httpx" in loaded and "pydantic" in loaded  # the probe did import the SDK
     assert not loaded & set(HEAVY)
     # Optional ones load only when used: PNG encoding (Pillow) and the OpenVLA contract (json_numpy).
@@ -63,7 +65,7 @@ def test_sdk_imports_without_heavy_modules() -> None:
 
 def test_the_probe_catches_a_heavy_import() -> None:
     """The blocker works: importing a blocked package from the probe fails."""
-    probe = _PROBE.replace("import clients.sdk\n", "import clients.sdk\nimport sqlalchemy\n", 1)
+    probe = _PROBE.replace("import expres.clients.sdk\n", "import expres.clients.sdk\nimport sqlalchemy\n", 1)
     result = subprocess.run(
         [sys.executable, "-c", probe, json.dumps(HEAVY)], capture_output=True, text=True, cwd=ROOT, timeout=60
     )

@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
-from clients.sdk import (
+from expres.clients.sdk import (
     AsyncMemoryClient,
     Conflict,
     MemoryClient,
@@ -22,9 +22,9 @@ from clients.sdk import (
     Unauthorized,
     ValidationFailed,
 )
-from clients.sdk.testing import in_process_client
-from schemas.jobs import JobProgress
-from schemas.memory import BatchRequest
+from expres.clients.sdk.testing import in_process_client
+from expres.schemas.jobs import JobProgress
+from expres.schemas.memory import BatchRequest
 from tests.sdk.memory_app import ENCODER, experience, memory_app, write_adapter
 
 

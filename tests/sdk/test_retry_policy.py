@@ -8,7 +8,13 @@ from email.utils import format_datetime
 
 import pytest
 
-from clients.sdk.retry import RETRYABLE_STATUSES, RetryPolicy, backoff_delay, parse_retry_after, retry_delay
+from expres.clients.sdk.retry import (
+    RETRYABLE_STATUSES,
+    RetryPolicy,
+    backoff_delay,
+    parse_retry_after,
+    retry_delay,
+)
 
 POLICY = RetryPolicy(max_retries=3, backoff_s=0.5, max_backoff_s=2.0, max_retry_after_s=10.0)
 

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import httpx
 import pytest
 
-from clients.sdk import (
+from expres.clients.sdk import (
     AsyncMemoryClient,
     Conflict,
     MemoryClient,

@@ -10,8 +10,8 @@ import sys
 def test_rendering_without_mujoco_gl_or_display():
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
     code = (
-        "import clients.sim.env\n"  # the package import must come before MuJoCo's
-        "from clients.sim import make_env\n"
+        "import expres.clients.sim.env\n"  # the package import must come before MuJoCo's
+        "from expres.clients.sim import make_env\n"
         "env = make_env('knock_over_can', 'source', image_size=32, seed=0)\n"
         "observation, _ = env.reset(seed=0)\n"
         "print(observation['image'].shape)\n"

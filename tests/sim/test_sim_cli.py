@@ -1,6 +1,6 @@
 import json
 
-from clients.cli import main
+from expres.clients.cli import main
 
 
 def test_sim_tasks_json(capsys):

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from clients.sim.domains import DomainError, DomainSpec, domain_names, load_domain
+from expres.clients.sim.domains import DomainError, DomainSpec, domain_names, load_domain
 
 PRESETS = [
     "source",
@@ -127,7 +127,7 @@ def test_a_preset_loads_by_version_and_an_unknown_version_names_what_exists():
 
 
 def test_an_archived_version_loads_by_label_and_can_be_extended(tmp_path, monkeypatch):
-    import clients.sim.domains as domains
+    import expres.clients.sim.domains as domains
 
     archive = tmp_path / "archive"
     archive.mkdir()
@@ -144,7 +144,7 @@ def test_an_archived_version_loads_by_label_and_can_be_extended(tmp_path, monkey
 def test_camera_randomization_draws_reproducible_poses_inside_its_bounds():
     import numpy as np
 
-    from clients.sim.domains import CameraRandomization
+    from expres.clients.sim.domains import CameraRandomization
 
     source = load_domain("source")
     assert CameraRandomization().sample(source, np.random.default_rng(0)) is source  # off: unchanged
@@ -165,7 +165,7 @@ def test_camera_randomization_draws_reproducible_poses_inside_its_bounds():
 
 
 def test_every_archived_version_loads_and_the_ood_variants_follow_their_target_version():
-    from clients.sim.domains import ARCHIVE_DIR
+    from expres.clients.sim.domains import ARCHIVE_DIR
 
     archived = sorted(p.stem for p in ARCHIVE_DIR.glob("*.yaml"))
     assert "target@1" in archived

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from clients.sim import ACTION_HIGH, ACTION_LOW, STATE_LAYOUT, load_domain, make_env
-from clients.sim.env import ENV_ID, STATE_DIM
-from clients.sim.tasks import TASKS, TaskError
-from clients.sim.world import WorldState
+from expres.clients.sim import ACTION_HIGH, ACTION_LOW, STATE_LAYOUT, load_domain, make_env
+from expres.clients.sim.env import ENV_ID, STATE_DIM
+from expres.clients.sim.tasks import TASKS, TaskError
+from expres.clients.sim.world import WorldState
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_gymnasium_makes_the_env_with_no_import_of_ours():
 
     code = (
         "import gymnasium as gym\n"
-        "env = gym.make('clients.sim.env:expres/FrankaTabletop-v0', task='knock_over_can', image_size=32)\n"
+        "env = gym.make('expres.clients.sim.env:expres/FrankaTabletop-v0', task='knock_over_can', image_size=32)\n"
         "obs, info = env.reset(seed=0)\n"
         "print(obs['image'].shape, info['task'])\n"
     )

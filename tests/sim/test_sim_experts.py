@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from clients.sim import run_expert_episode, task_names
-from clients.sim.rollout import make_env, run_episode
+from expres.clients.sim import run_expert_episode, task_names
+from expres.clients.sim.rollout import make_env, run_episode
 
 TASKS = ["place_mug_in_bowl", "stack_bowls", "push_bowl_to_glass", "knock_over_can", "move_can_next_to_can"]
 

@@ -10,8 +10,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clients.sim import tasks
-from clients.sim.world import ObjectPose, WorldState
+from expres.clients.sim import tasks
+from expres.clients.sim.world import ObjectPose, WorldState
 
 ABS = 1e-12
 

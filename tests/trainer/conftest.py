@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.sdk import MemoryClient
-from clients.sdk.testing import in_process_client
-from services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.clients.sdk import MemoryClient
+from expres.clients.sdk.testing import in_process_client
+from expres.services.policy.embedded import EmbeddedPolicy, load_policy
 from tests.inference.support import CHUNK, INSTRUCTION, STATE_DIM, make_tiny_checkpoint, memory_app
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.trainer import gate
+from expres.services.trainer import gate
 
 POLICY = object()
 CANDIDATE, SERVING = Path("candidate"), Path("serving")

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas.jobs import AdaptationSpec
-from services.policy.adaptation import AdaptationConfig, adapt
-from services.policy.job_config import TrainerKnobs, job_config
-from services.policy.records import TrainingBatch, TrainingRecord
-from services.trainer import gate
+from expres.schemas.jobs import AdaptationSpec
+from expres.services.policy.adaptation import AdaptationConfig, adapt
+from expres.services.policy.job_config import TrainerKnobs, job_config
+from expres.services.policy.records import TrainingBatch, TrainingRecord
+from expres.services.trainer import gate
 from tests.inference.support import write_lora_adapter
 
 TUNED = {"steps": 40, "learning_rate": 1e-3, "n_replay": 2, "failure_anchors": False}

@@ -7,12 +7,12 @@ import inspect
 
 import pytest
 
-from clients.sdk import Conflict
-from schemas.jobs import AdapterMetadata, JobCreate
-from services.policy.adaptation import AdaptationCancelled, score_bc
-from services.trainer import gate
-from services.trainer.data import NoTrainingData
-from services.trainer.runner import run_job
+from expres.clients.sdk import Conflict
+from expres.schemas.jobs import AdapterMetadata, JobCreate
+from expres.services.policy.adaptation import AdaptationCancelled, score_bc
+from expres.services.trainer import gate
+from expres.services.trainer.data import NoTrainingData
+from expres.services.trainer.runner import run_job
 from tests.inference.support import write_lora_adapter
 from tests.trainer.conftest import FAST, RecordingReporter, store_episodes
 

@@ -9,15 +9,15 @@ from collections.abc import Callable
 import pytest
 from fastapi.testclient import TestClient
 
-from clients.sdk import MemoryClient
-from clients.sdk.testing import in_process_client
-from schemas.jobs import JobCreate
-from services.policy.adaptation import AdaptationConfig, adapt
-from services.policy.records import TrainingBatch
-from services.trainer import gate
-from services.trainer.config import TrainerSettings
-from services.trainer.data import records
-from services.trainer.main import create_app
+from expres.clients.sdk import MemoryClient
+from expres.clients.sdk.testing import in_process_client
+from expres.schemas.jobs import JobCreate
+from expres.services.policy.adaptation import AdaptationConfig, adapt
+from expres.services.policy.records import TrainingBatch
+from expres.services.trainer import gate
+from expres.services.trainer.config import TrainerSettings
+from expres.services.trainer.data import records
+from expres.services.trainer.main import create_app
 from tests.inference.support import write_lora_adapter
 from tests.trainer.conftest import FAST, store_episodes
 

@@ -10,8 +10,8 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from services.common.exceptions import UnavailableError
-from services.inference.service import InferenceService
+from expres.services.common.exceptions import UnavailableError
+from expres.services.inference.service import InferenceService
 
 
 async def get_service(request: Request) -> InferenceService:

@@ -10,10 +10,10 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from services.common.exceptions import UnavailableError
-from services.memory.adapter_registry import AdapterRegistry
-from services.memory.jobs import JobQueue
-from services.memory.store import ExperienceStore
+from expres.services.common.exceptions import UnavailableError
+from expres.services.memory.adapter_registry import AdapterRegistry
+from expres.services.memory.jobs import JobQueue
+from expres.services.memory.store import ExperienceStore
 
 
 def _state(request: Request, name: str) -> object:

@@ -6,9 +6,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from clients.sim.domains import CameraRandomization
-from services.policy.config import PolicyConfig
-from services.workflows.pretrain.augment import AugmentConfig
+from expres.clients.sim.domains import CameraRandomization
+from expres.services.policy.config import PolicyConfig
+from expres.services.workflows.pretrain.augment import AugmentConfig
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ class PretrainConfig:
 
 def tiny_pretrain_config(**overrides: Any) -> PretrainConfig:
     """A configuration that runs end to end in well under a minute (tests, CI smoke runs)."""
-    from services.policy.config import ActionConfig, EncoderConfig, TrunkConfig
+    from expres.services.policy.config import ActionConfig, EncoderConfig, TrunkConfig
 
     architecture = PolicyConfig(
         encoder=EncoderConfig(

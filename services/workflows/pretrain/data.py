@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.sim.domains import CameraRandomization, load_domain
+from expres.clients.sim.domains import CameraRandomization, load_domain
 
 CAMERA_SIZE = 224  # the deployment camera; frames are rendered at this size and resized like at serving
 
@@ -127,8 +127,8 @@ def _worker_init() -> None:
 def _run_job(args: tuple[EpisodeJob, int, int]) -> dict[str, Any]:
     import torch
 
-    from clients.sim.rollout import make_env, run_episode
-    from services.policy.encoder import resize_images
+    from expres.clients.sim.rollout import make_env, run_episode
+    from expres.services.policy.encoder import resize_images
 
     job, encoder_size, chunk_size = args
     key = (job.task, job.domain)
@@ -171,8 +171,8 @@ def _receding_horizon_driver(
     job: EpisodeJob,
 ) -> Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]:
     """A callable for run_episode that queries the policy every `execute_steps` steps."""
-    from clients.runtime import receding_horizon
-    from services.policy.embedded import load_policy
+    from expres.clients.runtime import receding_horizon
+    from expres.services.policy.embedded import load_policy
 
     assert job.policy_dir is not None
     if job.policy_dir not in _worker_policies:

@@ -24,17 +24,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.policy.action_tokenizer import ActionTokenizer
-from services.policy.checkpoint import load_checkpoint, save_checkpoint, shipped_adaptation_defaults
-from services.policy.config import PolicyConfig, TrunkConfig
-from services.policy.encoder import to_unit_float
-from services.policy.language import shared_instruction_encoder
-from services.policy.model import ActionSpace, VLAModel
-from services.policy.normalization import ActionNormalizer, StateNormalizer
-from services.policy.trunk import bc_loss
-from services.workflows.pretrain.augment import augment
-from services.workflows.pretrain.config import PretrainConfig
-from services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
+from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.checkpoint import load_checkpoint, save_checkpoint, shipped_adaptation_defaults
+from expres.services.policy.config import PolicyConfig, TrunkConfig
+from expres.services.policy.encoder import to_unit_float
+from expres.services.policy.language import shared_instruction_encoder
+from expres.services.policy.model import ActionSpace, VLAModel
+from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
+from expres.services.policy.trunk import bc_loss
+from expres.services.workflows.pretrain.augment import augment
+from expres.services.workflows.pretrain.config import PretrainConfig
+from expres.services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
 
 
 class ObjectPositionHead(nn.Module):
@@ -135,7 +135,7 @@ class Pretrainer:
     def run(self, demonstrations: Path | None = None, init: Path | None = None) -> dict[str, Any]:
         """The whole pipeline; `demonstrations` reuses a dataset saved by an earlier run, `init` starts
         from an earlier checkpoint (its weights and statistics) instead of from scratch."""
-        from clients.sim.tasks import task_names
+        from expres.clients.sim.tasks import task_names
 
         torch.manual_seed(self.config.seed)
         tasks = list(self.config.tasks) or list(task_names())
@@ -358,7 +358,7 @@ class Pretrainer:
         return True
 
     def _evaluate(self, model: VLAModel, data: PreparedData, label: str) -> None:
-        from services.workflows.evaluation import evaluate
+        from expres.services.workflows.evaluation import evaluate
 
         path = self.out_dir / "checkpoints" / label.replace("@", "_")
         snapshot = copy.deepcopy(model).eval()
@@ -432,7 +432,7 @@ class Pretrainer:
             "config": _jsonable(self.config.to_dict()),
         }
         (self.out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        from services.workflows.pretrain.report import write_report
+        from expres.services.workflows.pretrain.report import write_report
 
         write_report(self.out_dir, report)
         return report
@@ -479,7 +479,7 @@ def _with_state_dim(architecture: PolicyConfig, state_dim: int) -> PolicyConfig:
 
 
 def _state_layout() -> list[str]:
-    from clients.sim.env import STATE_LAYOUT
+    from expres.clients.sim.env import STATE_LAYOUT
 
     return [f"{name}:{part.start}:{part.stop}" for name, part in STATE_LAYOUT.items()]
 

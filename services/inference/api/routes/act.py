@@ -10,11 +10,11 @@ import numpy as np
 from fastapi import Request
 from fastapi.responses import Response
 
-from schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
-from services.common.exceptions import InvalidInputError
-from services.common.routing import api_router, model_response
-from services.inference.api.deps import Service
-from services.inference.images import check_pixels
+from expres.schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
+from expres.services.common.exceptions import InvalidInputError
+from expres.services.common.routing import api_router, model_response
+from expres.services.inference.api.deps import Service
+from expres.services.inference.images import check_pixels
 
 router = api_router(tags=["act"])
 

@@ -6,10 +6,10 @@ from typing import Annotated, Any
 
 from fastapi import Query
 
-from schemas.common import ErrorResponse
-from schemas.inference import AdaptationJob, AdaptationList, AdaptationRequest, TriggerState
-from services.common.routing import api_router
-from services.inference.api.deps import Service
+from expres.schemas.common import ErrorResponse
+from expres.schemas.inference import AdaptationJob, AdaptationList, AdaptationRequest, TriggerState
+from expres.services.common.routing import api_router
+from expres.services.inference.api.deps import Service
 
 router = api_router(tags=["adaptations"])
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "description": "Unknown job id."}}

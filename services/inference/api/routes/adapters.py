@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from schemas.common import ErrorResponse
-from schemas.inference import ActivationResponse, AdapterList
-from services.common.routing import api_router
-from services.inference.api.deps import Service
+from expres.schemas.common import ErrorResponse
+from expres.schemas.inference import ActivationResponse, AdapterList
+from expres.services.common.routing import api_router
+from expres.services.inference.api.deps import Service
 
 router = api_router(prefix="/v1/adapters", tags=["adapters"])
 

@@ -6,16 +6,16 @@ from typing import Annotated
 
 from fastapi import Path
 
-from schemas.common import ErrorResponse
-from schemas.inference import (
+from expres.schemas.common import ErrorResponse
+from expres.schemas.inference import (
     EPISODE_ID_PATTERN,
     DemonstrationRequest,
     DemonstrationResponse,
     OutcomeRequest,
     OutcomeResponse,
 )
-from services.common.routing import api_router
-from services.inference.api.deps import Service
+from expres.services.common.routing import api_router
+from expres.services.inference.api.deps import Service
 
 router = api_router(tags=["experiences"])
 

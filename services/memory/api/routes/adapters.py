@@ -10,12 +10,12 @@ from fastapi.responses import FileResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
-from services.common.encoding import decode_base64
-from services.common.errors import STORAGE_FULL, declared
-from services.common.exceptions import InvalidInputError
-from services.common.routing import api_router
-from services.memory.api.deps import Adapters
+from expres.schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
+from expres.services.common.encoding import decode_base64
+from expres.services.common.errors import STORAGE_FULL, declared
+from expres.services.common.exceptions import InvalidInputError
+from expres.services.common.routing import api_router
+from expres.services.memory.api.deps import Adapters
 
 router = api_router(prefix="/v1/adapters", tags=["adapters"])
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from schemas.memory import AdvanceCycleRequest, CycleResponse, StatsResponse
-from services.common.errors import declared
-from services.common.routing import api_router
-from services.memory.api.deps import Store
+from expres.schemas.memory import AdvanceCycleRequest, CycleResponse, StatsResponse
+from expres.services.common.errors import declared
+from expres.services.common.routing import api_router
+from expres.services.memory.api.deps import Store
 
 router = api_router(prefix="/v1", tags=["cycles"])
 

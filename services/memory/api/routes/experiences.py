@@ -10,8 +10,8 @@ from typing import Annotated
 
 from fastapi import Path, Query
 
-from schemas.common import CYCLE_MAX, SQLITE_INT_MAX, Page
-from schemas.memory import (
+from expres.schemas.common import CYCLE_MAX, SQLITE_INT_MAX, Page
+from expres.schemas.memory import (
     DeleteResponse,
     Experience,
     InsertExperiencesRequest,
@@ -19,9 +19,9 @@ from schemas.memory import (
     Placement,
     Source,
 )
-from services.common.errors import STORAGE_FULL, declared
-from services.common.routing import api_router
-from services.memory.api.deps import Store
+from expres.services.common.errors import STORAGE_FULL, declared
+from expres.services.common.routing import api_router
+from expres.services.memory.api.deps import Store
 
 router = api_router(prefix="/v1/experiences", tags=["experiences"])
 

@@ -6,8 +6,8 @@ from typing import Annotated
 
 from fastapi import Query
 
-from schemas.common import Page
-from schemas.jobs import (
+from expres.schemas.common import Page
+from expres.schemas.jobs import (
     ClaimRequest,
     ClaimResponse,
     CompleteRequest,
@@ -18,9 +18,9 @@ from schemas.jobs import (
     JobCreate,
     JobState,
 )
-from services.common.errors import declared
-from services.common.routing import api_router
-from services.memory.api.deps import Jobs
+from expres.services.common.errors import declared
+from expres.services.common.routing import api_router
+from expres.services.memory.api.deps import Jobs
 
 router = api_router(prefix="/v1/jobs", tags=["jobs"])
 

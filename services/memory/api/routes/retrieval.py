@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from fastapi.responses import Response
 
-from schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
-from services.common.errors import declared
-from services.common.routing import api_router, model_response
-from services.memory.api.deps import Store
-from services.memory.retrieval import build_batches, retrieve
+from expres.schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
+from expres.services.common.errors import declared
+from expres.services.common.routing import api_router, model_response
+from expres.services.memory.api.deps import Store
+from expres.services.memory.retrieval import build_batches, retrieve
 
 router = api_router(prefix="/v1", tags=["retrieval"])
 
