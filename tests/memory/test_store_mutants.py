@@ -1,0 +1,94 @@
+"""The store's replication seam, a deleted hit and the size on disk, pinned exactly (issue 16: mutants
+of `services/memory/store.py` and `retrieval.py` the memory suite let pass). Both backends, like every
+test of this directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sqlalchemy import delete
+from sqlalchemy.engine import make_url
+
+from expres.schemas.memory import BatchRequest, RetrieveRequest
+from expres.services.memory.db import experiences
+from expres.services.memory.retrieval import build_batches, retrieve
+from tests.memory.conftest import ENCODER, basis
+
+
+def test_catch_up_applies_another_writers_rows_on_postgresql_and_nothing_on_sqlite(
+    make_store, make_item, database_url, tmp_path
+):
+    writer = make_store()
+    # On PostgreSQL the same database (a second replica); on SQLite its own file, which nobody else writes.
+    reader = make_store(data_dir=tmp_path / "replica")
+    written = writer.insert(
+        [
+            make_item(basis(0), success=True, episode_id="ep-a"),
+            make_item(basis(1), success=False, episode_id="ep-b"),
+        ]
+    ).ids
+    assert writer.catch_up() == 0  # its own write was applied after its commit
+    if database_url is None:
+        assert reader.catch_up() == 0
+        assert reader.buffer_size("success") == reader.buffer_size("failure") == 0
+        return
+    assert reader.buffer_size("success") == 0  # not yet: the reader has not read the feed
+    assert reader.catch_up() == 2  # one change per written id
+    assert sorted(reader.indexes["success"].rows.row_of) == [written[0]]
+    assert sorted(reader.indexes["failure"].rows.row_of) == [written[1]]
+    assert reader.catch_up() == 0  # at the feed's head
+
+
+def _delete_behind_the_index(store, experience_id: int) -> None:
+    """What a replica sees within its lag: the row is gone from the database, the hit still indexed."""
+    with store.engine.begin() as connection:
+        connection.execute(delete(experiences).where(experiences.c.id == experience_id))
+
+
+def test_a_hit_deleted_behind_the_index_is_left_out_of_retrieved_records(make_store, make_item):
+    store = make_store()
+    ids = store.insert([make_item(basis(i), success=True, episode_id=f"ep-{i}") for i in range(3)]).ids
+    _delete_behind_the_index(store, ids[0])
+    request = RetrieveRequest(
+        queries=[basis(0)], encoder_id=ENCODER, k=3, buffers=["success"], include_records=True
+    )
+    hits = retrieve(store, request).results[0].success.hits
+    assert sorted(hit.id for hit in hits) == ids[1:]
+    assert all(hit.record is not None and hit.record.id == hit.id for hit in hits)
+
+
+def _near_first_axis(offset_axis: int) -> list[float]:
+    vector = basis(0)
+    vector[offset_axis] = 0.5  # still close to basis(0): a positive similarity to the anchor
+    return vector
+
+
+def test_a_drawn_experience_deleted_behind_the_index_is_left_out_of_its_batch(make_store, make_item):
+    store = make_store(success_capacity=20, failure_capacity=20)
+    vectors = [basis(0), basis(0)] + [_near_first_axis(axis) for axis in range(1, 5)]
+    successes = store.insert(
+        [make_item(vector, success=True, episode_id=f"s-{i}") for i, vector in enumerate(vectors)]
+    ).ids
+    store.insert([make_item(vector, success=False, episode_id=f"f-{i}") for i, vector in enumerate(vectors)])
+    _delete_behind_the_index(store, successes[1])  # the anchor's nearest success
+    request = BatchRequest(
+        anchor_ids=[successes[0]], encoder_id=ENCODER, k=3, n_success=3, n_failure=2, seed=0
+    )
+    (batch,) = build_batches(store, request).batches
+    drawn = [sample.record.id for sample in batch.successes]
+    assert drawn and successes[1] not in drawn
+    assert len(batch.failures) == 2
+
+
+def test_bytes_on_disk_is_the_database_itself(make_store, make_item, database_url):
+    store = make_store()
+    store.insert([make_item(basis(0), success=True)])
+    if database_url is None:
+        path = Path(make_url(store.url).database or "")
+        files = [path, Path(f"{path}-wal"), Path(f"{path}-shm")]
+        assert path.is_file()
+        assert store.bytes_on_disk() == sum(f.stat().st_size for f in files if f.exists())
+    else:
+        with store.engine.connect() as connection:
+            size = connection.exec_driver_sql("SELECT pg_database_size(current_database())").scalar_one()
+        assert store.bytes_on_disk() == size > 0
