@@ -229,8 +229,8 @@ class ExperienceStore:
                 rows = [row for row in live if _buffer_of(row.success) == buffer]
                 if rows:
                     self._add_rows(buffer, rows)
-        if changes:
-            self.applied_seq = int(changes[-1].seq)
+        if changes:  # the head read, whatever order the rows came in
+            self.applied_seq = max(int(row.seq) for row in changes)
         self.last_catch_up = time.time()
         return len(changes)
 

@@ -4,10 +4,13 @@ test of this directory."""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
+import pytest
 from sqlalchemy import delete
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
 
 from expres.schemas.memory import BatchRequest, RetrieveRequest
 from expres.services.memory.db import experiences
@@ -92,3 +95,24 @@ def test_bytes_on_disk_is_the_database_itself(make_store, make_item, database_ur
         with store.engine.connect() as connection:
             size = connection.exec_driver_sql("SELECT pg_database_size(current_database())").scalar_one()
         assert store.bytes_on_disk() == size > 0
+
+
+def test_a_write_whose_catch_up_fails_is_acknowledged_and_the_failure_logged(
+    make_store, make_item, database_url, monkeypatch, caplog
+):
+    if database_url is None:
+        pytest.skip("SQLite has no change feed to catch up with")
+    store = make_store()
+
+    def database_gone() -> int:
+        raise OperationalError(
+            "SELECT seq FROM experience_changes", {}, Exception("server closed the connection")
+        )
+
+    monkeypatch.setattr(store, "_catch_up_locked", database_gone)
+    with caplog.at_level(logging.WARNING, logger="expres.memory"):
+        written = store.insert([make_item(basis(0), success=True, episode_id="ep-a")]).ids
+    assert [record.id for record in store.get_many(written)] == written  # committed: nothing lost
+    (message,) = [record.getMessage() for record in caplog.records if "catch-up" in record.getMessage()]
+    assert message.startswith("catch-up after a committed write failed (the feed will retry): ")
+    assert "server closed the connection" in message
