@@ -116,3 +116,15 @@ def test_a_write_whose_catch_up_fails_is_acknowledged_and_the_failure_logged(
     (message,) = [record.getMessage() for record in caplog.records if "catch-up" in record.getMessage()]
     assert message.startswith("catch-up after a committed write failed (the feed will retry): ")
     assert "server closed the connection" in message
+
+
+def test_catch_up_reads_more_touched_rows_than_one_query_chunk(make_store, make_item, database_url, tmp_path):
+    if database_url is None:
+        pytest.skip("SQLite has no change feed to catch up with")
+    writer = make_store(success_capacity=1500)
+    reader = make_store(data_dir=tmp_path / "replica", success_capacity=1500)
+    written = writer.insert([make_item(success=True, episode_id=f"ep-{i}") for i in range(1001)]).ids
+    assert reader.catch_up() == 1001  # the touched ids are read 1,000 at a time
+    assert sorted(reader.indexes["success"].rows.row_of) == sorted(written)
+    assert reader.buffer_size("success") == 1001  # each once
+    assert reader.verify() == {}
