@@ -75,7 +75,9 @@ def _settings_class(target: str) -> type[ServiceSettings]:
         for obj in vars(module).values()
         if inspect.isclass(obj) and issubclass(obj, ServiceSettings) and obj.__module__ == module.__name__
     ]
-    assert len(classes) == 1, f"expres.services.{target}.config should define one settings class, found {classes}"
+    assert len(classes) == 1, (
+        f"expres.services.{target}.config should define one settings class, found {classes}"
+    )
     return classes[0]
 
 
