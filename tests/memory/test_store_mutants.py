@@ -128,3 +128,16 @@ def test_catch_up_reads_more_touched_rows_than_one_query_chunk(make_store, make_
     assert sorted(reader.indexes["success"].rows.row_of) == sorted(written)
     assert reader.buffer_size("success") == 1001  # each once
     assert reader.verify() == {}
+
+
+def test_a_store_opened_on_a_database_with_a_change_feed_starts_at_its_head(
+    make_store, make_item, database_url, tmp_path
+):
+    writer = make_store()
+    writer.insert([make_item(basis(i), success=True, episode_id=f"ep-{i}") for i in range(3)])
+    reopened = make_store(data_dir=tmp_path / "restarted")  # PostgreSQL: the same database, read at start-up
+    if database_url is not None:
+        assert reopened.buffer_size("success") == 3  # read in the start-up snapshot ...
+    assert reopened.catch_up() == 0  # ... so the feed has nothing left to apply
+    writer.insert([make_item(basis(4), success=False, episode_id="ep-later")])
+    assert reopened.catch_up() == (0 if database_url is None else 1)
