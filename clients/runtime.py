@@ -35,8 +35,10 @@ class ActQuery:
     instruction: str
     image: np.ndarray  # uint8 (H, W, 3)
     state: np.ndarray | None
-    episode_id: str | None  # None: a one-off query the service keeps nothing of
+    episode_id: str | None  # None: a one-off query (routed on its own frame)
     step_index: int
+    record: bool = True  # False: the service keeps nothing for an outcome (the episode keeps its route)
+    site: str | None = None  # the robot's site; None: the service routes the episode
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,8 @@ class ActionChunk:
     actions: np.ndarray
     adapter_id: str | None = None
     latency_ms: float | None = None
+    site: str | None = None  # the site the adapter served for (None: the base, by fallback)
+    route: str | None = None  # how it was chosen: explicit, routed or fallback
 
 
 ActFn = Callable[[ActQuery], ActionChunk]
@@ -89,6 +93,7 @@ class EpisodeRecord:
     executed_actions: np.ndarray = field(default_factory=lambda: np.zeros((0, ACTION_DIM), np.float32))
     query_steps: list[int] = field(default_factory=list)  # step index of every query, in order
     adapter_ids: list[str | None] = field(default_factory=list)  # the adapter behind each query's chunk
+    routes: list[tuple[str | None, str | None]] = field(default_factory=list)  # (site, how) per query
     expert_actions: np.ndarray | None = None  # (T, 7) info["expert_action"] at each executed step
     frames: list[np.ndarray] | None = None  # every observed frame, the final one included
     query_frames: list[np.ndarray] | None = None  # the frames that were sent, one per query
@@ -171,6 +176,7 @@ class RobotRuntime:
         replan_every: int | None = DEFAULT_REPLAN_EVERY,
         send_state: bool = True,
         max_steps: int | None = None,
+        site: str | None = None,
     ) -> None:
         ChunkExecutor(replan_every)  # validates replan_every
         if max_steps is not None and max_steps < 1:
@@ -179,6 +185,7 @@ class RobotRuntime:
         self.replan_every = replan_every
         self.send_state = send_state
         self.max_steps = max_steps
+        self.site = site  # sent with every query; None: the service routes each episode
 
     def run_episode(
         self,
@@ -194,8 +201,9 @@ class RobotRuntime:
     ) -> EpisodeRecord:
         """One episode from `env.reset(seed=seed)` until it terminates or is truncated (or `max_steps`).
 
-        `store=False` sends the queries without the episode id (the service keeps nothing) and skips
-        the report: an evaluation that must leave the memory untouched.
+        `store=False` sends the queries with `record: false` (the service keeps nothing, the episode
+        keeps the adapter routed at its first query) and skips the report: an evaluation that must leave
+        the memory untouched.
         """
         started = time.perf_counter()
         obs, info = env.reset(seed=seed, options=options)
@@ -212,9 +220,7 @@ class RobotRuntime:
             if frames is not None:
                 frames.append(_image_of(obs))
             if executor.due():
-                executor.load(
-                    self._query(obs, instruction, episode_id if store else None, len(executed), record)
-                )
+                executor.load(self._query(obs, instruction, episode_id, store, len(executed), record))
                 if query_frames is not None:
                     query_frames.append(_image_of(obs))
             action = executor.next_action()
@@ -239,12 +245,20 @@ class RobotRuntime:
         return record
 
     def _query(
-        self, obs: Any, instruction: str, episode_id: str | None, step_index: int, record: EpisodeRecord
+        self,
+        obs: Any,
+        instruction: str,
+        episode_id: str,
+        store: bool,
+        step_index: int,
+        record: EpisodeRecord,
     ) -> np.ndarray:
         state = None
         if self.send_state and isinstance(obs, dict) and obs.get("state") is not None:
             state = np.asarray(obs["state"], dtype=np.float32)
-        answer = self.act(ActQuery(instruction, _image_of(obs), state, episode_id, step_index))
+        answer = self.act(
+            ActQuery(instruction, _image_of(obs), state, episode_id, step_index, store, self.site)
+        )
         actions = np.asarray(answer.actions, dtype=np.float32)
         if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != ACTION_DIM:
             raise ValueError(
@@ -254,6 +268,7 @@ class RobotRuntime:
             raise ValueError("the policy answered non-finite actions")
         record.query_steps.append(step_index)
         record.adapter_ids.append(answer.adapter_id)
+        record.routes.append((answer.site, answer.route))
         if answer.latency_ms is not None:
             record.act_latency_ms.append(answer.latency_ms)
         return actions
@@ -278,15 +293,25 @@ def client_act(client: ActClient) -> ActFn:
 
     def act(query: ActQuery) -> ActionChunk:
         started = time.perf_counter()
+        recorded = query.episode_id is not None and query.record
         answer = client.act(
             instruction=query.instruction,
             image=query.image,
             state=None if query.state is None else query.state.tolist(),
             episode_id=query.episode_id,
-            step_index=query.step_index if query.episode_id is not None else None,
+            step_index=query.step_index if recorded else None,
+            record=recorded,
+            site=query.site,
         )
         latency_ms = (time.perf_counter() - started) * 1000.0
-        return ActionChunk(np.asarray(answer.actions, dtype=np.float32), answer.adapter_id, latency_ms)
+        route = getattr(answer, "route", None)
+        return ActionChunk(
+            np.asarray(answer.actions, dtype=np.float32),
+            answer.adapter_id,
+            latency_ms,
+            site=None if route is None else route.site,
+            route=None if route is None else route.how,
+        )
 
     return act
 

@@ -14,5 +14,8 @@ def local_url(port: int, host: str = HOST) -> str:
     return f"http://{host}:{port}"
 
 
+# The site of experiences, jobs and adapters that name none: a one-site deployment never names it.
+DEFAULT_SITE = "deployment"
+
 INFERENCE_URL = local_url(INFERENCE_PORT)
 MEMORY_URL = local_url(MEMORY_PORT)

@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, StrictBool, field_validator, model_validator
 
 from expres.schemas.common import StrictModel
-from expres.schemas.jobs import AdaptationMethod, AdaptationPreset, JobState
+from expres.schemas.jobs import AdaptationMethod, AdaptationPreset, Canary, JobState
 from expres.schemas.memory import ACTION_COLUMNS, ACTION_DIM
 
 ImageFormat = Literal["auto", "png", "jpeg", "raw"]
@@ -98,14 +98,28 @@ class ActRequest(StrictModel):
     episode_id: str | None = Field(
         None,
         pattern=EPISODE_ID_PATTERN,
-        description="Keep this frame's embedding for the episode's outcome report; omit for a one-off query.",
+        description="The episode this query belongs to: its frame embedding is kept for the outcome report "
+        "(unless `record` is false), and the episode keeps the adapter chosen at its first query. Omit for "
+        "a one-off query (routed on its own frame).",
     )
     step_index: int | None = Field(
         None,
         ge=0,
         le=1_000_000,
         description="Index, in the episode's executed-action sequence, of the first action this query's "
-        "chunk will produce (0 for the first query). Required with `episode_id`.",
+        "chunk will produce (0 for the first query). Required with `episode_id` unless `record` is false.",
+    )
+    record: StrictBool = Field(
+        True,
+        description="false: keep nothing of this query for an outcome (an evaluation); the episode is "
+        "still routed once and keeps its adapter.",
+    )
+    site: str | None = Field(
+        None,
+        min_length=1,
+        max_length=200,
+        description="The site this robot is at: that site's adapter serves (its base if it has none). "
+        "Omit to let the memory route the episode (its first frame's nearest experiences vote).",
     )
 
     @field_validator("state")
@@ -115,9 +129,30 @@ class ActRequest(StrictModel):
 
     @model_validator(mode="after")
     def _step_with_episode(self) -> ActRequest:
-        if self.episode_id is not None and self.step_index is None:
-            raise ValueError("step_index: required when episode_id is given")
+        if self.episode_id is not None and self.step_index is None and self.record:
+            raise ValueError("step_index: required when episode_id is given (or record: false)")
         return self
+
+
+RouteKind = Literal["explicit", "routed", "fallback"]
+CanaryArm = Literal["incumbent", "candidate"]
+
+
+class RouteInfo(BaseModel):
+    """Which adapter served, for which site, and how that was chosen (once per episode)."""
+
+    site: str | None = Field(description="The site served; null: none (the base, by fallback).")
+    how: RouteKind = Field(
+        description="`explicit`: the request named the site; `routed`: the memory's nearest experiences "
+        "voted for it; `fallback`: the base serves (nothing similar enough in memory, or memory down)."
+    )
+    margin: float | None = Field(
+        None, description="Routed: the winning site's share of the vote minus the runner-up's, in [0, 1]."
+    )
+    similarity: float | None = Field(None, description="Routed: the best neighbour's cosine similarity.")
+    canary_arm: CanaryArm | None = Field(
+        None, description="The arm of the site's running canary this episode was assigned to."
+    )
 
 
 class StageTimings(BaseModel):
@@ -126,6 +161,9 @@ class StageTimings(BaseModel):
     decode_ms: float = Field(description="Base64 and image decoding, validation and resizing.")
     queue_ms: float = Field(description="Waiting in the dynamic batcher for a batch to form and start.")
     infer_ms: float = Field(description="The batch's forward pass (encoder + trunk), shared by its requests.")
+    route_ms: float = Field(
+        0.0, description="Choosing the adapter: the first frame's embedding and the memory's vote (routed)."
+    )
     total_ms: float = Field(description="From request parsed to response built.")
 
 
@@ -142,6 +180,7 @@ class ActResponse(BaseModel):
     checkpoint_id: str = Field(description="The base checkpoint.")
     episode_id: str | None = None
     step_index: int | None = None
+    route: RouteInfo = Field(description="For which site the adapter served, and how it was chosen.")
     batch_size: int = Field(description="Requests that shared this forward pass (dynamic batching).")
     timing: StageTimings
 
@@ -283,6 +322,12 @@ class AdaptationRequest(StrictModel):
         None, max_length=100_000, description="Train on these episodes; null: the current cycle's data."
     )
     activate: bool = Field(True, description="Activate the adapter when it passes the forgetting gate.")
+    site: str | None = Field(
+        None,
+        min_length=1,
+        max_length=200,
+        description="The site to adapt for; null: the one site of the anchors (422 if they span several).",
+    )
     exclusive: bool = Field(
         False, description="Refuse with 409 when another adaptation is queued or running."
     )
@@ -337,19 +382,35 @@ class AdapterInfo(BaseModel):
     metrics: dict[str, Any]
     gate_passed: bool | None = Field(description="The trainer's forgetting gate verdict; null if not gated.")
     compatible: bool = Field(description="Trained for this service's base checkpoint and encoder.")
-    active: bool = Field(description="Serving requests now.")
+    site: str = Field(description="The site it was trained for; it serves only there.")
+    active: bool = Field(description="The active adapter of its site.")
+    canary: bool = Field(False, description="The candidate of its site's running canary.")
     loaded: bool = Field(description="Held in this service's memory (activation is instant).")
+
+
+class SiteServing(BaseModel):
+    site: str
+    active_adapter_id: str | None = Field(description="Serves the site; null: the base model.")
+    canary: Canary | None = Field(None, description="The site's running canary, if any.")
 
 
 class AdapterList(BaseModel):
     items: list[AdapterInfo]
-    active_adapter_id: str | None = Field(description="Serving now; null: the base model.")
+    active_adapter_id: str | None = Field(description="The default site's adapter; null: the base model.")
+    sites: list[SiteServing] = Field(default_factory=list, description="What serves at every site.")
 
 
 class ActivationResponse(BaseModel):
-    active_adapter_id: str | None = Field(description="Serving from now on; null: the base model.")
+    site: str = Field(description="The site whose adapter changed.")
+    active_adapter_id: str | None = Field(description="Serving the site from now on; null: the base model.")
     previous_adapter_id: str | None
-    swap_ms: float = Field(description="Time the swap itself held the batcher (between two batches).")
+    swap_ms: float = Field(description="Time the load and trace held the batcher (between two batches).")
+
+
+class DeactivateSite(StrictModel):
+    site: str | None = Field(
+        None, min_length=1, max_length=200, description="The site back to the base; null: every site."
+    )
 
 
 class OpenVLAActRequest(BaseModel):
@@ -363,6 +424,7 @@ class OpenVLAActRequest(BaseModel):
     )
     instruction: str
     unnorm_key: str | None = None
+    site: str | None = Field(None, description="The robot's site (this project's extension); omit: routed.")
 
 
 class TrainerStatus(BaseModel):

@@ -5,7 +5,10 @@ with heartbeats that report progress, and complete or fail them. A lease that ru
 puts the job back in the queue; a cancelled job's next heartbeat answers `stop: true`.
 
 Adapters: PEFT-format LoRA adapters (`adapter_config.json` + `adapter_model.safetensors`) with the
-metadata needed to know what they are; one adapter at most is active, and that choice is persisted.
+metadata needed to know what they are. Every adapter belongs to one site (the `domain` label of the
+experiences it was trained on); each site has at most one active adapter (none: the base serves there),
+and at most one canary, a candidate that serves a share of the site's episodes until their outcomes
+decide between it and the incumbent. The per-site map is persisted.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any, Literal, get_args
 from pydantic import BaseModel, Field
 
 from expres.schemas.common import StrictModel
+from expres.schemas.defaults import DEFAULT_SITE
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 FINISHED_JOB_STATES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
@@ -53,6 +57,13 @@ class AdaptationSpec(StrictModel):
     )
     base_checkpoint_id: str | None = Field(default=None, max_length=200, description="Checkpoint to adapt.")
     activate: bool = Field(default=True, description="Activate the resulting adapter if it passes the gate.")
+    site: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=200,
+        description="The site this job adapts for; null: the site of its anchors (the memory refuses a "
+        "job whose anchors span several sites without one).",
+    )
 
 
 class JobCreate(StrictModel):
@@ -134,6 +145,12 @@ class FailRequest(StrictModel):
 
 class AdapterMetadata(StrictModel):
     job_id: str | None = Field(default=None, max_length=200, description="The job that trained it.")
+    site: str = Field(
+        default=DEFAULT_SITE,
+        min_length=1,
+        max_length=200,
+        description="The site it was trained for; it serves only there.",
+    )
     base_checkpoint_id: str = Field(min_length=1, max_length=200, description="Checkpoint it adapts.")
     encoder_id: str = Field(min_length=1, max_length=200, description="Encoder of the embeddings it used.")
     method: AdaptationMethod | None = None
@@ -161,9 +178,88 @@ class Adapter(AdapterMetadata):
     id: str
     created_at: datetime
     files: list[AdapterFile]
-    active: bool
+    active: bool = Field(description="The active adapter of its site.")
+    canary: bool = Field(default=False, description="The candidate of its site's running canary.")
 
 
 class ActiveAdapter(BaseModel):
     adapter: Adapter | None = Field(description="The active adapter, or null: the base model serves.")
     activated_at: datetime | None = None
+    site: str = Field(default=DEFAULT_SITE, description="The site this answer is about.")
+
+
+CanaryDecision = Literal["running", "promoted", "rolled_back", "kept_incumbent", "stopped"]
+
+
+class CanaryRule(StrictModel):
+    """When a canary decides (the defaults and their operating characteristics: docs/adaptation.md)."""
+
+    share: float = Field(
+        default=0.5, gt=0, lt=1, description="Share of the site's new episodes the candidate serves."
+    )
+    min_episodes: int = Field(
+        default=20, ge=1, le=10_000, description="Outcomes each arm needs before the rule may decide."
+    )
+    max_episodes: int = Field(
+        default=60,
+        ge=1,
+        le=100_000,
+        description="Outcomes per arm after which, undecided, the incumbent stays.",
+    )
+    promote_at: float = Field(
+        default=0.95, gt=0.5, lt=1, description="Promote when P(candidate >= incumbent) reaches this."
+    )
+    rollback_at: float = Field(
+        default=0.1, gt=0, lt=0.5, description="Roll back when P(candidate >= incumbent) falls to this."
+    )
+
+
+class ArmCounts(BaseModel):
+    adapter_id: str | None = Field(description="The adapter of this arm; null: the base model.")
+    episodes: int = 0
+    successes: int = 0
+
+
+class Canary(BaseModel):
+    candidate: ArmCounts
+    incumbent: ArmCounts
+    rule: CanaryRule
+    started_at: datetime
+    p_candidate_better: float = Field(
+        description="P(candidate's success rate >= incumbent's) under Beta(1, 1) priors and the counts."
+    )
+    decision: CanaryDecision = "running"
+    decided_at: datetime | None = None
+
+
+class CanaryStart(StrictModel):
+    rule: CanaryRule = Field(default_factory=CanaryRule)
+
+
+class CanaryOutcome(StrictModel):
+    """An outcome the inference service counts for a site's canary: which adapter served the episode."""
+
+    site: str = Field(min_length=1, max_length=200)
+    episode_id: str = Field(min_length=1, max_length=200)
+    adapter_id: str | None = Field(description="The adapter that served it; null: the base model.")
+    success: bool
+
+
+class DeactivateRequest(StrictModel):
+    site: str | None = Field(
+        default=None, min_length=1, max_length=200, description="The site back to the base; null: every site."
+    )
+
+
+class SiteAdapters(BaseModel):
+    """What serves at one site: its active adapter (null: the base) and its canary, if one runs."""
+
+    site: str
+    adapter: Adapter | None
+    activated_at: datetime | None = None
+    canary: Canary | None = None
+    last_canary: Canary | None = Field(default=None, description="The last decided canary of this site.")
+
+
+class SiteMap(BaseModel):
+    sites: list[SiteAdapters] = Field(description="Every site with an active adapter or a canary, by name.")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,7 @@ class PooledPolicy:
         self._trunk = PooledTrunk(embed_dim, state_dim, 32, chunk_size, 7).eval()
         self._base_state = copy.deepcopy(self._trunk.state_dict())
         self._adapters = AdapterSet(self._trunk, self.checkpoint_id, self.encoder_id)
+        self._switching = threading.RLock()
 
     # --- Policy ------------------------------------------------------------------------------------------
     def embed(self, images: np.ndarray) -> np.ndarray:
@@ -66,6 +68,18 @@ class PooledPolicy:
         with torch.inference_mode():
             logits, _ = self.trunk_forward(self._trunk, embeddings, instructions, states)
         return (logits.argmax(-1).numpy().astype(np.float32) + 0.5) / N_BINS * 2 - 1  # bin centres
+
+    def act_with_adapter(
+        self, adapter: str | None, embeddings: np.ndarray, instructions: list[str], states: np.ndarray | None
+    ) -> np.ndarray:
+        # Eager PEFT computes the active adapter: switch, act, switch back, all under one lock.
+        with self._switching:
+            previous = self._adapters.active
+            self._adapters.set(adapter)
+            try:
+                return self.act_from_embedding(embeddings, instructions, states)
+            finally:
+                self._adapters.set(previous)
 
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         embedding = self.embed(np.asarray(observation["image"])[None])

@@ -68,6 +68,13 @@ def register(tree: Any) -> None:
         "outcomes -> trigger -> adaptation -> the new adapter serves the next round; methods naive,full",
     )
     parser.add_argument(
+        "--routing",
+        choices=("routed", "global"),
+        default="routed",
+        help="routed: evaluation episodes name no site and the memory routes them (what a fleet sees, "
+        "default); global: every episode names the adapted site, one adapter serving everywhere",
+    )
+    parser.add_argument(
         "--online-anchors",
         choices=("site", "cycle"),
         default=None,
@@ -167,6 +174,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes.setdefault("methods", ("naive", "full"))
     if args.online_anchors is not None:
         changes["online_anchors"] = args.online_anchors
+    if args.routing != "routed":
+        changes["routing"] = args.routing
     if args.demo_frame_every is not None:
         changes["demo_frame_every"] = args.demo_frame_every
     config = preset("quick" if args.quick else "full", **changes)

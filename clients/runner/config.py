@@ -57,6 +57,10 @@ METHOD_LABELS: dict[str, str] = {
 }
 SweepName = Literal["beta", "k"]
 OnlineAnchors = Literal["site", "cycle"]
+# How evaluation episodes reach an adapter: `routed`, as a fleet's robots do, naming no site (the memory
+# routes each episode); `global`, every episode names the adapted site, so its adapter serves everywhere
+# (one shared adapter, the comparison).
+Routing = Literal["routed", "global"]
 SeedPlanName = Literal[
     "evaluation", "validation"
 ]  # `validation`: the tuning layouts (expres.clients.runner.seeds)
@@ -126,6 +130,7 @@ class ExperimentConfig:
     # `site` ended lower (docs/adaptation.md, "The online loop"), so `cycle` is the default.
     online_anchors: OnlineAnchors = "cycle"
     seed_plan: SeedPlanName = "evaluation"  # `validation`: disjoint layouts for tuning
+    routing: Routing = "routed"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -146,6 +151,8 @@ class ExperimentConfig:
             raise ValueError(f"seed_plan must be 'evaluation' or 'validation', got {self.seed_plan!r}")
         if not 0 <= self.online_cycles <= 20:
             raise ValueError(f"online_cycles must be in [0, 20], got {self.online_cycles}")
+        if self.routing not in ("routed", "global"):
+            raise ValueError(f"routing must be 'routed' or 'global', got {self.routing!r}")
         if self.online_anchors not in ("site", "cycle"):
             raise ValueError(f"online_anchors must be 'site' or 'cycle', got {self.online_anchors!r}")
         if self.online_cycles and self.sweep is not None:

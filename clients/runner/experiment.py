@@ -8,8 +8,11 @@
      evaluated like step 1, then deactivated; retrieval quality and storage measured;
   then the seed's episodes are deleted, so the next seed starts from the step-0 memory again.
 
-Evaluations query without an episode id: the service stores nothing of them, so every method adapts
-from the same memory (checked before each adaptation). Units are recorded in the ledger as they
+Evaluations query with `record: false`: the service stores nothing of them, so every method adapts
+from the same memory (checked before each adaptation). Each adapter serves only its site (`target`):
+routed evaluations name no site, and the memory routes each episode to the site its first frame
+resembles (source episodes to the base); `--routing global` names the site on every query instead, so
+the one adapter serves everywhere. Each evaluation unit records which adapter served it and how. Units are recorded in the ledger as they
 finish; a rerun with the same run id skips what is done and cleans up what a crash left half-done.
 """
 
@@ -175,6 +178,7 @@ class Experiment:
                         "episode": episode,
                         "success": record.success,
                         "adapter_id": serving,
+                        **self._route_facts(record),
                     },
                 )
                 self.progress(f"online eval {task}: {'success' if record.success else 'failure'}")
@@ -295,7 +299,10 @@ class Experiment:
         adapter_id: str | None,
         record_frames: bool = False,
     ) -> EpisodeRecord:
-        """An episode the memory keeps nothing of, every chunk of it checked to come from `adapter_id`."""
+        """An episode the memory keeps nothing of. Every chunk must come from one adapter: `adapter_id`
+        under global routing; under routing, whichever the episode was routed to (`adapter_id` or the
+        base), never changing midway."""
+        global_routing = self.config.routing == "global"
         record = rollout(
             self.inference,
             self.pool,
@@ -306,13 +313,25 @@ class Experiment:
             self.config.replan_every,
             store=False,
             record_frames=record_frames,
+            site=TARGET_DOMAIN if global_routing else None,
         )
         served = set(record.adapter_ids)
-        if served != {adapter_id}:
+        allowed = {adapter_id} if global_routing else {adapter_id, None}
+        if len(served) != 1 or not served <= allowed:
             raise ExperimentError(
-                f"{key}: expected every chunk from adapter {adapter_id}, the service answered with {sorted(map(str, served))}"
+                f"{key}: expected every chunk from one of {sorted(map(str, allowed))}, the service answered "
+                f"with {sorted(map(str, served))}"
             )
         return record
+
+    @staticmethod
+    def _route_facts(record: EpisodeRecord) -> dict[str, Any]:
+        site, how = record.routes[0] if record.routes else (None, None)
+        return {
+            "served_adapter_id": record.adapter_ids[0] if record.adapter_ids else None,
+            "route_site": site,
+            "route": how,
+        }
 
     def _evaluate_one(
         self,
@@ -353,6 +372,7 @@ class Experiment:
                 "mean_act_ms": summary["mean_act_ms"],
                 "wall_time_s": summary["wall_time_s"],
                 "adapter_id": adapter_id,
+                **self._route_facts(record),
                 "video": video,
             },
         )

@@ -271,6 +271,60 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def routing_table(results: Mapping[str, Any]) -> list[str]:
+    """Per evaluated model and split: the share of episodes its site's adapter served, the base served,
+    and how they were routed. `right` counts what a perfect router does: the adapter on `target`, the
+    base on `source` (OOD episodes have no right answer: this says where they go)."""
+    rollouts = [
+        r for r in results.get("rollouts", []) + results.get("online_evaluations", []) if "route" in r
+    ]
+    if not rollouts:
+        return []
+    rows: list[list[str]] = []
+    keyed: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for r in rollouts:
+        model = r.get("model") or r.get("online", "?")
+        keyed.setdefault((str(model), str(r.get("split", "in_distribution"))), []).append(r)
+    for (model, split), units in sorted(
+        keyed.items(), key=lambda item: (item[0][0], SPLITS.index(item[0][1]))
+    ):
+        n = len(units)
+        adapter = sum(1 for u in units if u.get("served_adapter_id") is not None)
+        routed = sum(1 for u in units if u.get("route") == "routed")
+        fallback = sum(1 for u in units if u.get("route") == "fallback")
+        right = {"in_distribution": adapter, "source": n - adapter}.get(split)
+        by_site: dict[str, int] = {}
+        for u in units:
+            site = u.get("route_site") or "(none)"
+            by_site[site] = by_site.get(site, 0) + 1
+        sites = ", ".join(f"{site} {count}" for site, count in sorted(by_site.items()))
+        rows.append(
+            [
+                label(model),
+                SPLIT_SHORT.get(split, split),
+                str(n),
+                f"{adapter}/{n}",
+                f"{n - adapter}/{n}",
+                "—" if right is None else f"{100 * right / n:.1f}%",
+                f"{routed}/{n}",
+                f"{fallback}/{n}",
+                sites,
+            ]
+        )
+    header = [
+        "Model",
+        "Split",
+        "Episodes",
+        "Adapter served",
+        "Base served",
+        "Right",
+        "Routed",
+        "Fallback",
+        "Sites voted",
+    ]
+    return _table(header, rows) + [""]
+
+
 def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
     lines = [f"# ExpReS experiment `{results.get('run_id', '?')}`", ""]
     lines += [
@@ -290,6 +344,10 @@ def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> 
         lines += ["## Sensitivity (paper Table 2 form)", "", *sweep]
     for title, part in (
         ("## Online loop (paper 4.5): success per round, % mean ± SE over seeds", online_table(results)),
+        (
+            f"## Routing ({results.get('config', {}).get('routing', 'routed')}): which adapter served each evaluated episode",
+            routing_table(results),
+        ),
         ("## Adaptation", adaptation_table(results)),
         ("## Retrieval quality", retrieval_table(results)),
         ("## Storage", storage_table(results)),

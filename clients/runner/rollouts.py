@@ -93,9 +93,11 @@ def rollout(
     replan_every: int,
     store: bool,
     record_frames: bool = False,
+    site: str | None = None,
 ) -> EpisodeRecord:
-    """One policy episode through the inference service; `store` reports its outcome (memory write)."""
-    runtime = RobotRuntime(client_act(client), replan_every=replan_every)
+    """One policy episode through the inference service; `store` reports its outcome (memory write).
+    `site` names the robot's site on every query; None: the service routes the episode."""
+    runtime = RobotRuntime(client_act(client), replan_every=replan_every, site=site)
     return runtime.run_episode(
         pool.get(task, domain),
         episode_id,

@@ -26,9 +26,10 @@ from expres.schemas.inference import (
     AdapterList,
     DemonstrationResponse,
     OutcomeResponse,
+    SiteServing,
     TriggerState,
 )
-from expres.schemas.jobs import FINISHED_JOB_STATES
+from expres.schemas.jobs import FINISHED_JOB_STATES, CanaryRule
 
 INFERENCE_URL = defaults.INFERENCE_URL
 DEFAULT_POLL_S = 1.0
@@ -60,15 +61,20 @@ class ExpresClient(SyncClientBase):
         state: Vector | None = None,
         episode_id: str | None = None,
         step_index: int | None = None,
+        record: bool = True,
+        site: str | None = None,
     ) -> ActResponse:
         """The action chunk for this frame; with `episode_id` and `step_index` the service keeps the
-        frame's embedding for the episode's outcome report."""
+        frame's embedding for the episode's outcome report (`record=False`: nothing kept, the episode
+        still keeps its adapter). `site` names the robot's site; None: the memory routes the episode."""
         call = inference_api.act(
             instruction,
             image,
             state=state,
             episode_id=episode_id,
             step_index=step_index,
+            record=record,
+            site=site,
             wire_format=self.wire_format,
         )
         return self._send(call)
@@ -130,8 +136,18 @@ class ExpresClient(SyncClientBase):
     def activate_adapter(self, adapter_id: str) -> ActivationResponse:
         return self._send(inference_api.activate_adapter(adapter_id))
 
-    def deactivate_adapter(self) -> ActivationResponse:
-        return self._send(inference_api.deactivate_adapter())
+    def deactivate_adapter(self, site: str | None = None) -> ActivationResponse:
+        """`site` back to the base model; None: every site."""
+        return self._send(inference_api.deactivate_adapter(site))
+
+    def start_canary(self, adapter_id: str, rule: CanaryRule | None = None) -> SiteServing:
+        return self._send(inference_api.start_canary(adapter_id, rule))
+
+    def promote_canary(self, site: str) -> SiteServing:
+        return self._send(inference_api.decide_canary(site, "promoted"))
+
+    def rollback_canary(self, site: str) -> SiteServing:
+        return self._send(inference_api.decide_canary(site, "rolled_back"))
 
     def healthz(self) -> HealthResponse:
         return self._send(transport.healthz())
@@ -159,6 +175,8 @@ class AsyncExpresClient(AsyncClientBase):
         state: Vector | None = None,
         episode_id: str | None = None,
         step_index: int | None = None,
+        record: bool = True,
+        site: str | None = None,
     ) -> ActResponse:
         call = inference_api.act(
             instruction,
@@ -166,6 +184,8 @@ class AsyncExpresClient(AsyncClientBase):
             state=state,
             episode_id=episode_id,
             step_index=step_index,
+            record=record,
+            site=site,
             wire_format=self.wire_format,
         )
         return await self._send(call)
@@ -222,8 +242,17 @@ class AsyncExpresClient(AsyncClientBase):
     async def activate_adapter(self, adapter_id: str) -> ActivationResponse:
         return await self._send(inference_api.activate_adapter(adapter_id))
 
-    async def deactivate_adapter(self) -> ActivationResponse:
-        return await self._send(inference_api.deactivate_adapter())
+    async def deactivate_adapter(self, site: str | None = None) -> ActivationResponse:
+        return await self._send(inference_api.deactivate_adapter(site))
+
+    async def start_canary(self, adapter_id: str, rule: CanaryRule | None = None) -> SiteServing:
+        return await self._send(inference_api.start_canary(adapter_id, rule))
+
+    async def promote_canary(self, site: str) -> SiteServing:
+        return await self._send(inference_api.decide_canary(site, "promoted"))
+
+    async def rollback_canary(self, site: str) -> SiteServing:
+        return await self._send(inference_api.decide_canary(site, "rolled_back"))
 
     async def healthz(self) -> HealthResponse:
         return await self._send(transport.healthz())

@@ -25,12 +25,15 @@ from expres.schemas.inference import (
     AdaptationList,
     AdaptationRequest,
     AdapterList,
+    DeactivateSite,
     DemonstrationRequest,
     DemonstrationResponse,
     OutcomeRequest,
     OutcomeResponse,
+    SiteServing,
     TriggerState,
 )
+from expres.schemas.jobs import CanaryRule, CanaryStart
 
 Array = np.ndarray | Sequence[Sequence[float]]
 Vector = np.ndarray | Sequence[float]
@@ -43,6 +46,8 @@ def act(
     state: Vector | None = None,
     episode_id: str | None = None,
     step_index: int | None = None,
+    record: bool = True,
+    site: str | None = None,
     wire_format: WireFormat = "png",
 ) -> Call[ActResponse]:
     body = ActRequest(
@@ -51,6 +56,8 @@ def act(
         state=plain(state),
         episode_id=episode_id,
         step_index=step_index,
+        record=record,
+        site=site,
     )
     return Call("POST", "/v1/act", parse_as(ActResponse), content=json_body(body), idempotent=True)
 
@@ -149,5 +156,26 @@ def activate_adapter(adapter_id: str) -> Call[ActivationResponse]:
     return Call("POST", path, parse_as(ActivationResponse), idempotent=True)
 
 
-def deactivate_adapter() -> Call[ActivationResponse]:
-    return Call("POST", "/v1/adapters/deactivate", parse_as(ActivationResponse), idempotent=True)
+def deactivate_adapter(site: str | None = None) -> Call[ActivationResponse]:
+    body = DeactivateSite(site=site)
+    return Call(
+        "POST",
+        "/v1/adapters/deactivate",
+        parse_as(ActivationResponse),
+        content=json_body(body),
+        idempotent=True,
+    )
+
+
+def start_canary(adapter_id: str, rule: CanaryRule | None = None) -> Call[SiteServing]:
+    path = f"/v1/adapters/{path_segment(adapter_id)}/canary"
+    return Call(
+        "POST", path, parse_as(SiteServing), content=json_body(CanaryStart(rule=rule or CanaryRule()))
+    )
+
+
+def decide_canary(site: str, decision: str) -> Call[SiteServing]:
+    verb = {"promoted": "promote", "rolled_back": "rollback"}[decision]
+    return Call(
+        "POST", f"/v1/adapters/sites/{path_segment(site)}/{verb}", parse_as(SiteServing), idempotent=True
+    )

@@ -1,7 +1,7 @@
 """Call builders of the memory service's job queue and adapter registry (schemas/jobs.py).
 
 Retried (idempotent): reads, heartbeats (renewing a lease twice is renewing it), cancel, activate,
-deactivate, delete. Not retried: job creation, claims (a lost answer would leave a claimed job no
+deactivate, delete, canary outcomes (counted once per episode), promote and roll back. Not retried: job creation, claims (a lost answer would leave a claimed job no
 worker knows about until its lease runs out), complete, fail and uploads.
 """
 
@@ -20,13 +20,18 @@ from expres.clients.sdk.transport import (
     request_model,
 )
 from expres.schemas.common import Page
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import (
     ActiveAdapter,
     Adapter,
     AdapterUpload,
+    CanaryOutcome,
+    CanaryRule,
+    CanaryStart,
     ClaimRequest,
     ClaimResponse,
     CompleteRequest,
+    DeactivateRequest,
     FailRequest,
     HeartbeatRequest,
     HeartbeatResponse,
@@ -34,6 +39,8 @@ from expres.schemas.jobs import (
     JobCreate,
     JobProgress,
     JobState,
+    SiteAdapters,
+    SiteMap,
 )
 
 # Uploads and downloads move whole adapters (tens of MB): more time than an ordinary call.
@@ -118,9 +125,38 @@ def activate_adapter(adapter_id: str) -> Call[ActiveAdapter]:
     return Call("POST", path, parse_as(ActiveAdapter), idempotent=True)
 
 
-def deactivate_adapter() -> Call[ActiveAdapter]:
-    return Call("POST", "/v1/adapters/deactivate", parse_as(ActiveAdapter), idempotent=True)
+def deactivate_adapter(site: str | None = None) -> Call[ActiveAdapter]:
+    body = DeactivateRequest(site=site)
+    return Call(
+        "POST", "/v1/adapters/deactivate", parse_as(ActiveAdapter), content=json_body(body), idempotent=True
+    )
 
 
-def active_adapter() -> Call[ActiveAdapter]:
-    return Call("GET", "/v1/adapters/active", parse_as(ActiveAdapter))
+def active_adapter(site: str = DEFAULT_SITE) -> Call[ActiveAdapter]:
+    return Call("GET", "/v1/adapters/active", parse_as(ActiveAdapter), params={"site": site})
+
+
+def site_map() -> Call[SiteMap]:
+    return Call("GET", "/v1/adapters/sites", parse_as(SiteMap))
+
+
+def start_canary(adapter_id: str, rule: CanaryRule | None = None) -> Call[SiteAdapters]:
+    body = CanaryStart(rule=rule or CanaryRule())
+    path = f"/v1/adapters/{path_segment(adapter_id)}/canary"
+    return Call("POST", path, parse_as(SiteAdapters), content=json_body(body))
+
+
+def canary_outcome(outcome: CanaryOutcome) -> Call[SiteAdapters]:
+    return Call(
+        "POST",
+        "/v1/adapters/canary/outcomes",
+        parse_as(SiteAdapters),
+        content=json_body(outcome),
+        idempotent=True,
+    )
+
+
+def decide_canary(site: str, decision: str) -> Call[SiteAdapters]:
+    verb = {"promoted": "promote", "rolled_back": "rollback"}[decision]
+    path = f"/v1/adapters/sites/{path_segment(site)}/{verb}"
+    return Call("POST", path, parse_as(SiteAdapters), idempotent=True)

@@ -23,12 +23,16 @@ from expres.schemas.jobs import (
     ActiveAdapter,
     Adapter,
     AdapterMetadata,
+    CanaryOutcome,
+    CanaryRule,
     ClaimResponse,
     HeartbeatResponse,
     Job,
     JobCreate,
     JobProgress,
     JobState,
+    SiteAdapters,
+    SiteMap,
 )
 from expres.schemas.memory import (
     BatchRequest,
@@ -187,11 +191,27 @@ class MemoryClient(SyncClientBase):
     def activate_adapter(self, adapter_id: str) -> ActiveAdapter:
         return self._send(jobs_api.activate_adapter(adapter_id))
 
-    def deactivate_adapter(self) -> ActiveAdapter:
-        return self._send(jobs_api.deactivate_adapter())
+    def deactivate_adapter(self, site: str | None = None) -> ActiveAdapter:
+        """`site` back to the base model; None: every site."""
+        return self._send(jobs_api.deactivate_adapter(site))
 
-    def active_adapter(self) -> ActiveAdapter:
-        return self._send(jobs_api.active_adapter())
+    def active_adapter(self, site: str = defaults.DEFAULT_SITE) -> ActiveAdapter:
+        return self._send(jobs_api.active_adapter(site))
+
+    def site_map(self) -> SiteMap:
+        return self._send(jobs_api.site_map())
+
+    def start_canary(self, adapter_id: str, rule: CanaryRule | None = None) -> SiteAdapters:
+        return self._send(jobs_api.start_canary(adapter_id, rule))
+
+    def record_canary_outcome(self, outcome: CanaryOutcome) -> SiteAdapters:
+        return self._send(jobs_api.canary_outcome(outcome))
+
+    def promote_canary(self, site: str) -> SiteAdapters:
+        return self._send(jobs_api.decide_canary(site, "promoted"))
+
+    def rollback_canary(self, site: str) -> SiteAdapters:
+        return self._send(jobs_api.decide_canary(site, "rolled_back"))
 
 
 class AsyncMemoryClient(AsyncClientBase):
@@ -314,8 +334,23 @@ class AsyncMemoryClient(AsyncClientBase):
     async def activate_adapter(self, adapter_id: str) -> ActiveAdapter:
         return await self._send(jobs_api.activate_adapter(adapter_id))
 
-    async def deactivate_adapter(self) -> ActiveAdapter:
-        return await self._send(jobs_api.deactivate_adapter())
+    async def deactivate_adapter(self, site: str | None = None) -> ActiveAdapter:
+        return await self._send(jobs_api.deactivate_adapter(site))
 
-    async def active_adapter(self) -> ActiveAdapter:
-        return await self._send(jobs_api.active_adapter())
+    async def active_adapter(self, site: str = defaults.DEFAULT_SITE) -> ActiveAdapter:
+        return await self._send(jobs_api.active_adapter(site))
+
+    async def site_map(self) -> SiteMap:
+        return await self._send(jobs_api.site_map())
+
+    async def start_canary(self, adapter_id: str, rule: CanaryRule | None = None) -> SiteAdapters:
+        return await self._send(jobs_api.start_canary(adapter_id, rule))
+
+    async def record_canary_outcome(self, outcome: CanaryOutcome) -> SiteAdapters:
+        return await self._send(jobs_api.canary_outcome(outcome))
+
+    async def promote_canary(self, site: str) -> SiteAdapters:
+        return await self._send(jobs_api.decide_canary(site, "promoted"))
+
+    async def rollback_canary(self, site: str) -> SiteAdapters:
+        return await self._send(jobs_api.decide_canary(site, "rolled_back"))

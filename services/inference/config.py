@@ -8,7 +8,7 @@ from typing import Any
 from pydantic import Field
 
 from expres.schemas import defaults
-from expres.schemas.jobs import AdaptationMethod
+from expres.schemas.jobs import AdaptationMethod, CanaryRule
 from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
 
 INFERENCE_PORT = defaults.INFERENCE_PORT
@@ -68,7 +68,37 @@ class InferenceSettings(ServiceSettings):
         3600.0, gt=0, description="An episode idle for longer is forgotten (its outcome then answers 404)."
     )
     default_domain: str = Field(
-        "deployment", min_length=1, description="Domain of experiences that name none."
+        defaults.DEFAULT_SITE, min_length=1, description="Domain (site) of experiences that name none."
+    )
+
+    routing: bool = Field(
+        True,
+        description="Route a request that names no site by the memory: its episode's first frame's "
+        "nearest experiences vote for a site, whose adapter serves. false: such requests get the default "
+        "site's adapter.",
+    )
+    routing_k: int = Field(10, ge=1, le=1000, description="Neighbours (both buffers together) that vote.")
+    routing_min_similarity: float = Field(
+        0.5,
+        ge=-1,
+        le=1,
+        description="Below this best-neighbour cosine similarity the base serves (a place the memory has "
+        "never seen gets the generalist).",
+    )
+    routed_episodes: int = Field(
+        100_000, ge=1, description="Running episodes whose route is remembered (least recently used go)."
+    )
+    canary: bool = Field(
+        True,
+        description="A new adapter that passed its gate serves a share of its site's episodes until their "
+        "outcomes promote it or roll it back. false: it replaces its site's adapter at once.",
+    )
+    canary_share: float = Field(
+        0.5, gt=0, lt=1, description="Share of the site's episodes the candidate serves."
+    )
+    canary_min_episodes: int = Field(20, ge=1, description="Outcomes per arm before the rule may decide.")
+    canary_max_episodes: int = Field(
+        60, ge=1, description="Outcomes per arm after which, undecided, the incumbent stays."
     )
 
     auto_adapt: bool = Field(True, description="Queue adaptations automatically (paper 4.5 trigger).")
@@ -87,16 +117,26 @@ class InferenceSettings(ServiceSettings):
     )
 
     max_loaded_adapters: int = Field(
-        4,
+        8,
         ge=2,
         le=1000,
-        description="Adapters kept loaded in the policy (the serving one and the one before it always "
-        "stay, for an instant rollback); older ones are unloaded and reload from disk when activated again.",
+        description="Adapters kept loaded in the policy (every site's adapter and canary, while they fit); "
+        "the least recently used beyond it are unloaded and reload from disk when a request needs them.",
     )
     adapter_poll_s: float = Field(
         2.0, gt=0, description="How often the registry is checked for new or re-activated adapters."
     )
     memory_retry_after_s: int = Field(5, ge=1, description="Retry-After of 503 answers while memory is down.")
+
+    @property
+    def canary_rule(self) -> CanaryRule | None:
+        if not self.canary:
+            return None
+        return CanaryRule(
+            share=self.canary_share,
+            min_episodes=self.canary_min_episodes,
+            max_episodes=max(self.canary_max_episodes, self.canary_min_episodes),
+        )
 
     @property
     def inference_dir(self) -> Path:

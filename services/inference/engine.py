@@ -1,9 +1,10 @@
-"""The serving policy behind the dynamic batcher: batched forward passes, embeddings, adapter swaps.
+"""The serving policy behind the dynamic batcher: batched forward passes, embeddings, adapter loads.
 
 Every use of the policy goes through the batcher's worker threads, so torch never runs on the event
-loop. Batches may overlap one another (several workers), but an adapter swap is a control call that runs
-alone, between batches: each batch, and so each request, runs wholly on one adapter, and the adapter id
-it reports is the one it used.
+loop. Each request names the adapter it wants (None: the base); a batch embeds all its frames in one
+encoder pass and runs the trunk once per adapter among its rows (the policy keeps one trace per adapter,
+so rows of different sites share a batch). Loading and unloading adapters are control calls that run
+alone, between batches.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ class ActItem:
     pixels: np.ndarray  # uint8 (S, S, 3)
     instruction: str
     state: np.ndarray | None  # float32 (state_dim,)
+    adapter_id: str | None = None  # the loaded adapter that computes this row; None: the base
+    embedding: np.ndarray | None = None  # float32 (D,): already embedded (a routed first query)
 
 
 @dataclass(frozen=True)
@@ -45,7 +48,6 @@ class PolicyEngine:
         self.batcher: DynamicBatcher[ActItem, ActResult] = DynamicBatcher(
             self._run_batch, max_batch, max_wait_s, name="policy-batcher", workers=workers
         )
-        self.active_adapter_id: str | None = None  # written only by control calls, which run alone
         self._names: dict[str, str] = {}  # adapter id -> name inside the policy
 
     @property
@@ -95,10 +97,10 @@ class PolicyEngine:
     async def unload_adapter(self, adapter_id: str) -> None:
         await self.batcher.call(lambda: self._unload(adapter_id))
 
-    async def swap(self, adapter_id: str | None) -> float:
-        """Make `adapter_id` (None: the base) serve from the next batch on; returns the swap's seconds
-        (the trunk's new traces included, so that no request pays for them)."""
-        return await self.batcher.call(lambda: self._swap(adapter_id))
+    async def prepare(self, adapter_id: str | None) -> float:
+        """Traces `adapter_id`'s trunk (None: the base) before it serves, so that no request pays for
+        it; returns the seconds it took."""
+        return await self.batcher.call(lambda: self._prepare(adapter_id))
 
     async def warm_up(self, image_size: int) -> None:
         """Forward passes on a blank frame, with and without a proprio state, before serving: the first
@@ -107,62 +109,68 @@ class PolicyEngine:
 
     # --- on the batcher thread -------------------------------------------------------------------------
     def _run_batch(self, items: Sequence[ActItem]) -> list[ActResult]:
-        embeddings = self.policy.embed(np.stack([item.pixels for item in items]))
+        embeddings = np.zeros((len(items), self.policy.embed_dim), np.float32)
+        to_embed = [i for i, item in enumerate(items) if item.embedding is None]
+        if to_embed:
+            embeddings[to_embed] = self.policy.embed(np.stack([items[i].pixels for i in to_embed]))
+        for i, item in enumerate(items):
+            if item.embedding is not None:
+                embeddings[i] = item.embedding
         chunks: list[np.ndarray | None] = [None] * len(items)
-        # The trunk takes a state for all rows or for none: rows with and without one run apart.
-        with_state = [i for i, item in enumerate(items) if item.state is not None]
-        without_state = [i for i, item in enumerate(items) if item.state is None]
-        for rows in (with_state, without_state):
-            if rows:
-                states = np.stack([items[i].state for i in rows]) if rows is with_state else None  # type: ignore[misc]
-                out = self.policy.act_from_embedding(
-                    embeddings[rows], [items[i].instruction for i in rows], states
-                )
-                for row, chunk in zip(rows, out, strict=True):
-                    chunks[row] = chunk
-        adapter_id = self.active_adapter_id
+        # One trunk pass per adapter among the rows, and the trunk takes a state for all rows or for
+        # none: rows with and without one run apart.
+        groups: dict[tuple[str | None, bool], list[int]] = {}
+        for i, item in enumerate(items):
+            groups.setdefault((item.adapter_id, item.state is not None), []).append(i)
+        for (adapter_id, with_state), rows in groups.items():
+            states = np.stack([items[i].state for i in rows]) if with_state else None  # type: ignore[misc]
+            name = None if adapter_id is None else self._names[adapter_id]
+            out = self.policy.act_with_adapter(
+                name, embeddings[rows], [items[i].instruction for i in rows], states
+            )
+            for row, chunk in zip(rows, out, strict=True):
+                chunks[row] = chunk
         results = []
         for i, chunk in enumerate(chunks):
-            assert chunk is not None  # every row is in exactly one of the two groups
-            results.append(ActResult(np.asarray(chunk, dtype=np.float32), embeddings[i], adapter_id))
+            assert chunk is not None  # every row is in exactly one group
+            results.append(ActResult(np.asarray(chunk, dtype=np.float32), embeddings[i], items[i].adapter_id))
         return results
 
-    # Every change of the trunk's adapters drops its traces; each ends by tracing again (`_warm`), so the
-    # next request does not pay for it.
+    # Loading or deleting an adapter drops every trace of the trunk; each ends by tracing the base and
+    # the adapters that were loaded again (`_warm`), so the next requests do not pay for it.
     def _load(self, adapter_id: str, directory: Path) -> None:
         if adapter_id in self._names:
             return
         name = _policy_name(adapter_id)
         self.policy.load_adapter(name, directory)
         self._names[adapter_id] = name
-        self._warm(WARM_UP_IMAGE_SIZE)
+        self._warm_all()
 
     def _unload(self, adapter_id: str) -> None:
         name = self._names.pop(adapter_id, None)
         if name is None:
             return
-        if self.active_adapter_id == adapter_id:
-            self._set_active(None)
         self.policy.delete_adapter(name)
-        self._warm(WARM_UP_IMAGE_SIZE)
+        self._warm_all()
 
-    def _swap(self, adapter_id: str | None) -> float:
-        started = time.perf_counter()
-        self._set_active(adapter_id)
-        self._warm(WARM_UP_IMAGE_SIZE)
-        return time.perf_counter() - started
-
-    def _set_active(self, adapter_id: str | None) -> None:
+    def _prepare(self, adapter_id: str | None) -> float:
         if adapter_id is not None and adapter_id not in self._names:
             raise KeyError(f"adapter {adapter_id!r} is not loaded")
-        self.policy.set_adapter(None if adapter_id is None else self._names[adapter_id])
-        self.active_adapter_id = adapter_id
+        started = time.perf_counter()
+        self._warm(WARM_UP_IMAGE_SIZE, adapter_id)
+        return time.perf_counter() - started
 
-    def _warm(self, image_size: int) -> None:
+    def _warm_all(self) -> None:
+        for adapter_id in [None, *self._names]:
+            self._warm(WARM_UP_IMAGE_SIZE, adapter_id)
+
+    def _warm(self, image_size: int, adapter_id: str | None = None) -> None:
         frame = np.zeros((image_size, image_size, 3), np.uint8)
-        items = [ActItem(frame, WARM_UP_INSTRUCTION, None)]
+        items = [ActItem(frame, WARM_UP_INSTRUCTION, None, adapter_id)]
         if self.state_dim:
-            items.append(ActItem(frame, WARM_UP_INSTRUCTION, np.zeros(self.state_dim, np.float32)))
+            items.append(
+                ActItem(frame, WARM_UP_INSTRUCTION, np.zeros(self.state_dim, np.float32), adapter_id)
+            )
         self._run_batch(items)
 
 

@@ -91,7 +91,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         path=settings.inference_dir / "trigger.json",
     )
     adapter_manager = AdapterManager(
-        engine, memory, settings.inference_dir / "adapters", trigger, settings.max_loaded_adapters
+        engine,
+        memory,
+        settings.inference_dir / "adapters",
+        trigger,
+        settings.max_loaded_adapters,
+        settings.canary_rule,
     )
     episode_cache = EpisodeCache(settings.episode_cache_bytes, settings.episode_ttl_s)
     service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)

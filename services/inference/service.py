@@ -9,6 +9,7 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from functools import partial
+from typing import Any
 
 import numpy as np
 from starlette.concurrency import run_in_threadpool
@@ -27,8 +28,8 @@ from expres.schemas.inference import (
     OutcomeResponse,
     StageTimings,
 )
-from expres.schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, Job, JobCreate
-from expres.schemas.memory import ExperienceIn, Source
+from expres.schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, CanaryOutcome, Job, JobCreate
+from expres.schemas.memory import ExperienceIn, RetrieveRequest, Source
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceError
 from expres.services.inference.adapter_swap import AdapterManager
 from expres.services.inference.config import InferenceSettings
@@ -37,6 +38,14 @@ from expres.services.inference.episode_cache import CachedStep, EpisodeCache
 from expres.services.inference.images import decode_image, resize
 from expres.services.inference.labels import chunk_label
 from expres.services.inference.memory_link import MemoryLink
+from expres.services.inference.routing import (
+    FALLBACK,
+    EpisodeRoute,
+    EpisodeRoutes,
+    RouteChoice,
+    explicit,
+    vote,
+)
 from expres.services.inference.trigger import AdaptationTrigger
 from expres.services.policy.job_config import job_config
 
@@ -63,6 +72,7 @@ class InferenceService:
         self.trigger = trigger
         self.adapters = adapters
         self._tokens: dict[str, list[int]] = {}
+        self.routes = EpisodeRoutes(settings.routed_episodes, settings.episode_ttl_s)
         # One adaptation decision at a time, and none between an outcome being counted and that
         # outcome's own decision: otherwise the background retry can queue the job the outcome
         # triggered, and the outcome's response would not name it.
@@ -73,16 +83,32 @@ class InferenceService:
         started = time.perf_counter()
         instruction = _instruction(request.instruction, "instruction")
         state = self._state(request.state, "state")
-        if request.episode_id is not None:
-            self.episodes.check_open(request.episode_id)
-        with self.engine.expect() as ticket:
+        episode_id = request.episode_id
+        if episode_id is not None and request.record:
+            self.episodes.check_open(episode_id)
+        route = None if episode_id is None else self.routes.get(episode_id)
+        if route is not None and request.site is not None and route.choice.site != request.site:
+            route = None  # the robot says it moved: choose again
+        if route is None:
             pixels = await self._decode(request.image, "image")
             decoded = time.perf_counter()
-            result, info = await self.engine.act(ActItem(pixels, instruction, state), ticket)
-        if request.episode_id is not None and request.step_index is not None:
-            self.episodes.add(
-                request.episode_id, CachedStep(request.step_index, result.embedding, instruction, state)
-            )
+            route, embedding = await self._route(request.site, episode_id, pixels)
+            routed = time.perf_counter()
+            with self.engine.expect() as ticket:
+                result, info, route = await self._act_routed(
+                    pixels, instruction, state, route, embedding, ticket
+                )
+        else:
+            with self.engine.expect() as ticket:
+                pixels = await self._decode(request.image, "image")
+                decoded = routed = time.perf_counter()
+                result, info, route = await self._act_routed(pixels, instruction, state, route, None, ticket)
+        if episode_id is not None:
+            self.routes.put(episode_id, route)
+            if request.record and request.step_index is not None:
+                self.episodes.add(
+                    episode_id, CachedStep(request.step_index, result.embedding, instruction, state)
+                )
         finished = time.perf_counter()
         return ActResponse(
             actions=result.chunk.tolist(),
@@ -90,24 +116,81 @@ class InferenceService:
             execute_steps=self.engine.execute_steps,
             adapter_id=result.adapter_id,
             checkpoint_id=self.engine.policy.checkpoint_id,
-            episode_id=request.episode_id,
+            episode_id=episode_id,
             step_index=request.step_index,
+            route=route.info(),
             batch_size=info.size,
             timing=StageTimings(
                 decode_ms=(decoded - started) * 1000,
+                route_ms=(routed - decoded) * 1000,
                 queue_ms=info.queue_s * 1000,
                 infer_ms=info.run_s * 1000,
                 total_ms=(finished - started) * 1000,
             ),
         )
 
-    async def act_pixels(self, pixels: np.ndarray, instruction: str) -> np.ndarray:
-        """The OpenVLA route: an already decoded frame -> the chunk."""
+    async def act_pixels(self, pixels: np.ndarray, instruction: str, site: str | None = None) -> np.ndarray:
+        """The OpenVLA route: an already decoded frame -> the chunk (routed on the frame without `site`)."""
         instruction = _instruction(instruction, "instruction")
+        frame = await run_in_threadpool(resize, pixels, self.settings.image_size)
+        route, embedding = await self._route(site, None, frame)
         with self.engine.expect() as ticket:
-            frame = await run_in_threadpool(resize, pixels, self.settings.image_size)
-            result, _ = await self.engine.act(ActItem(frame, instruction, None), ticket)
+            result, _, _ = await self._act_routed(frame, instruction, None, route, embedding, ticket)
         return result.chunk
+
+    # --- routing ---------------------------------------------------------------------------------------
+    async def _route(
+        self, site: str | None, episode_id: str | None, pixels: np.ndarray
+    ) -> tuple[EpisodeRoute, np.ndarray | None]:
+        """The route of a new episode (or of a one-off query): the named site, else the memory's vote on
+        the frame's embedding (returned, so the frame is not embedded twice)."""
+        embedding = None
+        if site is not None:
+            choice = explicit(site)
+        elif not self.settings.routing:
+            choice = RouteChoice(self.settings.default_domain, "explicit")
+        else:
+            embedding = (await self.engine.embed(pixels[None]))[0]
+            choice = await self._vote(embedding)
+        adapter_id, arm = (
+            (None, None) if choice.site is None else self.adapters.serving(choice.site, episode_id)
+        )
+        return EpisodeRoute(choice, adapter_id, arm), embedding
+
+    async def _vote(self, embedding: np.ndarray) -> RouteChoice:
+        settings = self.settings
+        request = RetrieveRequest(
+            queries=[embedding.tolist()], encoder_id=self.engine.policy.encoder_id, k=settings.routing_k
+        )
+        try:
+            answer = await self.memory.call("route by the memory", self.memory.client.retrieve(request))
+        except ServiceError as exc:
+            logger.warning("routing without the memory: the base serves this episode (%s)", exc.detail)
+            return FALLBACK
+        (result,) = answer.results
+        hits = [
+            (hit.domain, hit.similarity)
+            for buffer in (result.success, result.failure)
+            if buffer is not None
+            for hit in buffer.hits
+        ]
+        return vote(hits, settings.routing_k, settings.routing_min_similarity)
+
+    async def _act_routed(
+        self,
+        pixels: np.ndarray,
+        instruction: str,
+        state: np.ndarray | None,
+        route: EpisodeRoute,
+        embedding: np.ndarray | None,
+        ticket: object,
+    ) -> tuple[Any, Any, EpisodeRoute]:
+        async with self.adapters.using(route.adapter_id) as served:
+            item = ActItem(pixels, instruction, state, served, embedding)
+            result, info = await self.engine.act(item, ticket)  # type: ignore[arg-type]
+        if served != route.adapter_id:  # its adapter could not be loaded: the base, said as such
+            route = EpisodeRoute(RouteChoice(route.choice.site, "fallback"), None, None)
+        return result, info, route
 
     # --- outcomes and demonstrations -------------------------------------------------------------------
     async def outcome(self, episode_id: str, request: OutcomeRequest) -> OutcomeResponse:
@@ -145,6 +228,7 @@ class InferenceService:
             self.episodes.abort_outcome(episode_id)
             raise
         self.episodes.finish_outcome(episode_id)
+        await self._count_for_canary(episode_id, request.success)
         job_id = await self._record_then_adapt(
             partial(self.trigger.record_outcome, request.success, len(answer.ids))
         )
@@ -156,6 +240,24 @@ class InferenceService:
             adaptation_job_id=job_id,
             trigger=self.trigger.state(),
         )
+
+    async def _count_for_canary(self, episode_id: str, success: bool) -> None:
+        """An episode served on a canary's arm counts for it; the outcome itself is stored already, so a
+        memory that cannot take the count is logged, never an error."""
+        route = self.routes.pop(episode_id)
+        if route is None or route.arm is None or route.choice.site is None:
+            return
+        outcome = CanaryOutcome(
+            site=route.choice.site, episode_id=episode_id, adapter_id=route.adapter_id, success=success
+        )
+        try:
+            site = await self.memory.call(
+                "count the outcome for the canary", self.memory.client.record_canary_outcome(outcome)
+            )
+            if site.canary is None:  # this outcome decided it: serve the decision from the next episode
+                await self.adapters.follow_registry()
+        except ServiceError as exc:
+            logger.warning("canary outcome of %s not counted: %s", episode_id, exc.detail)
 
     async def demonstration(self, request: DemonstrationRequest) -> DemonstrationResponse:
         instruction = _instruction(request.instruction, "instruction")
@@ -233,6 +335,7 @@ class InferenceService:
             episode_ids=request.episode_ids,
             base_checkpoint_id=self.engine.policy.checkpoint_id,
             activate=request.activate,
+            site=request.site,
         )
         try:
             job_config(spec, policy_defaults=self.engine.policy.adaptation_defaults)

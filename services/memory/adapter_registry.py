@@ -1,14 +1,17 @@
-"""The adapter registry: PEFT adapter files on disk, their metadata in SQLite, the active one persisted.
+"""The adapter registry: PEFT adapter files on disk, their metadata in the database, and the per-site map
+of what serves (each site's active adapter and its canary), persisted.
 
 Files are written to a temporary directory, fsynced and renamed into place before the metadata row is
 committed, so a listed adapter always has complete files; a directory left without a row by a crash
-is removed at start-up.
+is removed at start-up. The site map is one JSON value read and written in one transaction under the
+adapter lock, so replicas sharing a PostgreSQL database change it one at a time.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import secrets
@@ -23,6 +26,7 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, delete, insert, select, update
 
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import (
     ADAPTER_FILE_NAME_PATTERN,
     ALLOWED_ADAPTER_FILES,
@@ -31,21 +35,59 @@ from expres.schemas.jobs import (
     Adapter,
     AdapterFile,
     AdapterMetadata,
+    ArmCounts,
+    Canary,
+    CanaryDecision,
+    CanaryOutcome,
+    CanaryRule,
+    SiteAdapters,
+    SiteMap,
 )
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
-from expres.services.memory.db import ADAPTER_LOCK, adapters, is_postgresql, lock_transaction, store_meta
+from expres.services.memory.canary import decide, probability_better
+from expres.services.memory.db import (
+    ADAPTER_LOCK,
+    SITE_ADAPTERS_KEY,
+    adapters,
+    is_postgresql,
+    lock_transaction,
+    store_meta,
+)
+
+logger = logging.getLogger("expres.memory.adapters")
 
 MAX_ADAPTER_FILES = 16
-_ACTIVE_KEY = "active_adapter"
 _FILE_NAME = re.compile(ADAPTER_FILE_NAME_PATTERN)
+# A site's entry: {"id": active adapter or None, "activated_at", "canary": running canary or None,
+# "last_canary": the last decided one}. A canary: {"candidate", "incumbent", "rule", "started_at",
+# "arms": {"candidate": [successes, episodes], "incumbent": [...]}, "episodes": counted episode ids,
+# "decision", "decided_at"}.
+Sites = dict[str, dict[str, Any]]
 
 
 def _utc(timestamp: float) -> datetime:
     return datetime.fromtimestamp(timestamp, tz=timezone.utc)
 
 
-def _active_id(active: dict[str, Any] | None) -> str | None:
-    return None if active is None else str(active["id"])
+def _utc_or_none(timestamp: float | None) -> datetime | None:
+    return None if timestamp is None else _utc(timestamp)
+
+
+def _canary_view(canary: dict[str, Any]) -> Canary:
+    arms = canary["arms"]
+    return Canary(
+        candidate=ArmCounts(
+            adapter_id=canary["candidate"], episodes=arms["candidate"][1], successes=arms["candidate"][0]
+        ),
+        incumbent=ArmCounts(
+            adapter_id=canary["incumbent"], episodes=arms["incumbent"][1], successes=arms["incumbent"][0]
+        ),
+        rule=CanaryRule(**canary["rule"]),
+        started_at=_utc(canary["started_at"]),
+        p_candidate_better=probability_better(tuple(arms["candidate"]), tuple(arms["incumbent"])),
+        decision=canary["decision"],
+        decided_at=_utc_or_none(canary.get("decided_at")),
+    )
 
 
 def validate_adapter_files(files: Mapping[str, bytes]) -> None:
@@ -112,9 +154,10 @@ ORPHAN_AGE_S = 600.0
 
 
 class AdapterRegistry:
-    def __init__(self, engine: Engine, root: Path) -> None:
+    def __init__(self, engine: Engine, root: Path, clock: Any = time.time) -> None:
         self.engine = engine
         self.root = root
+        self.clock = clock
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self._remove_orphans()
@@ -130,7 +173,7 @@ class AdapterRegistry:
             if entry.is_dir() and entry.name not in known and entry.stat().st_mtime < cutoff:
                 shutil.rmtree(entry, ignore_errors=True)
 
-    def _adapter(self, row: Any, active_id: str | None) -> Adapter:
+    def _adapter(self, row: Any, sites: Sites) -> Adapter:
         metadata = AdapterMetadata.model_validate_json(row.metadata)
         files = [AdapterFile(**entry) for entry in json.loads(row.files)]
         return Adapter(
@@ -138,19 +181,44 @@ class AdapterRegistry:
             id=row.id,
             created_at=_utc(row.created_at),
             files=files,
-            active=row.id == active_id,
+            active=any(entry.get("id") == row.id for entry in sites.values()),
+            canary=any((entry.get("canary") or {}).get("candidate") == row.id for entry in sites.values()),
         )
 
     @staticmethod
-    def _active(connection: Connection) -> dict[str, Any] | None:
-        value = connection.execute(select(store_meta.c.value).where(store_meta.c.key == _ACTIVE_KEY)).scalar()
-        return None if value is None else json.loads(value)
+    def _sites(connection: Connection) -> Sites:
+        value = connection.execute(
+            select(store_meta.c.value).where(store_meta.c.key == SITE_ADAPTERS_KEY)
+        ).scalar()
+        return {} if value is None else dict(json.loads(value))
+
+    @staticmethod
+    def _write_sites(connection: Connection, sites: Sites) -> None:
+        # A site back to the base with no canary history says nothing: keep the map to what serves.
+        kept = {
+            site: entry
+            for site, entry in sites.items()
+            if entry.get("id") is not None or entry.get("canary") or entry.get("last_canary")
+        }
+        value = json.dumps(kept, sort_keys=True)
+        exists = connection.execute(
+            select(store_meta.c.key).where(store_meta.c.key == SITE_ADAPTERS_KEY)
+        ).scalar()
+        if exists is None:
+            connection.execute(insert(store_meta).values(key=SITE_ADAPTERS_KEY, value=value))
+        else:
+            connection.execute(
+                update(store_meta).where(store_meta.c.key == SITE_ADAPTERS_KEY).values(value=value)
+            )
 
     def _row(self, connection: Connection, adapter_id: str) -> Any:
         row = connection.execute(select(adapters).where(adapters.c.id == adapter_id)).one_or_none()
         if row is None:
             raise NotFoundError(f"adapter {adapter_id!r} not found")
         return row
+
+    def _site_of(self, connection: Connection, adapter_id: str) -> str:
+        return AdapterMetadata.model_validate_json(self._row(connection, adapter_id).metadata).site
 
     def create(self, metadata: AdapterMetadata, files: Mapping[str, bytes]) -> Adapter:
         """Stores an adapter; a job publishes at most one (a re-run job gets a 409 naming the first)."""
@@ -189,8 +257,7 @@ class AdapterRegistry:
                         created_at=time.time(),
                     )
                 )
-                active = self._active(connection)
-                return self._adapter(self._row(connection, adapter_id), _active_id(active))
+                return self._adapter(self._row(connection, adapter_id), self._sites(connection))
 
     def of_job(self, job_id: str, connection: Connection | None = None) -> Adapter | None:
         return next((adapter for adapter in self.list(connection) if adapter.job_id == job_id), None)
@@ -205,14 +272,13 @@ class AdapterRegistry:
         if connection is None:
             with self.engine.connect() as fresh:
                 return self.list(fresh)
-        active = self._active(connection)
+        sites = self._sites(connection)
         rows = connection.execute(select(adapters).order_by(adapters.c.created_at.desc(), adapters.c.id))
-        return [self._adapter(row, _active_id(active)) for row in rows]
+        return [self._adapter(row, sites) for row in rows]
 
     def get(self, adapter_id: str) -> Adapter:
         with self.engine.connect() as connection:
-            active = self._active(connection)
-            return self._adapter(self._row(connection, adapter_id), _active_id(active))
+            return self._adapter(self._row(connection, adapter_id), self._sites(connection))
 
     def file_path(self, adapter_id: str, name: str) -> Path:
         adapter = self.get(adapter_id)
@@ -224,45 +290,179 @@ class AdapterRegistry:
         with self._lock, self.engine.begin() as connection:
             lock_transaction(connection, ADAPTER_LOCK)
             self._row(connection, adapter_id)
-            active = self._active(connection)
-            if active is not None and active["id"] == adapter_id:
-                raise ConflictError(f"adapter {adapter_id} is active; deactivate it before deleting it")
+            for site, entry in self._sites(connection).items():
+                if entry.get("id") == adapter_id:
+                    raise ConflictError(
+                        f"adapter {adapter_id} is active at site {site!r}; deactivate it before deleting it"
+                    )
+                if (entry.get("canary") or {}).get("candidate") == adapter_id:
+                    raise ConflictError(
+                        f"adapter {adapter_id} is the canary of site {site!r}; roll it back before deleting it"
+                    )
             connection.execute(delete(adapters).where(adapters.c.id == adapter_id))
         shutil.rmtree(self.root / adapter_id, ignore_errors=True)
 
-    def active(self) -> ActiveAdapter:
+    # --- what serves where -----------------------------------------------------------------------------
+    def active(self, site: str = DEFAULT_SITE) -> ActiveAdapter:
         with self.engine.connect() as connection:
-            active = self._active(connection)
-            if active is None:
-                return ActiveAdapter(adapter=None, activated_at=None)
-            adapter = self._adapter(self._row(connection, active["id"]), active["id"])
-            return ActiveAdapter(adapter=adapter, activated_at=_utc(active["activated_at"]))
+            entry = self._sites(connection).get(site) or {}
+            adapter_id = entry.get("id")
+            if adapter_id is None:
+                return ActiveAdapter(adapter=None, activated_at=None, site=site)
+            adapter = self._adapter(self._row(connection, adapter_id), self._sites(connection))
+            return ActiveAdapter(adapter=adapter, activated_at=_utc(entry["activated_at"]), site=site)
 
-    def _set_active(self, value: dict[str, Any] | None) -> None:
-        """Sets (or clears) the active adapter; the adapter must exist in the same transaction, so a
-        replica deleting it concurrently cannot leave the registry pointing at nothing."""
-        with self.engine.begin() as connection:
-            lock_transaction(connection, ADAPTER_LOCK)
-            if value is not None:
-                self._row(connection, value["id"])
-            exists = connection.execute(
-                select(store_meta.c.key).where(store_meta.c.key == _ACTIVE_KEY)
-            ).scalar()
-            if value is None:
-                connection.execute(delete(store_meta).where(store_meta.c.key == _ACTIVE_KEY))
-            elif exists is None:
-                connection.execute(insert(store_meta).values(key=_ACTIVE_KEY, value=json.dumps(value)))
-            else:
-                connection.execute(
-                    update(store_meta).where(store_meta.c.key == _ACTIVE_KEY).values(value=json.dumps(value))
+    def site_map(self) -> SiteMap:
+        with self.engine.connect() as connection:
+            sites = self._sites(connection)
+            out = []
+            for site in sorted(sites):
+                entry = sites[site]
+                adapter_id = entry.get("id")
+                out.append(
+                    SiteAdapters(
+                        site=site,
+                        adapter=None
+                        if adapter_id is None
+                        else self._adapter(self._row(connection, adapter_id), sites),
+                        activated_at=_utc_or_none(entry.get("activated_at")),
+                        canary=_canary_view(entry["canary"]) if entry.get("canary") else None,
+                        last_canary=_canary_view(entry["last_canary"]) if entry.get("last_canary") else None,
+                    )
                 )
+            return SiteMap(sites=out)
+
+    def _change(self, change: Any) -> Any:
+        """Runs `change(connection, sites)` on the site map in one locked transaction and writes it back;
+        the adapters it names must exist in that transaction (a replica deleting one concurrently cannot
+        leave a site pointing at nothing)."""
+        with self._lock, self.engine.begin() as connection:
+            lock_transaction(connection, ADAPTER_LOCK)
+            sites = self._sites(connection)
+            result = change(connection, sites)
+            self._write_sites(connection, sites)
+            return result
+
+    def _end_canary(self, entry: dict[str, Any], decision: CanaryDecision, now: float) -> None:
+        canary = entry.get("canary")
+        if canary is None:
+            return
+        canary = {**canary, "decision": decision, "decided_at": now}
+        canary.pop("episodes", None)
+        entry["canary"] = None
+        entry["last_canary"] = canary
+        if decision == "promoted":
+            entry["id"], entry["activated_at"] = canary["candidate"], now
+        logger.info(
+            "canary decided",
+            extra={
+                "decision": decision,
+                "candidate": canary["candidate"],
+                "incumbent": canary["incumbent"],
+                "arms": canary["arms"],
+            },
+        )
 
     def activate(self, adapter_id: str) -> ActiveAdapter:
-        with self._lock:
-            self._set_active({"id": adapter_id, "activated_at": time.time()})
-        return self.active()
+        """Makes the adapter its site's active one at once (an operator's promotion); a canary running
+        there ends: promoted if it was this adapter, stopped otherwise."""
 
-    def deactivate(self) -> ActiveAdapter:
-        with self._lock:
-            self._set_active(None)
-        return self.active()
+        def change(connection: Connection, sites: Sites) -> str:
+            site = self._site_of(connection, adapter_id)
+            entry = sites.setdefault(site, {"id": None, "activated_at": None})
+            now = self.clock()
+            canary = entry.get("canary")
+            if canary is not None:
+                self._end_canary(entry, "promoted" if canary["candidate"] == adapter_id else "stopped", now)
+            entry["id"], entry["activated_at"] = adapter_id, now
+            return site
+
+        return self.active(self._change(change))
+
+    def deactivate(self, site: str | None = None) -> ActiveAdapter:
+        """One site (None: every site) back to the base; canaries there stop."""
+
+        def change(connection: Connection, sites: Sites) -> None:
+            now = self.clock()
+            for name, entry in sites.items():
+                if site is None or name == site:
+                    self._end_canary(entry, "stopped", now)
+                    entry["id"], entry["activated_at"] = None, None
+
+        self._change(change)
+        return self.active(site or DEFAULT_SITE)
+
+    def start_canary(self, adapter_id: str, rule: CanaryRule) -> SiteAdapters:
+        """The adapter serves a share of its site's new episodes against the site's active adapter (or
+        the base) until their outcomes decide; a canary already running there is stopped."""
+        if rule.max_episodes < rule.min_episodes:
+            raise InvalidInputError(
+                "rule.max_episodes", f"must be >= min_episodes ({rule.min_episodes}), got {rule.max_episodes}"
+            )
+
+        def change(connection: Connection, sites: Sites) -> str:
+            site = self._site_of(connection, adapter_id)
+            entry = sites.setdefault(site, {"id": None, "activated_at": None})
+            if entry.get("id") == adapter_id:
+                raise ConflictError(f"adapter {adapter_id} is already the active adapter of site {site!r}")
+            now = self.clock()
+            self._end_canary(entry, "stopped", now)
+            entry["canary"] = {
+                "candidate": adapter_id,
+                "incumbent": entry.get("id"),
+                "rule": rule.model_dump(),
+                "started_at": now,
+                "arms": {"candidate": [0, 0], "incumbent": [0, 0]},
+                "episodes": [],
+                "decision": "running",
+            }
+            return site
+
+        return self._site_entry(self._change(change))
+
+    def record_outcome(self, outcome: CanaryOutcome) -> SiteAdapters:
+        """Counts one episode's outcome for its site's canary (once per episode; an episode served by
+        an adapter in neither arm is not counted) and applies the rule."""
+
+        def change(connection: Connection, sites: Sites) -> None:
+            entry = sites.get(outcome.site)
+            canary = None if entry is None else entry.get("canary")
+            if entry is None or canary is None or outcome.episode_id in canary["episodes"]:
+                return
+            if outcome.adapter_id == canary["candidate"]:
+                arm = "candidate"
+            elif outcome.adapter_id == canary["incumbent"]:
+                arm = "incumbent"
+            else:
+                return
+            successes, episodes = canary["arms"][arm]
+            canary["arms"][arm] = [successes + int(outcome.success), episodes + 1]
+            canary["episodes"].append(outcome.episode_id)
+            decision = decide(
+                CanaryRule(**canary["rule"]),
+                tuple(canary["arms"]["candidate"]),
+                tuple(canary["arms"]["incumbent"]),
+            )
+            if decision != "running":
+                self._end_canary(entry, decision, self.clock())
+
+        self._change(change)
+        return self._site_entry(outcome.site)
+
+    def decide_by_hand(self, site: str, decision: CanaryDecision) -> SiteAdapters:
+        """An operator ends the site's canary: `promoted` or `rolled_back`."""
+
+        def change(connection: Connection, sites: Sites) -> None:
+            entry = sites.get(site)
+            if entry is None or entry.get("canary") is None:
+                raise NotFoundError(f"site {site!r} has no running canary")
+            self._end_canary(entry, decision, self.clock())
+
+        self._change(change)
+        return self._site_entry(site)
+
+    def _site_entry(self, site: str) -> SiteAdapters:
+        return next(
+            (entry for entry in self.site_map().sites if entry.site == site),
+            SiteAdapters(site=site, adapter=None),
+        )

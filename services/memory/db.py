@@ -78,7 +78,7 @@ experience_changes = Table(
     sqlite_autoincrement=True,
 )
 
-# Small persistent facts: encoder id, embedding dimension, cycle counter, active adapter.
+# Small persistent facts: encoder id, embedding dimension, cycle counter, what serves at each site.
 store_meta = Table(
     "store_meta",
     metadata,
@@ -133,7 +133,10 @@ def is_postgresql(engine: Engine) -> bool:
 WRITE_LOCK = 0x45585052_57524954  # "EXPRWRIT": every write of experiences, archive and cycle counter
 MIGRATION_LOCK = 0x45585052_4D494752  # "EXPRMIGR": schema migrations of replicas starting together
 JOB_CREATION_LOCK = 0x45585052_4A4F4253  # "EXPRJOBS": the exclusive-job check and its insert
-ADAPTER_LOCK = 0x45585052_41444150  # "EXPRADAP": the registry's one-per-job rule and the active adapter
+ADAPTER_LOCK = 0x45585052_41444150  # "EXPRADAP": the registry's one-per-job rule and the site map
+
+# store_meta key of the adapter registry's per-site map (services/memory/adapter_registry.py).
+SITE_ADAPTERS_KEY = "site_adapters"
 
 
 def lock_transaction(connection: Connection, key: int) -> None:

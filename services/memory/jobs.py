@@ -13,7 +13,7 @@ import secrets
 import threading
 import time
 from datetime import datetime, timezone
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
@@ -33,6 +33,9 @@ from expres.schemas.jobs import (
 from expres.services.common.encoding import decimal
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from expres.services.memory.db import JOB_CREATION_LOCK, jobs, lock_transaction
+
+if TYPE_CHECKING:
+    from expres.services.memory.store import ExperienceStore
 
 _ACTIVE_STATES = ("queued", "running")
 
@@ -294,3 +297,20 @@ class JobQueue:
                     .values(state="cancelled", lease_expires_at=None, finished_at=now, updated_at=now)
                 )
             return _job(self._row(connection, job_id))
+
+
+def with_site(request: JobCreate, store: ExperienceStore) -> JobCreate:
+    """Every job adapts for one site: the one named, or the one its anchors (the given episodes, else the
+    current cycle's data) come from. Anchors from several sites with none named are refused."""
+    spec = request.spec
+    if spec.site is not None:
+        return request
+    domains = store.domains(spec.episode_ids, None if spec.episode_ids else store.cycle)
+    if len(domains) > 1:
+        raise InvalidInputError(
+            "spec.site",
+            f"the anchors span several sites ({', '.join(domains)}): name the one this job adapts for",
+        )
+    if not domains:
+        return request  # nothing to adapt on: the trainer fails the job with its own message
+    return request.model_copy(update={"spec": spec.model_copy(update={"site": domains[0]})})

@@ -72,6 +72,7 @@ _log = logging.getLogger("expres.memory")
 BUFFERS: tuple[BufferName, ...] = ("success", "failure")
 CHANGES_CHANNEL = "expres_experience_changes"
 _LOAD_CHUNK = 10_000
+_ID_CHUNK = 1000  # ids per IN (...) query: well under SQLite's bound parameters limit
 _SUMMARY_COLUMNS = (
     experiences.c.id,
     experiences.c.embedding,
@@ -213,11 +214,11 @@ class ExperienceStore:
             )
             touched = sorted({int(row.experience_id) for row in changes})
             live: list[Any] = []
-            for start in range(0, len(touched), 1000):
+            for start in range(0, len(touched), _ID_CHUNK):
                 live.extend(
                     connection.execute(
                         select(*_SUMMARY_COLUMNS, experiences.c.success).where(
-                            experiences.c.id.in_(touched[start : start + 1000]),
+                            experiences.c.id.in_(touched[start : start + _ID_CHUNK]),
                             experiences.c.archived.is_(False),
                         )
                     )
@@ -611,6 +612,29 @@ class ExperienceStore:
         items = [self._experience(row, include_embedding) for row in rows[:limit]]
         next_cursor = str(items[-1].id) if len(rows) > limit else None
         return Page[Experience](items=items, next_cursor=next_cursor, total=total)
+
+    def domains(self, episode_ids: Sequence[str] | None = None, cycle: int | None = None) -> list[str]:
+        """The distinct domains (sites) of the given episodes' experiences, or of one cycle's, sorted."""
+        conditions = []
+        if cycle is not None:
+            conditions.append(experiences.c.cycle == cycle)
+        found: set[str] = set()
+        with self.engine.connect() as connection:
+            if episode_ids is None:
+                query = select(experiences.c.domain).distinct()
+                found.update(
+                    connection.execute(query.where(and_(*conditions)) if conditions else query).scalars()
+                )
+            else:
+                unique = sorted(set(episode_ids))
+                for start in range(0, len(unique), _ID_CHUNK):
+                    query = (
+                        select(experiences.c.domain)
+                        .distinct()
+                        .where(experiences.c.episode_id.in_(unique[start : start + _ID_CHUNK]), *conditions)
+                    )
+                    found.update(connection.execute(query).scalars())
+        return sorted(found)
 
     def buffer_size(self, buffer: BufferName) -> int:
         with self._index_lock.reading():

@@ -64,7 +64,27 @@ class EmbeddedPolicy:
         self, embeddings: np.ndarray, instructions: Sequence[str], states: np.ndarray | None = None
     ) -> np.ndarray:
         with self._lock.reading():
-            return self._act(embeddings, instructions, states)
+            return self._act(embeddings, instructions, states, self._adapters.active)
+
+    def act_with_adapter(
+        self,
+        adapter: str | None,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None = None,
+    ) -> np.ndarray:
+        if self.serving.has_trunk(adapter, states is not None):
+            with self._lock.reading():  # the trace computes `adapter`, whichever one is active
+                return self._act(embeddings, instructions, states, adapter)
+        # No trace yet (or eager serving): the module must compute `adapter` while this forward (and
+        # the trace it makes) runs, so alone, and the active adapter is put back after.
+        with self._lock.writing():
+            previous = self._adapters.active
+            self._adapters.set(adapter)
+            try:
+                return self._act(embeddings, instructions, states, adapter)
+            finally:
+                self._adapters.set(previous)
 
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         if not isinstance(observation, Mapping):
@@ -81,7 +101,9 @@ class EmbeddedPolicy:
         states = None if state is None else np.asarray(state, dtype=np.float32)[None]
         images = _check_images(image[None])
         with self._lock.reading():  # both steps on one adapter
-            return self._act(self._embed(images), [observation["instruction"]], states)[0]
+            return self._act(
+                self._embed(images), [observation["instruction"]], states, self._adapters.active
+            )[0]
 
     def tokenize(self, instruction: str) -> list[int]:
         return self._language.tokenize(instruction)
@@ -97,13 +119,17 @@ class EmbeddedPolicy:
             return self.serving.encode(to_unit_float(pixels)).float().cpu().numpy()
 
     def _act(
-        self, embeddings: np.ndarray, instructions: Sequence[str], states: np.ndarray | None
+        self,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        adapter: str | None,
     ) -> np.ndarray:
         with torch.inference_mode():
             embedding_tensor, instruction_tensor, state_tensor, _ = self._trunk_inputs(
                 embeddings, instructions, states, None
             )
-            logits, _ = self.serving.trunk(embedding_tensor, instruction_tensor, state_tensor)
+            logits, _ = self.serving.trunk(embedding_tensor, instruction_tensor, state_tensor, adapter)
             return self._checkpoint.action_space.decode_logits(logits)
 
     # --- adapters --------------------------------------------------------------------------------------
@@ -121,8 +147,7 @@ class EmbeddedPolicy:
             self._adapters.load(name, directory)
 
     def set_adapter(self, name: str | None) -> None:
-        with self._lock.writing():
-            self.serving.forget_trunk()
+        with self._lock.writing():  # traces are per adapter: switching keeps them
             self._adapters.set(name)
 
     def delete_adapter(self, name: str) -> None:

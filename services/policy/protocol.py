@@ -45,6 +45,17 @@ class Policy(Protocol):
         """float32 (B, embed_dim) + B instructions + optional (B, S) states -> float32 (B, H, 7)."""
         ...
 
+    def act_with_adapter(
+        self,
+        adapter: str | None,
+        embeddings: np.ndarray,
+        instructions: list[str],
+        states: np.ndarray | None,
+    ) -> np.ndarray:
+        """`act_from_embedding` computed with the loaded adapter `adapter` (None: the base), whichever
+        one is active: threads may act with different adapters at once (a batch of several sites)."""
+        ...
+
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         """{"image", "instruction", optional "state"} -> float32 (H, 7) de-normalised action chunk."""
         ...

@@ -8,9 +8,12 @@ GIL, and it skips the per-module Python besides: `expres bench policy` times bot
 on the 2-core machine: 12.5 ms traced, 16.0 ms eager). Outputs are bitwise those of the eager modules
 (tests), so embeddings and actions do not move.
 
-The trunk's trace bakes in which PEFT adapter was active, so `forget_trunk()` drops it after every
-adapter change and the next forward traces again (a fraction of a second; the inference engine does it
-inside the swap, between two batches, rather than in a request's forward pass). Traces run with the JIT's optimisations off: the profiling
+The trunk's trace bakes in which PEFT adapter was active (PEFT picks it in Python, which the tracer
+freezes), so traces are kept per adapter: one graph per (adapter or base, with or without a state), each
+computing its adapter whatever the module's active one is later. That is what lets one batch serve
+several adapters at once. Loading or deleting an adapter rebuilds PEFT's layers, so `forget_trunk()`
+drops every trace and the next forward of each adapter traces again (a fraction of a second; the
+inference engine does it when it loads, between two batches, rather than in a request's forward pass). Traces run with the JIT's optimisations off: the profiling
 executor re-specialises on every new batch size, stalling tens to hundreds of milliseconds the first
 time each size is seen, while the plain interpreter was as fast here.
 
@@ -42,17 +45,25 @@ class TracedForward:
         self._trunk_module = trunk
         self.enabled = enabled
         self._encoder: TensorFn | None = None
-        self._trunks: dict[bool, TensorFn] = {}  # with a state input or not -> the traced trunk
+        # (adapter name or None for the base, with a state input or not) -> the traced trunk
+        self._trunks: dict[tuple[str | None, bool], TensorFn] = {}
         self._tracing = threading.Lock()  # forward passes may run on several threads at once
 
     @property
     def traced_parts(self) -> list[str]:
-        """What currently runs traced: "encoder", "trunk" and/or "trunk+state"."""
+        """What currently runs traced: "encoder", "trunk" and/or "trunk+state" (of any adapter)."""
         parts = ["encoder"] if isinstance(self._encoder, torch.jit.ScriptModule) else []
-        for with_state, traced in sorted(self._trunks.items()):
-            if isinstance(traced, torch.jit.ScriptModule):
-                parts.append("trunk+state" if with_state else "trunk")
+        kinds = {
+            with_state
+            for (_, with_state), fn in self._trunks.items()
+            if isinstance(fn, torch.jit.ScriptModule)
+        }
+        parts += ["trunk+state" if with_state else "trunk" for with_state in sorted(kinds)]
         return parts
+
+    def has_trunk(self, adapter: str | None, with_state: bool) -> bool:
+        """A trace of this adapter's trunk exists: it runs whatever adapter the module has active."""
+        return self.enabled and isinstance(self._trunks.get((adapter, with_state)), torch.jit.ScriptModule)
 
     def encode(self, pixels: torch.Tensor) -> torch.Tensor:
         """float (B, 3, S, S) in [0, 1] -> unit-norm embeddings (B, D)."""
@@ -65,24 +76,29 @@ class TracedForward:
         return _run(self._encoder, (pixels,))
 
     def trunk(
-        self, embeddings: torch.Tensor, instructions: torch.Tensor, states: torch.Tensor | None
+        self,
+        embeddings: torch.Tensor,
+        instructions: torch.Tensor,
+        states: torch.Tensor | None,
+        adapter: str | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, D), (B, L), (B, state_dim) | None -> (logits (B, H, A, bins), h (B, hidden))."""
+        """(B, D), (B, L), (B, state_dim) | None -> (logits (B, H, A, bins), h (B, hidden)), from the trace
+        of `adapter`. A missing trace is made from the module as it is: the caller has `adapter` active."""
         inputs = (embeddings, instructions) if states is None else (embeddings, instructions, states)
         if not self.enabled:
             return self._trunk_module(*inputs)
-        with_state = states is not None
-        traced = self._trunks.get(with_state)
+        key = (adapter, states is not None)
+        traced = self._trunks.get(key)
         if traced is None:
             with self._tracing:
-                traced = self._trunks.get(with_state)
+                traced = self._trunks.get(key)
                 if traced is None:
-                    traced = self._trunks[with_state] = _trace(self._trunk_module, inputs, "trunk")
+                    traced = self._trunks[key] = _trace(self._trunk_module, inputs, "trunk")
         return _run(traced, inputs)
 
     def forget_trunk(self) -> None:
-        """The trunk's adapters changed: its traces no longer compute what the module does. The caller
-        makes sure no forward pass runs meanwhile (the policy's writer lock)."""
+        """The trunk's adapter layers were rebuilt (an adapter loaded or deleted): drop every trace. The
+        caller makes sure no forward pass runs meanwhile (the policy's writer lock)."""
         with self._tracing:
             self._trunks.clear()
 

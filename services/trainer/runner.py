@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from expres.clients.sdk import Conflict, MemoryClient
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import Adapter, AdapterMetadata, Job
 from expres.services.policy.adaptation import AdaptationCancelled, adapt
 from expres.services.policy.job_config import job_config
@@ -96,8 +97,9 @@ def run_job(
     summary = {k: v for k, v in result.metrics.items() if k not in _PER_BATCH_METRICS}
     reporter.metrics(summary)
     reporter.stage("gating against the serving adapter", total, total)
+    site = spec.site or DEFAULT_SITE
     verdict = _gate(
-        policy, memory, result.adapter_dir, job_data, config.knobs.gate_epsilon, config.knobs.gate_z
+        policy, memory, site, result.adapter_dir, job_data, config.knobs.gate_epsilon, config.knobs.gate_z
     )
     if reporter.should_stop():
         raise AdaptationCancelled("stopped before publishing")
@@ -107,11 +109,12 @@ def run_job(
             result.adapter_dir,
             AdapterMetadata(
                 job_id=job.id,
+                site=site,
                 base_checkpoint_id=policy.checkpoint_id,
                 encoder_id=policy.encoder_id,
                 method=spec.method,
                 metrics={**summary, "gate": verdict, "activate": spec.activate, "cycle": cycle},
-                description=f"{spec.method} adaptation on {len(job_data.anchors)} anchors of cycle {cycle}",
+                description=f"{spec.method} adaptation for site {site} on {len(job_data.anchors)} anchors of cycle {cycle}",
             ),
         )
     except Conflict:
@@ -160,12 +163,14 @@ def _finish(
 def _gate(
     policy: AdaptablePolicy,
     memory: MemoryClient,
+    site: str,
     candidate: Path,
     job_data: data.JobData,
     epsilon: float,
     z: float,
 ) -> dict[str, Any]:
-    active = memory.active_adapter().adapter
+    """Against what serves the job's site now (its active adapter, or the base)."""
+    active = memory.active_adapter(site).adapter
     compatible = (
         active is not None
         and active.base_checkpoint_id == policy.checkpoint_id

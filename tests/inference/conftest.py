@@ -49,7 +49,12 @@ def make_inference(tmp_path: Path, memory: TestClient, policy: EmbeddedPolicy) -
     def make(
         memory_client: Any = None, inference_policy: EmbeddedPolicy | None = None, **settings: Any
     ) -> TestClient:
-        values: dict[str, Any] = {"data_dir": tmp_path / "inference", "adapter_poll_s": 3600.0}
+        # Direct activation unless a test asks for canaries (tests/inference/test_sites.py does).
+        values: dict[str, Any] = {
+            "data_dir": tmp_path / "inference",
+            "adapter_poll_s": 3600.0,
+            "canary": False,
+        }
         values.update(settings)
         app = create_app(
             InferenceSettings(**values),

@@ -7,6 +7,7 @@ import threading
 import numpy as np
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.services.policy.embedded import load_policy
 from tests.inference.support import INSTRUCTION, adapter_metadata, png_b64, random_frame, write_lora_adapter
 
@@ -14,7 +15,8 @@ FRAME = png_b64(random_frame(42))
 
 
 def act(client):
-    answer = client.post("/v1/act", json={"instruction": INSTRUCTION, "image": FRAME})
+    # The default site's robot: its adapter serves (with no site the memory would route the frame).
+    answer = client.post("/v1/act", json={"instruction": INSTRUCTION, "image": FRAME, "site": DEFAULT_SITE})
     assert answer.status_code == 200, answer.text
     return answer.json()
 

@@ -23,7 +23,8 @@ def test_a_second_backend_is_served_adapted_and_hot_swapped(make_inference, regi
     state = [0.1] * STATE_DIM
 
     def act() -> dict:
-        answer = inference.post("/v1/act", json={"instruction": INSTRUCTION, "image": frame, "state": state})
+        body = {"instruction": INSTRUCTION, "image": frame, "state": state, "site": "deployment"}
+        answer = inference.post("/v1/act", json=body)
         assert answer.status_code == 200, answer.text
         return answer.json()
 
@@ -41,7 +42,8 @@ def test_a_second_backend_is_served_adapted_and_hot_swapped(make_inference, regi
 
     # A job with the `default` preset takes the backend's own defaults (its LoRA targets, its budget).
     store_episodes(registry, pooled, successes=6, failures=3)
-    registry.create_job(JobCreate.model_validate({"spec": {"method": "full"}}))
+    # The cycle holds the served episode (the default site) and the stored ones (another): name the site.
+    registry.create_job(JobCreate.model_validate({"spec": {"method": "full", "site": "deployment"}}))
     job = registry.claim_job("w", lease_s=60)
     assert job is not None
     outcome_of_job = run_job(pooled, registry, job, RecordingReporter(), tmp_path / "work")

@@ -4,14 +4,31 @@ do, and `expres db upgrade` brings an older store (one made before migrations in
 
 from __future__ import annotations
 
+import json
+
 import pytest
+from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import insert, select, text
 
 from expres.clients.cli import main as expres
-from expres.services.memory.db import create_store_engine, experiences, metadata, store_meta
-from expres.services.memory.migrations import SchemaError, ensure_schema, head_revision, schema_state, upgrade
+from expres.services.memory.db import (
+    SITE_ADAPTERS_KEY,
+    adapters,
+    create_store_engine,
+    experiences,
+    metadata,
+    store_meta,
+)
+from expres.services.memory.migrations import (
+    SchemaError,
+    _config,
+    ensure_schema,
+    head_revision,
+    schema_state,
+    upgrade,
+)
 from tests.memory.conftest import DIM
 
 
@@ -71,7 +88,7 @@ def test_an_older_revision_is_refused_and_the_command_upgrades_it(engine, url, m
     assert "revision '0001'" in str(refused.value) and "expres db upgrade" in str(refused.value)
     assert expres(["db", "current", "--database-url", url]) == 1
     assert expres(["db", "upgrade", "--database-url", url]) == 0
-    assert "upgraded from 0001 to 0002" in capsys.readouterr().out
+    assert f"upgraded from 0001 to {head_revision()}" in capsys.readouterr().out
     assert expres(["db", "current", "--database-url", url]) == 0
     assert ensure_schema(engine, url).at_head
 
@@ -100,3 +117,31 @@ def test_database_urls_other_than_the_two_backends_are_refused_naming_the_settin
     with pytest.raises(ValidationError) as refused:
         MemorySettings(data_dir=tmp_path, database_url=url)
     assert refused.value.errors()[0]["loc"] == ("database_url",)
+
+
+def test_upgrading_to_sites_moves_the_active_adapter_under_its_site_and_back(engine, url):
+    ensure_schema(engine, url)
+    with engine.begin() as connection:  # a 0002 store whose one active adapter predates sites
+        connection.execute(text("UPDATE alembic_version SET version_num = '0002'"))
+        for adapter_id, meta in (("old", {}), ("sited", {"site": "kitchen"})):
+            connection.execute(
+                insert(adapters).values(
+                    id=adapter_id, metadata=json.dumps(meta), files="[]", created_at=1.0
+                )
+            )
+        connection.execute(
+            insert(store_meta).values(
+                key="active_adapter", value=json.dumps({"id": "old", "activated_at": 5.0})
+            )
+        )
+    upgrade(engine)
+    with engine.connect() as connection:
+        rows = dict(connection.execute(select(store_meta.c.key, store_meta.c.value)).all())
+    assert "active_adapter" not in rows
+    assert json.loads(rows[SITE_ADAPTERS_KEY]) == {"deployment": {"id": "old", "activated_at": 5.0}}
+    with engine.begin() as connection:
+        command.downgrade(_config(connection), "0002")
+    with engine.connect() as connection:
+        rows = dict(connection.execute(select(store_meta.c.key, store_meta.c.value)).all())
+    assert SITE_ADAPTERS_KEY not in rows
+    assert json.loads(rows["active_adapter"]) == {"id": "old", "activated_at": 5.0}

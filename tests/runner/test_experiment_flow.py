@@ -121,6 +121,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
         replan_every: int,
         store: bool,
         record_frames: bool = False,
+        site: str | None = None,
     ) -> EpisodeRecord:
         calls["rollouts"].append(
             {
@@ -128,6 +129,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
                 "domain": domain,
                 "env_seed": env_seed,
                 "store": store,
+                "site": site,
                 "adapter": inference.active,
                 "episode_id": episode_id,
             }
@@ -143,6 +145,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
             executed_actions=np.zeros((10, 7), np.float32),
             query_steps=[0, 4, 8],
             adapter_ids=[inference.active] * 3,
+            routes=[(site or "target", "explicit" if site else "routed")] * 3,
         )
         if store:
             memory.episodes[episode_id] = 3
@@ -285,7 +288,7 @@ def test_an_evaluation_served_by_the_wrong_adapter_stops_the_run(
 ) -> None:
     experiment = _experiment(tmp_path, fakes)
     fakes["inference"].active = "someone-elses-adapter"
-    with pytest.raises(ExperimentError, match="expected every chunk from adapter None"):
+    with pytest.raises(ExperimentError, match="expected every chunk from one of"):
         experiment.evaluate(0, "base", adapter_id=None)
 
 

@@ -107,11 +107,11 @@ def test_success_stops_mid_chunk_and_reports_executed_actions() -> None:
     np.testing.assert_array_equal(outcome.executed_actions, record.executed_actions)
 
 
-def test_store_false_sends_no_episode_id_and_reports_nothing() -> None:
+def test_store_false_records_nothing_but_keeps_the_episode_for_routing_and_reports_nothing() -> None:
     env, policy = CounterEnv(t_max=5), ChunkPolicy()
     reported: list[Outcome] = []
-    RobotRuntime(policy).run_episode(env, "ep", store=False, report=reported.append)
-    assert all(q.episode_id is None for q in policy.queries)
+    RobotRuntime(policy, site="kitchen").run_episode(env, "ep", store=False, report=reported.append)
+    assert all(q.episode_id == "ep" and not q.record and q.site == "kitchen" for q in policy.queries)
     assert reported == []
 
 

@@ -44,7 +44,7 @@ async def act_openvla(request: Request, service: Service) -> Response:
     payload, double_encoded = _openvla_payload(await request.body())
     limit = service.settings.max_image_pixels
     pixels = check_pixels(payload["image"], "image", limit)
-    chunk = await service.act_pixels(pixels, payload["instruction"])
+    chunk = await service.act_pixels(pixels, payload["instruction"], payload.get("site"))
     action = np.asarray(chunk[0], dtype=np.float32)
     encoded = json_numpy.dumps(action)
     content = json.dumps(encoded) if double_encoded else encoded
@@ -77,4 +77,7 @@ def _openvla_payload(body: bytes) -> tuple[dict[str, Any], bool]:
             raise InvalidInputError(field, "field required")
     if not isinstance(payload["instruction"], str):
         raise InvalidInputError("instruction", "expected a string")
+    site = payload.get("site")
+    if site is not None and (not isinstance(site, str) or not 1 <= len(site) <= 200):
+        raise InvalidInputError("site", "expected a site name (1-200 characters)")
     return payload, double_encoded

@@ -1,16 +1,28 @@
-"""The adapter registry: upload (JSON with base64 files, or multipart), list, get, download, delete,
-activate / deactivate (the active adapter survives a restart)."""
+"""The adapter registry: upload (JSON with base64 files, or multipart), list, get, download, delete;
+what serves at each site: activate / deactivate, canaries (start, outcomes, promote or roll back by
+hand). The site map survives a restart."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import File, Form, UploadFile
+from fastapi import File, Form, Query, UploadFile
 from fastapi.responses import FileResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from expres.schemas.jobs import ActiveAdapter, Adapter, AdapterMetadata, AdapterUpload
+from expres.schemas.defaults import DEFAULT_SITE
+from expres.schemas.jobs import (
+    ActiveAdapter,
+    Adapter,
+    AdapterMetadata,
+    AdapterUpload,
+    CanaryOutcome,
+    CanaryStart,
+    DeactivateRequest,
+    SiteAdapters,
+    SiteMap,
+)
 from expres.services.common.encoding import decode_base64
 from expres.services.common.errors import STORAGE_FULL, declared
 from expres.services.common.exceptions import InvalidInputError
@@ -79,14 +91,61 @@ def list_adapters(registry: Adapters) -> list[Adapter]:
     return registry.list()
 
 
-@router.get("/active", response_model=ActiveAdapter, summary="The active adapter (null: the base model).")
-def active_adapter(registry: Adapters) -> ActiveAdapter:
-    return registry.active()
+@router.get(
+    "/active", response_model=ActiveAdapter, summary="A site's active adapter (null: the base model)."
+)
+def active_adapter(
+    registry: Adapters,
+    site: Annotated[str, Query(min_length=1, max_length=200)] = DEFAULT_SITE,
+) -> ActiveAdapter:
+    return registry.active(site)
 
 
-@router.post("/deactivate", response_model=ActiveAdapter, summary="Serve the base model (no adapter).")
-def deactivate_adapter(registry: Adapters) -> ActiveAdapter:
-    return registry.deactivate()
+@router.get(
+    "/sites",
+    response_model=SiteMap,
+    summary="What serves at every site: its active adapter, its running canary and its last decided one.",
+)
+def site_map(registry: Adapters) -> SiteMap:
+    return registry.site_map()
+
+
+@router.post(
+    "/deactivate",
+    response_model=ActiveAdapter,
+    summary="Serve the base model at one site (`site`), or at every site (no body or `site` null).",
+)
+def deactivate_adapter(registry: Adapters, request: DeactivateRequest | None = None) -> ActiveAdapter:
+    return registry.deactivate(None if request is None else request.site)
+
+
+@router.post(
+    "/canary/outcomes",
+    response_model=SiteAdapters,
+    summary="Count one episode's outcome for its site's canary (once per episode); the rule decides.",
+)
+def canary_outcome(request: CanaryOutcome, registry: Adapters) -> SiteAdapters:
+    return registry.record_outcome(request)
+
+
+@router.post(
+    "/sites/{site}/promote",
+    response_model=SiteAdapters,
+    summary="End the site's canary by hand: the candidate becomes the site's active adapter.",
+    responses=declared({404: "The site has no running canary."}),
+)
+def promote_canary(site: str, registry: Adapters) -> SiteAdapters:
+    return registry.decide_by_hand(site, "promoted")
+
+
+@router.post(
+    "/sites/{site}/rollback",
+    response_model=SiteAdapters,
+    summary="End the site's canary by hand: the incumbent keeps serving.",
+    responses=declared({404: "The site has no running canary."}),
+)
+def rollback_canary(site: str, registry: Adapters) -> SiteAdapters:
+    return registry.decide_by_hand(site, "rolled_back")
 
 
 @router.get(
@@ -117,8 +176,10 @@ def download_adapter_file(adapter_id: str, name: str, registry: Adapters) -> Res
 @router.delete(
     "/{adapter_id}",
     status_code=204,
-    summary="Delete an adapter (409 while it is active).",
-    responses=declared({404: "No adapter with this id.", 409: "The adapter is active: deactivate it first."}),
+    summary="Delete an adapter (409 while it is active or a canary at its site).",
+    responses=declared(
+        {404: "No adapter with this id.", 409: "The adapter serves at its site: deactivate it first."}
+    ),
 )
 def delete_adapter(adapter_id: str, registry: Adapters) -> Response:
     registry.delete(adapter_id)
@@ -128,10 +189,23 @@ def delete_adapter(adapter_id: str, registry: Adapters) -> Response:
 @router.post(
     "/{adapter_id}/activate",
     response_model=ActiveAdapter,
-    summary="Make this adapter the active one.",
+    summary="Make this adapter the active one of its site (a canary running there ends).",
     responses=declared(
         {404: "No adapter with this id.", 409: "The adapter was trained for another checkpoint or encoder."}
     ),
 )
 def activate_adapter(adapter_id: str, registry: Adapters) -> ActiveAdapter:
     return registry.activate(adapter_id)
+
+
+@router.post(
+    "/{adapter_id}/canary",
+    response_model=SiteAdapters,
+    summary="Start a canary: the adapter serves a share of its site's new episodes until their outcomes "
+    "promote it or roll it back.",
+    responses=declared(
+        {404: "No adapter with this id.", 409: "The adapter is already its site's active one."}
+    ),
+)
+def start_canary(adapter_id: str, registry: Adapters, request: CanaryStart | None = None) -> SiteAdapters:
+    return registry.start_canary(adapter_id, (request or CanaryStart()).rule)

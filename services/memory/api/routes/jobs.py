@@ -20,7 +20,8 @@ from expres.schemas.jobs import (
 )
 from expres.services.common.errors import declared
 from expres.services.common.routing import api_router
-from expres.services.memory.api.deps import Jobs
+from expres.services.memory.api.deps import Jobs, Store
+from expres.services.memory.jobs import with_site
 
 router = api_router(prefix="/v1/jobs", tags=["jobs"])
 
@@ -29,11 +30,16 @@ router = api_router(prefix="/v1/jobs", tags=["jobs"])
     "",
     status_code=201,
     response_model=Job,
-    summary="Queue an adaptation job.",
-    responses=declared({409: "`exclusive` and another job is queued or running."}),
+    summary="Queue an adaptation job for one site (`spec.site`, or the one site of its anchors).",
+    responses=declared(
+        {
+            409: "`exclusive` and another job is queued or running.",
+            422: "The anchors span several sites and `spec.site` names none.",
+        }
+    ),
 )
-def create_job(request: JobCreate, jobs: Jobs) -> Job:
-    return jobs.create(request)
+def create_job(request: JobCreate, jobs: Jobs, store: Store) -> Job:
+    return jobs.create(with_site(request, store))
 
 
 @router.get("", response_model=Page[Job], summary="Jobs, newest first.")
