@@ -237,3 +237,17 @@ def test_a_cursor_that_is_not_a_plain_decimal_is_a_422(client, cursor):
         answer = client.get(path, params={"cursor": cursor})
         assert answer.status_code == 422, (path, cursor, answer.text)
         assert answer.json()["errors"][0]["field"] == "cursor"
+
+
+def test_a_job_belongs_to_the_one_site_of_its_anchors_or_is_refused_naming_them(client):
+    insert(client, experience_payload(basis(0), episode_id="k-1", domain="kitchen"))
+    insert(client, experience_payload(basis(1), episode_id="l-1", domain="lab"))
+    one = client.post("/v1/jobs", json={"spec": {"episode_ids": ["k-1"]}})
+    assert one.status_code == 201 and one.json()["spec"]["site"] == "kitchen"
+    both = client.post("/v1/jobs", json={"spec": {"episode_ids": ["k-1", "l-1"]}})
+    assert both.status_code == 422
+    assert both.json()["errors"][0]["field"] == "spec.site" and "kitchen, lab" in both.json()["detail"]
+    cycle = client.post("/v1/jobs", json={"spec": {}})  # the current cycle's data: both sites
+    assert cycle.status_code == 422
+    named = client.post("/v1/jobs", json={"spec": {"episode_ids": ["k-1", "l-1"], "site": "lab"}})
+    assert named.status_code == 201 and named.json()["spec"]["site"] == "lab"

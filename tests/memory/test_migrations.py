@@ -125,9 +125,7 @@ def test_upgrading_to_sites_moves_the_active_adapter_under_its_site_and_back(eng
         connection.execute(text("UPDATE alembic_version SET version_num = '0002'"))
         for adapter_id, meta in (("old", {}), ("sited", {"site": "kitchen"})):
             connection.execute(
-                insert(adapters).values(
-                    id=adapter_id, metadata=json.dumps(meta), files="[]", created_at=1.0
-                )
+                insert(adapters).values(id=adapter_id, metadata=json.dumps(meta), files="[]", created_at=1.0)
             )
         connection.execute(
             insert(store_meta).values(
