@@ -613,7 +613,7 @@ class ExperienceStore:
         next_cursor = str(items[-1].id) if len(rows) > limit else None
         return Page[Experience](items=items, next_cursor=next_cursor, total=total)
 
-    def domains(self, episode_ids: Sequence[str] | None = None, cycle: int | None = None) -> list[str]:
+    def domains(self, episode_ids: Sequence[str] | None = None, cycle: int | None = None) -> Sequence[str]:
         """The distinct domains (sites) of the given episodes' experiences, or of one cycle's, sorted."""
         conditions = []
         if cycle is not None:

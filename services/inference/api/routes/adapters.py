@@ -3,18 +3,17 @@ and traced between two batches), a site back to the base, canaries (start, promo
 
 from __future__ import annotations
 
-from expres.schemas.common import ErrorResponse
 from expres.schemas.inference import ActivationResponse, AdapterList, DeactivateSite, SiteServing
 from expres.schemas.jobs import CanaryStart
+from expres.services.common.errors import declared
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
 
 router = api_router(prefix="/v1/adapters", tags=["adapters"])
-_UNKNOWN = {404: {"model": ErrorResponse, "description": "Unknown adapter id."}}
-_INCOMPATIBLE = {
-    409: {"model": ErrorResponse, "description": "The adapter was trained for another base or encoder."}
-}
-_NO_CANARY = {404: {"model": ErrorResponse, "description": "The site has no running canary."}}
+_ADAPTER_ERRORS = declared(
+    {404: "Unknown adapter id.", 409: "The adapter was trained for another base or encoder."}
+)
+_NO_CANARY = declared({404: "The site has no running canary."})
 
 
 @router.get(
@@ -37,7 +36,7 @@ async def deactivate(service: Service, request: DeactivateSite | None = None) ->
     "/{adapter_id}/activate",
     response_model=ActivationResponse,
     summary="Serve this adapter at its site from the next episode on; episodes in flight keep theirs.",
-    responses={**_UNKNOWN, **_INCOMPATIBLE},
+    responses=_ADAPTER_ERRORS,
 )
 async def activate(adapter_id: str, service: Service) -> ActivationResponse:
     return await service.adapters.activate(adapter_id)
@@ -48,7 +47,7 @@ async def activate(adapter_id: str, service: Service) -> ActivationResponse:
     response_model=SiteServing,
     summary="Start a canary: the adapter serves a share of its site's new episodes until their outcomes "
     "promote it or roll it back.",
-    responses={**_UNKNOWN, **_INCOMPATIBLE},
+    responses=_ADAPTER_ERRORS,
 )
 async def start_canary(adapter_id: str, service: Service, request: CanaryStart | None = None) -> SiteServing:
     return await service.adapters.start_canary(adapter_id, None if request is None else request.rule)
