@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from expres.schemas.jobs import CanaryRule as CanaryRuleDefaults
 from expres.services.common.serve import set_torch_threads
 
 if TYPE_CHECKING:
@@ -55,6 +56,21 @@ def _bench_policy(args: argparse.Namespace) -> int:
         Path(args.checkpoint) if args.checkpoint else None, iterations=args.iterations
     )
     print(json.dumps(result, indent=2) if args.json else format_policy_benchmark(result))
+    return 0
+
+
+def _bench_canary(args: argparse.Namespace) -> int:
+    from expres.schemas.jobs import CanaryRule
+    from expres.services.benchmarks.canary import format_canary_benchmark, run_canary_benchmark
+
+    rule = CanaryRule(
+        min_episodes=args.min_episodes,
+        max_episodes=args.max_episodes,
+        promote_at=args.promote_at,
+        rollback_at=args.rollback_at,
+    )
+    result = run_canary_benchmark(rule, args.incumbent, args.runs, args.seed)
+    print(json.dumps(result, indent=2) if args.json else format_canary_benchmark(result))
     return 0
 
 
@@ -190,6 +206,21 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--iterations", type=int, default=100)
     bench.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+
+    bench = tree.bench(
+        "canary",
+        "the canary rule's promotion and rollback rates by simulation, per candidate quality",
+        _bench_canary,
+    )
+    defaults = CanaryRuleDefaults()
+    bench.add_argument("--runs", type=int, default=600, help="simulated canaries per candidate quality")
+    bench.add_argument("--incumbent", type=float, default=0.47, help="the incumbent's success rate")
+    bench.add_argument("--min-episodes", type=int, default=defaults.min_episodes)
+    bench.add_argument("--max-episodes", type=int, default=defaults.max_episodes)
+    bench.add_argument("--promote-at", type=float, default=defaults.promote_at)
+    bench.add_argument("--rollback-at", type=float, default=defaults.rollback_at)
+    bench.add_argument("--seed", type=int, default=1)
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
 
     bench = tree.bench("sim", "simulator speed: control steps/s and ms per frame, side by side", _bench_sim)
     bench.add_argument("--json", action="store_true", help="print one JSON object")
