@@ -75,6 +75,13 @@ def register(tree: Any) -> None:
         "default); global: every episode names the adapted site, one adapter serving everywhere",
     )
     parser.add_argument(
+        "--online-promotion",
+        choices=("canary", "gate"),
+        default="canary",
+        help="how a gate-passed online adapter comes to serve: canary (half the next round's episodes "
+        "until their outcomes decide, default) or gate (at once)",
+    )
+    parser.add_argument(
         "--online-anchors",
         choices=("site", "cycle"),
         default=None,
@@ -174,6 +181,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes.setdefault("methods", ("naive", "full"))
     if args.online_anchors is not None:
         changes["online_anchors"] = args.online_anchors
+    if args.online_promotion != "canary":
+        changes["online_promotion"] = args.online_promotion
     if args.routing != "routed":
         changes["routing"] = args.routing
     if args.demo_frame_every is not None:

@@ -61,6 +61,13 @@ OnlineAnchors = Literal["site", "cycle"]
 # routes each episode); `global`, every episode names the adapted site, so its adapter serves everywhere
 # (one shared adapter, the comparison).
 Routing = Literal["routed", "global"]
+# How the online loop's gate-passed adapters come to serve: `canary`, on half of the next round's
+# episodes until their outcomes promote or roll them back; `gate`, at once (the gate alone).
+OnlinePromotion = Literal["canary", "gate"]
+# Attempts a round may add per task while a canary is undecided (the rule decides by 60 per arm), on
+# layouts of their own: attempt indices from CANARY_ATTEMPT_BASE on, apart from the planned rounds'.
+CANARY_EXTRA_ATTEMPTS = 60
+CANARY_ATTEMPT_BASE = 400
 SeedPlanName = Literal[
     "evaluation", "validation"
 ]  # `validation`: the tuning layouts (expres.clients.runner.seeds)
@@ -131,6 +138,7 @@ class ExperimentConfig:
     online_anchors: OnlineAnchors = "cycle"
     seed_plan: SeedPlanName = "evaluation"  # `validation`: disjoint layouts for tuning
     routing: Routing = "routed"
+    online_promotion: OnlinePromotion = "canary"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -151,12 +159,18 @@ class ExperimentConfig:
             raise ValueError(f"seed_plan must be 'evaluation' or 'validation', got {self.seed_plan!r}")
         if not 0 <= self.online_cycles <= 20:
             raise ValueError(f"online_cycles must be in [0, 20], got {self.online_cycles}")
+        if self.online_promotion not in ("canary", "gate"):
+            raise ValueError(f"online_promotion must be 'canary' or 'gate', got {self.online_promotion!r}")
         if self.routing not in ("routed", "global"):
             raise ValueError(f"routing must be 'routed' or 'global', got {self.routing!r}")
         if self.online_anchors not in ("site", "cycle"):
             raise ValueError(f"online_anchors must be 'site' or 'cycle', got {self.online_anchors!r}")
         if self.online_cycles and self.sweep is not None:
             raise ValueError("the online loop runs the methods, not a sweep: give one of --online, --sweep")
+        if (self.online_cycles + 1) * self.counts.attempts_per_task > CANARY_ATTEMPT_BASE:
+            raise ValueError(
+                f"(online_cycles + 1) * attempts_per_task must be <= {CANARY_ATTEMPT_BASE} (attempt layouts)"
+            )
         if self.online_cycles and self.counts.attempts_per_task < 1:
             raise ValueError("the online loop needs attempts_per_task >= 1")
         if self.demo_frame_every < 1:

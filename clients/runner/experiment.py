@@ -26,7 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from expres.clients.runner.config import BASE, TARGET_DOMAIN, ExperimentConfig, Split, domain_of
+from expres.clients.runner.config import (
+    BASE,
+    CANARY_ATTEMPT_BASE,
+    CANARY_EXTRA_ATTEMPTS,
+    TARGET_DOMAIN,
+    ExperimentConfig,
+    Split,
+    domain_of,
+)
 from expres.clients.runner.ledger import Ledger
 from expres.clients.runner.retrieval_quality import buffer_contents, measure
 from expres.clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
@@ -147,8 +155,11 @@ class Experiment:
                     plan.target_demo(task_index, episode),
                 )
             for cycle in range(self.config.online_cycles + 1):
-                self._online_evaluate(seed, plan, prefix, cycle)
+                # The round's attempts first: under canary promotion they are the evidence that
+                # decides the last adaptation's candidate, so the evaluation after them measures what
+                # the site serves once it decided (with the gate alone, the order changes nothing).
                 self._online_round(seed, plan, prefix, cycle)
+                self._online_evaluate(seed, plan, prefix, cycle)
                 if cycle < self.config.online_cycles:
                     self._online_adapt(seed, method, prefix, cycle)
             self.inference.deactivate_adapter()
@@ -184,19 +195,78 @@ class Experiment:
                 self.progress(f"online eval {task}: {'success' if record.success else 'failure'}")
 
     def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
+        """The round's attempts in `target`, stored. While the last adaptation's candidate is on canary
+        at the site, the service splits these episodes between it and the incumbent, and the round goes
+        on past its planned attempts (on layouts of their own) until the outcomes decide."""
         per_task = self.config.counts.attempts_per_task
-        serving = self._serve(self._online_serving(prefix, cycle))  # a resumed run serves what it served
+        canary_key = f"{prefix}/c{cycle}/canary"
+        candidate = self._online_candidate(prefix, cycle)
+        if candidate is None or canary_key in self.ledger:
+            serving = self._serve(self._online_serving(prefix, cycle))  # a resumed run serves what it served
+        else:
+            serving = None  # both arms serve: each attempt records which one it got
+        extra = {"cycle": cycle, "online": prefix}
         for episode in range(per_task):
             for task_index, task in enumerate(self.config.tasks):
-                key = f"{prefix}/c{cycle}/attempt/{task}/{episode}"
                 self._stored_rollout(
-                    key,
+                    f"{prefix}/c{cycle}/attempt/{task}/{episode}",
                     seed,
                     task,
                     TARGET_DOMAIN,
                     plan.attempt(task_index, cycle * per_task + episode),
-                    extra={"cycle": cycle, "online": prefix, "adapter_id": serving},
+                    extra={**extra, "adapter_id": serving},
                 )
+        if candidate is None or canary_key in self.ledger:
+            return
+        more = 0
+        while self._canary_running():
+            if more >= CANARY_EXTRA_ATTEMPTS:
+                raise ExperimentError(
+                    f"{canary_key}: the canary did not decide in {more} extra attempts per task"
+                )
+            for task_index, task in enumerate(self.config.tasks):
+                self._stored_rollout(
+                    f"{prefix}/c{cycle}/attempt/{task}/x{more}",
+                    seed,
+                    task,
+                    TARGET_DOMAIN,
+                    plan.attempt(task_index, CANARY_ATTEMPT_BASE + cycle * CANARY_EXTRA_ATTEMPTS + more),
+                    extra={**extra, "adapter_id": None, "canary_extra": True},
+                )
+                if not self._canary_running():
+                    break
+            more += 1
+        site = self._site_state()
+        decided = site.last_canary if site is not None else None
+        serving_now = site.adapter.id if site is not None and site.adapter is not None else None
+        self.ledger.finish(
+            canary_key,
+            {
+                "seed": seed,
+                "online": prefix,
+                "cycle": cycle,
+                "candidate": candidate,
+                "decision": None if decided is None else decided.decision,
+                "candidate_arm": None if decided is None else decided.candidate.model_dump(),
+                "incumbent_arm": None if decided is None else decided.incumbent.model_dump(),
+                "p_candidate_better": None if decided is None else decided.p_candidate_better,
+                "extra_rounds": more,
+                "serving_adapter_id": serving_now,
+            },
+        )
+        self.progress(f"online canary cycle {cycle}: {None if decided is None else decided.decision}")
+
+    def _site_state(self) -> Any:
+        return next((s for s in self.memory.site_map().sites if s.site == TARGET_DOMAIN), None)
+
+    def _canary_running(self) -> bool:
+        site = self._site_state()
+        return site is not None and site.canary is not None
+
+    def _online_candidate(self, prefix: str, cycle: int) -> str | None:
+        """The candidate the previous cycle's adaptation put on canary, if it did."""
+        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
+        return previous.get("canary_candidate") if previous else None
 
     def _online_adapt(self, seed: int, method: str, prefix: str, cycle: int) -> None:
         key = f"{prefix}/c{cycle}/adapt"
@@ -238,7 +308,12 @@ class Experiment:
                 error=job.error,
             )
             if job.state == "succeeded" and gate.get("passed") and job.adapter_id is not None:
-                serving = job.adapter_id
+                if self.config.online_promotion == "canary":
+                    # It serves half of the next round's episodes; their outcomes decide.
+                    self.inference.start_canary(job.adapter_id)
+                    result["canary_candidate"] = job.adapter_id
+                else:
+                    serving = job.adapter_id
             else:
                 self.notes.append(f"{key}: adaptation {job.state}, gate {gate.get('passed')}: kept {serving}")
         result["serving_adapter_id"] = serving
@@ -255,7 +330,11 @@ class Experiment:
         ]
 
     def _online_serving(self, prefix: str, cycle: int) -> str | None:
-        """The adapter that serves round `cycle`: what the previous cycle's adaptation left serving."""
+        """The adapter that serves at the site after round `cycle`'s attempts: what its canary decided,
+        else what the previous cycle's adaptation left serving."""
+        decided = self.ledger.get(f"{prefix}/c{cycle}/canary")
+        if decided is not None:
+            return decided.get("serving_adapter_id")
         previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
         return previous.get("serving_adapter_id") if previous else None
 
@@ -453,6 +532,7 @@ class Experiment:
             episode_id,
             self.config.replan_every,
             store=True,
+            site=TARGET_DOMAIN if self.config.routing == "global" else None,
         )
         answer = record.report
         if answer is not None and answer.adaptation_job_id is not None:
@@ -473,6 +553,7 @@ class Experiment:
                 "success": record.success,
                 "steps": record.steps,
                 "experiences": len(answer.experience_ids) if answer is not None else 0,
+                "served_adapter_id": record.adapter_ids[0] if record.adapter_ids else None,
                 **(extra or {}),
             },
         )

@@ -265,10 +265,24 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
         mine = [a for a in adaptations if a.get("model") == method]
         fired = sum(bool(a.get("fired")) for a in mine)
         passed = sum(a.get("gate_passed") is True for a in mine)
+        canaries = [
+            c for c in results.get("online_canaries", []) if c.get("online", "").endswith(f"/{method}")
+        ]
+        decided = ", ".join(
+            f"round {c['cycle']}: {c.get('decision')} ({_arms(c)})"
+            for c in sorted(canaries, key=lambda c: (c["seed"], c["cycle"]))
+        )
         lines.append(
-            f"- {label(method)}: trigger fired {fired} of {len(mine)} times; gate passed {passed} of {fired}."
+            f"- {label(method)}: trigger fired {fired} of {len(mine)} times; gate passed {passed} of {fired}"
+            + (f"; canaries: {decided}." if canaries else ".")
         )
     return [*lines, ""]
+
+
+def _arms(canary: Mapping[str, Any]) -> str:
+    """Candidate and incumbent successes/episodes of a decided canary."""
+    c, i = canary.get("candidate_arm") or {}, canary.get("incumbent_arm") or {}
+    return f"candidate {c.get('successes', 0)}/{c.get('episodes', 0)}, incumbent {i.get('successes', 0)}/{i.get('episodes', 0)}"
 
 
 def routing_table(results: Mapping[str, Any]) -> list[str]:

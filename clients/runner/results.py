@@ -53,7 +53,7 @@ def build_results(
     ledger: Ledger, config: ExperimentConfig, run_id: str, command: str, notes: list[str]
 ) -> dict[str, Any]:
     rollouts, adaptations, retrieval, memory, demos, attempts, invocations = [], [], [], [], [], [], []
-    online_attempts, online_adaptations, online_evaluations = [], [], []
+    online_attempts, online_adaptations, online_evaluations, online_canaries = [], [], [], []
     videos: list[str] = []
     for key, data in ledger.items():
         kind = key.split("/")[1] if "/" in key else key
@@ -64,6 +64,8 @@ def build_results(
                 online_evaluations.append(data)
             elif key.endswith("/adapt"):
                 online_adaptations.append(data)
+            elif key.endswith("/canary"):
+                online_canaries.append(data)
         elif kind == "eval":
             rollouts.append(data)
             if data.get("video"):
@@ -101,6 +103,7 @@ def build_results(
         "online_attempts": online_attempts,
         "online_adaptations": online_adaptations,
         "online_evaluations": online_evaluations,
+        "online_canaries": online_canaries,
         "videos": videos,
         "notes": list(dict.fromkeys(recorded_notes + notes)),
     }

@@ -37,6 +37,35 @@ class FakeInference:
     activations: list[str | None] = field(default_factory=list)
     fires: bool = True
     refuse: set[str] = field(default_factory=set)  # job ids whose gate refuses
+    worse: set[str] = field(default_factory=set)  # adapter ids their canary rolls back
+    canary: dict[str, Any] | None = None  # the running canary of `target`
+    canary_episodes: int = 3  # stored outcomes a canary needs to decide
+    decisions: list[tuple[str, str]] = field(default_factory=list)
+
+    def count_outcome(self) -> None:
+        """What the memory's rule does, in miniature: after enough outcomes, decide."""
+        if self.canary is None:
+            return
+        self.canary["remaining"] -= 1
+        if self.canary["remaining"] > 0:
+            return
+        candidate = self.canary["candidate"]
+        decision = "rolled_back" if candidate in self.worse else "promoted"
+        if decision == "promoted":
+            self.active = candidate
+        self.decisions.append((candidate, decision))
+        self.canary = None
+
+    def site_map(self) -> Any:
+        arm = SimpleNamespace(model_dump=lambda: {"episodes": 2, "successes": 1})
+        last = None
+        if self.decisions:
+            last = SimpleNamespace(
+                decision=self.decisions[-1][1], candidate=arm, incumbent=arm, p_candidate_better=0.5
+            )
+        adapter = None if self.active is None else SimpleNamespace(id=self.active)
+        site = SimpleNamespace(site="target", adapter=adapter, canary=self.canary, last_canary=last)
+        return SimpleNamespace(sites=[site])
 
     def adaptation_trigger(self) -> Any:
         return SimpleNamespace(fires=self.fires, success_rate=0.5)
@@ -48,6 +77,9 @@ class FakeInference:
     def activate_adapter(self, adapter_id: str) -> None:
         self.active = adapter_id
         self.activations.append(adapter_id)
+
+    def start_canary(self, adapter_id: str) -> None:
+        self.canary = {"candidate": adapter_id, "incumbent": self.active, "remaining": self.canary_episodes}
 
     def create_adaptation(self, **fields: Any) -> Any:
         self.jobs.append(fields)
@@ -67,6 +99,7 @@ class FakeInference:
 
 @dataclass
 class FakeMemory:
+    inference: Any = None
     episodes: dict[str, int] = field(default_factory=dict)  # episode id -> experiences
     deleted: list[str] = field(default_factory=list)
     cycle: int = 0
@@ -98,10 +131,14 @@ class FakeMemory:
         self.deleted.append(episode_id)
         return SimpleNamespace(deleted=self.episodes.pop(episode_id, 0))
 
+    def site_map(self) -> Any:
+        return self.inference.site_map()
+
 
 @pytest.fixture
 def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
     inference, memory = FakeInference(), FakeMemory()
+    memory.inference = inference  # the registry's site map, which the fake inference keeps
     calls: dict[str, list[Any]] = {"rollouts": [], "demos": []}
 
     def fake_demo(
@@ -149,6 +186,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
         )
         if store:
             memory.episodes[episode_id] = 3
+            inference.count_outcome()
             record.report = SimpleNamespace(adaptation_job_id=None, experience_ids=[1, 2, 3])
         return record
 
@@ -316,7 +354,7 @@ def test_online_loop_on_the_site_adapts_on_each_round_and_serves_the_new_adapter
 
     inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
     inference.refuse = {"job-2"}  # naive's second adaptation is refused by the gate
-    experiment = _experiment(tmp_path, fakes, online_cycles=2, online_anchors="site")
+    experiment = _experiment(tmp_path, fakes, online_cycles=2, online_anchors="site", online_promotion="gate")
     seen: list[str] = []
     experiment.progress = seen.append
     experiment.run()
@@ -377,6 +415,41 @@ def test_online_loop_on_the_rounds_data_alone(tmp_path: Path, fakes: dict[str, A
     experiment.run()
     jobs = fakes["inference"].jobs
     assert len(jobs) == 4 and all(job.get("episode_ids") is None for job in jobs)
+
+
+def test_online_loop_puts_each_candidate_on_canary_and_serves_what_the_outcomes_decide(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    """Canary promotion (the default): a gate-passed adapter does not serve at once; the next round's
+    stored attempts are its evidence, the round goes on past its planned attempts until the canary
+    decides, and the evaluation after the round measures what the site serves then."""
+    from expres.clients.runner.report import online_table
+    from expres.clients.runner.results import build_results
+
+    inference, calls = fakes["inference"], fakes["calls"]
+    inference.worse = {"adapter-2"}  # naive's second candidate is rolled back
+    inference.canary_episodes = 5  # more than one round's 2 planned attempts: extra attempts needed
+    experiment = _experiment(tmp_path, fakes, online_cycles=2)
+    experiment.run()
+    assert inference.decisions == [
+        ("adapter-1", "promoted"),
+        ("adapter-2", "rolled_back"),
+        ("adapter-3", "promoted"),
+        ("adapter-4", "promoted"),
+    ]
+    results = build_results(experiment.ledger, experiment.config, "t", "expres experiment --online", [])
+    naive = [e for e in results["online_evaluations"] if e["online"].endswith("/naive")]
+    # round 0: the base; round 1: adapter-1 promoted; round 2: adapter-2 rolled back, adapter-1 stays
+    assert [e["adapter_id"] for e in naive][:: len(naive) // 3] == [None, "adapter-1", "adapter-1"]
+    canaries = results["online_canaries"]
+    assert len(canaries) == 4 and all(c["extra_rounds"] >= 1 for c in canaries)
+    extra = [r for r in calls["rollouts"] if r["store"] and ".x" in r["episode_id"]]
+    for method in ("naive", "full"):  # each method's extra attempts: layouts of their own, never repeated
+        mine = [r["env_seed"] for r in extra if f".online.{method}." in r["episode_id"]]
+        assert mine and len(set(mine)) == len(mine)
+    planned = {r["env_seed"] for r in calls["rollouts"] if r["store"] and ".x" not in r["episode_id"]}
+    assert not planned & {r["env_seed"] for r in extra}
+    assert "canaries: round 1: promoted" in "\n".join(online_table(results))
 
 
 def test_online_loop_adapts_only_when_the_trigger_fires(tmp_path: Path, fakes: dict[str, Any]) -> None:
