@@ -139,6 +139,9 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")
     bench.add_argument("--requests", type=int, default=200, help="timed requests for the 1-client figures")
     bench.add_argument("--clients", type=int, default=8, help="concurrent clients for the throughput figure")
+    bench.add_argument(
+        "--sites", type=int, default=4, help="sites (one adapter each) of the mixed-adapter arm; 0: skip it"
+    )
     bench.add_argument("--seconds", type=float, default=10.0, help="duration of each throughput run")
     bench.add_argument("--image-size", type=int, default=224, help="side of the square test frames")
     bench.add_argument(

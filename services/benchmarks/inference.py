@@ -1,6 +1,9 @@
 """`expres bench inference`: `/v1/act` over loopback against the in-process forward pass, same inputs,
 same run. Figures: in-process and HTTP latency (1 client, p50/p99, measured in alternation) and their ratio,
-and the request rate of 1 client against 8 concurrent clients (the gain of batching).
+and the request rate of 1 client against 8 concurrent clients (the gain of batching). With `--sites N`
+(default 4): the same 8 clients spread over N sites, each site served by its own adapter (rows of
+several adapters in each batch), against the 8 on one adapter; and what routing costs an episode's first
+query (the memory's vote over 1,000 stored experiences) against one that names its site.
 
 The 1-client HTTP latency is measured twice, through httpx (what the SDK sends with) and through the
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
@@ -31,7 +34,7 @@ from expres.clients.supervisor import LocalStack
 from expres.services.benchmarks.http import JSON, KeepAliveClient
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.images import encode_png, resize
-from expres.services.policy.protocol import Policy
+from expres.services.policy.protocol import AdaptablePolicy, Policy
 
 INSTRUCTION = "put the red cube in the bowl"
 FRAMES = 16
@@ -43,7 +46,7 @@ def _frames(size: int) -> list[np.ndarray]:
     return [rng.integers(0, 256, size=(size, size, 3), dtype=np.uint8) for _ in range(FRAMES)]
 
 
-def _body(frame: np.ndarray, encoding: str) -> bytes:
+def _body(frame: np.ndarray, encoding: str, site: str | None = None, episode_id: str | None = None) -> bytes:
     if encoding == "raw":
         image: Any = {
             "format": "raw",
@@ -52,7 +55,12 @@ def _body(frame: np.ndarray, encoding: str) -> bytes:
         }
     else:
         image = base64.b64encode(encode_png(frame)).decode()
-    return json.dumps({"instruction": INSTRUCTION, "image": image}).encode()
+    body: dict[str, Any] = {"instruction": INSTRUCTION, "image": image}
+    if site is not None:
+        body["site"] = site
+    if episode_id is not None:
+        body.update(episode_id=episode_id, record=False)
+    return json.dumps(body).encode()
 
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
@@ -100,7 +108,10 @@ def one_client(
     return figures["local"], figures["httpx"], figures["stdlib"]
 
 
-def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) -> dict[str, float]:
+def many_clients(
+    url: str, bodies: list[bytes], clients: int, seconds: float, per_client: list[list[bytes]] | None = None
+) -> dict[str, float]:
+    """`clients` threads posting for `seconds`; `per_client[i]`, when given, are client i's bodies."""
     done: list[int] = []
     batch_sizes: list[int] = []
     errors: list[str] = []
@@ -109,13 +120,14 @@ def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) ->
 
     def run(offset: int) -> None:
         count = 0
+        mine = bodies if per_client is None else per_client[offset]
         with httpx.Client(base_url=url, timeout=60) as client:
             start_gate.wait()
             index = offset
             while time.perf_counter() < stop_at[0]:
                 answer = client.post(
                     "/v1/act",
-                    content=bodies[index % len(bodies)],
+                    content=mine[index % len(mine)],
                     headers=JSON,
                 )
                 if answer.status_code != 200:
@@ -142,7 +154,12 @@ def many_clients(url: str, bodies: list[bytes], clients: int, seconds: float) ->
     }
 
 
-TARGETS = {"http_over_in_process_p50": ("<=", 1.3), "throughput_gain": (">=", 2.0)}
+TARGETS = {
+    "http_over_in_process_p50": ("<=", 1.3),
+    "throughput_gain": (">=", 2.0),
+    "mixed_over_one_adapter": (">=", 0.8),
+    "routing_added_p50_ms": ("<=", 1.0),
+}
 _MEETS = {"<=": operator.le, ">=": operator.ge}
 
 
@@ -154,9 +171,28 @@ def _target(name: str) -> str:
 def measure(
     policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], args: argparse.Namespace
 ) -> dict[str, Any]:
-    """One run: the 1-client rotation, then the concurrent clients' window."""
+    """One run: the 1-client rotation, then the concurrent clients' window (and the sites' arms)."""
     local, http_one, stdlib_one = one_client(policy, url, frames, bodies, args.requests)
     http_many = many_clients(url, bodies, args.clients, args.seconds)
+    sites: dict[str, Any] = {}
+    if args.sites:
+        frames_of = [frames[i % len(frames)] for i in range(len(frames))]
+        one = [[_body(f, args.encoding, site=_site(0)) for f in frames_of] for _ in range(args.clients)]
+        mixed = [
+            [_body(f, args.encoding, site=_site(client % args.sites)) for f in frames_of]
+            for client in range(args.clients)
+        ]
+        one_adapter = many_clients(url, [], args.clients, args.seconds, per_client=one)
+        mixed_adapters = many_clients(url, [], args.clients, args.seconds, per_client=mixed)
+        routed, explicit = routing_cost(url, frames, args)
+        sites = {
+            f"http_{args.clients}_clients_one_adapter": one_adapter,
+            f"http_{args.clients}_clients_{args.sites}_sites": mixed_adapters,
+            "mixed_over_one_adapter": mixed_adapters["requests_per_s"] / one_adapter["requests_per_s"],
+            "first_query_routed": routed,
+            "first_query_explicit": explicit,
+            "routing_added_p50_ms": routed["p50_ms"] - explicit["p50_ms"],
+        }
     return {
         "in_process": local,
         "http_1_client": stdlib_one,
@@ -165,14 +201,82 @@ def measure(
         "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
         "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
         "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
+        **sites,
     }
+
+
+def _site(index: int) -> str:
+    return f"site-{index}"
+
+
+def routing_cost(
+    url: str, frames: list[np.ndarray], args: argparse.Namespace
+) -> tuple[dict[str, float], dict[str, float]]:
+    """The first query of new episodes, 1 client, in alternation: routed by the memory (no site) and
+    naming its site. Each is an episode's first query (`record: false`: nothing stored)."""
+    samples: dict[str, list[float]] = {"routed": [], "explicit": []}
+    with KeepAliveClient(url) as plain:
+        for index in range(args.requests + 10):
+            frame = frames[index % len(frames)]
+            order = ("routed", "explicit") if index % 2 == 0 else ("explicit", "routed")
+            for arm in order:
+                site = None if arm == "routed" else _site(index % args.sites)
+                body = _body(frame, args.encoding, site=site, episode_id=f"bench-{arm}-{index}")
+                started = time.perf_counter()
+                plain.post("/v1/act", body)
+                if index >= 10:
+                    samples[arm].append(time.perf_counter() - started)
+    return _percentiles(samples["routed"]), _percentiles(samples["explicit"])
+
+
+def prepare_sites(policy: AdaptablePolicy, memory_url: str, inference_url: str, sites: int, root: Path) -> None:
+    """One random adapter per site, activated; and 1,000 stored experiences over the sites (what the
+    routing vote searches), their embeddings clustered per site."""
+    from expres.clients.sdk import ExpresClient, MemoryClient
+    from expres.services.policy.adaptation import write_random_adapter
+
+    rng = np.random.default_rng(0)
+    with MemoryClient(memory_url, timeout=120) as memory, ExpresClient(inference_url, timeout=120) as api:
+        for index in range(sites):
+            directory = write_random_adapter(policy, root / f"adapter-{index}", index, ["q_proj", "v_proj"])
+            metadata = {
+                "base_checkpoint_id": policy.checkpoint_id,
+                "encoder_id": policy.encoder_id,
+                "site": _site(index),
+                "metrics": {"gate": {"passed": True}, "activate": False},
+            }
+            api.activate_adapter(memory.upload_adapter(directory, metadata).id)
+        tokens = policy.tokenize(INSTRUCTION)
+        centres = rng.normal(size=(sites, policy.embed_dim))
+        items = []
+        for i in range(1000):
+            vector = centres[i % sites] + 0.3 * rng.normal(size=policy.embed_dim)
+            items.append(
+                {
+                    "embedding": (vector / np.linalg.norm(vector)).tolist(),
+                    "encoder_id": policy.encoder_id,
+                    "instruction": INSTRUCTION,
+                    "instruction_tokens": tokens,
+                    "task": "bench",
+                    "domain": _site(i % sites),
+                    "episode_id": f"bench-memory-{i}",
+                    "step_index": 0,
+                    "action_chunk": np.zeros((policy.chunk_size, 7)).tolist(),
+                    "success": i % 3 != 0,
+                    "source": "demonstration",
+                }
+            )
+        for start in range(0, len(items), 200):
+            memory.insert_experiences(items[start : start + 200])
 
 
 def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Median, range and the number of runs that meet it, for each target's figure."""
     summary = {}
     for name, (sense, bound) in TARGETS.items():
-        values = [run[name] for run in runs]
+        values = [run[name] for run in runs if name in run]
+        if not values:
+            continue
         summary[name] = {
             "median": float(np.median(values)),
             "min": min(values),
@@ -204,6 +308,8 @@ def run_benchmark(args: argparse.Namespace) -> int:
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
+        if args.sites:
+            prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root))
         runs = [measure(policy, inference.url, frames, bodies, args) for _ in range(args.runs)]
     figures = {
         "image": f"{args.image_size}x{args.image_size} {args.encoding}",
@@ -211,7 +317,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         "batch_workers": args.workers or InferenceSettings.model_fields["batch_workers"].default,
         "runs": runs,
         "summary": summarise(runs),
-        "targets": {name: _target(name) for name in TARGETS},
+        "targets": {name: _target(name) for name in TARGETS if name in runs[0]},
     }
     if args.json:
         print(json.dumps(figures, indent=2))
@@ -255,3 +361,17 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
     print(
         f"{clients}-client / 1-client rate = {run['throughput_gain']:.2f} (target {_target('throughput_gain')})"
     )
+    if "mixed_over_one_adapter" in run:
+        one = next(v for k, v in run.items() if k.endswith("_one_adapter"))
+        mixed = next(v for k, v in run.items() if k.endswith("_sites") and isinstance(v, dict))
+        print(
+            f"{clients} clients on one adapter {one['requests_per_s']:.1f} req/s (mean batch "
+            f"{one['mean_batch_size']:.2f}), over the sites {mixed['requests_per_s']:.1f} req/s (mean batch "
+            f"{mixed['mean_batch_size']:.2f}): {run['mixed_over_one_adapter']:.2f} "
+            f"(target {_target('mixed_over_one_adapter')})"
+        )
+        routed, explicit = run["first_query_routed"], run["first_query_explicit"]
+        print(
+            f"episode's first query p50: routed {routed['p50_ms']:.2f} ms, site named {explicit['p50_ms']:.2f} ms: "
+            f"routing adds {run['routing_added_p50_ms']:.2f} ms (target {_target('routing_added_p50_ms')})"
+        )

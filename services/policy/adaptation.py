@@ -285,6 +285,28 @@ def save_adapter(
     (directory / ADAPTER_METADATA_FILE).write_text(json.dumps(metadata, indent=2) + "\n")
 
 
+def write_random_adapter(
+    policy: AdaptablePolicy, directory: Path, seed: int, target_modules: Sequence[str], scale: float = 3.0
+) -> Path:
+    """A PEFT adapter for `policy` with random, large LoRA weights, so that it visibly changes the
+    chunks (a trained one starts at B = 0, the base): what benchmarks serve when no training is timed."""
+    from peft import LoraConfig, get_peft_model
+
+    torch.manual_seed(seed)
+    model = get_peft_model(
+        policy.fresh_base_trunk(), LoraConfig(r=4, lora_alpha=4, target_modules=list(target_modules))
+    )
+    with torch.no_grad():
+        for name, parameter in model.named_parameters():
+            if "lora_" in name:
+                parameter.copy_(torch.randn_like(parameter) * scale)
+    directory.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(str(directory))
+    metadata = {"base_checkpoint_id": policy.checkpoint_id, "encoder_id": policy.encoder_id}
+    (directory / ADAPTER_METADATA_FILE).write_text(json.dumps(metadata) + "\n")
+    return directory
+
+
 def _fresh_lora_trunk(policy: AdaptablePolicy, config: AdaptationConfig) -> Any:
     from peft import LoraConfig, get_peft_model
 

@@ -4,7 +4,6 @@ chunks of 4), the real memory app over an ASGI transport, adapters, and encoded 
 from __future__ import annotations
 
 import base64
-import json
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +16,10 @@ from expres.services.inference.images import encode_png
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.main import create_app as create_memory_app
 from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.adaptation import write_random_adapter
 from expres.services.policy.checkpoint import save_checkpoint
 from expres.services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
 from expres.services.policy.embedded import EmbeddedPolicy
-from expres.services.policy.lora import ADAPTER_METADATA_FILE
 from expres.services.policy.model import ActionSpace, VLAModel
 from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 
@@ -85,20 +84,7 @@ def actions(count: int, seed: int = 0) -> list[list[float]]:
 def write_lora_adapter(policy: EmbeddedPolicy, directory: Path, seed: int = 0, scale: float = 3.0) -> Path:
     """A PEFT adapter for `policy` whose LoRA weights are random and large, so it visibly changes the
     chunks (a freshly trained one starts at B = 0, i.e. the base model)."""
-    from peft import LoraConfig, get_peft_model
-
-    torch.manual_seed(seed)
-    model = get_peft_model(
-        policy.fresh_base_trunk(), LoraConfig(r=4, lora_alpha=4, target_modules=["q_proj", "v_proj"])
-    )
-    with torch.no_grad():
-        for name, parameter in model.named_parameters():
-            if "lora_" in name:
-                parameter.copy_(torch.randn_like(parameter) * scale)
-    model.save_pretrained(str(directory))
-    metadata = {"base_checkpoint_id": policy.checkpoint_id, "encoder_id": policy.encoder_id}
-    (directory / ADAPTER_METADATA_FILE).write_text(json.dumps(metadata))
-    return directory
+    return write_random_adapter(policy, directory, seed, ["q_proj", "v_proj"], scale)
 
 
 def adapter_metadata(

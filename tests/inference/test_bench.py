@@ -21,7 +21,7 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     checkpoint = make_tiny_checkpoint(tmp_path / "checkpoint")
     monkeypatch.setenv("EXPRES_EMBEDDING_DIM", str(EMBED_DIM))
     argv = ["bench", "inference", "--checkpoint", str(checkpoint), "--json", "--requests", "12"]
-    argv += [] if encoding is None else ["--encoding", encoding]
+    argv += ["--sites", "2"] if encoding is None else ["--encoding", encoding, "--sites", "0"]
     assert main([*argv, "--clients", "3", "--seconds", "1", "--image-size", "48", "--workers", "2"]) == 0
     figures = json.loads(capsys.readouterr().out)
 
@@ -38,7 +38,20 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     summary = figures["summary"]
     assert summary["http_over_in_process_p50"]["median"] == pytest.approx(ratio)
     assert summary["throughput_gain"]["runs_meeting_target"] == float(gain >= 2.0)
-    assert figures["targets"] == {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"}
+    targets = {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"}
+    if encoding is not None:  # --sites 0: no mixed-adapter or routing arm
+        assert figures["targets"] == targets and "mixed_over_one_adapter" not in run
+        return
+    assert figures["targets"] == {
+        **targets,
+        "mixed_over_one_adapter": ">= 0.8",
+        "routing_added_p50_ms": "<= 1.0",
+    }
+    one, mixed = run["http_3_clients_one_adapter"], run["http_3_clients_2_sites"]
+    assert one["errors"] == mixed["errors"] == 0 and mixed["requests_per_s"] > 0
+    assert run["mixed_over_one_adapter"] == pytest.approx(mixed["requests_per_s"] / one["requests_per_s"])
+    routed, explicit = run["first_query_routed"], run["first_query_explicit"]
+    assert run["routing_added_p50_ms"] == pytest.approx(routed["p50_ms"] - explicit["p50_ms"])
 
 
 def test_repeated_runs_are_summarised_by_median_range_and_runs_meeting_each_target() -> None:
