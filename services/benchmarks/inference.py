@@ -229,7 +229,9 @@ def routing_cost(
     return _percentiles(samples["routed"]), _percentiles(samples["explicit"])
 
 
-def prepare_sites(policy: AdaptablePolicy, memory_url: str, inference_url: str, sites: int, root: Path) -> None:
+def prepare_sites(
+    policy: AdaptablePolicy, memory_url: str, inference_url: str, sites: int, root: Path
+) -> None:
     """One random adapter per site, activated; and 1,000 stored experiences over the sites (what the
     routing vote searches), their embeddings clustered per site."""
     from expres.clients.sdk import ExpresClient, MemoryClient
