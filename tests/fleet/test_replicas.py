@@ -309,3 +309,41 @@ def test_readiness_reports_a_replica_whose_feed_fell_behind(replicas):
     assert answer.status_code == 200 and body["ready"] is True  # degraded, still serving
     assert body["checks"]["replication"].startswith("degraded: last caught up with the database 6")
     assert body["degraded"] == ["replication"]
+
+
+def test_the_site_map_and_its_canaries_are_the_same_on_every_replica(replicas):
+    from tests.memory.test_adapters import peft_files
+
+    first, second = replicas(), replicas()
+    files = {name: base64.b64encode(content).decode() for name, content in peft_files().items()}
+    ids = {}
+    for name, site in (("kitchen-a", "kitchen"), ("kitchen-b", "kitchen"), ("lab-a", "lab")):
+        metadata = {"job_id": name, "site": site, "base_checkpoint_id": "b", "encoder_id": ENCODER}
+        created = first.post("/v1/adapters", json={"metadata": metadata, "files": files})
+        assert created.status_code == 201, created.text
+        ids[name] = created.json()["id"]
+    assert second.post(f"/v1/adapters/{ids['kitchen-a']}/activate").status_code == 200
+    assert first.post(f"/v1/adapters/{ids['lab-a']}/activate").status_code == 200
+    rule = {"rule": {"min_episodes": 2, "max_episodes": 4}}
+    assert second.post(f"/v1/adapters/{ids['kitchen-b']}/canary", json=rule).status_code == 200
+    # Outcomes counted through either replica land in the one canary; a repeat through the other is
+    # counted once.
+    for index, replica in enumerate((first, second, first, second)):
+        adapter_id = ids["kitchen-b"] if index % 2 == 0 else ids["kitchen-a"]
+        outcome = {
+            "site": "kitchen",
+            "episode_id": f"ep-{index}",
+            "adapter_id": adapter_id,
+            "success": index % 2 == 0,
+        }
+        assert replica.post("/v1/adapters/canary/outcomes", json=outcome).status_code == 200
+        assert (first if replica is second else second).post(
+            "/v1/adapters/canary/outcomes", json=outcome
+        ).status_code == 200
+    for replica in (first, second):
+        sites = {s["site"]: s for s in replica.get("/v1/adapters/sites").json()["sites"]}
+        assert sites["lab"]["adapter"]["id"] == ids["lab-a"]
+        canary = sites["kitchen"]["canary"] or sites["kitchen"]["last_canary"]
+        assert canary["candidate"]["episodes"] == 2 and canary["incumbent"]["episodes"] == 2
+    assert first.post("/v1/adapters/deactivate", json={"site": "lab"}).status_code == 200
+    assert second.get("/v1/adapters/active", params={"site": "lab"}).json()["adapter"] is None
