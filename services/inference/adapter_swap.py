@@ -98,6 +98,10 @@ class AdapterManager:
     def site_adapters(self) -> dict[str, str]:
         return dict(self._sites)
 
+    def canaries(self) -> dict[str, Canary]:
+        """Each site's running canary, as last read from the registry."""
+        return dict(self._canaries)
+
     def serving(self, site: str, episode_id: str | None) -> tuple[str | None, CanaryArm | None]:
         """The adapter that serves an episode at `site` (None: the base) and its canary arm, if any. A
         query without an episode cannot report an outcome, so it gets the incumbent."""

@@ -5,11 +5,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterator, Callable, Iterator, Mapping
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from prometheus_client import Gauge
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from starlette.concurrency import run_in_threadpool
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
@@ -151,6 +152,47 @@ def _register_gauges(app: FastAPI) -> None:
     )
     for name, text, read in gauges:
         Gauge(name, text, registry=registry).set_function(reader(read))
+    registry.register(_SiteCollector(app))
+
+
+class _SiteCollector:
+    """Per site: the adapter that serves, its canary's counts and posterior; routes chosen, by how."""
+
+    def __init__(self, app: FastAPI) -> None:
+        self.app = app
+
+    def collect(self) -> Iterator[Metric]:
+        serving = GaugeMetricFamily(
+            "expres_inference_site_adapter",
+            "1 for the adapter serving each site.",
+            labels=["site", "adapter_id"],
+        )
+        episodes = GaugeMetricFamily(
+            "expres_inference_canary_episodes", "Outcomes counted per canary arm.", labels=["site", "arm"]
+        )
+        successes = GaugeMetricFamily(
+            "expres_inference_canary_successes", "Successes counted per canary arm.", labels=["site", "arm"]
+        )
+        posterior = GaugeMetricFamily(
+            "expres_inference_canary_p_candidate_better",
+            "P(candidate >= incumbent) of each site's running canary.",
+            labels=["site"],
+        )
+        routes = CounterMetricFamily(
+            "expres_inference_routes", "Routes chosen for new episodes, by how.", labels=["how"]
+        )
+        service: InferenceService | None = getattr(self.app.state, "service", None)
+        if service is not None:
+            for site, adapter_id in sorted(service.adapters.site_adapters().items()):
+                serving.add_metric([site, adapter_id], 1.0)
+            for site, canary in sorted(service.adapters.canaries().items()):
+                for arm, counts in (("candidate", canary.candidate), ("incumbent", canary.incumbent)):
+                    episodes.add_metric([site, arm], counts.episodes)
+                    successes.add_metric([site, arm], counts.successes)
+                posterior.add_metric([site], canary.p_candidate_better)
+            for how, count in sorted(service.route_counts.items()):
+                routes.add_metric([how], count)
+        yield from (serving, episodes, successes, posterior, routes)
 
 
 def _readiness(app: FastAPI) -> Mapping[str, str]:

@@ -4,6 +4,7 @@ follow adaptations. Errors are `expres.services.common` exceptions, which the ap
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import time
 import uuid
@@ -73,6 +74,7 @@ class InferenceService:
         self.adapters = adapters
         self._tokens: dict[str, list[int]] = {}
         self.routes = EpisodeRoutes(settings.routed_episodes, settings.episode_ttl_s)
+        self.route_counts: collections.Counter[str] = collections.Counter()  # new routes, by how
         # One adaptation decision at a time, and none between an outcome being counted and that
         # outcome's own decision: otherwise the background retry can queue the job the outcome
         # triggered, and the outcome's response would not name it.
@@ -155,6 +157,7 @@ class InferenceService:
         adapter_id, arm = (
             (None, None) if choice.site is None else self.adapters.serving(choice.site, episode_id)
         )
+        self.route_counts[choice.how] += 1
         return EpisodeRoute(choice, adapter_id, arm), embedding
 
     async def _vote(self, embedding: np.ndarray) -> RouteChoice:

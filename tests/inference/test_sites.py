@@ -155,3 +155,22 @@ def test_canary_arms_are_per_episode_and_outcomes_decide(make_inference, registr
     assert (
         act(inference, KITCHEN, site="kitchen", episode_id="after", step_index=0)["adapter_id"] == candidate
     )
+
+
+def test_metrics_show_each_sites_adapter_its_canary_and_the_routes(
+    make_inference, registry, policy, tmp_path
+):
+    inference = make_inference(canary=True)
+    kitchen = publish(registry, policy, tmp_path, "kitchen", 1)
+    inference.post(f"/v1/adapters/{kitchen}/activate")
+    candidate = publish(registry, policy, tmp_path, "kitchen", 2)
+    assert inference.post(f"/v1/adapters/{candidate}/canary").status_code == 200
+    remember(registry, policy, KITCHEN, "kitchen")
+    act(inference, KITCHEN, episode_id="ep-m", record=False)
+    act(inference, KITCHEN, site="kitchen", episode_id="ep-n", record=False)
+    text = inference.get("/metrics").text
+    assert f'expres_inference_site_adapter{{adapter_id="{kitchen}",site="kitchen"}} 1.0' in text
+    assert 'expres_inference_canary_episodes{arm="candidate",site="kitchen"} 0.0' in text
+    assert 'expres_inference_canary_p_candidate_better{site="kitchen"} 0.5' in text
+    assert 'expres_inference_routes_total{how="routed"} 1.0' in text
+    assert 'expres_inference_routes_total{how="explicit"} 1.0' in text
