@@ -21,7 +21,11 @@ def test_memory_down_keeps_acting_and_refuses_writes(make_inference):
         "episode_id": "ep",
         "step_index": 0,
     }
-    assert client.post("/v1/act", json=body).status_code == 200
+    served = client.post("/v1/act", json=body)
+    assert served.status_code == 200
+    # Routing needs the memory: the episode gets the base, said as such, and keeps it.
+    assert served.json()["route"] == {**served.json()["route"], "how": "fallback", "site": None}
+    assert client.post("/v1/act", json={**body, "step_index": 4}).json()["route"]["how"] == "fallback"
     outcome = {"success": True, "executed_actions": actions(4), "task": "cube"}
     answer = client.post("/v1/episodes/ep/outcome", json=outcome)
     assert answer.status_code == 503 and answer.headers["retry-after"] == "7"
