@@ -54,6 +54,7 @@ from expres.clients.sdk import (
     ValidationFailed,
 )
 from expres.clients.supervisor import LocalStack, ServiceProcess
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.inference import ActResponse
 from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
@@ -420,7 +421,7 @@ def _serve(api: ExpresClient, adapter_id: str | None) -> None:
 
 
 def _served_by(api: ExpresClient, frame: np.ndarray, adapter_id: str | None) -> ActResponse | None:
-    answer = api.act(INSTRUCTION, frame)
+    answer = api.act(INSTRUCTION, frame, site=DEFAULT_SITE)  # the site the bench's adapter is for
     return answer if answer.adapter_id == adapter_id else None
 
 
@@ -451,7 +452,7 @@ def adapter_swaps(root: Path, settings: FaultSettings) -> FaultResult:
                 with ExpresClient(url, wire_format="raw", timeout=15.0, retries=0) as client:
                     while not stop.is_set():
                         try:
-                            got = client.act(INSTRUCTION, frame)
+                            got = client.act(INSTRUCTION, frame, site=DEFAULT_SITE)
                             answers.append((got.adapter_id, np.asarray(got.actions)))
                         except ExpresError as exc:
                             failures.append(str(exc))

@@ -105,7 +105,9 @@ def fail_episode(api: httpx.Client, episode_id: str) -> dict[str, Any]:
 
 
 def serving_adapter(api: httpx.Client) -> str | None:
-    answer = api.post("/v1/act", json={"instruction": INSTRUCTION, "image": png_b64(random_frame(99))})
+    """What serves the default site (every experience here is of that site)."""
+    body = {"instruction": INSTRUCTION, "image": png_b64(random_frame(99)), "site": "deployment"}
+    answer = api.post("/v1/act", json=body)
     assert answer.status_code == 200, answer.text
     return answer.json()["adapter_id"]
 
@@ -125,6 +127,16 @@ def test_outcomes_trigger_an_adaptation_that_ends_up_serving(
     assert job["state"] == "succeeded", job
     assert job["gate"]["passed"] and job["metrics"]["batches"] > 0 and job["progress"]["fraction"] == 1.0
     adapter_id = job["adapter_id"]
+
+    def canary_of_site() -> Any:
+        sites = api.get("/v1/adapters").json()["sites"]
+        return next((s["canary"] for s in sites if s["site"] == "deployment" and s["canary"]), None)
+
+    # A gate-passed adapter first serves as its site's canary; an operator promotes it here (its
+    # outcomes would, given enough episodes).
+    canary = wait_for(canary_of_site, what="canary started")
+    assert canary["candidate"]["adapter_id"] == adapter_id and canary["incumbent"]["adapter_id"] is None
+    assert api.post("/v1/adapters/sites/deployment/promote").status_code == 200
     wait_for(lambda: serving_adapter(api) == adapter_id, what="activation")
     assert api.get("/v1/adapters").json()["active_adapter_id"] == adapter_id
     wait_for(
