@@ -189,9 +189,10 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         f"- Evaluation per task and seed: {counts.get('eval_in_distribution', '?')} in-distribution (target), "
         f"{counts.get('eval_ood', '?')} OOD, {counts.get('eval_source', '?')} source episodes; OOD pairing: {pairing}.",
         f"- Receding horizon: re-query every {config.get('replan_every', '?')} steps; t_max = 100 control steps.",
-        "- Evaluations go through the inference service without an episode id, so they leave the memory "
+        "- Evaluations go through the inference service with `record: false`, so they leave the memory "
         "untouched: every method adapts from the same memory. Evaluation seeds are disjoint from "
         "demonstration, attempt and probe seeds (`clients/runner/seeds.py`).",
+        _routing_line(config.get("routing")),
     ]
     if config.get("online_cycles"):
         # Reports written before `online_anchors` existed trained on the round's data alone.
@@ -285,6 +286,21 @@ def _arms(canary: Mapping[str, Any]) -> str:
     return f"candidate {c.get('successes', 0)}/{c.get('episodes', 0)}, incumbent {i.get('successes', 0)}/{i.get('episodes', 0)}"
 
 
+def _routing_line(routing: Any) -> str:
+    if routing == "global":
+        return (
+            "- Routing: global. Every query names the site `target`, so each adapter serves every "
+            "evaluated episode, source and OOD included (one shared adapter)."
+        )
+    if routing == "routed":
+        return (
+            "- Routing: routed. Each adapter belongs to the site `target`; evaluation episodes name no "
+            "site, and the memory routes each at its first query (its nearest experiences vote); the "
+            "base serves a site without an adapter."
+        )
+    return "- Routing: one shared adapter served every episode (before adapters per site)."
+
+
 def routing_table(results: Mapping[str, Any]) -> list[str]:
     """Per evaluated model and split: the share of episodes its site's adapter served, the base served,
     and how they were routed. `right` counts what a perfect router does: the adapter on `target`, the
@@ -306,7 +322,8 @@ def routing_table(results: Mapping[str, Any]) -> list[str]:
         adapter = sum(1 for u in units if u.get("served_adapter_id") is not None)
         routed = sum(1 for u in units if u.get("route") == "routed")
         fallback = sum(1 for u in units if u.get("route") == "fallback")
-        right = {"in_distribution": adapter, "source": n - adapter}.get(split)
+        # The base model has no adapter to route to: every one of its episodes is served right.
+        right = n if model == "base" else {"in_distribution": adapter, "source": n - adapter}.get(split)
         by_site: dict[str, int] = {}
         for u in units:
             site = u.get("route_site") or "(none)"
@@ -334,9 +351,16 @@ def routing_table(results: Mapping[str, Any]) -> list[str]:
         "Right",
         "Routed",
         "Fallback",
-        "Sites voted",
+        "Site chosen",
     ]
-    return _table(header, rows) + [""]
+    note = [
+        "",
+        "The site each episode was routed to (`Site chosen`) is the one its first frame's nearest "
+        "stored experiences voted for. The base is evaluated before the site's own data is stored, so "
+        "its episodes can only go to sites the memory already holds; it has no adapter, and every one of "
+        "its episodes is served right.",
+    ]
+    return _table(header, rows) + note + [""]
 
 
 def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> str:
