@@ -27,10 +27,11 @@ def acts(policy: EmbeddedPolicy, embeddings: np.ndarray, with_state: bool) -> np
 
 
 def serving_logits(policy: EmbeddedPolicy, embeddings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The serving trunk's logits through the traces and through the module itself."""
+    """The serving trunk's logits through the active adapter's trace and through the module itself."""
     instructions = (INSTRUCTIONS * 3)[: len(embeddings)]
     with torch.inference_mode():
-        traced, _ = policy.serving.trunk(*policy._trunk_inputs(embeddings, instructions, None, None)[:3])
+        inputs = policy._trunk_inputs(embeddings, instructions, None, None)[:3]
+        traced, _ = policy.serving.trunk(*inputs, policy.active_adapter)
         eager, _ = policy.trunk_forward(policy.checkpoint.model.trunk, embeddings, instructions, None)
     return traced.numpy(), eager.numpy()
 
@@ -84,6 +85,31 @@ def test_trunk_traces_follow_adapter_loads_swaps_and_deletes(
     # The adapters did change what was served, and the end is the base again.
     assert not np.allclose(seen[3], base, atol=1e-4) and not np.allclose(seen[3], seen[4], atol=1e-4)
     assert np.array_equal(seen[-1], base)
+
+
+def test_each_adapters_trace_computes_that_adapter_whichever_is_active(
+    tiny_policy: EmbeddedPolicy, eager_policy: EmbeddedPolicy, two_adapters: tuple[Path, Path]
+):
+    """What lets one batch serve several sites: acting with an adapter by name gives what the module
+    computes with that adapter active, before and after other adapters were traced and activated."""
+    first, second = two_adapters
+    embeddings = tiny_policy.embed(frames(4, 32))
+    instructions = (INSTRUCTIONS * 3)[:4]
+    for policy in (tiny_policy, eager_policy):
+        policy.load_adapter("a", first)
+        policy.load_adapter("b", second)
+    expected = {}
+    for name in (None, "a", "b"):
+        eager_policy.set_adapter(name)
+        expected[name] = eager_policy.act_from_embedding(embeddings, instructions, None)
+    assert not np.allclose(expected["a"], expected["b"])
+    for active in (None, "a", "b", "a"):
+        tiny_policy.set_adapter(active)
+        for name in ("b", None, "a"):
+            got = tiny_policy.act_with_adapter(name, embeddings, instructions, None)
+            assert np.array_equal(got, expected[name]), (active, name)
+        assert tiny_policy.active_adapter == active  # acting by name leaves the active one alone
+    assert sorted(tiny_policy.serving.traced_parts) == ["encoder", "trunk"]
 
 
 class _Untraceable(torch.nn.Module):

@@ -209,12 +209,18 @@ def test_a_later_job_is_gated_against_the_serving_adapter(memory, policy, report
     store_episodes(memory, policy, successes=4, failures=1, seed=1, task="old")
     memory.advance_cycle()
     store_episodes(memory, policy, successes=6, failures=3, seed=2)
-    # The serving adapter: one that visibly moves L_BC away from the base's.
+    # The serving adapter of the job's site (its anchors are `target`'s): one that visibly moves L_BC
+    # away from the base's. Another site's adapter is no comparison for this job.
     serving = memory.upload_adapter(
         write_lora_adapter(policy, tmp_path / "serving"),
-        AdapterMetadata(base_checkpoint_id=policy.checkpoint_id, encoder_id=policy.encoder_id),
+        AdapterMetadata(site="target", base_checkpoint_id=policy.checkpoint_id, encoder_id=policy.encoder_id),
     ).id
     memory.activate_adapter(serving)
+    elsewhere = memory.upload_adapter(
+        write_lora_adapter(policy, tmp_path / "elsewhere", seed=4),
+        AdapterMetadata(site="lab", base_checkpoint_id=policy.checkpoint_id, encoder_id=policy.encoder_id),
+    ).id
+    memory.activate_adapter(elsewhere)
     gate_spy = GateSpy(monkeypatch)
     verdict = run_job(policy, memory, queued(memory), reporter, tmp_path).result["gate"]
     assert verdict["current_adapter_id"] == serving
