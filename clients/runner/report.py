@@ -201,15 +201,23 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
             if config.get("online_anchors", "cycle") == "site"
             else "that round's data (earlier rounds through retrieval and replay only)"
         )
+        canary = config.get("online_promotion") == "canary"
         lines.append(
             f"- Online loop: {config['online_cycles']} adaptation cycles per method, each after a round of "
             f"{counts.get('attempts_per_task', '?')} attempts per task in target (one more round measures the "
             f"last adapter); an adaptation runs when the service's trigger rule holds, on {data}, "
-            "and serves the next round when the gate passes."
             + (
-                " Before each round the serving policy also runs "
-                f"{counts.get('eval_in_distribution', '?')} episodes per task on the same target layouts "
-                "every round (the evaluation plan's in-distribution layouts), stored nowhere."
+                "and when the gate passes it goes on canary: the next round's attempts are split between "
+                "it and the incumbent by the service, the round goes on until their outcomes decide "
+                "(promote, roll back, or keep the incumbent at the rule's cap), and what the site serves "
+                "then is evaluated."
+                if canary
+                else "and serves the next round when the gate passes."
+            )
+            + (
+                f" The serving policy also runs {counts.get('eval_in_distribution', '?')} episodes per "
+                "task on the same target layouts every round (the evaluation plan's in-distribution "
+                "layouts), stored nowhere."
                 if results.get("online_evaluations")
                 else ""
             )
@@ -270,7 +278,7 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
             c for c in results.get("online_canaries", []) if c.get("online", "").endswith(f"/{method}")
         ]
         decided = ", ".join(
-            f"round {c['cycle']}: {c.get('decision')} ({_arms(c)})"
+            f"seed {c['seed']} round {c['cycle']}: {c.get('decision')} ({_arms(c)})"
             for c in sorted(canaries, key=lambda c: (c["seed"], c["cycle"]))
         )
         lines.append(
@@ -313,7 +321,8 @@ def routing_table(results: Mapping[str, Any]) -> list[str]:
     rows: list[list[str]] = []
     keyed: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     for r in rollouts:
-        model = r.get("model") or r.get("online", "?")
+        # Online rounds: one row per method over every seed and round.
+        model = r.get("model") or f"online {str(r.get('online', '?')).rsplit('/', 1)[-1]}"
         keyed.setdefault((str(model), str(r.get("split", "in_distribution"))), []).append(r)
     for (model, split), units in sorted(
         keyed.items(), key=lambda item: (item[0][0], SPLITS.index(item[0][1]))
@@ -322,8 +331,12 @@ def routing_table(results: Mapping[str, Any]) -> list[str]:
         adapter = sum(1 for u in units if u.get("served_adapter_id") is not None)
         routed = sum(1 for u in units if u.get("route") == "routed")
         fallback = sum(1 for u in units if u.get("route") == "fallback")
-        # The base model has no adapter to route to: every one of its episodes is served right.
-        right = n if model == "base" else {"in_distribution": adapter, "source": n - adapter}.get(split)
+        if model.startswith("online "):  # what serves after a canary may be the base: right is the site
+            right: int | None = sum(1 for u in units if u.get("route_site") == "target")
+        elif model == "base":  # no adapter to route to: every one of its episodes is served right
+            right = n
+        else:
+            right = {"in_distribution": adapter, "source": n - adapter}.get(split)
         by_site: dict[str, int] = {}
         for u in units:
             site = u.get("route_site") or "(none)"

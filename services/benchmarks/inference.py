@@ -1,9 +1,9 @@
 """`expres bench inference`: `/v1/act` over loopback against the in-process forward pass, same inputs,
 same run. Figures: in-process and HTTP latency (1 client, p50/p99, measured in alternation) and their ratio,
 and the request rate of 1 client against 8 concurrent clients (the gain of batching). With `--sites N`
-(default 4): the same 8 clients spread over N sites, each site served by its own adapter (rows of
-several adapters in each batch), against the 8 on one adapter; and what routing costs an episode's first
-query (the memory's vote over 1,000 stored experiences) against one that names its site.
+(default 4), after those runs, once every site serves its own adapter: the same 8 clients spread over N
+sites (rows of several adapters in each batch) against the 8 on one adapter; and what routing costs an
+episode's first query (the memory's vote over 1,000 stored experiences) against one that names its site.
 
 The 1-client HTTP latency is measured twice, through httpx (what the SDK sends with) and through the
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
@@ -171,9 +171,23 @@ def _target(name: str) -> str:
 def measure(
     policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], args: argparse.Namespace
 ) -> dict[str, Any]:
-    """One run: the 1-client rotation, then the concurrent clients' window (and the sites' arms)."""
+    """One run: the 1-client rotation, then the concurrent clients' window (no adapter serves yet)."""
     local, http_one, stdlib_one = one_client(policy, url, frames, bodies, args.requests)
     http_many = many_clients(url, bodies, args.clients, args.seconds)
+    return {
+        "in_process": local,
+        "http_1_client": stdlib_one,
+        "http_1_client_httpx": http_one,
+        f"http_{args.clients}_clients": http_many,
+        "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
+        "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
+        "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
+    }
+
+
+def measure_sites(url: str, frames: list[np.ndarray], args: argparse.Namespace) -> dict[str, Any]:
+    """One run of the sites' arms, once every site has its adapter: the clients on one adapter against
+    the clients spread over the sites, and what routing adds to an episode's first query."""
     sites: dict[str, Any] = {}
     if args.sites:
         frames_of = [frames[i % len(frames)] for i in range(len(frames))]
@@ -193,16 +207,7 @@ def measure(
             "first_query_explicit": explicit,
             "routing_added_p50_ms": routed["p50_ms"] - explicit["p50_ms"],
         }
-    return {
-        "in_process": local,
-        "http_1_client": stdlib_one,
-        "http_1_client_httpx": http_one,
-        f"http_{args.clients}_clients": http_many,
-        "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
-        "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
-        "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
-        **sites,
-    }
+    return sites
 
 
 def _site(index: int) -> str:
@@ -310,9 +315,12 @@ def run_benchmark(args: argparse.Namespace) -> int:
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
-        if args.sites:
-            prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root))
         runs = [measure(policy, inference.url, frames, bodies, args) for _ in range(args.runs)]
+        if args.sites:
+            # Once every site serves its adapter (and requests naming no site are routed), in their own runs.
+            prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root))
+            for run in runs:
+                run.update(measure_sites(inference.url, frames, args))
     figures = {
         "image": f"{args.image_size}x{args.image_size} {args.encoding}",
         "torch_threads": args.threads,

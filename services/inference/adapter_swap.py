@@ -98,6 +98,11 @@ class AdapterManager:
     def site_adapters(self) -> dict[str, str]:
         return dict(self._sites)
 
+    @property
+    def any_serving(self) -> bool:
+        """Some site has an adapter or a canary: only then can a route choose anything but the base."""
+        return bool(self._sites or self._canaries)
+
     def canaries(self) -> dict[str, Canary]:
         """Each site's running canary, as last read from the registry."""
         return dict(self._canaries)

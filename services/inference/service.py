@@ -151,6 +151,8 @@ class InferenceService:
             choice = explicit(site)
         elif not self.settings.routing:
             choice = RouteChoice(self.settings.default_domain, "explicit")
+        elif not self.adapters.any_serving:
+            choice = FALLBACK  # no site has an adapter: the base would serve whatever the vote
         else:
             embedding = (await self.engine.embed(pixels[None]))[0]
             choice = await self._vote(embedding)

@@ -449,7 +449,7 @@ def test_online_loop_puts_each_candidate_on_canary_and_serves_what_the_outcomes_
         assert mine and len(set(mine)) == len(mine)
     planned = {r["env_seed"] for r in calls["rollouts"] if r["store"] and ".x" not in r["episode_id"]}
     assert not planned & {r["env_seed"] for r in extra}
-    assert "canaries: round 1: promoted" in "\n".join(online_table(results))
+    assert "canaries: seed 0 round 1: promoted" in "\n".join(online_table(results))
 
 
 def test_online_loop_adapts_only_when_the_trigger_fires(tmp_path: Path, fakes: dict[str, Any]) -> None:
