@@ -369,9 +369,9 @@ def routing_table(results: Mapping[str, Any]) -> list[str]:
     note = [
         "",
         "The site each episode was routed to (`Site chosen`) is the one its first frame's nearest "
-        "stored experiences voted for. The base is evaluated before the site's own data is stored, so "
-        "its episodes can only go to sites the memory already holds; it has no adapter, and every one of "
-        "its episodes is served right.",
+        "stored experiences voted for. While no site has an adapter (the base's evaluation) the memory "
+        "is not asked and every episode falls back to the base, which is right: there is nothing else "
+        "to serve.",
     ]
     return _table(header, rows) + note + [""]
 
