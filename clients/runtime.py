@@ -39,6 +39,7 @@ class ActQuery:
     step_index: int
     record: bool = True  # False: the service keeps nothing for an outcome (the episode keeps its route)
     site: str | None = None  # the robot's site; None: the service routes the episode
+    steer: bool | None = None  # steering by stored successes: asked for, refused, or None: the service's
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class ActionChunk:
     latency_ms: float | None = None
     site: str | None = None  # the site the adapter served for (None: the base, by fallback)
     route: str | None = None  # how it was chosen: explicit, routed or fallback
+    steered: bool = False  # stored successes steered it
 
 
 ActFn = Callable[[ActQuery], ActionChunk]
@@ -94,12 +96,17 @@ class EpisodeRecord:
     query_steps: list[int] = field(default_factory=list)  # step index of every query, in order
     adapter_ids: list[str | None] = field(default_factory=list)  # the adapter behind each query's chunk
     routes: list[tuple[str | None, str | None]] = field(default_factory=list)  # (site, how) per query
+    steered: list[bool] = field(default_factory=list)  # per query: whether stored successes steered it
     expert_actions: np.ndarray | None = None  # (T, 7) info["expert_action"] at each executed step
     frames: list[np.ndarray] | None = None  # every observed frame, the final one included
     query_frames: list[np.ndarray] | None = None  # the frames that were sent, one per query
     act_latency_ms: list[float] = field(default_factory=list)
     wall_time_s: float = 0.0
     report: Any = None  # what the report callable returned (e.g. the service's OutcomeResponse)
+
+    @property
+    def steered_queries(self) -> int:
+        return sum(self.steered)
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready facts of the episode (no arrays)."""
@@ -177,6 +184,7 @@ class RobotRuntime:
         send_state: bool = True,
         max_steps: int | None = None,
         site: str | None = None,
+        steer: bool | None = None,
     ) -> None:
         ChunkExecutor(replan_every)  # validates replan_every
         if max_steps is not None and max_steps < 1:
@@ -186,6 +194,7 @@ class RobotRuntime:
         self.send_state = send_state
         self.max_steps = max_steps
         self.site = site  # sent with every query; None: the service routes each episode
+        self.steer = steer  # sent with every query; None: the service's steering setting
 
     def run_episode(
         self,
@@ -257,7 +266,7 @@ class RobotRuntime:
         if self.send_state and isinstance(obs, dict) and obs.get("state") is not None:
             state = np.asarray(obs["state"], dtype=np.float32)
         answer = self.act(
-            ActQuery(instruction, _image_of(obs), state, episode_id, step_index, store, self.site)
+            ActQuery(instruction, _image_of(obs), state, episode_id, step_index, store, self.site, self.steer)
         )
         actions = np.asarray(answer.actions, dtype=np.float32)
         if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != ACTION_DIM:
@@ -269,6 +278,7 @@ class RobotRuntime:
         record.query_steps.append(step_index)
         record.adapter_ids.append(answer.adapter_id)
         record.routes.append((answer.site, answer.route))
+        record.steered.append(answer.steered)
         if answer.latency_ms is not None:
             record.act_latency_ms.append(answer.latency_ms)
         return actions
@@ -302,15 +312,18 @@ def client_act(client: ActClient) -> ActFn:
             step_index=query.step_index if recorded else None,
             record=recorded,
             site=query.site,
+            **({} if query.steer is None else {"steer": query.steer}),
         )
         latency_ms = (time.perf_counter() - started) * 1000.0
         route = getattr(answer, "route", None)
+        steering = getattr(answer, "steering", None)
         return ActionChunk(
             np.asarray(answer.actions, dtype=np.float32),
             answer.adapter_id,
             latency_ms,
             site=None if route is None else route.site,
             route=None if route is None else route.how,
+            steered=steering is not None and steering.weight > 0,
         )
 
     return act

@@ -121,6 +121,11 @@ class ActRequest(StrictModel):
         description="The site this robot is at: that site's adapter serves (its base if it has none). "
         "Omit to let the memory route the episode (its first frame's nearest experiences vote).",
     )
+    steer: StrictBool | None = Field(
+        None,
+        description="Steer this chunk with the site's nearest stored successes of the same command "
+        "(true), or not (false); null: as the service's `EXPRES_STEERING` says for the site.",
+    )
 
     @field_validator("state")
     @classmethod
@@ -164,7 +169,29 @@ class StageTimings(BaseModel):
     route_ms: float = Field(
         0.0, description="Choosing the adapter: the first frame's embedding and the memory's vote (routed)."
     )
+    steer_ms: float = Field(
+        0.0,
+        description="Steering: the frame's embedding and the memory's nearest successes (0: not steered).",
+    )
     total_ms: float = Field(description="From request parsed to response built.")
+
+
+class SteeringNeighbour(BaseModel):
+    id: int = Field(description="The stored experience.")
+    similarity: float = Field(description="Its frame's cosine similarity to this query's frame.")
+    episode_id: str
+
+
+class SteeringInfo(BaseModel):
+    """How the chunk was steered by stored successes (`docs/adaptation.md`, steering)."""
+
+    weight: float = Field(
+        description="The prior's weight in log p + weight * log prior (0: no neighbour was close enough)."
+    )
+    neighbours: list[SteeringNeighbour] = Field(
+        description="The successes offered as the prior (same site and command, above the similarity "
+        "gate); the policy drops those that disagree with the others when agreement is configured."
+    )
 
 
 class ActResponse(BaseModel):
@@ -181,6 +208,9 @@ class ActResponse(BaseModel):
     episode_id: str | None = None
     step_index: int | None = None
     route: RouteInfo = Field(description="For which site the adapter served, and how it was chosen.")
+    steering: SteeringInfo | None = Field(
+        None, description="The stored successes that steered this chunk; null: not steered."
+    )
     batch_size: int = Field(description="Requests that shared this forward pass (dynamic batching).")
     timing: StageTimings
 

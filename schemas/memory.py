@@ -148,6 +148,9 @@ class RetrievalFilters(StrictModel):
     task: str | None = None
     domain: str | None = None
     source: Source | None = None
+    instruction: str | None = Field(
+        default=None, max_length=4096, description="The exact command the experience was recorded with."
+    )
     exclude_ids: list[StoredId] = Field(
         default_factory=list, max_length=10_000, description="Never retrieved."
     )

@@ -102,10 +102,15 @@ def main(argv: list[str] | None = None) -> int:
                 result = evaluate([task], str(path), args.episodes, seed=args.seed, workers=args.workers)
                 wins = result["results"][task]["successes"]
                 row["scales"][str(scale)] = wins
-                print(f"{preset:<16} {task:<22} {'x' + format(scale, 'g'):<14} {wins:>3}/{args.episodes}", flush=True)
+                print(
+                    f"{preset:<16} {task:<22} {'x' + format(scale, 'g'):<14} {wins:>3}/{args.episodes}",
+                    flush=True,
+                )
             rows.append(row)
     if args.out is not None:
-        args.out.write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=2))
+        args.out.write_text(
+            json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=2)
+        )
     return 0
 
 

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from expres.services.policy.lora import AdapterSet
+from expres.services.policy.steering import SteeringPrior, fit_horizon, log_prior, steer_logits
 
 GRID = 4
 INSTRUCTION_DIM = 16
@@ -63,21 +64,41 @@ class PooledPolicy:
         return (embeddings / embeddings.norm(dim=1, keepdim=True)).numpy().astype(np.float32)
 
     def act_from_embedding(
-        self, embeddings: np.ndarray, instructions: list[str], states: np.ndarray | None
+        self,
+        embeddings: np.ndarray,
+        instructions: list[str],
+        states: np.ndarray | None,
+        priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
         with torch.inference_mode():
             logits, _ = self.trunk_forward(self._trunk, embeddings, instructions, states)
-        return (logits.argmax(-1).numpy().astype(np.float32) + 0.5) / N_BINS * 2 - 1  # bin centres
+        scores = torch.log_softmax(logits, dim=-1).numpy()
+        if priors is not None:  # actions are already in [-1, 1]: bins are the values' own
+            tilt = np.zeros_like(scores)
+            weights = np.zeros(len(priors), np.float32)
+            for row, prior in enumerate(priors):
+                if prior is not None:
+                    chunks = fit_horizon(prior.chunks, scores.shape[1])
+                    bins = np.clip(((chunks + 1) / 2 * N_BINS).astype(np.int64), 0, N_BINS - 1)
+                    tilt[row] = log_prior(bins, N_BINS, prior.sigma_bins)
+                    weights[row] = prior.weight
+            scores = steer_logits(scores, tilt, weights)
+        return (scores.argmax(-1).astype(np.float32) + 0.5) / N_BINS * 2 - 1  # bin centres
 
     def act_with_adapter(
-        self, adapter: str | None, embeddings: np.ndarray, instructions: list[str], states: np.ndarray | None
+        self,
+        adapter: str | None,
+        embeddings: np.ndarray,
+        instructions: list[str],
+        states: np.ndarray | None,
+        priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
         # Eager PEFT computes the active adapter: switch, act, switch back, all under one lock.
         with self._switching:
             previous = self._adapters.active
             self._adapters.set(adapter)
             try:
-                return self.act_from_embedding(embeddings, instructions, states)
+                return self.act_from_embedding(embeddings, instructions, states, priors)
             finally:
                 self._adapters.set(previous)
 

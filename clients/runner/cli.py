@@ -75,6 +75,21 @@ def register(tree: Any) -> None:
         "default); global: every episode names the adapted site, one adapter serving everywhere",
     )
     parser.add_argument(
+        "--steer",
+        default=None,
+        metavar="MODELS",
+        help="comma-separated models (base, full, naive, ...) evaluated once more with every query "
+        "steered by the site's stored successes, after the site's data is stored (`base+steer`, ...)",
+    )
+    parser.add_argument(
+        "--steering",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a steering setting of the run's inference service (weight, k, min_similarity, "
+        "sigma_bins, agreement); repeatable",
+    )
+    parser.add_argument(
         "--online-promotion",
         choices=("canary", "gate"),
         default="canary",
@@ -155,6 +170,19 @@ def _overrides(pairs: list[str]) -> dict[str, Any]:
     return values
 
 
+def _steering(pairs: list[str]) -> dict[str, float]:
+    values: dict[str, float] = {}
+    for pair in pairs:
+        name, sep, raw = pair.partition("=")
+        try:
+            values[name] = float(raw)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise SystemExit(f"--steering expects NAME=NUMBER, got {pair!r}")
+    return values
+
+
 def config_from_args(args: argparse.Namespace) -> Any:
     import dataclasses
 
@@ -185,6 +213,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["online_promotion"] = args.online_promotion
     if args.routing != "routed":
         changes["routing"] = args.routing
+    if args.steer:
+        changes["steer"] = tuple(m.strip() for m in args.steer.split(",") if m.strip())
+    if args.steering:
+        changes["steering"] = _steering(args.steering)
     if args.demo_frame_every is not None:
         changes["demo_frame_every"] = args.demo_frame_every
     config = preset("quick" if args.quick else "full", **changes)

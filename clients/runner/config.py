@@ -44,6 +44,9 @@ TARGET_DOMAIN = "target"
 Split = Literal["in_distribution", "ood", "source"]
 SPLITS: tuple[Split, ...] = ("in_distribution", "ood", "source")
 BASE = "base"
+# A model evaluated a second time with steering by the site's stored successes (`expres.services.
+# inference.steering`): `base+steer`, `full+steer`.
+STEERED = "+steer"
 # Ablations first, the full method last, as in the paper's tables.
 # The report's order: from plain fine-tuning up to the full method.
 METHODS: tuple[str, ...] = tuple(reversed(ADAPTATION_METHODS))
@@ -139,6 +142,11 @@ class ExperimentConfig:
     seed_plan: SeedPlanName = "evaluation"  # `validation`: disjoint layouts for tuning
     routing: Routing = "routed"
     online_promotion: OnlinePromotion = "canary"
+    # Models (of `models`) evaluated once more with every query steered by the site's stored successes,
+    # after the site's data is stored; every other evaluation asks for no steering.
+    steer: tuple[str, ...] = ()
+    # The inference service's steering settings for the run (EXPRES_STEERING_<NAME>), recorded with it.
+    steering: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -165,6 +173,14 @@ class ExperimentConfig:
             raise ValueError(f"routing must be 'routed' or 'global', got {self.routing!r}")
         if self.online_anchors not in ("site", "cycle"):
             raise ValueError(f"online_anchors must be 'site' or 'cycle', got {self.online_anchors!r}")
+        unknown_steer = sorted(set(self.steer) - {BASE, *self.adapted_models})
+        if unknown_steer:
+            raise ValueError(f"steer names models not in this run: {unknown_steer}")
+        bad_steering = sorted(set(self.steering) - set(STEERING_SETTINGS))
+        if bad_steering:
+            raise ValueError(
+                f"steering settings must be some of {list(STEERING_SETTINGS)}, got {bad_steering}"
+            )
         if self.online_cycles and self.sweep is not None:
             raise ValueError("the online loop runs the methods, not a sweep: give one of --online, --sweep")
         if (self.online_cycles + 1) * self.counts.attempts_per_task > CANARY_ATTEMPT_BASE:
@@ -185,8 +201,9 @@ class ExperimentConfig:
 
     @property
     def models(self) -> tuple[str, ...]:
-        """Everything evaluated: the base policy, then one adapted model per method or sweep value."""
-        return (BASE, *self.adapted_models)
+        """Everything evaluated: the base policy, one adapted model per method or sweep value, then the
+        steered ones."""
+        return (BASE, *self.adapted_models, *(steered(model) for model in self.steer))
 
     @property
     def adapted_models(self) -> tuple[str, ...]:
@@ -205,7 +222,7 @@ class ExperimentConfig:
 
     def eval_splits(self, model: str) -> tuple[Split, ...]:
         """Sweeps measure in-distribution and OOD only (the paper's sensitivity table)."""
-        return ("in_distribution", "ood") if self.sweep is not None and model != BASE else SPLITS
+        return ("in_distribution", "ood") if self.sweep is not None and unsteered(model) != BASE else SPLITS
 
     def eval_count(self, split: Split) -> int:
         return {
@@ -226,6 +243,18 @@ class ExperimentConfig:
         data.pop("adaptation_timeout_s")
         data.pop("videos")
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+STEERING_SETTINGS = ("weight", "k", "min_similarity", "sigma_bins", "agreement")
+
+
+def steered(model: str) -> str:
+    return model + STEERED
+
+
+def unsteered(model: str) -> str:
+    """The model a steered arm steers (`full+steer` -> `full`); any other model is its own."""
+    return model.removesuffix(STEERED)
 
 
 def sweep_model(sweep: str, value: float) -> str:

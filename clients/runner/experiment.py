@@ -30,10 +30,12 @@ from expres.clients.runner.config import (
     BASE,
     CANARY_ATTEMPT_BASE,
     CANARY_EXTRA_ATTEMPTS,
+    STEERED,
     TARGET_DOMAIN,
     ExperimentConfig,
     Split,
     domain_of,
+    steered,
 )
 from expres.clients.runner.ledger import Ledger
 from expres.clients.runner.retrieval_quality import buffer_contents, measure
@@ -120,6 +122,9 @@ class Experiment:
         expected_total = self.memory.stats().total
         if f"{prefix}/memory" not in self.ledger:
             self.ledger.finish(f"{prefix}/memory", {**self._memory_facts(), "seed": seed})
+        if BASE in self.config.steer:  # the site's demonstrations and attempts are stored by now
+            with self._timed(f"{prefix}/evaluate_{steered(BASE)}_s"):
+                self.evaluate(seed, steered(BASE), adapter_id=None)
         for model in self.config.adapted_models:
             adapter_id = self.adapt(seed, model, data_ids, expected_total)
             if adapter_id is None:
@@ -128,6 +133,9 @@ class Experiment:
             try:
                 with self._timed(f"{prefix}/evaluate_{model}_s"):
                     self.evaluate(seed, model, adapter_id)
+                if model in self.config.steer:
+                    with self._timed(f"{prefix}/evaluate_{steered(model)}_s"):
+                        self.evaluate(seed, steered(model), adapter_id)
             finally:
                 self.inference.deactivate_adapter()
         with self._timed(f"{prefix}/retrieval_s"):
@@ -377,6 +385,7 @@ class Experiment:
         env_seed: int,
         adapter_id: str | None,
         record_frames: bool = False,
+        steer: bool = False,
     ) -> EpisodeRecord:
         """An episode the memory keeps nothing of. Every chunk must come from one adapter: `adapter_id`
         under global routing; under routing, whichever the episode was routed to (`adapter_id` or the
@@ -393,6 +402,7 @@ class Experiment:
             store=False,
             record_frames=record_frames,
             site=TARGET_DOMAIN if global_routing else None,
+            steer=steer,
         )
         served = set(record.adapter_ids)
         allowed = {adapter_id} if global_routing else {adapter_id, None}
@@ -429,7 +439,13 @@ class Experiment:
         domain = domain_of(task, split)
         video_path = self._video_path(seed, model, split, task, episode)
         record = self._unstored_rollout(
-            key, task, domain, env_seed, adapter_id, record_frames=video_path is not None
+            key,
+            task,
+            domain,
+            env_seed,
+            adapter_id,
+            record_frames=video_path is not None,
+            steer=model.endswith(STEERED),
         )
         video = None
         if video_path is not None and record.frames:
@@ -452,6 +468,7 @@ class Experiment:
                 "wall_time_s": summary["wall_time_s"],
                 "adapter_id": adapter_id,
                 **self._route_facts(record),
+                "steered_queries": record.steered_queries,
                 "video": video,
             },
         )

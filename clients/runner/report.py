@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from expres.clients.runner import stats
-from expres.clients.runner.config import METHOD_LABELS, OOD_DOMAIN, SPLITS, TASK_LABELS
+from expres.clients.runner.config import METHOD_LABELS, OOD_DOMAIN, SPLITS, TASK_LABELS, unsteered
 
 SPLIT_TITLES = {
     "in_distribution": "In-Distribution Tasks (target domain)",
@@ -22,7 +22,9 @@ SPLIT_SHORT = {"in_distribution": "In-dist", "ood": "OOD", "source": "Source"}
 
 
 def label(model: str) -> str:
-    return METHOD_LABELS.get(model, model)
+    plain = unsteered(model)
+    name = METHOD_LABELS.get(plain, plain)
+    return name if plain == model else f"{name} + steering"
 
 
 def _task_row_label(task: str, split: str) -> str:
@@ -194,6 +196,15 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         "demonstration, attempt and probe seeds (`clients/runner/seeds.py`).",
         _routing_line(config.get("routing")),
     ]
+    if config.get("steer"):
+        settings = ", ".join(f"{k} {v:g}" for k, v in sorted(config.get("steering", {}).items()))
+        lines.append(
+            f"- Steering: {', '.join(label(m) for m in config['steer'])} evaluated once more with every "
+            "query steered by the site's nearest stored successes of the same command (after the site's "
+            "demonstrations and attempts are stored; `+ steering` rows); settings: "
+            + (settings or "the service's defaults")
+            + ". Every other evaluation asks for no steering."
+        )
     if config.get("online_cycles"):
         # Reports written before `online_anchors` existed trained on the round's data alone.
         data = (

@@ -94,10 +94,12 @@ def rollout(
     store: bool,
     record_frames: bool = False,
     site: str | None = None,
+    steer: bool | None = None,
 ) -> EpisodeRecord:
     """One policy episode through the inference service; `store` reports its outcome (memory write).
-    `site` names the robot's site on every query; None: the service routes the episode."""
-    runtime = RobotRuntime(client_act(client), replan_every=replan_every, site=site)
+    `site` names the robot's site on every query; None: the service routes the episode. `steer` asks
+    every query for steering by stored successes or against it (None: the service's setting)."""
+    runtime = RobotRuntime(client_act(client), replan_every=replan_every, site=site, steer=steer)
     return runtime.run_episode(
         pool.get(task, domain),
         episode_id,

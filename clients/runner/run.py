@@ -65,7 +65,10 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
         args.memory_url,
         args.state_dir / run_id / "services",
         start=args.services,
-        extra_env={"EXPRES_API_KEY": args.api_key} if args.api_key else None,
+        extra_env={
+            **({"EXPRES_API_KEY": args.api_key} if args.api_key else {}),
+            **{f"EXPRES_STEERING_{name.upper()}": str(value) for name, value in config.steering.items()},
+        },
     )
     experiment: Experiment | None = None
     owned = False

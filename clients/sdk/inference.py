@@ -63,10 +63,12 @@ class ExpresClient(SyncClientBase):
         step_index: int | None = None,
         record: bool = True,
         site: str | None = None,
+        steer: bool | None = None,
     ) -> ActResponse:
         """The action chunk for this frame; with `episode_id` and `step_index` the service keeps the
         frame's embedding for the episode's outcome report (`record=False`: nothing kept, the episode
-        still keeps its adapter). `site` names the robot's site; None: the memory routes the episode."""
+        still keeps its adapter). `site` names the robot's site; None: the memory routes the episode.
+        `steer` asks for (True) or against (False) steering by stored successes; None: the service's."""
         call = inference_api.act(
             instruction,
             image,
@@ -75,6 +77,7 @@ class ExpresClient(SyncClientBase):
             step_index=step_index,
             record=record,
             site=site,
+            steer=steer,
             wire_format=self.wire_format,
         )
         return self._send(call)
@@ -177,6 +180,7 @@ class AsyncExpresClient(AsyncClientBase):
         step_index: int | None = None,
         record: bool = True,
         site: str | None = None,
+        steer: bool | None = None,
     ) -> ActResponse:
         call = inference_api.act(
             instruction,
@@ -186,6 +190,7 @@ class AsyncExpresClient(AsyncClientBase):
             step_index=step_index,
             record=record,
             site=site,
+            steer=steer,
             wire_format=self.wire_format,
         )
         return await self._send(call)

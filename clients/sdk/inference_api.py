@@ -48,6 +48,7 @@ def act(
     step_index: int | None = None,
     record: bool = True,
     site: str | None = None,
+    steer: bool | None = None,
     wire_format: WireFormat = "png",
 ) -> Call[ActResponse]:
     body = ActRequest(
@@ -58,6 +59,7 @@ def act(
         step_index=step_index,
         record=record,
         site=site,
+        steer=steer,
     )
     return Call("POST", "/v1/act", parse_as(ActResponse), content=json_body(body), idempotent=True)
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -99,6 +99,36 @@ class InferenceSettings(ServiceSettings):
     canary_min_episodes: int = Field(20, ge=1, description="Outcomes per arm before the rule may decide.")
     canary_max_episodes: int = Field(
         60, ge=1, description="Outcomes per arm after which, undecided, the incumbent stays."
+    )
+
+    steering: Literal["off", "on", "auto"] = Field(
+        "off",
+        description="Steer each chunk with the site's nearest stored successes of the same command: `on` "
+        "with `steering_weight` whenever a neighbour passes the similarity gate, `auto` with the weight "
+        "times the share of the k neighbours that pass it, `off` never (a request's `steer` overrides).",
+    )
+    steering_sites: list[str] = Field(
+        default_factory=list, description="Sites steered under `on`/`auto`; empty: every site."
+    )
+    steering_k: int = Field(5, ge=1, le=100, description="Nearest successes retrieved per query.")
+    steering_min_similarity: float = Field(
+        0.97, ge=-1, le=1, description="A success steers only if its frame is at least this similar."
+    )
+    steering_weight: float = Field(
+        2.0,
+        ge=0,
+        le=100,
+        description="Weight of the neighbours' log-prior beside the policy's log-probabilities.",
+    )
+    steering_sigma_bins: float = Field(
+        4.0, gt=0, le=256, description="Width, in action bins, of each neighbour's bump in the prior."
+    )
+    steering_agreement: float | None = Field(
+        None,
+        gt=0,
+        le=2,
+        description="Drop neighbours whose normalised chunk is further than this (mean absolute "
+        "difference) from the neighbours' median; unset: every neighbour above the gate votes.",
     )
 
     auto_adapt: bool = Field(True, description="Queue adaptations automatically (paper 4.5 trigger).")

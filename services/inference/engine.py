@@ -20,6 +20,7 @@ import numpy as np
 
 from expres.services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
 from expres.services.policy.protocol import Policy
+from expres.services.policy.steering import SteeringPrior
 
 EMBED_CHUNK = 32  # frames per encoder pass when embedding a demonstration
 WARM_UP_INSTRUCTION = "warm up"
@@ -33,6 +34,7 @@ class ActItem:
     state: np.ndarray | None  # float32 (state_dim,)
     adapter_id: str | None = None  # the loaded adapter that computes this row; None: the base
     embedding: np.ndarray | None = None  # float32 (D,): already embedded (a routed first query)
+    prior: SteeringPrior | None = None  # stored successes that steer this row's chunk
 
 
 @dataclass(frozen=True)
@@ -125,8 +127,13 @@ class PolicyEngine:
         for (adapter_id, with_state), rows in groups.items():
             states = np.stack([items[i].state for i in rows]) if with_state else None  # type: ignore[misc]
             name = None if adapter_id is None else self._names[adapter_id]
+            priors = [items[i].prior for i in rows]
             out = self.policy.act_with_adapter(
-                name, embeddings[rows], [items[i].instruction for i in rows], states
+                name,
+                embeddings[rows],
+                [items[i].instruction for i in rows],
+                states,
+                priors if any(prior is not None for prior in priors) else None,
             )
             for row, chunk in zip(rows, out, strict=True):
                 chunks[row] = chunk

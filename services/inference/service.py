@@ -47,6 +47,7 @@ from expres.services.inference.routing import (
     explicit,
     vote,
 )
+from expres.services.inference.steering import Steerer, Steering
 from expres.services.inference.trigger import AdaptationTrigger
 from expres.services.policy.job_config import job_config
 
@@ -74,6 +75,8 @@ class InferenceService:
         self.adapters = adapters
         self._tokens: dict[str, list[int]] = {}
         self.routes = EpisodeRoutes(settings.routed_episodes, settings.episode_ttl_s)
+        self.steerer = Steerer(settings, memory, engine.policy.encoder_id)
+        self.steer_counts: collections.Counter[str] = collections.Counter()  # queries, by steered or not
         self.route_counts: collections.Counter[str] = collections.Counter()  # new routes, by how
         # One adaptation decision at a time, and none between an outcome being counted and that
         # outcome's own decision: otherwise the background retry can queue the job the outcome
@@ -91,20 +94,26 @@ class InferenceService:
         route = None if episode_id is None else self.routes.get(episode_id)
         if route is not None and request.site is not None and route.choice.site != request.site:
             route = None  # the robot says it moved: choose again
-        if route is None:
-            pixels = await self._decode(request.image, "image")
-            decoded = time.perf_counter()
-            route, embedding = await self._route(request.site, episode_id, pixels)
-            routed = time.perf_counter()
-            with self.engine.expect() as ticket:
-                result, info, route = await self._act_routed(
-                    pixels, instruction, state, route, embedding, ticket
-                )
-        else:
+        steering: Steering | None = None
+        if route is not None and self.steerer.mode(request.steer, route.choice.site) == "off":
+            # The common case: the batcher expects this request while its frame decodes.
             with self.engine.expect() as ticket:
                 pixels = await self._decode(request.image, "image")
-                decoded = routed = time.perf_counter()
+                decoded = routed = steered = time.perf_counter()
                 result, info, route = await self._act_routed(pixels, instruction, state, route, None, ticket)
+        else:
+            pixels = await self._decode(request.image, "image")
+            decoded = time.perf_counter()
+            embedding = None
+            if route is None:
+                route, embedding = await self._route(request.site, episode_id, pixels)
+            routed = time.perf_counter()
+            embedding, steering = await self._steer(request.steer, route, pixels, instruction, embedding)
+            steered = time.perf_counter()
+            with self.engine.expect() as ticket:
+                result, info, route = await self._act_routed(
+                    pixels, instruction, state, route, embedding, ticket, steering
+                )
         if episode_id is not None:
             self.routes.put(episode_id, route)
             if request.record and request.step_index is not None:
@@ -121,10 +130,12 @@ class InferenceService:
             episode_id=episode_id,
             step_index=request.step_index,
             route=route.info(),
+            steering=None if steering is None else steering.info,
             batch_size=info.size,
             timing=StageTimings(
                 decode_ms=(decoded - started) * 1000,
                 route_ms=(routed - decoded) * 1000,
+                steer_ms=0.0 if steering is None else (steered - routed) * 1000,
                 queue_ms=info.queue_s * 1000,
                 infer_ms=info.run_s * 1000,
                 total_ms=(finished - started) * 1000,
@@ -136,9 +147,32 @@ class InferenceService:
         instruction = _instruction(instruction, "instruction")
         frame = await run_in_threadpool(resize, pixels, self.settings.image_size)
         route, embedding = await self._route(site, None, frame)
+        embedding, steering = await self._steer(None, route, frame, instruction, embedding)
         with self.engine.expect() as ticket:
-            result, _, _ = await self._act_routed(frame, instruction, None, route, embedding, ticket)
+            result, _, _ = await self._act_routed(
+                frame, instruction, None, route, embedding, ticket, steering
+            )
         return result.chunk
+
+    # --- steering ----------------------------------------------------------------------------------
+    async def _steer(
+        self,
+        requested: bool | None,
+        route: EpisodeRoute,
+        pixels: np.ndarray,
+        instruction: str,
+        embedding: np.ndarray | None,
+    ) -> tuple[np.ndarray | None, Steering | None]:
+        """The neighbours that steer this query (None: not steered) and the frame's embedding, which
+        steering needs first and the forward pass then reuses."""
+        mode = self.steerer.mode(requested, route.choice.site)
+        if mode == "off":
+            return embedding, None
+        if embedding is None:
+            embedding = (await self.engine.embed(pixels[None]))[0]
+        steering = await self.steerer.neighbours(embedding, instruction, route.choice.site, mode)
+        self.steer_counts["steered" if steering.prior is not None else "unsteered"] += 1
+        return embedding, steering
 
     # --- routing ---------------------------------------------------------------------------------------
     async def _route(
@@ -189,9 +223,11 @@ class InferenceService:
         route: EpisodeRoute,
         embedding: np.ndarray | None,
         ticket: object,
+        steering: Steering | None = None,
     ) -> tuple[Any, Any, EpisodeRoute]:
+        prior = None if steering is None else steering.prior
         async with self.adapters.using(route.adapter_id) as served:
-            item = ActItem(pixels, instruction, state, served, embedding)
+            item = ActItem(pixels, instruction, state, served, embedding, prior)
             result, info = await self.engine.act(item, ticket)  # type: ignore[arg-type]
         if served != route.adapter_id:  # its adapter could not be loaded: the base, said as such
             route = EpisodeRoute(RouteChoice(route.choice.site, "fallback"), None, None)

@@ -30,6 +30,7 @@ class RowMeta:
     episode_id: str
     cycle: int
     step_index: int = 0
+    instruction: str = ""
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,7 @@ class RowFilter:
     task: str | None = None
     domain: str | None = None
     source: str | None = None
+    instruction: str | None = None
     since_cycle: int | None = None  # keep only experiences inserted in this cycle or later (-E)
     before_cycle: int | None = None  # keep only experiences inserted in an earlier cycle (replay)
     exclude_ids: frozenset[int] = field(default_factory=frozenset)
@@ -46,6 +48,7 @@ class RowFilter:
         return (
             self.task is None
             and self.domain is None
+            and self.instruction is None
             and self.source is None
             and self.since_cycle is None
             and self.before_cycle is None
@@ -80,7 +83,7 @@ class RowSummary:
     step_index: int
 
 
-_COLUMNS = ("ids", "cycles", "sources", "tasks", "domains", "episodes", "steps")
+_COLUMNS = ("ids", "cycles", "sources", "tasks", "domains", "episodes", "steps", "instructions")
 
 
 class RowTable:
@@ -95,10 +98,12 @@ class RowTable:
         self.domains = np.empty(0, dtype=np.int32)
         self.episodes = np.empty(0, dtype=np.int32)
         self.steps = np.empty(0, dtype=np.int32)
+        self.instructions = np.empty(0, dtype=np.int32)
         self.row_of: dict[int, int] = {}
         self._task_codes = _Interner()
         self._domain_codes = _Interner()
         self._episode_codes = _Interner()
+        self._instruction_codes = _Interner()
 
     def _ensure(self, needed: int) -> None:
         if needed <= len(self.ids):
@@ -125,6 +130,7 @@ class RowTable:
             self.domains[position] = self._domain_codes.code(meta.domain)
             self.episodes[position] = self._episode_codes.code(meta.episode_id)
             self.steps[position] = meta.step_index
+            self.instructions[position] = self._instruction_codes.code(meta.instruction)
             self.row_of[int(experience_id)] = int(position)
         self.n += count
         return positions
@@ -166,6 +172,8 @@ class RowTable:
             keep &= self.tasks[: self.n] == self._task_codes.lookup(row_filter.task)
         if row_filter.domain is not None:
             keep &= self.domains[: self.n] == self._domain_codes.lookup(row_filter.domain)
+        if row_filter.instruction is not None:
+            keep &= self.instructions[: self.n] == self._instruction_codes.lookup(row_filter.instruction)
         if row_filter.source is not None:
             keep &= self.sources[: self.n] == SOURCE_CODES[row_filter.source]
         if row_filter.since_cycle is not None:

@@ -75,6 +75,7 @@ def row_filter(
         task=task if task is not None else filters.task,
         domain=filters.domain,
         source=filters.source,
+        instruction=filters.instruction,
         since_cycle=since_cycle,
         before_cycle=before_cycle,
         exclude_ids=frozenset(filters.exclude_ids) | frozenset(int(i) for i in exclude_ids),

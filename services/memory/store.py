@@ -82,6 +82,7 @@ _SUMMARY_COLUMNS = (
     experiences.c.episode_id,
     experiences.c.cycle,
     experiences.c.step_index,
+    experiences.c.instruction,
 )
 
 
@@ -281,7 +282,9 @@ class ExperienceStore:
         """Adds database rows (the _SUMMARY_COLUMNS) to a buffer's index."""
         vectors = np.stack([decode_embedding(row.embedding, self.dim) for row in rows])
         metas = [
-            RowMeta(row.task, row.domain, row.source, row.episode_id, row.cycle, row.step_index)
+            RowMeta(
+                row.task, row.domain, row.source, row.episode_id, row.cycle, row.step_index, row.instruction
+            )
             for row in rows
         ]
         self.indexes[buffer].add([row.id for row in rows], vectors, metas)
@@ -463,6 +466,7 @@ class ExperienceStore:
                                     items[p].episode_id,
                                     self.cycle,
                                     items[p].step_index,
+                                    items[p].instruction,
                                 )
                                 for p in keep
                             ],

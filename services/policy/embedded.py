@@ -21,6 +21,7 @@ from expres.services.policy.checkpoint import Checkpoint, load_checkpoint
 from expres.services.policy.encoder import resize_images, to_unit_float
 from expres.services.policy.language import InstructionEncoder, shared_instruction_encoder
 from expres.services.policy.lora import AdapterSet
+from expres.services.policy.steering import SteeringPrior
 from expres.services.policy.traced import TracedForward
 from expres.services.policy.trunk import ActionTrunk
 
@@ -72,17 +73,18 @@ class EmbeddedPolicy:
         embeddings: np.ndarray,
         instructions: Sequence[str],
         states: np.ndarray | None = None,
+        priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
         if self.serving.has_trunk(adapter, states is not None):
             with self._lock.reading():  # the trace computes `adapter`, whichever one is active
-                return self._act(embeddings, instructions, states, adapter)
+                return self._act(embeddings, instructions, states, adapter, priors)
         # No trace yet (or eager serving): the module must compute `adapter` while this forward (and
         # the trace it makes) runs, so alone, and the active adapter is put back after.
         with self._lock.writing():
             previous = self._adapters.active
             self._adapters.set(adapter)
             try:
-                return self._act(embeddings, instructions, states, adapter)
+                return self._act(embeddings, instructions, states, adapter, priors)
             finally:
                 self._adapters.set(previous)
 
@@ -124,12 +126,15 @@ class EmbeddedPolicy:
         instructions: Sequence[str],
         states: np.ndarray | None,
         adapter: str | None,
+        priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
         with torch.inference_mode():
             embedding_tensor, instruction_tensor, state_tensor, _ = self._trunk_inputs(
                 embeddings, instructions, states, None
             )
             logits, _ = self.serving.trunk(embedding_tensor, instruction_tensor, state_tensor, adapter)
+            if priors is not None and any(prior is not None for prior in priors):
+                return self._checkpoint.action_space.decode_steered(logits, priors)
             return self._checkpoint.action_space.decode_logits(logits)
 
     # --- adapters --------------------------------------------------------------------------------------

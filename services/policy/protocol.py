@@ -22,6 +22,8 @@ import numpy as np
 if TYPE_CHECKING:
     import torch
 
+    from expres.services.policy.steering import SteeringPrior
+
 
 @runtime_checkable
 class Policy(Protocol):
@@ -51,9 +53,12 @@ class Policy(Protocol):
         embeddings: np.ndarray,
         instructions: list[str],
         states: np.ndarray | None,
+        priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
         """`act_from_embedding` computed with the loaded adapter `adapter` (None: the base), whichever
-        one is active: threads may act with different adapters at once (a batch of several sites)."""
+        one is active: threads may act with different adapters at once (a batch of several sites).
+        `priors` (one per row, None for a row left alone) steer rows towards neighbours' chunks
+        (`expres.services.policy.steering`)."""
         ...
 
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:

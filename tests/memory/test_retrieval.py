@@ -664,3 +664,26 @@ def test_domain_and_source_filters_restrict_retrieval_and_batches(make_store, ma
         (batch,) = build_batches(store, batch_request).batches
         drawn = batch.successes + batch.failures
         assert len(drawn) == 12 and {(d.record.domain, d.record.source) for d in drawn} == allowed
+
+
+def test_the_instruction_filter_keeps_one_command_and_survives_a_reopen(make_store, make_item):
+    store = make_store(success_capacity=50, failure_capacity=50)
+    for instruction in ("stack the bowls", "push the bowl", "stack the bowls"):
+        store.insert([make_item(basis(0), instruction=instruction, success=True)])
+    request = RetrieveRequest(
+        queries=[basis(0)],
+        encoder_id=ENCODER,
+        k=10,
+        buffers=["success"],
+        filters=RetrievalFilters(instruction="stack the bowls"),
+        include_records=True,
+    )
+    (result,) = retrieve(store, request).results
+    assert result.success.size == 2
+    assert {hit.record.instruction for hit in result.success.hits} == {"stack the bowls"}
+    store.close()
+    (again,) = retrieve(make_store(success_capacity=50, failure_capacity=50), request).results
+    assert again.success.size == 2  # the index rebuilt from the database knows each row's command
+    unknown = request.model_copy(update={"filters": RetrievalFilters(instruction="open the door")})
+    (none,) = retrieve(make_store(success_capacity=50, failure_capacity=50), unknown).results
+    assert none.success.size == 0 and none.success.hits == []

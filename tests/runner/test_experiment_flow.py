@@ -159,6 +159,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
         store: bool,
         record_frames: bool = False,
         site: str | None = None,
+        steer: bool | None = None,
     ) -> EpisodeRecord:
         calls["rollouts"].append(
             {
@@ -167,6 +168,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
                 "env_seed": env_seed,
                 "store": store,
                 "site": site,
+                "steer": steer,
                 "adapter": inference.active,
                 "episode_id": episode_id,
             }
@@ -251,6 +253,32 @@ def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapt
     adaptations = [d for k, d in experiment.ledger.items("s0/adapt/")]
     assert [a["triplet_fraction"] for a in adaptations] == [0.75, 0.75]
     assert "losses" not in adaptations[0]["metrics"]
+
+
+def test_steered_arms_run_after_the_sites_data_on_the_same_layouts(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    experiment = _experiment(tmp_path, fakes, steer=("base", "full"))
+    seen: list[str] = []
+    experiment.progress = seen.append
+    experiment.run()
+    assert len(seen) == experiment.total_units()
+    calls = fakes["calls"]["rollouts"]
+    evals = [r for r in calls if not r["store"]]
+    steered = [r for r in evals if r["steer"]]
+    assert {r["adapter"] for r in steered} == {None, "adapter-2"}  # the base, then full's adapter
+    assert all(r["steer"] is False for r in evals if not r["steer"])  # the others ask for none
+    first_steered = calls.index(steered[0])
+    assert any(r["store"] for r in calls[:first_steered])  # the site's attempts were stored before
+    base_layouts = sorted(
+        (r["task"], r["env_seed"]) for r in evals if r["adapter"] is None and not r["steer"]
+    )
+    assert sorted((r["task"], r["env_seed"]) for r in steered if r["adapter"] is None) == base_layouts
+    keys = [k for k, _ in experiment.ledger.items("s0/eval/")]
+    assert any(k.startswith("s0/eval/base+steer/") for k in keys)
+    assert any(k.startswith("s0/eval/full+steer/") for k in keys)
+    with pytest.raises(ValueError, match="steer names models"):
+        _experiment(tmp_path, fakes, steer=("no_replay",))
 
 
 @pytest.mark.parametrize("online_cycles", [0, 1])

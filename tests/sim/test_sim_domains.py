@@ -176,3 +176,26 @@ def test_every_archived_version_loads_and_the_ood_variants_follow_their_target_v
     for name in ("ood_background", "ood_objects", "ood_reflective", "ood_size", "ood_appearance"):
         assert load_domain(f"{name}@1").camera == old.camera, name
         assert load_domain(name).camera == new.camera, name
+
+
+def test_ood_version_3_is_version_2s_shift_scaled_as_its_file_says():
+    import re
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+    from calibrate_ood import interpolated
+
+    from expres.clients.sim.domains import DomainSpec
+
+    target = load_domain("target")
+    for name in ("ood_background", "ood_objects", "ood_reflective", "ood_size", "ood_appearance"):
+        v2, v3 = load_domain(f"{name}@2"), load_domain(name)
+        assert (v2.version, v3.version) == (2, 3), name
+        scale = float(re.search(r"\(([\d.]+) of version 2's shift\)", v3.description).group(1))
+        expected = DomainSpec.model_validate(interpolated(target, v2, scale))
+        labels = {"name", "description", "version"}
+        assert expected.model_dump(exclude=labels) == v3.model_dump(exclude=labels), name
+        # the method's ends: scale 1 is version 2 itself, scale 0 is target
+        assert DomainSpec.model_validate(interpolated(target, v2, 1.0)).table == v2.table
+        assert DomainSpec.model_validate(interpolated(target, v2, 0.0)).camera == target.camera

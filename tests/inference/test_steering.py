@@ -1,0 +1,93 @@
+"""Steering by the site's stored successes in the inference service: which neighbours steer, that they
+move the chunk, and that steering never fails a request."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
+from tests.inference.support import INSTRUCTION, png_b64, random_frame
+
+FRAME = random_frame(5)
+
+
+def remember_success(registry, policy, frame, chunk, site="kitchen", instruction=INSTRUCTION, episodes=3):
+    embedding = policy.embed(frame[None])[0].tolist()
+    registry.insert_experiences(
+        [
+            {
+                "embedding": embedding,
+                "encoder_id": policy.encoder_id,
+                "instruction": instruction,
+                "instruction_tokens": policy.tokenize(instruction),
+                "task": "cube",
+                "domain": site,
+                "episode_id": f"{site}-{instruction[:4]}-{i}",
+                "step_index": 0,
+                "action_chunk": chunk,
+                "success": True,
+                "source": "demonstration",
+            }
+            for i in range(episodes)
+        ]
+    )
+
+
+def act(client, **fields):
+    body = {"instruction": INSTRUCTION, "image": png_b64(FRAME), "site": "kitchen", **fields}
+    answer = client.post("/v1/act", json=body)
+    assert answer.status_code == 200, answer.text
+    return answer.json()
+
+
+def far_chunk(policy, plain):
+    """A chunk well away from what the policy answers, so steering has somewhere to go."""
+    chunk = np.asarray(plain, np.float32).copy()
+    chunk[:, :6] = np.where(chunk[:, :6] > 0, chunk[:, :6] - 0.04, chunk[:, :6] + 0.04)
+    return chunk.round(5).tolist()
+
+
+def test_the_sites_successes_pull_the_chunk_towards_theirs(make_inference, registry, policy):
+    inference = make_inference(steering_weight=5.0)
+    plain = act(inference)
+    assert plain["steering"] is None and plain["timing"]["steer_ms"] == 0.0  # the default is off
+    stored = far_chunk(policy, plain["actions"])
+    remember_success(registry, policy, FRAME, stored)
+    remember_success(registry, policy, FRAME, stored, site="lab")  # another site's: never offered
+    remember_success(registry, policy, FRAME, stored, instruction="stack the cups")  # another command
+
+    steered = act(inference, steer=True)
+    info = steered["steering"]
+    assert info["weight"] == 5.0
+    assert len(info["neighbours"]) == 3 and all(n["similarity"] > 0.99 for n in info["neighbours"])
+    assert {n["episode_id"].split("-")[0] for n in info["neighbours"]} == {"kitchen"}
+    assert steered["timing"]["steer_ms"] > 0
+    before = np.abs(np.asarray(plain["actions"]) - np.asarray(stored))[:, :6].mean()
+    after = np.abs(np.asarray(steered["actions"]) - np.asarray(stored))[:, :6].mean()
+    assert after < 0.5 * before
+
+    assert act(inference, steer=False)["steering"] is None
+    assert np.allclose(act(inference, steer=False)["actions"], plain["actions"])
+    # Nothing of this command at this site is similar enough: offered nothing, the policy's own chunk.
+    elsewhere = act(inference, steer=True, site="garage")
+    assert elsewhere["steering"] == {"weight": 0.0, "neighbours": []}
+    assert np.allclose(elsewhere["actions"], plain["actions"])
+
+
+def test_the_service_setting_steers_its_sites_and_auto_scales_by_how_many_pass(
+    make_inference, registry, policy
+):
+    plain = act(make_inference())
+    remember_success(registry, policy, FRAME, far_chunk(policy, plain["actions"]), episodes=2)
+    on = make_inference(steering="on", steering_sites=["kitchen"], steering_k=4)
+    assert act(on)["steering"]["weight"] == 2.0
+    assert act(on, site="lab")["steering"] is None  # not a steered site
+    auto = make_inference(steering="auto", steering_k=4)
+    assert act(auto)["steering"]["weight"] == 2.0 * 2 / 4  # two of the four neighbours passed the gate
+
+
+def test_steering_without_the_memory_answers_unsteered(make_inference, policy):
+    down = AsyncMemoryClient("http://127.0.0.1:9", retry=RetryPolicy(max_retries=0), timeout=1.0)
+    inference = make_inference(memory_client=down, steering="on")
+    answer = act(inference)
+    assert answer["steering"] == {"weight": 0.0, "neighbours": []}
