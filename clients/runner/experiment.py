@@ -83,7 +83,7 @@ class Experiment:
 
     def episode_id(self, key: str) -> str:
         """Episode ids of a run are its unit keys, prefixed by the run id (the service's id alphabet)."""
-        return f"{self.run_id}-{key}".replace("/", ".").replace("=", "-")
+        return f"{self.run_id}-{key}".replace("/", ".").replace("=", "-").replace("+", "-")
 
     # --- run -------------------------------------------------------------------------------------------
     def run(self) -> None:

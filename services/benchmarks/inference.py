@@ -3,7 +3,9 @@ same run. Figures: in-process and HTTP latency (1 client, p50/p99, measured in a
 and the request rate of 1 client against 8 concurrent clients (the gain of batching). With `--sites N`
 (default 4), after those runs, once every site serves its own adapter: the same 8 clients spread over N
 sites (rows of several adapters in each batch) against the 8 on one adapter; and what routing costs an
-episode's first query (the memory's vote over 1,000 stored experiences) against one that names its site.
+episode's first query (the memory's vote over 1,000 stored experiences) against one that names its site;
+and what steering by stored successes adds to a query (the frame embedded first, the memory's 5 nearest
+successes of the command, the prior over the bins) against the same query unsteered.
 
 The 1-client HTTP latency is measured twice, through httpx (what the SDK sends with) and through the
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
@@ -46,7 +48,13 @@ def _frames(size: int) -> list[np.ndarray]:
     return [rng.integers(0, 256, size=(size, size, 3), dtype=np.uint8) for _ in range(FRAMES)]
 
 
-def _body(frame: np.ndarray, encoding: str, site: str | None = None, episode_id: str | None = None) -> bytes:
+def _body(
+    frame: np.ndarray,
+    encoding: str,
+    site: str | None = None,
+    episode_id: str | None = None,
+    steer: bool | None = None,
+) -> bytes:
     if encoding == "raw":
         image: Any = {
             "format": "raw",
@@ -60,6 +68,8 @@ def _body(frame: np.ndarray, encoding: str, site: str | None = None, episode_id:
         body["site"] = site
     if episode_id is not None:
         body.update(episode_id=episode_id, record=False)
+    if steer is not None:
+        body["steer"] = steer
     return json.dumps(body).encode()
 
 
@@ -199,6 +209,7 @@ def measure_sites(url: str, frames: list[np.ndarray], args: argparse.Namespace) 
         one_adapter = many_clients(url, [], args.clients, args.seconds, per_client=one)
         mixed_adapters = many_clients(url, [], args.clients, args.seconds, per_client=mixed)
         routed, explicit = routing_cost(url, frames, args)
+        steered, unsteered = steering_cost(url, frames, args)
         sites = {
             f"http_{args.clients}_clients_one_adapter": one_adapter,
             f"http_{args.clients}_clients_{args.sites}_sites": mixed_adapters,
@@ -206,6 +217,9 @@ def measure_sites(url: str, frames: list[np.ndarray], args: argparse.Namespace) 
             "first_query_routed": routed,
             "first_query_explicit": explicit,
             "routing_added_p50_ms": routed["p50_ms"] - explicit["p50_ms"],
+            "query_steered": steered,
+            "query_unsteered": unsteered,
+            "steering_added_p50_ms": steered["p50_ms"] - unsteered["p50_ms"],
         }
     return sites
 
@@ -234,11 +248,38 @@ def routing_cost(
     return _percentiles(samples["routed"]), _percentiles(samples["explicit"])
 
 
+def steering_cost(
+    url: str, frames: list[np.ndarray], args: argparse.Namespace
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Later queries of two running episodes at site 0, 1 client, in alternation: one steered by its 5
+    stored successes (every frame has them, see `prepare_sites`), one asking for no steering."""
+    samples: dict[str, list[float]] = {"steered": [], "unsteered": []}
+    with KeepAliveClient(url) as plain:
+        for index in range(args.requests + 10):
+            frame = frames[index % len(frames)]
+            order = ("steered", "unsteered") if index % 2 == 0 else ("unsteered", "steered")
+            for arm in order:
+                body = _body(
+                    frame, args.encoding, site=_site(0), episode_id=f"bench-{arm}", steer=arm == "steered"
+                )
+                started = time.perf_counter()
+                plain.post("/v1/act", body)
+                if index >= 10:
+                    samples[arm].append(time.perf_counter() - started)
+    return _percentiles(samples["steered"]), _percentiles(samples["unsteered"])
+
+
 def prepare_sites(
-    policy: AdaptablePolicy, memory_url: str, inference_url: str, sites: int, root: Path
+    policy: AdaptablePolicy,
+    memory_url: str,
+    inference_url: str,
+    sites: int,
+    root: Path,
+    frames: list[np.ndarray],
 ) -> None:
-    """One random adapter per site, activated; and 1,000 stored experiences over the sites (what the
-    routing vote searches), their embeddings clustered per site."""
+    """One random adapter per site, activated; 1,000 stored experiences over the sites (what the
+    routing vote searches), their embeddings clustered per site; and 5 successes of site 0 at each
+    benchmark frame (what steering finds)."""
     from expres.clients.sdk import ExpresClient, MemoryClient
     from expres.services.policy.adaptation import write_random_adapter
 
@@ -273,6 +314,19 @@ def prepare_sites(
                     "source": "demonstration",
                 }
             )
+        served = np.stack([resize(frame, SERVING_SIZE) for frame in frames])
+        for f, embedding in enumerate(policy.embed(served)):
+            for copy in range(5):
+                items.append(
+                    {
+                        **items[0],
+                        "embedding": embedding.tolist(),
+                        "domain": _site(0),
+                        "episode_id": f"bench-success-{f}-{copy}",
+                        "action_chunk": rng.uniform(-0.02, 0.02, (policy.chunk_size, 7)).tolist(),
+                        "success": True,
+                    }
+                )
         for start in range(0, len(items), 200):
             memory.insert_experiences(items[start : start + 200])
 
@@ -318,7 +372,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         runs = [measure(policy, inference.url, frames, bodies, args) for _ in range(args.runs)]
         if args.sites:
             # Once every site serves its adapter (and requests naming no site are routed), in their own runs.
-            prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root))
+            prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root), frames)
             for run in runs:
                 run.update(measure_sites(inference.url, frames, args))
     figures = {
@@ -384,4 +438,9 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
         print(
             f"episode's first query p50: routed {routed['p50_ms']:.2f} ms, site named {explicit['p50_ms']:.2f} ms: "
             f"routing adds {run['routing_added_p50_ms']:.2f} ms (target {_target('routing_added_p50_ms')})"
+        )
+        steered, unsteered = run["query_steered"], run["query_unsteered"]
+        print(
+            f"later query p50: steered by 5 stored successes {steered['p50_ms']:.2f} ms, unsteered "
+            f"{unsteered['p50_ms']:.2f} ms: steering adds {run['steering_added_p50_ms']:.2f} ms"
         )

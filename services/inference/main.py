@@ -181,8 +181,15 @@ class _SiteCollector:
         routes = CounterMetricFamily(
             "expres_inference_routes", "Routes chosen for new episodes, by how.", labels=["how"]
         )
+        steered = CounterMetricFamily(
+            "expres_inference_steering_queries",
+            "Queries that asked for steering, by whether a stored success was close enough to steer.",
+            labels=["outcome"],
+        )
         service: InferenceService | None = getattr(self.app.state, "service", None)
         if service is not None:
+            for outcome, count in sorted(service.steer_counts.items()):
+                steered.add_metric([outcome], count)
             for site, adapter_id in sorted(service.adapters.site_adapters().items()):
                 serving.add_metric([site, adapter_id], 1.0)
             for site, canary in sorted(service.adapters.canaries().items()):
@@ -192,7 +199,7 @@ class _SiteCollector:
                 posterior.add_metric([site], canary.p_candidate_better)
             for how, count in sorted(service.route_counts.items()):
                 routes.add_metric([how], count)
-        yield from (serving, episodes, successes, posterior, routes)
+        yield from (serving, episodes, successes, posterior, routes, steered)
 
 
 def _readiness(app: FastAPI) -> Mapping[str, str]:

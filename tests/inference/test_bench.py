@@ -52,6 +52,9 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     assert run["mixed_over_one_adapter"] == pytest.approx(mixed["requests_per_s"] / one["requests_per_s"])
     routed, explicit = run["first_query_routed"], run["first_query_explicit"]
     assert run["routing_added_p50_ms"] == pytest.approx(routed["p50_ms"] - explicit["p50_ms"])
+    steered, unsteered = run["query_steered"], run["query_unsteered"]
+    assert unsteered["p50_ms"] > 0 and steered["p50_ms"] > 0
+    assert run["steering_added_p50_ms"] == pytest.approx(steered["p50_ms"] - unsteered["p50_ms"])
 
 
 def test_repeated_runs_are_summarised_by_median_range_and_runs_meeting_each_target() -> None:

@@ -66,6 +66,8 @@ def test_the_sites_successes_pull_the_chunk_towards_theirs(make_inference, regis
     after = np.abs(np.asarray(steered["actions"]) - np.asarray(stored))[:, :6].mean()
     assert after < 0.5 * before
 
+    metrics = inference.get("/metrics").text
+    assert 'expres_inference_steering_queries_total{outcome="steered"} 1.0' in metrics
     assert act(inference, steer=False)["steering"] is None
     assert np.allclose(act(inference, steer=False)["actions"], plain["actions"])
     # Nothing of this command at this site is similar enough: offered nothing, the policy's own chunk.

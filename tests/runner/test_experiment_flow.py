@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -274,6 +275,9 @@ def test_steered_arms_run_after_the_sites_data_on_the_same_layouts(
         (r["task"], r["env_seed"]) for r in evals if r["adapter"] is None and not r["steer"]
     )
     assert sorted((r["task"], r["env_seed"]) for r in steered if r["adapter"] is None) == base_layouts
+    from expres.schemas.inference import EPISODE_ID_PATTERN
+
+    assert all(re.match(EPISODE_ID_PATTERN, r["episode_id"]) for r in calls)  # what the service accepts
     keys = [k for k, _ in experiment.ledger.items("s0/eval/")]
     assert any(k.startswith("s0/eval/base+steer/") for k in keys)
     assert any(k.startswith("s0/eval/full+steer/") for k in keys)
