@@ -47,6 +47,8 @@ BASE = "base"
 # A model evaluated a second time with steering by the site's stored successes (`expres.services.
 # inference.steering`): `base+steer`, `full+steer`.
 STEERED = "+steer"
+# Unit kind of the online loop's steered evaluations (`s0/online/full/c2/eval-steer/...`).
+ONLINE_STEERED_EVAL = "eval-steer"
 # Ablations first, the full method last, as in the paper's tables.
 # The report's order: from plain fine-tuning up to the full method.
 METHODS: tuple[str, ...] = tuple(reversed(ADAPTATION_METHODS))
@@ -176,6 +178,8 @@ class ExperimentConfig:
         unknown_steer = sorted(set(self.steer) - {BASE, *self.adapted_models})
         if unknown_steer:
             raise ValueError(f"steer names models not in this run: {unknown_steer}")
+        if self.online_cycles and BASE in self.steer:
+            raise ValueError("the online loop's round 0 is the base: steer its methods (naive, full)")
         bad_steering = sorted(set(self.steering) - set(STEERING_SETTINGS))
         if bad_steering:
             raise ValueError(

@@ -30,6 +30,7 @@ from expres.clients.runner.config import (
     BASE,
     CANARY_ATTEMPT_BASE,
     CANARY_EXTRA_ATTEMPTS,
+    ONLINE_STEERED_EVAL,
     STEERED,
     TARGET_DOMAIN,
     ExperimentConfig,
@@ -72,7 +73,12 @@ class Experiment:
         if c.online_cycles:
             rounds = (c.online_cycles + 1) * tasks * (counts.attempts_per_task + counts.eval_in_distribution)
             per_method = counts.target_demos + rounds + c.online_cycles
-            return tasks * counts.source_demos_per_task + c.seeds * len(c.adapted_models) * per_method
+            steered_evals = len(c.steer) * (c.online_cycles + 1) * tasks * counts.eval_in_distribution
+            return (
+                tasks * counts.source_demos_per_task
+                + c.seeds * len(c.adapted_models) * per_method
+                + c.seeds * steered_evals
+            )
         per_seed = (
             counts.target_demos + tasks * counts.attempts_per_task + tasks * counts.retrieval_probes_per_task
         )
@@ -178,29 +184,35 @@ class Experiment:
         evaluation's in-distribution layouts), stored nowhere: the curve then compares policies, not
         the luck of each round's layouts."""
         serving = self._serve(self._online_serving(prefix, cycle))
-        for episode in range(self.config.counts.eval_in_distribution):
-            for task_index, task in enumerate(self.config.tasks):
-                key = f"{prefix}/c{cycle}/eval/{task}/{episode}"
-                if key in self.ledger:
-                    self.progress(f"skip {key}")
-                    continue
-                env_seed = plan.evaluation("in_distribution", task_index, episode)
-                record = self._unstored_rollout(key, task, TARGET_DOMAIN, env_seed, serving)
-                self.ledger.finish(
-                    key,
-                    {
-                        "seed": seed,
-                        "online": prefix,
-                        "cycle": cycle,
-                        "task": task,
-                        "env_seed": env_seed,
-                        "episode": episode,
-                        "success": record.success,
-                        "adapter_id": serving,
-                        **self._route_facts(record),
-                    },
-                )
-                self.progress(f"online eval {task}: {'success' if record.success else 'failure'}")
+        method = prefix.rsplit("/", 1)[-1]
+        kinds = ("eval", ONLINE_STEERED_EVAL) if method in self.config.steer else ("eval",)
+        for kind in kinds:
+            for episode in range(self.config.counts.eval_in_distribution):
+                for task_index, task in enumerate(self.config.tasks):
+                    key = f"{prefix}/c{cycle}/{kind}/{task}/{episode}"
+                    if key in self.ledger:
+                        self.progress(f"skip {key}")
+                        continue
+                    env_seed = plan.evaluation("in_distribution", task_index, episode)
+                    record = self._unstored_rollout(
+                        key, task, TARGET_DOMAIN, env_seed, serving, steer=kind != "eval"
+                    )
+                    self.ledger.finish(
+                        key,
+                        {
+                            "seed": seed,
+                            "online": prefix,
+                            "cycle": cycle,
+                            "task": task,
+                            "env_seed": env_seed,
+                            "episode": episode,
+                            "success": record.success,
+                            "adapter_id": serving,
+                            "steered_queries": record.steered_queries,
+                            **self._route_facts(record),
+                        },
+                    )
+                    self.progress(f"online {kind} {task}: {'success' if record.success else 'failure'}")
 
     def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
         """The round's attempts in `target`, stored. While the last adaptation's candidate is on canary
@@ -550,6 +562,7 @@ class Experiment:
             self.config.replan_every,
             store=True,
             site=TARGET_DOMAIN if self.config.routing == "global" else None,
+            steer=False,  # the site's data is the same whichever arms are steered
         )
         answer = record.report
         if answer is not None and answer.adaptation_job_id is not None:

@@ -266,6 +266,14 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
     tables = [("online_attempts", "Round's own attempts in target")]
     if results.get("online_evaluations"):
         tables.insert(0, ("online_evaluations", "Fixed evaluation layouts in target"))
+    if results.get("online_steered_evaluations"):
+        tables.insert(
+            1,
+            (
+                "online_steered_evaluations",
+                "Fixed evaluation layouts in target, steered by the site's stored successes",
+            ),
+        )
     for of, title in tables:
         lines += [f"**{title}**", ""]
         curves = {m: stats.online_curve(results, m, of) for m in methods}

@@ -7,7 +7,13 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from expres.clients.runner.config import OOD_DOMAIN, SOURCE_DOMAIN, TARGET_DOMAIN, ExperimentConfig
+from expres.clients.runner.config import (
+    ONLINE_STEERED_EVAL,
+    OOD_DOMAIN,
+    SOURCE_DOMAIN,
+    TARGET_DOMAIN,
+    ExperimentConfig,
+)
 from expres.clients.runner.ledger import Ledger
 from expres.clients.runner.seeds import OFFSETS, SEED_STRIDE, SPLIT_STRIDE, TASK_STRIDE
 
@@ -54,6 +60,7 @@ def build_results(
 ) -> dict[str, Any]:
     rollouts, adaptations, retrieval, memory, demos, attempts, invocations = [], [], [], [], [], [], []
     online_attempts, online_adaptations, online_evaluations, online_canaries = [], [], [], []
+    online_steered: list[dict[str, Any]] = []
     videos: list[str] = []
     for key, data in ledger.items():
         kind = key.split("/")[1] if "/" in key else key
@@ -62,6 +69,8 @@ def build_results(
                 online_attempts.append(data)
             elif "/eval/" in key:
                 online_evaluations.append(data)
+            elif f"/{ONLINE_STEERED_EVAL}/" in key:
+                online_steered.append(data)
             elif key.endswith("/adapt"):
                 online_adaptations.append(data)
             elif key.endswith("/canary"):
@@ -103,6 +112,7 @@ def build_results(
         "online_attempts": online_attempts,
         "online_adaptations": online_adaptations,
         "online_evaluations": online_evaluations,
+        "online_steered_evaluations": online_steered,
         "online_canaries": online_canaries,
         "videos": videos,
         "notes": list(dict.fromkeys(recorded_notes + notes)),

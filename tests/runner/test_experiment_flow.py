@@ -440,6 +440,32 @@ def test_online_loop_on_the_site_adapts_on_each_round_and_serves_the_new_adapter
     assert (tmp_path / "online.png").stat().st_size > 1000
 
 
+def test_the_online_loop_evaluates_a_steered_method_twice_per_round(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    from expres.clients.runner.report import online_table
+    from expres.clients.runner.results import build_results
+
+    experiment = _experiment(tmp_path, fakes, online_cycles=1, online_promotion="gate", steer=("full",))
+    seen: list[str] = []
+    experiment.progress = seen.append
+    experiment.run()
+    assert len(seen) == experiment.total_units()
+    calls = fakes["calls"]["rollouts"]
+    assert all(r["steer"] is False for r in calls if r["store"])  # the attempts: unsteered data
+    steered = [r for r in calls if r["steer"]]
+    assert steered and all(".online.full." in r["episode_id"] for r in steered)
+    results = build_results(experiment.ledger, experiment.config, "t", "expres experiment --online", [])
+    plain, with_steering = results["online_evaluations"], results["online_steered_evaluations"]
+    assert len(with_steering) == len([e for e in plain if e["online"].endswith("/full")])
+    assert sorted((e["cycle"], e["env_seed"]) for e in with_steering) == sorted(
+        (e["cycle"], e["env_seed"]) for e in plain if e["online"].endswith("/full")
+    )
+    assert "steered by the site's stored successes" in "\n".join(online_table(results))
+    with pytest.raises(ValueError, match="round 0 is the base"):
+        _experiment(tmp_path, fakes, online_cycles=1, steer=("base",))
+
+
 def test_online_loop_on_the_rounds_data_alone(tmp_path: Path, fakes: dict[str, Any]) -> None:
     """`online_anchors` cycle (the default): no episode list, the job takes the current cycle (the last
     round)."""
