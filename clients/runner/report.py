@@ -352,7 +352,7 @@ def routing_table(results: Mapping[str, Any]) -> list[str]:
         fallback = sum(1 for u in units if u.get("route") == "fallback")
         if model.startswith("online "):  # what serves after a canary may be the base: right is the site
             right: int | None = sum(1 for u in units if u.get("route_site") == "target")
-        elif model == "base":  # no adapter to route to: every one of its episodes is served right
+        elif unsteered(model) == "base":  # no adapter to route to: every episode is served right
             right = n
         else:
             right = {"in_distribution": adapter, "source": n - adapter}.get(split)
