@@ -174,6 +174,11 @@ class RetrieveRequest(StrictModel):
     include_records: bool = Field(
         default=False, description="Return each hit's full record (with embedding)."
     )
+    include_embeddings: bool = Field(
+        default=True,
+        description="With `include_records`: whether the records carry their embeddings (false: a much "
+        "smaller answer when only the labels, e.g. the action chunks, are wanted).",
+    )
 
 
 class RetrievedExperience(BaseModel):

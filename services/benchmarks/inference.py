@@ -357,7 +357,9 @@ def run_benchmark(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)  # the in-process baseline runs as the service does
-    env = {"EXPRES_TORCH_THREADS": str(args.threads)}
+    # The plain arms compare the same computation in and out of process: no steering there (its own
+    # arm asks for it per request and is measured against the same query unsteered).
+    env = {"EXPRES_TORCH_THREADS": str(args.threads), "EXPRES_STEERING": "off"}
     if args.workers is not None:
         env["EXPRES_BATCH_WORKERS"] = str(args.workers)
     if args.checkpoint:

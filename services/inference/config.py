@@ -102,7 +102,7 @@ class InferenceSettings(ServiceSettings):
     )
 
     steering: Literal["off", "on", "auto"] = Field(
-        "off",
+        "on",
         description="Steer each chunk with the site's nearest stored successes of the same command: `on` "
         "with `steering_weight` whenever a neighbour passes the similarity gate, `auto` with the weight "
         "times the share of the k neighbours that pass it, `off` never (a request's `steer` overrides).",
@@ -115,13 +115,20 @@ class InferenceSettings(ServiceSettings):
         0.97, ge=-1, le=1, description="A success steers only if its frame is at least this similar."
     )
     steering_weight: float = Field(
-        2.0,
+        3.0,
         ge=0,
         le=100,
         description="Weight of the neighbours' log-prior beside the policy's log-probabilities.",
     )
     steering_sigma_bins: float = Field(
         4.0, gt=0, le=256, description="Width, in action bins, of each neighbour's bump in the prior."
+    )
+    steering_timeout_s: float = Field(
+        0.25,
+        gt=0,
+        le=10,
+        description="Longest a query waits for the memory's neighbours; past it the chunk is not steered "
+        "(and the memory is not asked again for EXPRES_MEMORY_RETRY_AFTER_S).",
     )
     steering_agreement: float | None = Field(
         None,

@@ -2,13 +2,17 @@
 
 The policy side (how a prior tilts the bins) lives in `expres.services.policy.steering`; this module
 decides whether a query is steered (the service's mode, its sites, the request's `steer`), asks the
-memory for the neighbours and turns them into a `SteeringPrior`. The memory being down, or nothing
-similar enough, leaves the query unsteered: steering never fails a request.
+memory for the neighbours and turns them into a `SteeringPrior`. The memory being down or slow, or
+nothing similar enough, leaves the query unsteered: steering never fails a request, never delays one by
+more than `EXPRES_STEERING_TIMEOUT_S`, and after a failure stops asking for `EXPRES_MEMORY_RETRY_AFTER_S`
+(a robot queries several times a second; routing asks once per episode, steering at every query).
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +38,7 @@ class Steerer:
         self.settings = settings
         self.memory = memory
         self.encoder_id = encoder_id
+        self._quiet_until = 0.0  # monotonic time before which the memory is not asked again
 
     def mode(self, requested: bool | None, site: str | None) -> str:
         """`on`, `auto` or `off` for a query of `site` (None: served by fallback) that asked `requested`."""
@@ -58,12 +63,24 @@ class Steerer:
             buffers=["success"],
             filters=RetrievalFilters(instruction=instruction, domain=site),
             include_records=True,
+            include_embeddings=False,
         )
+        if time.monotonic() < self._quiet_until:
+            return UNSTEERED
         try:
-            answer = await self.memory.call("steer by the memory", self.memory.client.retrieve(request))
-        except ServiceError as exc:
-            logger.warning("steering without the memory: this chunk is not steered (%s)", exc.detail)
-            return Steering(None, SteeringInfo(weight=0.0, neighbours=[]))
+            answer = await asyncio.wait_for(
+                self.memory.call("steer by the memory", self.memory.client.retrieve(request)),
+                settings.steering_timeout_s,
+            )
+        except (ServiceError, TimeoutError) as exc:
+            self._quiet_until = time.monotonic() + settings.memory_retry_after_s
+            detail = getattr(exc, "detail", None) or f"no answer within {settings.steering_timeout_s:g} s"
+            logger.warning(
+                "steering without the memory for %d s: chunks are not steered (%s)",
+                settings.memory_retry_after_s,
+                detail,
+            )
+            return UNSTEERED
         (result,) = answer.results
         hits = [
             hit
@@ -71,7 +88,7 @@ class Steerer:
             if hit.similarity >= settings.steering_min_similarity and hit.record is not None
         ]
         if not hits:
-            return Steering(None, SteeringInfo(weight=0.0, neighbours=[]))
+            return UNSTEERED
         weight = settings.steering_weight
         if mode == "auto":
             weight *= len(hits) / settings.steering_k
@@ -83,6 +100,9 @@ class Steerer:
             SteeringNeighbour(id=hit.id, similarity=hit.similarity, episode_id=hit.episode_id) for hit in hits
         ]
         return Steering(prior, SteeringInfo(weight=weight, neighbours=neighbours))
+
+
+UNSTEERED = Steering(None, SteeringInfo(weight=0.0, neighbours=[]))
 
 
 def _same_horizon(chunks: list[np.ndarray]) -> np.ndarray:

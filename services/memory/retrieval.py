@@ -97,7 +97,9 @@ def retrieve(store: ExperienceStore, request: RetrieveRequest) -> RetrieveRespon
             probabilities = sampling_probabilities(similarities, weights)
             hits_per_query.append((ids, similarities, weights, probabilities))
         records = (
-            _records(store, [i for ids, *_ in hits_per_query for i in ids]) if request.include_records else {}
+            _records(store, [i for ids, *_ in hits_per_query for i in ids], request.include_embeddings)
+            if request.include_records
+            else {}
         )
         summaries = records or store.summaries(buffer, [i for ids, *_ in hits_per_query for i in ids])
         per_buffer[buffer] = [

@@ -49,11 +49,13 @@ def make_inference(tmp_path: Path, memory: TestClient, policy: EmbeddedPolicy) -
     def make(
         memory_client: Any = None, inference_policy: EmbeddedPolicy | None = None, **settings: Any
     ) -> TestClient:
-        # Direct activation unless a test asks for canaries (tests/inference/test_sites.py does).
+        # Direct activation unless a test asks for canaries (tests/inference/test_sites.py does), and
+        # chunks the policy's own unless a test asks for steering.
         values: dict[str, Any] = {
             "data_dir": tmp_path / "inference",
             "adapter_poll_s": 3600.0,
             "canary": False,
+            "steering": "off",  # tests/inference/test_steering.py asks for it
         }
         values.update(settings)
         app = create_app(

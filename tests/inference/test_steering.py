@@ -50,7 +50,7 @@ def far_chunk(policy, plain):
 def test_the_sites_successes_pull_the_chunk_towards_theirs(make_inference, registry, policy):
     inference = make_inference(steering_weight=5.0)
     plain = act(inference)
-    assert plain["steering"] is None and plain["timing"]["steer_ms"] == 0.0  # the default is off
+    assert plain["steering"] is None and plain["timing"]["steer_ms"] == 0.0  # off here unless asked
     stored = far_chunk(policy, plain["actions"])
     remember_success(registry, policy, FRAME, stored)
     remember_success(registry, policy, FRAME, stored, site="lab")  # another site's: never offered
@@ -82,10 +82,10 @@ def test_the_service_setting_steers_its_sites_and_auto_scales_by_how_many_pass(
     plain = act(make_inference())
     remember_success(registry, policy, FRAME, far_chunk(policy, plain["actions"]), episodes=2)
     on = make_inference(steering="on", steering_sites=["kitchen"], steering_k=4)
-    assert act(on)["steering"]["weight"] == 2.0
+    assert act(on)["steering"]["weight"] == 3.0
     assert act(on, site="lab")["steering"] is None  # not a steered site
     auto = make_inference(steering="auto", steering_k=4)
-    assert act(auto)["steering"]["weight"] == 2.0 * 2 / 4  # two of the four neighbours passed the gate
+    assert act(auto)["steering"]["weight"] == 3.0 * 2 / 4  # two of the four neighbours passed the gate
 
 
 def test_steering_without_the_memory_answers_unsteered(make_inference, policy):
@@ -93,3 +93,28 @@ def test_steering_without_the_memory_answers_unsteered(make_inference, policy):
     inference = make_inference(memory_client=down, steering="on")
     answer = act(inference)
     assert answer["steering"] == {"weight": 0.0, "neighbours": []}
+
+
+def test_after_a_failure_steering_stops_asking_the_memory_for_a_while(make_inference, registry, policy):
+    from expres.clients.sdk.errors import TransportError
+
+    inference = make_inference(steering="on", memory_retry_after_s=60)
+    steerer = inference.app.state.service.steerer
+    asked: list[int] = []
+
+    async def failing_retrieve(request):
+        asked.append(1)
+        raise TransportError("connection refused", method="POST", url="http://memory/v1/retrieve")
+
+    steerer.memory.client.retrieve = failing_retrieve
+    for _ in range(3):
+        assert act(inference)["steering"] == {"weight": 0.0, "neighbours": []}
+    assert len(asked) == 1  # a robot at several queries a second does not wait on a dead memory each time
+
+
+def test_the_shipped_defaults_steer_with_the_validated_weight():
+    from expres.services.inference.config import InferenceSettings
+
+    settings = InferenceSettings()
+    assert (settings.steering, settings.steering_weight, settings.steering_k) == ("on", 3.0, 5)
+    assert settings.steering_min_similarity == 0.97 and settings.steering_agreement is None

@@ -681,6 +681,13 @@ def test_the_instruction_filter_keeps_one_command_and_survives_a_reopen(make_sto
     (result,) = retrieve(store, request).results
     assert result.success.size == 2
     assert {hit.record.instruction for hit in result.success.hits} == {"stack the bowls"}
+    assert all(hit.record.embedding is not None for hit in result.success.hits)
+    bare = request.model_copy(update={"include_embeddings": False})
+    (labels_only,) = retrieve(store, bare).results
+    assert [h.record.embedding for h in labels_only.success.hits] == [None, None]
+    assert [h.record.action_chunk for h in labels_only.success.hits] == [
+        h.record.action_chunk for h in result.success.hits
+    ]
     store.close()
     (again,) = retrieve(make_store(success_capacity=50, failure_capacity=50), request).results
     assert again.success.size == 2  # the index rebuilt from the database knows each row's command
