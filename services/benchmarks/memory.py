@@ -106,6 +106,7 @@ def bench_insert(dim: int, count: int, rng: np.random.Generator) -> dict[str, An
 
 def _memory_child(settings: MemorySettings) -> ServiceProcess:
     env = {
+        "EXPRES_INDEX_KIND": settings.index_kind,
         "EXPRES_DATA_DIR": str(settings.data_dir),
         "EXPRES_EMBEDDING_DIM": str(settings.embedding_dim),
         "EXPRES_SUCCESS_CAPACITY": str(settings.success_capacity),
@@ -274,6 +275,76 @@ def bench_ivf(
     return figures
 
 
+def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
+    """The `sq8` index against `exact` on the same clustered data (both buffers, N each), side by side:
+    in-process search and HTTP retrieve timed in rotation, and recall@5 of the quantised scan with its
+    exact re-rank against exact float32 search."""
+    from expres.schemas.memory import RetrieveRequest
+
+    data = {buffer: _clustered(dim, size, repeats, rng) for buffer in ("success", "failure")}
+    with tempfile.TemporaryDirectory() as directory:
+        settings = {
+            kind: MemorySettings(
+                data_dir=Path(directory) / kind,
+                embedding_dim=dim,
+                success_capacity=size,
+                failure_capacity=size,
+                sqlite_synchronous="NORMAL",
+                index_kind=kind,
+            )
+            for kind in ("exact", "sq8")
+        }
+        stores = {kind: ExperienceStore.open(value) for kind, value in settings.items()}
+        for store in stores.values():
+            for buffer, (vectors, _) in data.items():
+                for start in range(0, size, 2000):
+                    store.insert(_items(vectors[start : start + 2000], buffer == "success", start))
+        found: dict[str, list[np.ndarray]] = {"exact": [], "sq8": []}
+        for buffer, (_, queries) in data.items():
+            for kind, store in stores.items():
+                found[kind].append(store.search(buffer, queries, K, RowFilter()).ids)
+        recall = _recall(np.concatenate(found["sq8"]), np.concatenate(found["exact"]))
+        query = data["success"][1][:1]
+
+        def searcher(store: ExperienceStore) -> Callable[[], None]:
+            def search() -> None:
+                store.search("success", query, K, RowFilter())
+                store.search("failure", query, K, RowFilter())
+
+            return search
+
+        exact_search, sq8_search = _time_alternately(
+            searcher(stores["exact"]), searcher(stores["sq8"]), repeats
+        )
+        for store in stores.values():
+            store.close()
+        children = {kind: _memory_child(value) for kind, value in settings.items()}
+        body = RetrieveRequest(queries=query.tolist(), encoder_id=ENCODER, k=K).model_dump_json().encode()
+        try:
+            for child in children.values():
+                child.start(wait_for="/readyz", timeout_s=600)
+            with (
+                KeepAliveClient(children["exact"].url) as exact_http,
+                KeepAliveClient(children["sq8"].url) as sq8_http,
+            ):
+                http_exact, http_sq8 = _time_alternately(
+                    lambda: exact_http.post("/v1/retrieve", body),
+                    lambda: sq8_http.post("/v1/retrieve", body),
+                    repeats,
+                )
+        finally:
+            for child in children.values():
+                child.stop(grace_s=30)
+    return {
+        "N_per_buffer": size,
+        "recall_at_5": recall,
+        "in_process_exact": exact_search,
+        "in_process_sq8": sq8_search,
+        "http_exact": http_exact,
+        "http_sq8": http_sq8,
+    }
+
+
 def _print_table(results: dict[str, Any]) -> None:
     insert = results["insert"]
     print(f"insert: {insert['experiences_per_s']:.0f} experiences/s (batches of 64, synchronous=FULL)")
@@ -303,6 +374,13 @@ def _print_table(results: dict[str, Any]) -> None:
         print(
             f"\nfloat16 storage at N={row['N']}: exact recall@5 {row['recall_at_5']:.4f} against float32, "
             f"{row['bytes_per_embedding']} bytes per embedding (float32: twice that)"
+        )
+    for row in results.get("sq8", []):
+        print(
+            f"\nsq8 index against exact at N={row['N_per_buffer']} per buffer (clustered data, both buffers, "
+            f"top-{K}): recall@5 {row['recall_at_5']:.4f}; p50 in process {row['in_process_sq8']['p50_ms']:.2f} "
+            f"ms (exact {row['in_process_exact']['p50_ms']:.2f}), over HTTP {row['http_sq8']['p50_ms']:.2f} ms "
+            f"(exact {row['http_exact']['p50_ms']:.2f})"
         )
     for ivf in results["ivf"]:
         print(
@@ -337,6 +415,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     results["insert"] = bench_insert(args.dim, args.inserts, rng)
     results["retrieve"] = [bench_retrieve(args.dim, size, args.queries, rng) for size in sizes]
     results["float16"] = [bench_float16(args.dim, size, args.queries, rng) for size in sizes if size >= 1000]
+    results["sq8"] = [bench_sq8(args.dim, size, args.queries, rng) for size in sizes if size >= 1000]
     results["ivf"] = [bench_ivf(args.dim, size, args.queries, rng, args.ivf_nlist) for size in approx]
     if args.json:
         print(json.dumps(results, indent=2))

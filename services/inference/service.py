@@ -47,7 +47,7 @@ from expres.services.inference.routing import (
     explicit,
     vote,
 )
-from expres.services.inference.steering import Steerer, Steering
+from expres.services.inference.steering import UNSTEERED, Steerer, Steering
 from expres.services.inference.trigger import AdaptationTrigger
 from expres.services.policy.job_config import job_config
 
@@ -106,7 +106,7 @@ class InferenceService:
             decoded = time.perf_counter()
             embedding = None
             if route is None:
-                route, embedding = await self._route(request.site, episode_id, pixels)
+                route, embedding = await self._route(request.site, episode_id, pixels, request.steer)
             routed = time.perf_counter()
             embedding, steering = await self._steer(request.steer, route, pixels, instruction, embedding)
             steered = time.perf_counter()
@@ -146,7 +146,7 @@ class InferenceService:
         """The OpenVLA route: an already decoded frame -> the chunk (routed on the frame without `site`)."""
         instruction = _instruction(instruction, "instruction")
         frame = await run_in_threadpool(resize, pixels, self.settings.image_size)
-        route, embedding = await self._route(site, None, frame)
+        route, embedding = await self._route(site, None, frame, None)
         embedding, steering = await self._steer(None, route, frame, instruction, embedding)
         with self.engine.expect() as ticket:
             result, _, _ = await self._act_routed(
@@ -168,6 +168,9 @@ class InferenceService:
         mode = self.steerer.mode(requested, route.choice.site)
         if mode == "off":
             return embedding, None
+        if route.choice.site is None:  # no site known (fallback): no site's successes to steer with
+            self.steer_counts["unsteered"] += 1
+            return embedding, UNSTEERED
         if embedding is None:
             embedding = (await self.engine.embed(pixels[None]))[0]
         steering = await self.steerer.neighbours(embedding, instruction, route.choice.site, mode)
@@ -176,16 +179,18 @@ class InferenceService:
 
     # --- routing ---------------------------------------------------------------------------------------
     async def _route(
-        self, site: str | None, episode_id: str | None, pixels: np.ndarray
+        self, site: str | None, episode_id: str | None, pixels: np.ndarray, steer: bool | None
     ) -> tuple[EpisodeRoute, np.ndarray | None]:
         """The route of a new episode (or of a one-off query): the named site, else the memory's vote on
-        the frame's embedding (returned, so the frame is not embedded twice)."""
+        the frame's embedding (returned, so the frame is not embedded twice). Steering needs the site
+        (its successes steer) even where no site has an adapter."""
         embedding = None
+        may_steer = steer is True or (steer is None and self.settings.steering != "off")
         if site is not None:
             choice = explicit(site)
         elif not self.settings.routing:
             choice = RouteChoice(self.settings.default_domain, "explicit")
-        elif not self.adapters.any_serving:
+        elif not self.adapters.any_serving and not may_steer:
             choice = FALLBACK  # no site has an adapter: the base would serve whatever the vote
         else:
             embedding = (await self.engine.embed(pixels[None]))[0]

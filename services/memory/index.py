@@ -351,9 +351,92 @@ class IvfIndex(ExactIndex):
         return similarities, ids
 
 
-def make_index(kind: str, dim: int, nlist: int, nprobe: int) -> ExactIndex:
+class Sq8Index(ExactIndex):
+    """An 8-bit scalar-quantised scan (FAISS `IndexScalarQuantizer`, a quarter of the bytes of float32)
+    for a short list of `rerank` candidates, re-ranked by exact float32 inner products: exact search
+    is bound by reading every vector, so reading a quarter of the bytes is what makes it faster, and the
+    re-rank gives back the exact similarities and order of whatever the short list holds.
+
+    The float32 rows stay (re-rank, `vectors_of`, retraining). The quantiser's per-dimension ranges are
+    fitted to the rows present once there are `train_min`, and refitted whenever the buffer has doubled
+    since, so a buffer whose embeddings drift (a new site) is not stuck with the first ranges. Below
+    `train_min` rows, and for filters that keep few rows, the search is exact.
+    """
+
+    kind = "sq8"
+
+    def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
+        super().__init__(dim)
+        self.rerank = rerank
+        self.train_min = train_min
+        self._sq: object | None = None
+        self._fitted_at = 0  # rows present at the last fit
+
+    @property
+    def quantised(self) -> bool:
+        return self._sq is not None
+
+    def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
+        super().add(ids, vectors, metas)
+        if self.rows.n >= max(self.train_min, 2 * self._fitted_at):
+            self._fit()
+        elif self._sq is not None:
+            self._sq.add_with_ids(np.ascontiguousarray(vectors), np.asarray(ids, dtype=np.int64))  # type: ignore[attr-defined]
+
+    def _fit(self) -> None:
+        import faiss
+
+        vectors = np.ascontiguousarray(self._vectors[: self.rows.n])
+        quantiser = faiss.IndexScalarQuantizer(
+            self.dim, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT
+        )
+        quantiser.train(vectors)
+        mapped = faiss.IndexIDMap2(quantiser)
+        mapped.add_with_ids(vectors, self.rows.ids[: self.rows.n].copy())
+        self._quantiser = quantiser  # the map does not own it: keep it alive beside the map
+        self._sq = mapped
+        self._fitted_at = self.rows.n
+
+    def remove(self, ids: Iterable[int]) -> None:
+        present = [int(i) for i in ids if int(i) in self.rows.row_of]
+        super().remove(present)
+        if self._sq is not None and present:
+            import faiss
+
+            self._sq.remove_ids(faiss.IDSelectorBatch(np.asarray(present, dtype=np.int64)))  # type: ignore[attr-defined]
+
+    def search(self, queries: np.ndarray, k: int, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
+        n = self.rows.n
+        mask = self.rows.mask(row_filter)
+        candidates = n if mask is None else int(mask.sum())
+        k = min(k, candidates)
+        if self._sq is None or k <= 0 or candidates <= max(4 * self.rerank, n // 4):
+            return super().search(queries, k, row_filter)
+        import faiss
+
+        short = min(max(self.rerank, k), candidates)
+        params = faiss.SearchParameters()
+        # Held in a local as well: SWIG does not keep the selector alive through `params` alone.
+        selector = None if mask is None else faiss.IDSelectorBatch(self.rows.ids[:n][mask])
+        if selector is not None:
+            params.sel = selector
+        _, listed = self._sq.search(np.ascontiguousarray(queries), short, params=params)  # type: ignore[attr-defined]
+        similarities = np.full((len(queries), k), -np.inf, dtype=np.float32)
+        ids = np.full((len(queries), k), -1, dtype=np.int64)
+        for query, row in enumerate(listed):
+            found = row[row >= 0]
+            exact = self._vectors[[self.rows.row_of[int(i)] for i in found]] @ queries[query]
+            best = _top_k(exact[None, :], min(k, len(found)))[0]
+            similarities[query, : len(best)] = exact[best]
+            ids[query, : len(best)] = found[best]
+        return similarities, ids
+
+
+def make_index(kind: str, dim: int, nlist: int, nprobe: int, rerank: int = 64) -> ExactIndex:
     if kind == "exact":
         return ExactIndex(dim)
     if kind == "ivf":
         return IvfIndex(dim, nlist, nprobe)
-    raise ValueError(f"index_kind: expected 'exact' or 'ivf', got {kind!r}")
+    if kind == "sq8":
+        return Sq8Index(dim, rerank)
+    raise ValueError(f"index_kind: expected 'exact', 'ivf' or 'sq8', got {kind!r}")

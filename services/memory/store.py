@@ -148,7 +148,9 @@ class ExperienceStore:
             "failure": settings.failure_capacity,
         }
         self.indexes: dict[BufferName, ExactIndex] = {
-            buffer: make_index(settings.index_kind, self.dim, settings.ivf_nlist, settings.ivf_nprobe)
+            buffer: make_index(
+                settings.index_kind, self.dim, settings.ivf_nlist, settings.ivf_nprobe, settings.sq8_rerank
+            )
             for buffer in BUFFERS
         }
         self.cycle = 0

@@ -118,3 +118,22 @@ def test_the_shipped_defaults_steer_with_the_validated_weight():
     settings = InferenceSettings()
     assert (settings.steering, settings.steering_weight, settings.steering_k) == ("on", 3.0, 5)
     assert settings.steering_min_similarity == 0.97 and settings.steering_agreement is None
+
+
+def test_a_robot_that_names_no_site_is_steered_by_the_successes_of_the_site_it_is_routed_to(
+    make_inference, registry, policy
+):
+    # No site has an adapter: the vote still finds the site (only the very same frame passes the gate).
+    inference = make_inference(steering="on", routing_min_similarity=0.99)
+    plain = act(inference, site=None, steer=False)
+    chunk = far_chunk(policy, plain["actions"])
+    remember_success(registry, policy, FRAME, chunk, site="kitchen", episodes=3)
+    remember_success(registry, policy, FRAME, chunk, site="lab", episodes=2)  # outvoted
+    answer = act(inference, site=None, episode_id="robot-1", record=False)
+    assert answer["route"]["site"] == "kitchen" and answer["route"]["how"] == "routed"
+    assert answer["adapter_id"] is None  # the base serves: no adapter anywhere
+    neighbours = answer["steering"]["neighbours"]
+    assert len(neighbours) == 3 and all(n["episode_id"].startswith("kitchen") for n in neighbours)
+    # Nothing similar in memory: the base by fallback, and no site's successes to steer with.
+    other = act(inference, site=None, image=png_b64(random_frame(99)), steer=True)
+    assert other["route"]["how"] == "fallback" and other["steering"] == {"weight": 0.0, "neighbours": []}

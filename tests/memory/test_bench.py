@@ -43,3 +43,13 @@ def test_keep_alive_client_refuses_a_url_without_a_port():
 
     with pytest.raises(ValueError, match="http://127.0.0.1:8000"):
         KeepAliveClient("http://localhost")
+
+
+@pytest.mark.sqlite_only  # two stores side by side, each in its own SQLite file
+def test_sq8_is_timed_beside_exact_in_process_and_over_http_with_its_recall():
+    from expres.services.benchmarks.memory import bench_sq8
+
+    figures = bench_sq8(32, 1500, 5, np.random.default_rng(0))
+    assert figures["N_per_buffer"] == 1500 and 0.95 <= figures["recall_at_5"] <= 1.0
+    for name in ("in_process_exact", "in_process_sq8", "http_exact", "http_sq8"):
+        assert 0 < figures[name]["p50_ms"] <= figures[name]["p99_ms"]

@@ -44,3 +44,52 @@ def test_ivf_index_trains_and_finds_near_duplicates():
     assert 7 not in index.search(vectors[[7]], 3, RowFilter())[1][0].tolist()
     only_u = index.search(vectors[[3]], 5, RowFilter(task="u"))[1][0]
     assert all(i >= 100 for i in only_u.tolist())
+
+
+def clustered(rng, n, dim, noise=0.05):
+    centres = unit(rng, max(n // 50, 1), dim)
+    vectors = centres[rng.integers(0, len(centres), n)] + noise * rng.normal(size=(n, dim))
+    return (vectors / np.linalg.norm(vectors, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_sq8_index_finds_what_exact_search_finds_with_exact_similarities():
+    from expres.services.memory.index import Sq8Index
+
+    rng = np.random.default_rng(2)
+    dim, n = 64, 3000
+    vectors = clustered(rng, n, dim)
+    exact, quantised = ExactIndex(dim), Sq8Index(dim, rerank=32, train_min=500)
+    for index in (exact, quantised):
+        index.add(list(range(400)), vectors[:400], metas(400))
+    assert not quantised.quantised  # too few rows to fit the quantiser: exact
+    for index in (exact, quantised):
+        index.add(list(range(400, n)), vectors[400:], metas(n - 400, task="u"))
+    assert quantised.quantised and len(quantised) == n
+    queries = clustered(rng, 50, dim)
+    want_s, want = exact.search(queries, 5, RowFilter())
+    got_s, got = quantised.search(queries, 5, RowFilter())
+    recall = np.mean([len(set(a) & set(b)) / 5 for a, b in zip(got.tolist(), want.tolist(), strict=True)])
+    assert recall >= 0.99
+    same = got == want
+    assert np.allclose(got_s[same], want_s[same], atol=1e-6)  # re-ranked in float32: exact values
+    # A filter that keeps most rows goes through the quantised scan; one that keeps few, exact.
+    assert set(quantised.search(queries, 5, RowFilter(task="u"))[1].ravel()) <= set(range(400, n))
+    few = quantised.search(queries[:1], 5, RowFilter(task="t"))
+    assert few[1][0].tolist() == exact.search(queries[:1], 5, RowFilter(task="t"))[1][0].tolist()
+
+
+def test_sq8_index_forgets_removed_rows_and_refits_as_it_grows():
+    from expres.services.memory.index import Sq8Index
+
+    rng = np.random.default_rng(3)
+    dim = 32
+    vectors = clustered(rng, 2000, dim)
+    index = Sq8Index(dim, rerank=16, train_min=300)
+    index.add(list(range(300)), vectors[:300], metas(300))
+    first = index._fitted_at
+    index.add(list(range(300, 2000)), vectors[300:], metas(1700))
+    assert first == 300 and index._fitted_at == 2000  # refitted once it had doubled
+    index.remove(range(0, 2000, 2))
+    found = index.search(vectors[:20], 3, RowFilter())[1]
+    assert (found % 2 == 1).all() and len(index) == 1000
+    assert found[1][0] == 1  # a row still present finds itself
