@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from expres.clients.supervisor import ServiceProcess
-from expres.schemas.memory import ExperienceIn
+from expres.schemas.memory import BufferName, ExperienceIn
 from expres.services.benchmarks.http import JSON, KeepAliveClient
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.index import IvfIndex, RowFilter, RowMeta
@@ -281,7 +281,8 @@ def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
     exact re-rank against exact float32 search."""
     from expres.schemas.memory import RetrieveRequest
 
-    data = {buffer: _clustered(dim, size, repeats, rng) for buffer in ("success", "failure")}
+    buffers: tuple[BufferName, ...] = ("success", "failure")
+    data = {buffer: _clustered(dim, size, repeats, rng) for buffer in buffers}
     with tempfile.TemporaryDirectory() as directory:
         settings = {
             kind: MemorySettings(
