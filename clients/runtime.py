@@ -1,12 +1,13 @@
 """The robot runtime: any gymnasium-style env driven by the inference service, with a receding horizon.
 
     from expres.clients.runtime import RobotRuntime, client_act
-    runtime = RobotRuntime(client_act(client), replan_every=4)
+    runtime = RobotRuntime(client_act(client))  # re-query as the server's `execute_steps` says
     record = runtime.run_episode(env, episode_id="ep-1", seed=7, report=client_report(client))
 
 At control step t the runtime holds a chunk of H actions computed from the frame observed at step q
 (the last query). It executes actions q, q+1, ... and asks for a new chunk once `replan_every` of them
-(or the whole chunk, if shorter) have run, or the episode has ended. Each query carries the episode id
+(or the whole chunk, if shorter) have run, or the episode has ended. By default (`SERVER`) that is the
+answer's own `execute_steps`: what the policy was trained to execute per query. Each query carries the episode id
 and the index, in the executed-action sequence, of the first action its chunk will produce, which is
 how the service labels that frame when the outcome arrives (paper 4.1: a frame is labelled with the
 actions that followed it). The outcome is the env's success label plus every action executed (T x 7).
@@ -20,12 +21,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from expres.schemas.defaults import EXECUTE_STEPS
+
 ACTION_DIM = 7
-DEFAULT_REPLAN_EVERY = 4  # paper section 6 suggests re-querying every 3-5 steps
+DEFAULT_REPLAN_EVERY = EXECUTE_STEPS  # where an answer does not say its own
+SERVER: Literal["server"] = "server"  # replan as each answer's `execute_steps` says
+ReplanEvery = int | Literal["server"] | None
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class ActionChunk:
     actions: np.ndarray
     adapter_id: str | None = None
     latency_ms: float | None = None
+    execute_steps: int | None = None  # what the server says to execute before asking again
     site: str | None = None  # the site the adapter served for (None: the base, by fallback)
     route: str | None = None  # how it was chosen: explicit, routed or fallback
     steered: bool = False  # stored successes steered it
@@ -130,24 +136,35 @@ class ChunkExecutor:
 
     `due()` is true before the first chunk and once `replan_every` of the current chunk's actions (or
     all of them, if the chunk is shorter or `replan_every` is None) have run; `load` takes a new chunk
-    and `next_action` hands out its actions in order.
+    and `next_action` hands out its actions in order. `SERVER` replans as each chunk's `execute_steps`
+    (given to `load`) says, DEFAULT_REPLAN_EVERY where it says nothing.
     """
 
-    def __init__(self, replan_every: int | None = DEFAULT_REPLAN_EVERY) -> None:
-        if replan_every is not None and (not isinstance(replan_every, int) or replan_every < 1):
-            raise ValueError(f"replan_every must be an integer >= 1 or None, got {replan_every!r}")
+    def __init__(self, replan_every: ReplanEvery = DEFAULT_REPLAN_EVERY) -> None:
+        valid_int = isinstance(replan_every, int) and not isinstance(replan_every, bool) and replan_every >= 1
+        if replan_every not in (None, SERVER) and not valid_int:
+            raise ValueError(
+                f"replan_every must be an integer >= 1, {SERVER!r} or None, got {replan_every!r}"
+            )
         self.replan_every = replan_every
         self._chunk = np.zeros((0, ACTION_DIM), np.float32)
         self._cursor = 0
+        self._budget: int | None = None
 
     def due(self) -> bool:
         length = int(self._chunk.shape[0])
-        budget = length if self.replan_every is None else min(self.replan_every, length)
+        budget = length if self._budget is None else min(self._budget, length)
         return self._cursor >= budget
 
-    def load(self, chunk: np.ndarray) -> None:
+    def load(self, chunk: np.ndarray, execute_steps: int | None = None) -> None:
         self._chunk = chunk
         self._cursor = 0
+        if self.replan_every == SERVER:
+            self._budget = (
+                execute_steps if execute_steps is not None and execute_steps >= 1 else DEFAULT_REPLAN_EVERY
+            )
+        else:
+            self._budget = self.replan_every
 
     def next_action(self) -> np.ndarray:
         action = self._chunk[self._cursor]
@@ -171,7 +188,8 @@ def receding_horizon(
 
 
 class RobotRuntime:
-    """Runs episodes: query, execute `replan_every` actions of the chunk, re-query, report the outcome.
+    """Runs episodes: query, execute `replan_every` actions of the chunk (`SERVER`, the default: as many
+    as the answer's `execute_steps` says), re-query, report the outcome.
 
     `replan_every=None` executes each chunk whole (open loop over H, the OpenVLA-style behaviour).
     `send_state` passes the env's proprio `state` observation with each query.
@@ -180,7 +198,7 @@ class RobotRuntime:
     def __init__(
         self,
         act: ActFn,
-        replan_every: int | None = DEFAULT_REPLAN_EVERY,
+        replan_every: ReplanEvery = SERVER,
         send_state: bool = True,
         max_steps: int | None = None,
         site: str | None = None,
@@ -229,7 +247,10 @@ class RobotRuntime:
             if frames is not None:
                 frames.append(_image_of(obs))
             if executor.due():
-                executor.load(self._query(obs, instruction, episode_id, store, len(executed), record))
+                actions, execute_steps = self._query(
+                    obs, instruction, episode_id, store, len(executed), record
+                )
+                executor.load(actions, execute_steps)
                 if query_frames is not None:
                     query_frames.append(_image_of(obs))
             action = executor.next_action()
@@ -261,7 +282,8 @@ class RobotRuntime:
         store: bool,
         step_index: int,
         record: EpisodeRecord,
-    ) -> np.ndarray:
+    ) -> tuple[np.ndarray, int | None]:
+        """The chunk for this frame and how many of its actions the server says to execute."""
         state = None
         if self.send_state and isinstance(obs, dict) and obs.get("state") is not None:
             state = np.asarray(obs["state"], dtype=np.float32)
@@ -281,7 +303,7 @@ class RobotRuntime:
         record.steered.append(answer.steered)
         if answer.latency_ms is not None:
             record.act_latency_ms.append(answer.latency_ms)
-        return actions
+        return actions, answer.execute_steps
 
 
 def _image_of(obs: Any) -> np.ndarray:
@@ -324,6 +346,7 @@ def client_act(client: ActClient) -> ActFn:
             site=None if route is None else route.site,
             route=None if route is None else route.how,
             steered=steering is not None and steering.weight > 0,
+            execute_steps=getattr(answer, "execute_steps", None),
         )
 
     return act

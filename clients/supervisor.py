@@ -30,8 +30,10 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO
 
+from expres.schemas import defaults
+
 SERVICE_ORDER = ("memory", "inference", "trainer")
-LOOPBACK = "127.0.0.1"
+LOOPBACK = defaults.HOST
 
 
 def free_port(host: str = LOOPBACK, preferred: int | None = None) -> int:

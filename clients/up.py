@@ -11,14 +11,14 @@ import signal
 from pathlib import Path
 
 from expres.clients.supervisor import SERVICE_ORDER, ServiceProcess, Supervisor
-from expres.schemas.defaults import DEFAULT_PORTS
+from expres.schemas.defaults import DEFAULT_PORTS, HOST
 
 
 def register(cli) -> None:
     parser = cli.command(
         "up", "start memory, inference and trainer; stop all on Ctrl-C or when one dies", run_up
     )
-    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--host", default=HOST)
     parser.add_argument("--memory-port", type=int, default=DEFAULT_PORTS["memory"])
     parser.add_argument("--inference-port", type=int, default=DEFAULT_PORTS["inference"])
     parser.add_argument("--trainer-port", type=int, default=DEFAULT_PORTS["trainer"])

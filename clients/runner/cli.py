@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from expres.schemas import defaults
+from expres.schemas.jobs import ADAPTATION_METHODS
 
 DEFAULT_INFERENCE_URL = defaults.INFERENCE_URL
 DEFAULT_MEMORY_URL = defaults.MEMORY_URL
@@ -38,7 +39,7 @@ def register(tree: Any) -> None:
     scale.add_argument(
         "--methods",
         default=None,
-        help="comma-separated subset of naive,no_replay,no_retrieval,no_contrastive,full",
+        help=f"comma-separated subset of {','.join(reversed(ADAPTATION_METHODS))}",
     )
     for flag, name in (
         ("--source-demos", "source_demos_per_task"),
@@ -122,7 +123,10 @@ def register(tree: Any) -> None:
         help="validation: layouts disjoint from the reported evaluation plan's, for tuning presets",
     )
     parser.add_argument(
-        "--replan-every", type=int, default=4, help="receding horizon: re-query every r steps"
+        "--replan-every",
+        type=int,
+        default=defaults.EXECUTE_STEPS,
+        help="receding horizon: re-query every r steps",
     )
     parser.add_argument(
         "--run-id", default=None, help="reports/<run-id>/; an existing run with this id is resumed"

@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from expres.schemas.defaults import EXECUTE_STEPS
 from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationPreset
 
 TASKS: tuple[str, ...] = (
@@ -123,7 +124,7 @@ class ExperimentConfig:
     tasks: tuple[str, ...] = TASKS
     methods: tuple[str, ...] = METHODS
     sweep: SweepName | None = None
-    replan_every: int = 4
+    replan_every: int = EXECUTE_STEPS
     image_size: int = 224
     # Every frame of a demonstration is posted (an expert recording has them all; the adaptation defaults
     # were tuned with them). Up to the 2026-12-17-v3 reports: every 4th, the runtime's query cadence.

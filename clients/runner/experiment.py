@@ -40,7 +40,7 @@ from expres.clients.runner.config import (
 )
 from expres.clients.runner.ledger import Ledger
 from expres.clients.runner.retrieval_quality import buffer_contents, measure
-from expres.clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout, save_video
+from expres.clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout
 from expres.clients.runner.seeds import SeedPlan, demo_assignment
 from expres.clients.runtime import EpisodeRecord
 
@@ -461,7 +461,9 @@ class Experiment:
         )
         video = None
         if video_path is not None and record.frames:
-            video = str(save_video(record.frames, video_path).relative_to(self.run_dir))
+            from expres.clients.sim import write_video  # MuJoCo's video helpers, only when one is kept
+
+            video = str(Path(write_video(record.frames, video_path)).relative_to(self.run_dir))
         summary = record.summary()
         self.ledger.finish(
             key,

@@ -5,7 +5,6 @@ changes the scene's structure recompiles the model, so reusing them saves a comp
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -108,9 +107,3 @@ def rollout(
         store=store,
         record_frames=record_frames,
     )
-
-
-def save_video(frames: list[np.ndarray], path: Path) -> Path:
-    from expres.clients.sim import write_video
-
-    return Path(write_video(frames, path))

@@ -77,7 +77,7 @@ class RunStack:
 
     def _launch(self) -> Endpoints:
         started = time.monotonic()
-        host = urlparse(self.inference_url).hostname or "127.0.0.1"
+        host = urlparse(self.inference_url).hostname or defaults.HOST
         wanted = {
             "inference": urlparse(self.inference_url).port or defaults.INFERENCE_PORT,
             "memory": urlparse(self.memory_url).port or defaults.MEMORY_PORT,

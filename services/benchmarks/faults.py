@@ -54,11 +54,11 @@ from expres.clients.sdk import (
     ValidationFailed,
 )
 from expres.clients.supervisor import LocalStack, ServiceProcess
-from expres.schemas.defaults import DEFAULT_SITE
+from expres.schemas.defaults import DEFAULT_SITE, EXECUTE_STEPS
 from expres.schemas.inference import ActResponse
 from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
-STEPS_PER_QUERY = 4  # the robots query every 4 executed actions (the policy's receding horizon)
+STEPS_PER_QUERY = EXECUTE_STEPS  # the robots query as the policy's receding horizon says
 FAST_SERVICE_ENV = {  # short polls and leases, so that recovery is measured in seconds
     "EXPRES_AUTO_ADAPT": "false",
     "EXPRES_ADAPTER_POLL_S": "0.2",

@@ -18,10 +18,11 @@ import httpx
 import numpy as np
 
 from expres.clients.supervisor import LocalStack
+from expres.schemas.defaults import EXECUTE_STEPS
 from expres.services.inference.images import encode_png
 
 INSTRUCTION = "put the red cube in the bowl"
-STEPS_PER_FRAME = 4  # the policy's receding horizon: one query every 4 executed actions
+STEPS_PER_FRAME = EXECUTE_STEPS  # the policy's receding horizon: one query per horizon
 
 
 def random_frame(rng: np.random.Generator) -> str:

@@ -18,9 +18,6 @@ from expres.schemas.common import ErrorResponse, FieldError
 from expres.services.common.exceptions import InvalidInputError, ServiceError, UnavailableError
 from expres.services.common.logs import current_request_id
 
-# Location prefixes FastAPI adds that say where a value came from rather than which field it is.
-_SOURCE_PREFIXES = {"body", "query", "path", "header", "cookie"}
-
 
 def field_path(location: Sequence[Any]) -> str:
     """`("body", "items", 3, "embedding")` -> `items.3.embedding`; a query parameter keeps `query.`."""

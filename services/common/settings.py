@@ -32,7 +32,7 @@ class ServiceSettings(BaseSettings):
     max_request_bytes: int = Field(
         default=32 * 1024 * 1024, ge=1024, description="Request bodies larger than this are refused with 413."
     )
-    host: str = Field(default="127.0.0.1", description="Interface `expres serve` binds to.")
+    host: str = Field(default=defaults.HOST, description="Interface `expres serve` binds to.")
     port: int = Field(
         default=defaults.INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve` listens on."
     )

@@ -121,10 +121,6 @@ _SYNCHRONOUS_MODES = frozenset({"OFF", "NORMAL", "FULL", "EXTRA"})
 IN_MEMORY_URL = "sqlite://"
 
 
-def sqlite_url(db_path: Path) -> str:
-    return f"sqlite:///{db_path}"
-
-
 def is_postgresql(engine: Engine) -> bool:
     return engine.dialect.name == "postgresql"
 

@@ -34,19 +34,18 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
-from expres.schemas.jobs import ADAPTATION_METHODS
+from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationMethod
 from expres.services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
 from expres.services.policy.protocol import AdaptablePolicy
 from expres.services.policy.records import TrainingBatch, TrainingRecord, check_record
 from expres.services.policy.thcl import THCLConfig, thcl_loss
 from expres.services.policy.trunk import bc_loss, distillation_loss
 
-Method = Literal["full", "no_contrastive", "no_retrieval", "no_replay", "naive"]
 METHODS: tuple[str, ...] = ADAPTATION_METHODS
 
 
@@ -56,7 +55,7 @@ class AdaptationCancelled(RuntimeError):
 
 @dataclass(frozen=True)
 class AdaptationConfig:
-    method: Method = "full"
+    method: AdaptationMethod = "full"
     epochs: int = 2
     steps: int | None = None  # optimiser steps; None: `epochs` passes over the batches
     learning_rate: float = 2e-5

@@ -18,6 +18,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from expres.schemas.defaults import EXECUTE_STEPS
 from expres.services.policy.action_tokenizer import ActionTokenizer
 from expres.services.policy.config import ConfigError, PolicyConfig
 from expres.services.policy.encoder import FusedVisionEncoder
@@ -28,7 +29,7 @@ FORMAT = "expres-vla-checkpoint"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-DEFAULT_EXECUTE_STEPS = 4  # actions executed per query (receding horizon); the probe found 1-2 fail
+DEFAULT_EXECUTE_STEPS = EXECUTE_STEPS  # actions executed per query (receding horizon)
 
 
 class CheckpointError(ValueError):

@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from expres.clients.sim.tasks import task_names
-    from expres.services.policy.adaptation import AdaptationConfig, Method, adapt
+    from expres.schemas.jobs import AdaptationMethod
+    from expres.services.policy.adaptation import AdaptationConfig, adapt
     from expres.services.policy.embedded import load_policy
     from expres.services.policy.records import TrainingBatch
     from expres.services.workflows.evaluation import evaluate
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     policy = load_policy(checkpoint)
     tasks = list(task_names())
     records = demonstration_records(policy, tasks, args.domain, args.demos_per_task, args.workers)
-    method: Method = "naive"
+    method: AdaptationMethod = "naive"
     if args.replay:
         from expres.services.workflows.pretrain.data import FrameDataset
 

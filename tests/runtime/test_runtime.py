@@ -87,6 +87,20 @@ def test_short_chunk_is_executed_whole_before_requery() -> None:
     assert record.executed_actions[:, 0].tolist() == [0, 1, 200, 201, 400, 401, 600]
 
 
+def test_by_default_the_runtime_executes_what_each_answer_says() -> None:
+    class SaysTwo(ChunkPolicy):
+        def __call__(self, query: ActQuery) -> ActionChunk:
+            chunk = super().__call__(query)
+            return ActionChunk(chunk.actions, execute_steps=2 if query.step_index < 4 else 3)
+
+    env, policy = CounterEnv(t_max=10), SaysTwo(horizon=8)
+    record = RobotRuntime(policy).run_episode(env, "ep")
+    assert record.query_steps == [0, 2, 4, 7]  # 2, 2, then 3 as the later answers say
+    # An answer that says nothing: the default horizon.
+    silent = RobotRuntime(ChunkPolicy(horizon=8)).run_episode(CounterEnv(t_max=9), "ep")
+    assert silent.query_steps == [0, 4, 8]
+
+
 def test_open_loop_executes_whole_chunk() -> None:
     env, policy = CounterEnv(t_max=12), ChunkPolicy(horizon=5)
     record = RobotRuntime(policy, replan_every=None).run_episode(env, "ep")
@@ -157,7 +171,7 @@ def test_malformed_chunks_are_refused(bad: np.ndarray) -> None:
         RobotRuntime(act).run_episode(CounterEnv(), "ep")
 
 
-@pytest.mark.parametrize("replan", [0, -1, 2.5])
+@pytest.mark.parametrize("replan", [0, -1, 2.5, True, "client"])
 def test_invalid_replan_interval_is_refused(replan: Any) -> None:
     with pytest.raises(ValueError, match="replan_every"):
         RobotRuntime(ChunkPolicy(), replan_every=replan)

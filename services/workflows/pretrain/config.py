@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from expres.clients.sim.domains import CameraRandomization
+from expres.schemas.defaults import EXECUTE_STEPS
 from expres.services.policy.config import PolicyConfig
 from expres.services.workflows.pretrain.augment import AugmentConfig
 
@@ -45,7 +46,7 @@ class PretrainConfig:
     dagger_episodes_per_task: int = 20
     dagger_steps: int = 20000  # an upper bound: each round's training also ends after dagger_minutes
     dagger_minutes: float | None = 8.0
-    execute_steps: int = 4
+    execute_steps: int = EXECUTE_STEPS
     eval_episodes: int = 4  # per task at every evaluation point of the success-vs-time curve
     midpoint_eval: bool = True  # an extra evaluation point halfway through stage A (the curve's middle)
     workers: int = 2

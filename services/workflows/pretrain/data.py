@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from expres.clients.sim.domains import CameraRandomization, load_domain
+from expres.schemas.defaults import EXECUTE_STEPS
 
 CAMERA_SIZE = 224  # the deployment camera; frames are rendered at this size and resized like at serving
 
@@ -31,7 +32,7 @@ class EpisodeJob:
     seed: int
     noise: float = 0.0
     policy_dir: str | None = None  # drive with this checkpoint (DAgger) instead of the expert
-    execute_steps: int = 4
+    execute_steps: int = EXECUTE_STEPS
     camera: CameraRandomization = CameraRandomization()  # the episode's camera pose, drawn from its seed
 
 
