@@ -83,6 +83,13 @@ def register(tree: Any) -> None:
         "steered by the site's stored successes, after the site's data is stored (`base+steer`, ...)",
     )
     parser.add_argument(
+        "--steering-mode",
+        choices=("on", "auto"),
+        default="on",
+        help="how the --steer arms are steered: on (every query) or auto (the service steers a site whose "
+        "recent outcomes are below its threshold)",
+    )
+    parser.add_argument(
         "--steering",
         action="append",
         default=[],
@@ -221,6 +228,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["steer"] = tuple(m.strip() for m in args.steer.split(",") if m.strip())
     if args.steering:
         changes["steering"] = _steering(args.steering)
+    if args.steering_mode != "on":
+        changes["steering_mode"] = args.steering_mode
     if args.demo_frame_every is not None:
         changes["demo_frame_every"] = args.demo_frame_every
     config = preset("quick" if args.quick else "full", **changes)

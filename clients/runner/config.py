@@ -74,6 +74,7 @@ OnlinePromotion = Literal["canary", "gate"]
 # layouts of their own: attempt indices from CANARY_ATTEMPT_BASE on, apart from the planned rounds'.
 CANARY_EXTRA_ATTEMPTS = 60
 CANARY_ATTEMPT_BASE = 400
+SteeringMode = Literal["on", "auto"]
 SeedPlanName = Literal[
     "evaluation", "validation"
 ]  # `validation`: the tuning layouts (expres.clients.runner.seeds)
@@ -150,6 +151,9 @@ class ExperimentConfig:
     steer: tuple[str, ...] = ()
     # The inference service's steering settings for the run (EXPRES_STEERING_<NAME>), recorded with it.
     steering: dict[str, float] = field(default_factory=dict)
+    # How the steered arms ask: `on`, every query steered (`steer: true`); `auto`, as the service's
+    # `auto` mode decides from the site's reported outcomes (`steer` left unset).
+    steering_mode: SteeringMode = "on"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -181,6 +185,8 @@ class ExperimentConfig:
             raise ValueError(f"steer names models not in this run: {unknown_steer}")
         if self.online_cycles and BASE in self.steer:
             raise ValueError("the online loop's round 0 is the base: steer its methods (naive, full)")
+        if self.steering_mode not in ("on", "auto"):
+            raise ValueError(f"steering_mode must be 'on' or 'auto', got {self.steering_mode!r}")
         bad_steering = sorted(set(self.steering) - set(STEERING_SETTINGS))
         if bad_steering:
             raise ValueError(
@@ -250,7 +256,7 @@ class ExperimentConfig:
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
-STEERING_SETTINGS = ("weight", "k", "min_similarity", "sigma_bins", "agreement")
+STEERING_SETTINGS = ("weight", "k", "min_similarity", "sigma_bins", "agreement", "window", "threshold")
 
 
 def steered(model: str) -> str:

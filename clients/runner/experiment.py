@@ -195,7 +195,7 @@ class Experiment:
                         continue
                     env_seed = plan.evaluation("in_distribution", task_index, episode)
                     record = self._unstored_rollout(
-                        key, task, TARGET_DOMAIN, env_seed, serving, steer=kind != "eval"
+                        key, task, TARGET_DOMAIN, env_seed, serving, steer=self._steer(kind != "eval")
                     )
                     self.ledger.finish(
                         key,
@@ -397,7 +397,7 @@ class Experiment:
         env_seed: int,
         adapter_id: str | None,
         record_frames: bool = False,
-        steer: bool = False,
+        steer: bool | None = False,
     ) -> EpisodeRecord:
         """An episode the memory keeps nothing of. Every chunk must come from one adapter: `adapter_id`
         under global routing; under routing, whichever the episode was routed to (`adapter_id` or the
@@ -424,6 +424,13 @@ class Experiment:
                 f"with {sorted(map(str, served))}"
             )
         return record
+
+    def _steer(self, steered_arm: bool) -> bool | None:
+        """What an evaluation asks of steering: a steered arm `true`, or nothing under `auto` (the
+        service decides from the site's outcomes); every other evaluation `false`."""
+        if not steered_arm:
+            return False
+        return None if self.config.steering_mode == "auto" else True
 
     @staticmethod
     def _route_facts(record: EpisodeRecord) -> dict[str, Any]:
@@ -457,7 +464,7 @@ class Experiment:
             env_seed,
             adapter_id,
             record_frames=video_path is not None,
-            steer=model.endswith(STEERED),
+            steer=self._steer(model.endswith(STEERED)),
         )
         video = None
         if video_path is not None and record.frames:

@@ -199,8 +199,14 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
     if config.get("steer"):
         settings = ", ".join(f"{k} {v:g}" for k, v in sorted(config.get("steering", {}).items()))
         lines.append(
-            f"- Steering: {', '.join(label(m) for m in config['steer'])} evaluated once more with every "
-            "query steered by the site's nearest stored successes of the same command (after the site's "
+            f"- Steering: {', '.join(label(m) for m in config['steer'])} evaluated once more with "
+            + (
+                "steering as the service's `auto` mode decides (a site whose last reported outcomes "
+                "succeeded below its threshold is steered)"
+                if config.get("steering_mode") == "auto"
+                else "every query steered"
+            )
+            + " by the site's nearest stored successes of the same command (after the site's "
             "demonstrations and attempts are stored; `+ steering` rows); settings: "
             + (settings or "the service's defaults")
             + ". Every other evaluation asks for no steering."

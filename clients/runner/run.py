@@ -67,6 +67,7 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
         start=args.services,
         extra_env={
             **({"EXPRES_API_KEY": args.api_key} if args.api_key else {}),
+            "EXPRES_STEERING": config.steering_mode,
             **{f"EXPRES_STEERING_{name.upper()}": str(value) for name, value in config.steering.items()},
         },
     )

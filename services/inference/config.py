@@ -102,10 +102,17 @@ class InferenceSettings(ServiceSettings):
     )
 
     steering: Literal["off", "on", "auto"] = Field(
-        "on",
+        "auto",
         description="Steer each chunk with the site's nearest stored successes of the same command: `on` "
-        "with `steering_weight` whenever a neighbour passes the similarity gate, `auto` with the weight "
-        "times the share of the k neighbours that pass it, `off` never (a request's `steer` overrides).",
+        "at every site, `auto` at sites whose last `steering_window` reported outcomes succeeded less "
+        "often than `steering_threshold` (a site the policy already masters is left alone), `off` never. "
+        "A request's `steer` overrides it.",
+    )
+    steering_window: int = Field(
+        10, ge=1, le=10_000, description="`auto`: outcomes per site it decides by (a full window)."
+    )
+    steering_threshold: float = Field(
+        0.8, ge=0, le=1, description="`auto`: steer a site whose window's success rate is below this."
     )
     steering_sites: list[str] = Field(
         default_factory=list, description="Sites steered under `on`/`auto`; empty: every site."

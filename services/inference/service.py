@@ -173,7 +173,7 @@ class InferenceService:
             return embedding, UNSTEERED
         if embedding is None:
             embedding = (await self.engine.embed(pixels[None]))[0]
-        steering = await self.steerer.neighbours(embedding, instruction, route.choice.site, mode)
+        steering = await self.steerer.neighbours(embedding, instruction, route.choice.site)
         self.steer_counts["steered" if steering.prior is not None else "unsteered"] += 1
         return embedding, steering
 
@@ -274,6 +274,7 @@ class InferenceService:
             self.episodes.abort_outcome(episode_id)
             raise
         self.episodes.finish_outcome(episode_id)
+        self.steerer.record_outcome(request.domain or self.settings.default_domain, request.success)
         await self._count_for_canary(episode_id, request.success)
         job_id = await self._record_then_adapt(
             partial(self.trigger.record_outcome, request.success, len(answer.ids))

@@ -11,7 +11,9 @@ more than `EXPRES_STEERING_TIMEOUT_S`, and after a failure stops asking for `EXP
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
+import threading
 import time
 from dataclasses import dataclass
 
@@ -39,22 +41,45 @@ class Steerer:
         self.memory = memory
         self.encoder_id = encoder_id
         self._quiet_until = 0.0  # monotonic time before which the memory is not asked again
+        self._outcomes: dict[str, collections.deque[bool]] = {}  # per site, the last outcomes
+        self._lock = threading.Lock()
+
+    def record_outcome(self, site: str, success: bool) -> None:
+        """An outcome reported at `site`: what `auto` decides by."""
+        with self._lock:
+            window = self._outcomes.setdefault(site, collections.deque(maxlen=self.settings.steering_window))
+            window.append(bool(success))
+
+    def site_success(self, site: str) -> tuple[int, int]:
+        """(successes, outcomes) in the site's window."""
+        with self._lock:
+            window = self._outcomes.get(site, ())
+            return sum(window), len(window)
+
+    def failing(self, site: str | None) -> bool:
+        """`auto`'s rule: the site's last `steering_window` outcomes (a full window) succeeded less often
+        than `steering_threshold` (the paper's theta_adapt, 0.8, by default)."""
+        if site is None:
+            return False
+        successes, count = self.site_success(site)
+        settings = self.settings
+        return count >= settings.steering_window and successes < settings.steering_threshold * count
 
     def mode(self, requested: bool | None, site: str | None) -> str:
-        """`on`, `auto` or `off` for a query of `site` (None: served by fallback) that asked `requested`."""
-        if requested is False:
-            return "off"
+        """`on` or `off` for a query of `site` (None: served by fallback) that asked `requested`:
+        the request's word first, then the service's mode, its sites and, under `auto`, the site's
+        recent outcomes."""
+        if requested is not None:
+            return "on" if requested else "off"
         configured = self.settings.steering
-        if requested is True:
-            return configured if configured != "off" else "on"
         sites = self.settings.steering_sites
         if configured == "off" or (sites and site not in sites):
             return "off"
-        return configured
+        if configured == "auto" and not self.failing(site):
+            return "off"
+        return "on"
 
-    async def neighbours(
-        self, embedding: np.ndarray, instruction: str, site: str | None, mode: str
-    ) -> Steering:
+    async def neighbours(self, embedding: np.ndarray, instruction: str, site: str | None) -> Steering:
         settings = self.settings
         request = RetrieveRequest(
             queries=[embedding.tolist()],
@@ -90,8 +115,6 @@ class Steerer:
         if not hits:
             return UNSTEERED
         weight = settings.steering_weight
-        if mode == "auto":
-            weight *= len(hits) / settings.steering_k
         chunks = _same_horizon(
             [np.asarray(hit.record.action_chunk, np.float32) for hit in hits if hit.record]
         )

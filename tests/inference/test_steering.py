@@ -76,16 +76,32 @@ def test_the_sites_successes_pull_the_chunk_towards_theirs(make_inference, regis
     assert np.allclose(elsewhere["actions"], plain["actions"])
 
 
-def test_the_service_setting_steers_its_sites_and_auto_scales_by_how_many_pass(
-    make_inference, registry, policy
-):
+def report(client, episode, success, site):
+    act(client, site=site, episode_id=episode, step_index=0)
+    answer = client.post(
+        f"/v1/episodes/{episode}/outcome",
+        json={"success": success, "executed_actions": [[0.0] * 7] * 4, "task": "cube", "domain": site},
+    )
+    assert answer.status_code == 201, answer.text
+
+
+def test_on_steers_its_sites_and_auto_steers_where_the_robot_is_failing(make_inference, registry, policy):
     plain = act(make_inference())
     remember_success(registry, policy, FRAME, far_chunk(policy, plain["actions"]), episodes=2)
     on = make_inference(steering="on", steering_sites=["kitchen"], steering_k=4)
     assert act(on)["steering"]["weight"] == 3.0
     assert act(on, site="lab")["steering"] is None  # not a steered site
-    auto = make_inference(steering="auto", steering_k=4)
-    assert act(auto)["steering"]["weight"] == 3.0 * 2 / 4  # two of the four neighbours passed the gate
+    auto = make_inference(steering="auto", steering_window=4, steering_threshold=0.8)
+    assert act(auto)["steering"] is None  # no outcomes yet: nothing says the site needs help
+    for i, success in enumerate([True, False, True]):
+        report(auto, f"k{i}", success, "kitchen")
+    assert act(auto)["steering"] is None  # the window is not full
+    report(auto, "k3", True, "kitchen")  # 3 of 4 succeeded: 0.75 < 0.8
+    assert act(auto)["steering"]["weight"] == 3.0
+    for i in range(4):
+        report(auto, f"m{i}", True, "lab")  # a site the robot masters
+    assert act(auto, site="lab")["steering"] is None
+    assert act(auto, site="lab", steer=True)["steering"] is not None  # the request's word wins
 
 
 def test_steering_without_the_memory_answers_unsteered(make_inference, policy):
@@ -116,7 +132,8 @@ def test_the_shipped_defaults_steer_with_the_validated_weight():
     from expres.services.inference.config import InferenceSettings
 
     settings = InferenceSettings()
-    assert (settings.steering, settings.steering_weight, settings.steering_k) == ("on", 3.0, 5)
+    assert (settings.steering, settings.steering_weight, settings.steering_k) == ("auto", 3.0, 5)
+    assert (settings.steering_window, settings.steering_threshold) == (10, 0.8)
     assert settings.steering_min_similarity == 0.97 and settings.steering_agreement is None
 
 

@@ -285,6 +285,16 @@ def test_steered_arms_run_after_the_sites_data_on_the_same_layouts(
         _experiment(tmp_path, fakes, steer=("no_replay",))
 
 
+def test_under_auto_the_steered_arms_leave_it_to_the_service(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    experiment = _experiment(tmp_path, fakes, steer=("full",), steering_mode="auto")
+    experiment.run()
+    evals = [r for r in fakes["calls"]["rollouts"] if not r["store"]]
+    assert {r["steer"] for r in evals if r["adapter"] == "adapter-2"} == {False, None}
+    assert all(r["steer"] is False for r in evals if r["adapter"] != "adapter-2")
+    with pytest.raises(ValueError, match="steering_mode"):
+        _experiment(tmp_path, fakes, steering_mode="sometimes")
+
+
 @pytest.mark.parametrize("online_cycles", [0, 1])
 def test_each_experiment_seed_is_evaluated_on_its_own_layouts(
     tmp_path: Path, fakes: dict[str, Any], online_cycles: int
