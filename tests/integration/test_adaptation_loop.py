@@ -149,7 +149,8 @@ def test_a_killed_trainer_s_job_is_finished_by_a_restarted_worker(
 ) -> None:
     for index in range(3):
         demonstrate(api, f"kill-demo-{index}", 10 + index)
-    overrides = {"epochs": 15, "grad_accumulation": 1}
+    # Long enough that the kill lands mid-job even on a loaded machine (progress is reported in steps).
+    overrides = {"epochs": 40, "grad_accumulation": 1}
     job = api.post(
         "/v1/adaptations", json={"episode_ids": [f"kill-demo-{i}" for i in range(3)], "overrides": overrides}
     ).json()
