@@ -26,6 +26,7 @@ import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -228,45 +229,57 @@ def _site(index: int) -> str:
     return f"site-{index}"
 
 
-def routing_cost(
-    url: str, frames: list[np.ndarray], args: argparse.Namespace
+def _alternating(
+    url: str,
+    frames: list[np.ndarray],
+    args: argparse.Namespace,
+    bodies: dict[str, Callable[[np.ndarray, int], bytes]],
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """The first query of new episodes, 1 client, in alternation: routed by the memory (no site) and
-    naming its site. Each is an episode's first query (`record: false`: nothing stored)."""
-    samples: dict[str, list[float]] = {"routed": [], "explicit": []}
+    """Two arms of 1-client queries in alternation (which goes first turns every request), each arm's
+    body made per request by `bodies[arm](frame, index)`; 10 warm-up rounds are not counted."""
+    first, second = bodies
+    samples: dict[str, list[float]] = {first: [], second: []}
     with KeepAliveClient(url) as plain:
         for index in range(args.requests + 10):
             frame = frames[index % len(frames)]
-            order = ("routed", "explicit") if index % 2 == 0 else ("explicit", "routed")
-            for arm in order:
-                site = None if arm == "routed" else _site(index % args.sites)
-                body = _body(frame, args.encoding, site=site, episode_id=f"bench-{arm}-{index}")
+            for arm in (first, second) if index % 2 == 0 else (second, first):
+                body = bodies[arm](frame, index)
                 started = time.perf_counter()
                 plain.post("/v1/act", body)
                 if index >= 10:
                     samples[arm].append(time.perf_counter() - started)
-    return _percentiles(samples["routed"]), _percentiles(samples["explicit"])
+    return _percentiles(samples[first]), _percentiles(samples[second])
+
+
+def routing_cost(
+    url: str, frames: list[np.ndarray], args: argparse.Namespace
+) -> tuple[dict[str, float], dict[str, float]]:
+    """The first query of new episodes: routed by the memory (no site) against naming its site. Each
+    is an episode's first query (`record: false`: nothing stored)."""
+    return _alternating(
+        url,
+        frames,
+        args,
+        {
+            "routed": lambda frame, i: _body(frame, args.encoding, episode_id=f"bench-routed-{i}"),
+            "explicit": lambda frame, i: _body(
+                frame, args.encoding, site=_site(i % args.sites), episode_id=f"bench-explicit-{i}"
+            ),
+        },
+    )
 
 
 def steering_cost(
     url: str, frames: list[np.ndarray], args: argparse.Namespace
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """Later queries of two running episodes at site 0, 1 client, in alternation: one steered by its 5
-    stored successes (every frame has them, see `prepare_sites`), one asking for no steering."""
-    samples: dict[str, list[float]] = {"steered": [], "unsteered": []}
-    with KeepAliveClient(url) as plain:
-        for index in range(args.requests + 10):
-            frame = frames[index % len(frames)]
-            order = ("steered", "unsteered") if index % 2 == 0 else ("unsteered", "steered")
-            for arm in order:
-                body = _body(
-                    frame, args.encoding, site=_site(0), episode_id=f"bench-{arm}", steer=arm == "steered"
-                )
-                started = time.perf_counter()
-                plain.post("/v1/act", body)
-                if index >= 10:
-                    samples[arm].append(time.perf_counter() - started)
-    return _percentiles(samples["steered"]), _percentiles(samples["unsteered"])
+    """Later queries of two running episodes at site 0: one steered by its 5 stored successes (every
+    frame has them, see `prepare_sites`), one asking for no steering."""
+
+    def body(steer: bool) -> Callable[[np.ndarray, int], bytes]:
+        episode = f"bench-{'steered' if steer else 'unsteered'}"
+        return lambda frame, _: _body(frame, args.encoding, site=_site(0), episode_id=episode, steer=steer)
+
+    return _alternating(url, frames, args, {"steered": body(True), "unsteered": body(False)})
 
 
 def prepare_sites(
