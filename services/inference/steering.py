@@ -24,7 +24,7 @@ from expres.schemas.memory import RetrievalFilters, RetrieveRequest
 from expres.services.common.exceptions import ServiceError
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.memory_link import MemoryLink
-from expres.services.policy.steering import SteeringPrior
+from expres.services.policy.steering import SteeringPrior, fit_horizon
 
 logger = logging.getLogger("expres.inference")
 
@@ -115,9 +115,9 @@ class Steerer:
         if not hits:
             return UNSTEERED
         weight = settings.steering_weight
-        chunks = _same_horizon(
-            [np.asarray(hit.record.action_chunk, np.float32) for hit in hits if hit.record]
-        )
+        labels = [np.asarray(hit.record.action_chunk, np.float32) for hit in hits if hit.record]
+        horizon = max(len(label) for label in labels)  # each padded with its last action to the longest
+        chunks = np.concatenate([fit_horizon(label[None], horizon) for label in labels])
         prior = SteeringPrior(chunks, weight, settings.steering_sigma_bins, settings.steering_agreement)
         neighbours = [
             SteeringNeighbour(id=hit.id, similarity=hit.similarity, episode_id=hit.episode_id) for hit in hits
@@ -126,10 +126,3 @@ class Steerer:
 
 
 UNSTEERED = Steering(None, SteeringInfo(weight=0.0, neighbours=[]))
-
-
-def _same_horizon(chunks: list[np.ndarray]) -> np.ndarray:
-    """Stacks chunks of possibly different lengths, each padded with its last action to the longest."""
-    horizon = max(chunk.shape[0] for chunk in chunks)
-    rows = [chunk[np.minimum(np.arange(horizon), chunk.shape[0] - 1)] for chunk in chunks]
-    return np.stack(rows)
