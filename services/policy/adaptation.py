@@ -80,6 +80,11 @@ class AdaptationConfig:
     # behaved there, which is what closed-loop source success rests on (replay of logits, as in "dark
     # experience replay"). 0 = off (the paper: labels only). Only rows that replay earlier cycles get it.
     replay_distill: float = 0.0
+    # How much an expert's step counts against a robot-made success in L_BC: a demonstration row weighs
+    # `demo_weight` in its batch's mean, and a batch anchored on one counts `demo_weight` times in its
+    # optimiser step. The robot's successes of a 30-50% policy are partly luck; cloning them as the
+    # expert's equals pulls the policy away from the expert. 1 = the paper's (every success alike).
+    demo_weight: float = 1.0
     lora_rank: int = 32
     lora_alpha: int = 16  # OpenVLA's fine-tuning recipe: alpha = min(rank, 16)
     lora_dropout: float = 0.0
@@ -109,6 +114,8 @@ class AdaptationConfig:
             raise ValueError(f"replay_weight must be in [0, 100] or null, got {self.replay_weight!r}")
         if not 0 <= self.replay_distill <= 100:
             raise ValueError(f"replay_distill must be in [0, 100], got {self.replay_distill!r}")
+        if not 0 < self.demo_weight <= 100:
+            raise ValueError(f"demo_weight must be in (0, 100], got {self.demo_weight!r}")
         if not self.target_modules:
             raise ValueError("target_modules must name at least one module (e.g. q_proj, v_proj)")
         THCLConfig(self.margin, self.threshold, self.temperature)  # validates alpha and tau
@@ -360,15 +367,19 @@ def _group_losses(
         per_row[success_rows] = bc_loss(
             logits[success_rows], _targets(policy, [records[i] for i in success_rows]), reduction="none"
         )
+    row_weight = torch.tensor(
+        [config.demo_weight if r.demonstration else 1.0 for r in records], device=h.device
+    )
     per_row_kl = _replay_distillation(policy, model, records, layouts, ends, logits, config)
     weight = config.effective_contrastive_weight
     losses = []
     for batch, (start, n_pos, n_neg, n_replay), end in zip(group, layouts, ends, strict=True):
         if config.replay_weight is None or not n_replay:
-            bc = _mean_of(per_row, [i for i in range(start, end) if records[i].success])
+            bc = _weighted_mean(per_row, row_weight, [i for i in range(start, end) if records[i].success])
         else:
             replay_start = end - n_replay
-            site = _mean_of(per_row, [i for i in range(start, replay_start) if records[i].success])
+            site_rows = [i for i in range(start, replay_start) if records[i].success]
+            site = _weighted_mean(per_row, row_weight, site_rows)
             replay = _mean_of(per_row, list(range(replay_start, end)))  # replayed rows are successes
             bc = site + config.replay_weight * replay
         loss = bc
@@ -387,6 +398,12 @@ def _group_losses(
         log["bc"].append(float(bc.item()))
         log["branch"].append(branch)
         losses.append(loss)
+    if config.demo_weight != 1.0:
+        # A batch counts by its anchor's kind; rescaled so that the step's mean weight stays 1 and the
+        # learning rate means the same whatever the mix.
+        anchor_weight = [config.demo_weight if b.anchor.demonstration else 1.0 for b in group]
+        scale = len(group) / sum(anchor_weight)
+        losses = [loss * (w * scale) for loss, w in zip(losses, anchor_weight, strict=True)]
     return losses
 
 
@@ -415,6 +432,12 @@ def _replay_distillation(
 
 def _mean_of(values: torch.Tensor, rows: list[int]) -> torch.Tensor:
     return values[rows].mean() if rows else torch.zeros((), device=values.device)
+
+
+def _weighted_mean(values: torch.Tensor, weights: torch.Tensor, rows: list[int]) -> torch.Tensor:
+    if not rows:
+        return torch.zeros((), device=values.device)
+    return (values[rows] * weights[rows]).sum() / weights[rows].sum()
 
 
 def _forward_records(

@@ -38,6 +38,9 @@ class TrainerKnobs:
     # successes are, and failures serve as THCL's retrieved negatives (a failure anchor adds nothing but
     # the successes retrieved for it to L_BC, most of the batches when the robot mostly fails).
     failure_anchors: bool = True
+    # The site's demonstrations are anchors of every job, whichever episodes it was asked to train on:
+    # a later cycle's adapter, trained on the robot's own successes alone, drifts from the expert.
+    demo_anchors: bool = False
     gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
     gate_z: float = (
         2.0  # ... or z standard errors of the per-episode rise, if larger (expres.services.trainer.gate)

@@ -17,6 +17,9 @@ class TrainingRecord:
     success: bool
     instruction_tokens: tuple[int, ...] = ()
     state: np.ndarray | None = None  # (S,) proprio state, when the robot sent one
+    # An expert's step (`source` "demonstration") rather than the robot's own try: `demo_weight` of the
+    # adaptation config counts it above a robot-made success, whose luck it does not share.
+    demonstration: bool = False
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> TrainingRecord:
@@ -29,6 +32,9 @@ class TrainingRecord:
         if not isinstance(data["success"], bool | np.bool_):
             raise ValueError(f"record.success must be a boolean, got {data['success']!r}")
         state = data.get("state")
+        source = data.get("source", "policy")
+        if source not in ("demonstration", "policy"):
+            raise ValueError(f"record.source must be 'demonstration' or 'policy', got {source!r}")
         tokens = data.get("instruction_tokens") or ()
         return cls(
             embedding=_array(data["embedding"], "record.embedding", 1),
@@ -37,6 +43,7 @@ class TrainingRecord:
             success=bool(data["success"]),
             instruction_tokens=tuple(int(t) for t in tokens),
             state=None if state is None else _array(state, "record.state", 1),
+            demonstration=source == "demonstration",
         )
 
 

@@ -55,8 +55,13 @@ def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle
     )
     anchors = [
         e for e in selected if e.episode_id not in held_episodes and (e.success or knobs.failure_anchors)
-    ][: knobs.max_anchors]
+    ]
     held_out = [e for e in selected if e.episode_id in held_episodes]
+    if knobs.demo_anchors:
+        demos = _site_demonstrations(memory, {e.domain for e in selected}, {e.id for e in selected})
+        anchors += demos
+        selected += demos
+    anchors = anchors[: knobs.max_anchors]
     # The forgetting set: whole episodes of earlier cycles, kept out of replay like the held-out ones,
     # so the gate scores successes the candidate never trained on.
     trained_episodes = {e.episode_id for e in selected}
@@ -74,6 +79,18 @@ def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle
     )
     gate_episodes = frozenset(held_episodes | {e.episode_id for e in earlier})
     return JobData(anchors, held_out, earlier, gate_episodes)
+
+
+def _site_demonstrations(memory: MemoryClient, domains: set[str], known: set[int]) -> list[Experience]:
+    """The successful expert steps stored for the selection's domains, other than those selected."""
+    return [
+        e
+        for domain in sorted(domains)
+        for e in memory.iter_experiences(
+            domain=domain, source="demonstration", success=True, include_embedding=True
+        )
+        if e.id not in known
+    ]
 
 
 def _held_out_episodes(episodes: set[str], fraction: float, minimum: int, seed: int) -> set[str]:

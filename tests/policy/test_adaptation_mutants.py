@@ -130,6 +130,7 @@ _INVALID = [
         ({"replay_distill": value}, _message("replay_distill", "in [0, 100]", value))
         for value in (-0.01, 100.5)
     ],
+    *[({"demo_weight": value}, _message("demo_weight", "in (0, 100]", value)) for value in (0.0, 100.5)],
     ({"target_modules": ()}, r"^target_modules must name at least one module \(e\.g\. q_proj, v_proj\)$"),
     ({"margin": -0.5}, r"^THCL margin \(alpha\) must be >= 0, got -0.5$"),
     ({"temperature": 0.0}, r"^THCL temperature \(tau\) must be > 0, got 0.0$"),
@@ -155,6 +156,7 @@ def test_config_rejects_each_first_invalid_value_naming_the_setting(settings: di
         *[{name: value} for name in ("weight_decay", "contrastive_weight") for value in (0.0, 0.5)],
         *[{"replay_weight": value} for value in (None, 0.0, 0.5, 100.0)],
         *[{"replay_distill": value} for value in (0.0, 0.5, 100.0)],
+        *[{"demo_weight": value} for value in (1e-9, 1.0, 100.0)],
         {"target_modules": ("q_proj",)},
         {"margin": 0.0, "temperature": 1e-6},
     ],
@@ -749,6 +751,37 @@ def test_with_replay_weight_each_batch_weighs_its_own_site_rows_and_its_own_repl
     together = _losses(tiny_policy, group, config)
     alone = [_losses(tiny_policy, [batch], config)[0] for batch in group]
     assert together == pytest.approx(alone, rel=1e-5)
+
+
+def test_demo_weight_counts_an_experts_rows_and_batches_above_the_robots(tiny_policy: EmbeddedPolicy) -> None:
+    """demo_weight w: a demonstration row weighs w in its batch's L_BC mean, and a batch anchored on a
+    demonstration counts w times a robot-anchored one, the step's mean weight staying 1."""
+    rng = np.random.default_rng(41)
+
+    def record(demonstration: bool) -> TrainingRecord:
+        return dataclasses.replace(random_record(tiny_policy, rng, True), demonstration=demonstration)
+
+    expert, robot = record(True), record(False)
+    mixed = TrainingBatch(anchor=expert, successes=[robot])
+    plain = AdaptationConfig(method="no_contrastive", steps=1, grad_accumulation=2, bf16_autocast=False)
+    weighted = dataclasses.replace(plain, demo_weight=3.0)
+    (l_expert,) = _losses(tiny_policy, [TrainingBatch(anchor=expert)], plain)
+    (l_robot,) = _losses(tiny_policy, [TrainingBatch(anchor=robot)], plain)
+    assert _losses(tiny_policy, [mixed], plain) == pytest.approx([(l_expert + l_robot) / 2], rel=1e-5)
+    # One batch alone: its anchor weight is rescaled away, the row weights stay.
+    assert _losses(tiny_policy, [mixed], weighted) == pytest.approx([(3 * l_expert + l_robot) / 4], rel=1e-5)
+    group = [TrainingBatch(anchor=expert), TrainingBatch(anchor=robot)]
+    assert _losses(tiny_policy, group, weighted) == pytest.approx([l_expert * 1.5, l_robot * 0.5], rel=1e-5)
+    assert _losses(tiny_policy, group, plain) == pytest.approx([l_expert, l_robot], rel=1e-5)
+
+
+def test_a_records_source_says_whether_it_is_a_demonstration() -> None:
+    row = {"embedding": [1.0, 0.0], "instruction": "x", "action_chunk": [[0.0] * 7], "success": True}
+    assert TrainingRecord.from_mapping({**row, "source": "demonstration"}).demonstration
+    assert not TrainingRecord.from_mapping({**row, "source": "policy"}).demonstration
+    assert not TrainingRecord.from_mapping(row).demonstration
+    with pytest.raises(ValueError, match=r"^record.source must be 'demonstration' or 'policy', got 'human'$"):
+        TrainingRecord.from_mapping({**row, "source": "human"})
 
 
 def test_adapting_on_nothing_is_refused_with_a_reason(tiny_policy: EmbeddedPolicy, tmp_path: Path) -> None:

@@ -45,8 +45,10 @@ def store_episodes(
     steps: int = 3,
     seed: int = 0,
     task: str = "cube",
+    source: str | None = None,
 ) -> list[str]:
-    """Episodes of `steps` experiences each, embeddings clustered per episode; returns their ids."""
+    """Episodes of `steps` experiences each, embeddings clustered per episode; returns their ids.
+    Successes are demonstrations and failures the robot's, unless `source` names one for all."""
     rng = np.random.default_rng(seed)
     items: list[dict[str, Any]] = []
     episodes = []
@@ -72,7 +74,7 @@ def store_episodes(
                     "action_chunk": chunk.tolist(),
                     "state": rng.normal(size=STATE_DIM).tolist(),
                     "success": success,
-                    "source": "demonstration" if success else "policy",
+                    "source": source or ("demonstration" if success else "policy"),
                 }
             )
     memory.insert_experiences(items)

@@ -160,6 +160,20 @@ def test_earlier_cycles_form_the_forgetting_set(memory, policy, reporter, tmp_pa
     assert outcome.result["cycle"] == 1 and memory.stats().cycle == 2
 
 
+@pytest.mark.parametrize("demo_anchors", [False, True])
+def test_demo_anchors_add_the_sites_demonstrations_to_a_later_cycles_job(
+    memory, policy, reporter, tmp_path, demo_anchors
+):
+    store_episodes(memory, policy, successes=2, failures=0, seed=1, source="demonstration")
+    memory.advance_cycle()
+    store_episodes(memory, policy, successes=2, failures=1, seed=2, source="policy")
+    outcome = run_job(policy, memory, queued(memory, demo_anchors=demo_anchors), reporter, tmp_path)
+    # The round's 3 episodes are the anchors; with demo_anchors the 2 demonstrations (6 steps) join them
+    # and, being trained on, leave the forgetting set (one of the two earlier episodes without them).
+    assert reporter.values["anchors"] == (15 if demo_anchors else 9)
+    assert outcome.result["gate"]["sets"].get("earlier", {}).get("records", 0) == (0 if demo_anchors else 3)
+
+
 class GateSpy:
     """`gate.evaluate` as the runner calls it, with its arguments recorded by name."""
 
