@@ -58,6 +58,16 @@ def register(tree: Any) -> None:
         metavar="KEY=JSON",
         help="adaptation hyper-parameter for every job, e.g. --override epochs=1 (repeatable)",
     )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        nargs="+",
+        default=[],
+        metavar="ARG",
+        help="one more adapted model, METHOD@NAME KEY=JSON ... (its overrides on top of --override), "
+        "trained on the same data and evaluated on the same layouts as the methods, e.g. "
+        "--variant full@d3 demo_weight=3 (repeatable)",
+    )
     scale.add_argument(
         "--online",
         nargs="?",
@@ -181,6 +191,15 @@ def _overrides(pairs: list[str]) -> dict[str, Any]:
     return values
 
 
+def _variants(groups: list[list[str]]) -> dict[str, dict[str, Any]]:
+    variants: dict[str, dict[str, Any]] = {}
+    for model, *pairs in groups:
+        if model in variants:
+            raise SystemExit(f"--variant {model} is given twice")
+        variants[model] = _overrides(pairs)
+    return variants
+
+
 def _steering(pairs: list[str]) -> dict[str, float]:
     values: dict[str, float] = {}
     for pair in pairs:
@@ -232,6 +251,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["steering_mode"] = args.steering_mode
     if args.demo_frame_every is not None:
         changes["demo_frame_every"] = args.demo_frame_every
+    if args.variant:
+        changes["variants"] = _variants(args.variant)
     config = preset("quick" if args.quick else "full", **changes)
     counts = {
         f.name: getattr(args, f.name)

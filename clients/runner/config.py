@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -62,6 +63,7 @@ METHOD_LABELS: dict[str, str] = {
     "full": "ExpReS (full)",
 }
 SweepName = Literal["beta", "k"]
+VARIANT_NAME = re.compile(r"[A-Za-z0-9_]{1,40}")
 OnlineAnchors = Literal["site", "cycle"]
 # How evaluation episodes reach an adapter: `routed`, as a fleet's robots do, naming no site (the memory
 # routes each episode); `global`, every episode names the adapted site, so its adapter serves everywhere
@@ -154,6 +156,10 @@ class ExperimentConfig:
     # How the steered arms ask: `on`, every query steered (`steer: true`); `auto`, as the service's
     # `auto` mode decides from the site's reported outcomes (`steer` left unset).
     steering_mode: SteeringMode = "on"
+    # More adapted models beside the methods, each a method with overrides of its own on top of
+    # `overrides`, trained on the same data and evaluated on the same layouts: `METHOD@NAME` ->
+    # {setting: value}, e.g. {"full@d3": {"demo_weight": 3}} (a validation comparison in one run).
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -180,6 +186,17 @@ class ExperimentConfig:
             raise ValueError(f"routing must be 'routed' or 'global', got {self.routing!r}")
         if self.online_anchors not in ("site", "cycle"):
             raise ValueError(f"online_anchors must be 'site' or 'cycle', got {self.online_anchors!r}")
+        for model, settings in self.variants.items():
+            method, at, name = model.partition("@")
+            if not at or method not in METHODS or not VARIANT_NAME.fullmatch(name):
+                raise ValueError(
+                    f"a variant is METHOD@NAME with METHOD one of {list(METHODS)} and NAME of letters, "
+                    f"digits and _ (up to 40), got {model!r}"
+                )
+            if not settings:
+                raise ValueError(f"variant {model!r} changes no setting")
+        if self.variants and self.sweep is not None:
+            raise ValueError("variants extend the methods, not a sweep: give one of --variant, --sweep")
         unknown_steer = sorted(set(self.steer) - {BASE, *self.adapted_models})
         if unknown_steer:
             raise ValueError(f"steer names models not in this run: {unknown_steer}")
@@ -219,11 +236,13 @@ class ExperimentConfig:
     @property
     def adapted_models(self) -> tuple[str, ...]:
         if self.sweep is None:
-            return self.methods
+            return (*self.methods, *self.variants)
         return tuple(sweep_model(self.sweep, value) for value in SWEEP_VALUES[self.sweep])
 
     def adaptation_of(self, model: str) -> tuple[str, dict[str, Any]]:
         """(method, overrides) of an adapted model."""
+        if model in self.variants:
+            return model.partition("@")[0], {**self.overrides, **self.variants[model]}
         if "=" in model:
             name, value = model.split("=", 1)
             number = float(value)

@@ -89,7 +89,7 @@ class Experiment:
 
     def episode_id(self, key: str) -> str:
         """Episode ids of a run are its unit keys, prefixed by the run id (the service's id alphabet)."""
-        return f"{self.run_id}-{key}".replace("/", ".").replace("=", "-").replace("+", "-")
+        return f"{self.run_id}-{key}".replace("/", ".").replace("=", "-").replace("+", "-").replace("@", "-")
 
     # --- run -------------------------------------------------------------------------------------------
     def run(self) -> None:
@@ -288,7 +288,7 @@ class Experiment:
         previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
         return previous.get("canary_candidate") if previous else None
 
-    def _online_adapt(self, seed: int, method: str, prefix: str, cycle: int) -> None:
+    def _online_adapt(self, seed: int, model: str, prefix: str, cycle: int) -> None:
         key = f"{prefix}/c{cycle}/adapt"
         if key in self.ledger:
             self.progress(f"skip {key}")
@@ -297,18 +297,18 @@ class Experiment:
         trigger = self.inference.adaptation_trigger()
         result: dict[str, Any] = {
             "seed": seed,
-            "model": method,
+            "model": model,
             "cycle": cycle,
             "online": prefix,
             "trigger_success_rate": trigger.success_rate,
             "fired": trigger.fires,
         }
         if trigger.fires:
-            _, overrides = self.config.adaptation_of(method)
+            method_name, overrides = self.config.adaptation_of(model)
             job = self._resume_job(key)
             if job is None:
                 job = self.inference.create_adaptation(
-                    method=method,
+                    method=method_name,
                     preset=self.config.adaptation_preset,
                     overrides=overrides,
                     episode_ids=self._site_episodes(prefix) if self.config.online_anchors == "site" else None,
@@ -338,7 +338,7 @@ class Experiment:
                 self.notes.append(f"{key}: adaptation {job.state}, gate {gate.get('passed')}: kept {serving}")
         result["serving_adapter_id"] = serving
         self.ledger.finish(key, result)
-        self.progress(f"online {method} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
+        self.progress(f"online {model} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
 
     def _site_episodes(self, prefix: str) -> list[str]:
         """Every episode the loop has stored at the site so far: the demonstrations the expert completed

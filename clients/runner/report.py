@@ -23,7 +23,8 @@ SPLIT_SHORT = {"in_distribution": "In-dist", "ood": "OOD", "source": "Source"}
 
 def label(model: str) -> str:
     plain = unsteered(model)
-    name = METHOD_LABELS.get(plain, plain)
+    method, at, variant = plain.partition("@")
+    name = METHOD_LABELS.get(method, method) + (f" @{variant}" if at else "")
     return name if plain == model else f"{name} + steering"
 
 
@@ -249,6 +250,8 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
     overrides = config.get("overrides") or {}
     if overrides:
         lines.append(f"- Adaptation overrides for every job: `{overrides}`")
+    for model, settings in (config.get("variants") or {}).items():
+        lines.append(f"- {label(model)}: `{model.partition('@')[0]}` with `{settings}` on top")
     domains = results.get("domains")
     if domains:  # reports before domains were versioned measured every preset's version 1
         lines.append("- Domains: " + ", ".join(f"`{label}`" for label in domains.values()))

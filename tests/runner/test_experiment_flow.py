@@ -256,6 +256,44 @@ def test_every_method_adapts_from_the_same_data_and_is_evaluated_under_its_adapt
     assert "losses" not in adaptations[0]["metrics"]
 
 
+def test_a_variant_adapts_on_the_same_data_as_its_method_with_its_own_overrides(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    experiment = _experiment(
+        tmp_path, fakes, methods=("full",), overrides={"steps": 5}, variants={"full@w3": {"demo_weight": 3}}
+    )
+    experiment.run()
+    jobs = fakes["inference"].jobs
+    assert [(job["method"], job["overrides"]) for job in jobs] == [
+        ("full", {"steps": 5}),
+        ("full", {"steps": 5, "demo_weight": 3}),
+    ]
+    assert jobs[0]["episode_ids"] == jobs[1]["episode_ids"]
+    evals = [r for r in fakes["calls"]["rollouts"] if not r["store"]]
+    layouts = {
+        adapter: sorted((r["task"], r["env_seed"]) for r in evals if r["adapter"] == adapter)
+        for adapter in (None, "adapter-1", "adapter-2")
+    }
+    assert layouts[None] == layouts["adapter-1"] == layouts["adapter-2"]
+    assert "@" not in " ".join(r.get("episode_id", "") for r in fakes["calls"]["rollouts"])
+
+
+def test_an_online_variant_runs_its_own_loop_as_its_method(tmp_path: Path, fakes: dict[str, Any]) -> None:
+    experiment = _experiment(
+        tmp_path, fakes, methods=("full",), online_cycles=1, variants={"full@demos": {"demo_anchors": True}}
+    )
+    experiment.run()
+    jobs = fakes["inference"].jobs
+    assert [(job["method"], job["overrides"]) for job in jobs] == [
+        ("full", {}),
+        ("full", {"demo_anchors": True}),
+    ]
+    assert {d["model"] for _, d in experiment.ledger.items("s0/online/") if "model" in d} == {
+        "full",
+        "full@demos",
+    }
+
+
 def test_steered_arms_run_after_the_sites_data_on_the_same_layouts(
     tmp_path: Path, fakes: dict[str, Any]
 ) -> None:

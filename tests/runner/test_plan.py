@@ -152,6 +152,30 @@ def test_sweep_models_map_to_full_with_the_override() -> None:
     assert config.eval_splits("base") == SPLITS
 
 
+def test_variants_are_methods_with_overrides_of_their_own() -> None:
+    config = preset("quick", overrides={"steps": 10}, variants={"full@d3": {"demo_weight": 3, "steps": 20}})
+    assert config.adapted_models == (*config.methods, "full@d3")
+    assert config.adaptation_of("full@d3") == ("full", {"steps": 20, "demo_weight": 3})
+    assert config.adaptation_of("full") == ("full", {"steps": 10})
+    assert preset("quick", variants={"full@a": {"k": 1}}).fingerprint() != config.fingerprint()
+
+
+@pytest.mark.parametrize(
+    ("variants", "match"),
+    [
+        ({"full": {"k": 1}}, "METHOD@NAME"),
+        ({"magic@x": {"k": 1}}, "METHOD@NAME"),
+        ({"full@a b": {"k": 1}}, "METHOD@NAME"),
+        ({"full@x": {}}, "changes no setting"),
+    ],
+)
+def test_config_refuses_bad_variants(variants: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ExperimentConfig(variants=variants)
+    with pytest.raises(ValueError, match="not a sweep"):
+        ExperimentConfig(variants={"full@x": {"k": 1}}, sweep="beta")
+
+
 @pytest.mark.parametrize(
     ("changes", "match"),
     [
@@ -190,3 +214,25 @@ def test_ledger_resumes_done_units_and_reports_interrupted_ones(tmp_path: Path) 
         assert [key for key, _ in resumed.items()] == ["a", "b"]
     lines = [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
     assert lines[-1] == {"key": "b", "state": "done", "data": {"success": False}}
+
+
+def test_the_cli_reads_variants_and_their_settings() -> None:
+    from expres.clients.cli import build_parser
+    from expres.clients.runner.cli import config_from_args
+
+    args = build_parser().parse_args(
+        ["experiment", "--quick", "--variant", "full@d3", "demo_weight=3", 'target_modules=["q_proj"]']
+        + ["--variant", "naive@w2", "demo_weight=2"]
+    )
+    config = config_from_args(args)
+    assert config.variants == {
+        "full@d3": {"demo_weight": 3, "target_modules": ["q_proj"]},
+        "naive@w2": {"demo_weight": 2},
+    }
+
+
+def test_a_variant_is_labelled_as_its_method_and_name() -> None:
+    from expres.clients.runner.report import label
+
+    assert label("full@d3") == "ExpReS (full) @d3"
+    assert label("full@d3+steer") == "ExpReS (full) @d3 + steering"
