@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "expres.services.workflows.cli",
     "expres.services.benchmarks.cli",
     "expres.clients.runner.cli",
+    "expres.clients.sdk.cli",
     "expres.clients.up",
 )
 

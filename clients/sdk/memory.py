@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import os
 from collections.abc import AsyncIterator, Iterator, Sequence
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from typing_extensions import Unpack
 
-from expres.clients.sdk import jobs_api, memory_api, transport
+from expres.clients.sdk import access_api, jobs_api, memory_api, transport
 from expres.clients.sdk.adapter_files import adapter_upload, prepare_directory, write_verified
 from expres.clients.sdk.memory_api import ExperienceQuery
 from expres.clients.sdk.transport import AsyncClientBase, SyncClientBase
 from expres.schemas import defaults
+from expres.schemas.auth import AuditPage, IntrospectResponse, KeyCreated, KeyInfo, KeyList, Role
 from expres.schemas.common import HealthResponse, Page, ReadinessResponse
 from expres.schemas.jobs import (
     ActiveAdapter,
@@ -213,6 +215,33 @@ class MemoryClient(SyncClientBase):
     def rollback_canary(self, site: str) -> SiteAdapters:
         return self._send(jobs_api.decide_canary(site, "rolled_back"))
 
+    # Keys (admin) and the audit trail (operator)
+    def create_key(self, name: str, role: Role) -> KeyCreated:
+        """A new key with `role`; the answer's `key` is the only time it is shown."""
+        return self._send(access_api.create_key(name, role))
+
+    def list_keys(self, include_revoked: bool = False) -> KeyList:
+        return self._send(access_api.list_keys(include_revoked))
+
+    def revoke_key(self, name: str) -> KeyInfo:
+        return self._send(access_api.revoke_key(name))
+
+    def set_key_role(self, name: str, role: Role) -> KeyInfo:
+        return self._send(access_api.set_key_role(name, role))
+
+    def introspect_key(self, key: str) -> IntrospectResponse:
+        return self._send(access_api.introspect_key(key))
+
+    def audit(
+        self,
+        limit: int = 100,
+        before: int | None = None,
+        actor: str | None = None,
+        path_prefix: str | None = None,
+        since: datetime | None = None,
+    ) -> AuditPage:
+        return self._send(access_api.audit(limit, before, actor, path_prefix, since))
+
 
 class AsyncMemoryClient(AsyncClientBase):
     """Async mirror of `MemoryClient`: the same methods, awaited; `async with` or `await aclose()`."""
@@ -354,3 +383,28 @@ class AsyncMemoryClient(AsyncClientBase):
 
     async def rollback_canary(self, site: str) -> SiteAdapters:
         return await self._send(jobs_api.decide_canary(site, "rolled_back"))
+
+    async def create_key(self, name: str, role: Role) -> KeyCreated:
+        return await self._send(access_api.create_key(name, role))
+
+    async def list_keys(self, include_revoked: bool = False) -> KeyList:
+        return await self._send(access_api.list_keys(include_revoked))
+
+    async def revoke_key(self, name: str) -> KeyInfo:
+        return await self._send(access_api.revoke_key(name))
+
+    async def set_key_role(self, name: str, role: Role) -> KeyInfo:
+        return await self._send(access_api.set_key_role(name, role))
+
+    async def introspect_key(self, key: str) -> IntrospectResponse:
+        return await self._send(access_api.introspect_key(key))
+
+    async def audit(
+        self,
+        limit: int = 100,
+        before: int | None = None,
+        actor: str | None = None,
+        path_prefix: str | None = None,
+        since: datetime | None = None,
+    ) -> AuditPage:
+        return await self._send(access_api.audit(limit, before, actor, path_prefix, since))

@@ -175,6 +175,8 @@ class ClientOptions:
     headers: Mapping[str, str] = field(default_factory=dict)
     # Called once per call, e.g. the serving request's id, so one id follows a request across services.
     request_id: Callable[[], str | None] | None = None
+    # Called once per call for headers that depend on the moment, e.g. whom a service is serving.
+    dynamic_headers: Callable[[], Mapping[str, str]] | None = None
     rng: random.Random = field(default_factory=random.Random)
 
 
@@ -190,6 +192,8 @@ def build_request(
     if request_id is None:
         request_id = (options.request_id() if options.request_id else None) or uuid.uuid4().hex
     headers = {"User-Agent": USER_AGENT, REQUEST_ID_HEADER: request_id, **options.headers}
+    if options.dynamic_headers is not None:
+        headers.update(options.dynamic_headers())
     if options.api_key:
         headers["Authorization"] = f"Bearer {options.api_key}"
     if call.content is not None:
@@ -265,6 +269,7 @@ class _ClientBase(Generic[HttpT]):
         http_client: HttpT | None = None,
         headers: Mapping[str, str] | None = None,
         request_id: Callable[[], str | None] | None = None,
+        dynamic_headers: Callable[[], Mapping[str, str]] | None = None,
     ) -> None:
         if http_client is not None and not isinstance(http_client, self._http_type):
             given = f"{type(http_client).__module__}.{type(http_client).__name__}"
@@ -282,6 +287,7 @@ class _ClientBase(Generic[HttpT]):
             retry=retry or RetryPolicy(max_retries=retries),
             headers=dict(headers or {}),
             request_id=request_id,
+            dynamic_headers=dynamic_headers,
         )
         self._owns_http = http_client is None
         self._http: HttpT = http_client if http_client is not None else self._open()

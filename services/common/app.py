@@ -10,7 +10,8 @@ from fastapi import APIRouter, Depends, FastAPI
 from fastapi.responses import JSONResponse
 
 from expres.schemas.common import ErrorResponse, HealthResponse, ReadinessResponse
-from expres.services.common.auth import bearer_auth
+from expres.services.common.audit import AuditMiddleware, AuditSink
+from expres.services.common.auth import Authenticator, KeyResolver, RouteAccess
 from expres.services.common.errors import install_error_handlers
 from expres.services.common.metrics import HttpMetrics, metrics_endpoint
 from expres.services.common.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
@@ -26,7 +27,7 @@ DEGRADED = "degraded"
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in (
-        (401, "Missing or wrong bearer token."),
+        (401, "Missing, unknown or revoked bearer token."),
         (413, "Request body over the configured size limit."),
         (422, "Invalid input; `detail` and `errors` name each offending field."),
         (
@@ -48,26 +49,39 @@ def create_service_app(
     readiness: ReadinessCheck | None = None,
     description: str = "",
     body_limit_overrides: Mapping[str, int] | None = None,
+    key_resolver: KeyResolver | None = None,
+    audit_sink: AuditSink | None = None,
 ) -> FastAPI:
     """Builds the app: auth on every route (not /healthz, /readyz), error format, request ids, JSON
     access logs, Prometheus `/metrics`, body-size limit, and the given routers. `app.state.settings`
-    and `app.state.metrics` are set for the routes and the lifespan."""
+    and `app.state.metrics` are set for the routes and the lifespan. `key_resolver` says who an issued
+    key is; it is used when `settings.auth_keys` is on. `audit_sink` records the calls of audited routes."""
+    authenticator = Authenticator(
+        settings.api_key_value(),
+        key_resolver if settings.auth_keys else None,
+        cache_s=settings.auth_cache_s,
+    )
+    if settings.auth_keys and key_resolver is None:
+        raise ValueError(f"EXPRES_AUTH_KEYS is on but the {service} service was given no key resolver")
     app = FastAPI(
         title=f"ExpReS {service} service",
         version=version,
         description=description,
         lifespan=lifespan,
-        dependencies=[Depends(bearer_auth(settings.api_key_value()))],
+        dependencies=[Depends(authenticator)],
         responses=ERROR_RESPONSES,
     )
     metrics = HttpMetrics.create(service)
     app.state.settings = settings
     app.state.metrics = metrics
+    app.state.authenticator = authenticator
     install_error_handlers(app)
     # Added innermost first: the request-context middleware wraps everything, 413s included.
     app.add_middleware(
         BodySizeLimitMiddleware, max_bytes=settings.max_request_bytes, overrides=body_limit_overrides
     )
+    if audit_sink is not None:
+        app.add_middleware(AuditMiddleware, sink=audit_sink)
     app.add_middleware(RequestContextMiddleware, service=service, metrics=metrics)
 
     @app.get(
@@ -91,8 +105,13 @@ def create_service_app(
         return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
     # A regular route (not `add_route`) so the app-wide auth dependency covers it too.
+    scrapers = RouteAccess(frozenset({"operator", "service", "admin"}), audit=False)
     app.add_api_route(
-        "/metrics", metrics_endpoint(metrics.registry), methods=["GET"], include_in_schema=False
+        "/metrics",
+        metrics_endpoint(metrics.registry),
+        methods=["GET"],
+        include_in_schema=False,
+        dependencies=[Depends(scrapers.check)],
     )
     for router in routers:
         app.include_router(router)

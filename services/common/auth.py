@@ -1,38 +1,185 @@
-"""Bearer-token auth: when the service has an API key, every route but the health checks needs it."""
+"""Who is calling, and may they: bearer keys, roles per route, the caller of a relayed request.
+
+Three ways a service can run:
+- no key configured: open, every caller is the local admin (the services then bind loopback only);
+- `EXPRES_API_KEY` alone: one shared key, the admin (one-machine use);
+- `EXPRES_AUTH_KEYS=true`: keys the memory service issued (`expres keys create`), each with a role; the
+  memory looks them up in its database (shared by its replicas), the other services ask the memory and
+  keep each answer for `auth_cache_s` seconds, so a revoked key is refused everywhere within that bound.
+  `EXPRES_API_KEY` stays valid beside them, as the admin.
+
+Each route declares the roles it admits with `@admits(...)` under its router decorator; the route class
+(`expres.services.common.routing`) turns that into the check and into `x-expres-roles` in the OpenAPI
+document, and refuses to build a route that declares none. A refusal is 401 for a missing or unknown
+key and 403 naming the roles the route needs.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import hmac
-from collections.abc import Awaitable, Callable, Collection
-from typing import Annotated
+import time
+from collections.abc import Callable, Collection, Mapping
+from contextvars import ContextVar
+from dataclasses import dataclass
+from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
 
+from expres.schemas.auth import ON_BEHALF_OF_HEADER, ROLES, Principal, Role
+
 # Health checks stay open so that orchestrators (docker, `expres up`) can probe without the secret.
 PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})
+ACCESS_ATTRIBUTE = "__expres_access__"
+SINGLE_KEY_NAME = "api-key"  # how the audit trail names the caller of EXPRES_API_KEY
 
-_bearer = HTTPBearer(auto_error=False, description="The deployment's EXPRES_API_KEY.")
+_bearer = HTTPBearer(
+    auto_error=False, description="An API key: EXPRES_API_KEY or one `expres keys create` made."
+)
 BearerCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def bearer_auth(
-    api_key: str | None, public_paths: Collection[str] = PUBLIC_PATHS
-) -> Callable[[Request, HTTPAuthorizationCredentials | None], Awaitable[None]]:
-    """A FastAPI dependency that checks `Authorization: Bearer <api_key>`; a no-op when `api_key` is None."""
+@dataclass(frozen=True)
+class Caller:
+    """The principal of a request; `via` is the service key that relayed it on `name`'s behalf."""
 
-    async def require_api_key(request: Request, credentials: BearerCredentials) -> None:
-        if api_key is None or request.url.path in public_paths:
+    name: str
+    role: Role
+    via: str | None = None
+
+
+LOCAL_ADMIN = Caller("local", "admin")
+# The caller of the request being served, for the calls a service makes to the memory meanwhile.
+_current_caller: ContextVar[Caller | None] = ContextVar("expres_caller", default=None)
+
+
+def key_hash(key: str) -> str:
+    """What is stored of a key. Keys are 256-bit random strings, so one SHA-256 suffices: there is no
+    password to guess, only a hash to match."""
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+class KeyResolver(Protocol):
+    async def __call__(self, key: str) -> Principal | None: ...
+
+
+@dataclass(frozen=True)
+class RouteAccess:
+    roles: frozenset[Role]
+    audit: bool
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.roles) - set(ROLES))
+        if unknown:
+            raise ValueError(f"unknown roles {unknown}; roles are {list(ROLES)}")
+
+    async def check(self, request: Request) -> None:
+        caller = caller_of(request)
+        if caller.role not in self.roles:
+            needed = " or ".join(r for r in ROLES if r in self.roles)
+            raise HTTPException(
+                403, f"this route needs the role {needed}; key {caller.name!r} has the role {caller.role!r}"
+            )
+
+    def openapi(self) -> dict[str, Any]:
+        return {"x-expres-roles": [r for r in ROLES if r in self.roles], "x-expres-audited": self.audit}
+
+
+def admits(*roles: Role, audit: bool = False) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Declare who may call the route below (admin always may); `audit`: every call, refused or not,
+    goes to the audit trail. Put it under the router's decorator."""
+    access = RouteAccess(frozenset((*roles, "admin")), audit)
+
+    def mark(endpoint: Callable[..., Any]) -> Callable[..., Any]:
+        setattr(endpoint, ACCESS_ATTRIBUTE, access)
+        return endpoint
+
+    return mark
+
+
+def route_access(endpoint: Callable[..., Any]) -> RouteAccess | None:
+    return getattr(endpoint, ACCESS_ATTRIBUTE, None)
+
+
+def caller_of(request: Request) -> Caller:
+    caller = getattr(request.state, "caller", None)
+    return caller if isinstance(caller, Caller) else LOCAL_ADMIN
+
+
+class Authenticator:
+    """The app-wide dependency: who the bearer key is, on `request.state.caller`."""
+
+    def __init__(
+        self,
+        api_key: str | None,
+        resolver: KeyResolver | None = None,
+        cache_s: float = 5.0,
+        public_paths: Collection[str] = PUBLIC_PATHS,
+    ) -> None:
+        self.api_key = api_key
+        self.resolver = resolver
+        self.cache_s = cache_s
+        self.public_paths = frozenset(public_paths)
+        self._cache: dict[str, tuple[float, Principal | None]] = {}
+
+    @property
+    def enforced(self) -> bool:
+        return self.api_key is not None or self.resolver is not None
+
+    async def __call__(self, request: Request, credentials: BearerCredentials) -> None:
+        if not self.enforced or request.url.path in self.public_paths:
+            request.state.caller = LOCAL_ADMIN
             return
         if credentials is None:
             raise HTTPException(
                 401,
-                "missing bearer token: send `Authorization: Bearer <EXPRES_API_KEY>`",
+                "missing bearer token: send `Authorization: Bearer <key>`",
                 headers={"WWW-Authenticate": "Bearer"},
             )
-        # Constant-time comparison: the time to refuse a key says nothing about how close it was.
-        if not hmac.compare_digest(credentials.credentials.encode(), api_key.encode()):
-            raise HTTPException(401, "invalid bearer token", headers={"WWW-Authenticate": "Bearer"})
+        caller = await self._caller(credentials.credentials)
+        if caller is None:
+            raise HTTPException(
+                401, "invalid or revoked bearer token", headers={"WWW-Authenticate": "Bearer"}
+            )
+        relayed = request.headers.get(ON_BEHALF_OF_HEADER)
+        if relayed and caller.role == "service":
+            caller = _relayed(relayed, caller)
+        request.state.caller = caller
+        _current_caller.set(caller)
 
-    return require_api_key
+    async def _caller(self, key: str) -> Caller | None:
+        # Constant-time comparison: the time to refuse a key says nothing about how close it was.
+        if self.api_key is not None and hmac.compare_digest(key.encode(), self.api_key.encode()):
+            return Caller(SINGLE_KEY_NAME, "admin")
+        if self.resolver is None:
+            return None
+        digest = key_hash(key)
+        now = time.monotonic()
+        cached = self._cache.get(digest)
+        if cached is not None and cached[0] > now:
+            principal = cached[1]
+        else:
+            principal = await self.resolver(key)
+            if len(self._cache) > 10_000:  # unknown keys must not grow it without bound
+                self._cache.clear()
+            self._cache[digest] = (now + self.cache_s, principal)
+        return None if principal is None else Caller(principal.name, principal.role)
+
+
+def _relayed(header: str, service: Caller) -> Caller:
+    """`name:role` of the caller a service relays; a malformed header keeps the service as the caller."""
+    name, _, role = header.partition(":")
+    if not name or role not in ROLES:
+        return service
+    return Caller(name[:100], role, via=service.name)
+
+
+def relay_headers() -> Mapping[str, str]:
+    """The header a service adds to the memory calls it makes while serving a request: who asked (the
+    memory records that name in its audit trail, and trusts it from a service key only)."""
+    caller = _current_caller.get()
+    if caller is None or caller is LOCAL_ADMIN:
+        return {}
+    return {ON_BEHALF_OF_HEADER: f"{caller.name}:{caller.role}"}

@@ -25,8 +25,9 @@ def _print_api(_: argparse.Namespace) -> int:
 
 
 def api_markdown() -> str:
-    """Per service: method, path, what it does, the status codes it answers (from its OpenAPI document;
-    401, 413, 422 and 503 apply to every route and are listed once)."""
+    """Per service: method, path, the roles it admits besides admin, what it does, the status codes it
+    answers (from its OpenAPI document; 401, 403, 413, 422 and 503 apply to every route and are listed
+    once)."""
     import tempfile
     from pathlib import Path
 
@@ -37,7 +38,7 @@ def api_markdown() -> str:
     from expres.services.trainer.config import TrainerSettings
     from expres.services.trainer.main import create_app as trainer_app
 
-    common = {"401", "413", "422", "503"}
+    common = {"401", "403", "413", "422", "503"}
     sections = []
     with tempfile.TemporaryDirectory() as directory:  # the apps are built, never started
         data = Path(directory)
@@ -50,14 +51,16 @@ def api_markdown() -> str:
             lines = [
                 f"### {service}",
                 "",
-                "| method | path | what it does | answers |",
-                "| --- | --- | --- | --- |",
+                "| method | path | roles | what it does | answers |",
+                "| --- | --- | --- | --- | --- |",
             ]
             for path, operations in app.openapi()["paths"].items():
                 for method, operation in operations.items():
                     codes = sorted(set(operation.get("responses", {})) - common)
                     summary = (operation.get("summary") or "").replace("|", "\\|")
-                    lines.append(f"| {method.upper()} | `{path}` | {summary} | {', '.join(codes)} |")
+                    roles = [r for r in operation.get("x-expres-roles", ["(open)"]) if r != "admin"]
+                    who = ", ".join(roles) or "admin only"
+                    lines.append(f"| {method.upper()} | `{path}` | {who} | {summary} | {', '.join(codes)} |")
             sections.append("\n".join(lines))
     return "\n\n".join(sections)
 

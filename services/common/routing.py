@@ -12,9 +12,19 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 import pydantic_core
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.routing import APIRoute
 from pydantic import BaseModel
+
+from expres.schemas.common import ErrorResponse
+from expres.services.common.auth import route_access
+
+FORBIDDEN_RESPONSE: dict[int | str, dict[str, Any]] = {
+    403: {
+        "model": ErrorResponse,
+        "description": "The key's role may not call this route; `detail` names the roles.",
+    }
+}
 
 
 class _JiterRequest(Request):
@@ -30,6 +40,18 @@ class _JiterRequest(Request):
 
 
 class JiterRoute(APIRoute):
+    """Every service route: bodies parsed by jiter, and the roles its endpoint declares with
+    `@admits` (expres.services.common.auth) checked and shown in the OpenAPI document."""
+
+    def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
+        access = route_access(endpoint)
+        if access is None:
+            raise TypeError(f"route {path} declares no roles: put @admits(...) under its router decorator")
+        kwargs["dependencies"] = [*(kwargs.get("dependencies") or []), Depends(access.check)]
+        kwargs["openapi_extra"] = {**(kwargs.get("openapi_extra") or {}), **access.openapi()}
+        kwargs["responses"] = {**FORBIDDEN_RESPONSE, **(kwargs.get("responses") or {})}
+        super().__init__(path, endpoint, **kwargs)
+
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
 

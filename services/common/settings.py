@@ -28,6 +28,18 @@ class ServiceSettings(BaseSettings):
         description="When set, every endpoint except /healthz and /readyz requires "
         "`Authorization: Bearer <key>`, and services send it to each other.",
     )
+    auth_keys: bool = Field(
+        default=False,
+        description="Accept the keys the memory service issued (`expres keys create`), each with its role; "
+        "EXPRES_API_KEY stays valid beside them as the admin. See docs/security.md.",
+    )
+    auth_cache_s: float = Field(
+        default=5.0,
+        ge=0,
+        le=300,
+        description="How long a service keeps what it learnt about a key: a revoked key is refused by "
+        "every service and replica within this many seconds.",
+    )
     log_level: LogLevel = Field(default="INFO", description="Minimum level of the JSON log lines.")
     max_request_bytes: int = Field(
         default=32 * 1024 * 1024, ge=1024, description="Request bodies larger than this are refused with 413."
@@ -53,3 +65,18 @@ TORCH_THREADS_DESCRIPTION = (
     "the cores (`expres bench inference` shows it for serving; for the trainer, whose jobs run on a "
     "worker thread, `expres bench adapt` trained 100 steps in 9.9 s with two and 6.7 s with one)."
 )
+
+
+class MemoryCallerSettings(ServiceSettings):
+    """The settings of a service that calls the memory service (inference, trainer)."""
+
+    memory_api_key: SecretStr | None = Field(
+        default=None,
+        description="The key this service sends to the memory service (a `service` key); null: "
+        "EXPRES_API_KEY.",
+    )
+
+    def memory_key_value(self) -> str | None:
+        if self.memory_api_key is not None and self.memory_api_key.get_secret_value():
+            return self.memory_api_key.get_secret_value()
+        return self.api_key_value()

@@ -9,12 +9,12 @@ from pydantic import Field
 
 from expres.schemas import defaults
 from expres.schemas.jobs import AdaptationMethod, CanaryRule
-from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
+from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, MemoryCallerSettings
 
 INFERENCE_PORT = defaults.INFERENCE_PORT
 
 
-class InferenceSettings(ServiceSettings):
+class InferenceSettings(MemoryCallerSettings):
     port: int = Field(INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve inference` listens on.")
     memory_url: str = Field(
         defaults.MEMORY_URL,

@@ -14,8 +14,11 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from starlette.concurrency import run_in_threadpool
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
+from expres.schemas.auth import Principal
 from expres.services.common.app import DEGRADED, create_service_app
+from expres.services.common.auth import relay_headers
 from expres.services.common.exceptions import ServiceError
+from expres.services.common.key_directory import Introspect, memory_key_resolver
 from expres.services.common.logs import current_request_id
 from expres.services.inference.adapter_swap import AdapterManager
 from expres.services.inference.api.routes import act, adaptations, adapters, episodes
@@ -52,11 +55,19 @@ def _load_policy(settings: InferenceSettings) -> Policy:
 def _memory_client(settings: InferenceSettings) -> AsyncMemoryClient:
     return AsyncMemoryClient(
         settings.memory_url,
-        api_key=settings.api_key_value(),
+        api_key=settings.memory_key_value(),
         timeout=settings.memory_timeout_s,
         retry=MEMORY_RETRY,
         request_id=current_request_id,
+        dynamic_headers=relay_headers,
     )
+
+
+def _introspect(client: AsyncMemoryClient) -> Introspect:
+    async def introspect(key: str) -> Principal | None:
+        return (await client.introspect_key(key)).principal
+
+    return introspect
 
 
 async def _background(app: FastAPI, service: InferenceService) -> None:
@@ -101,6 +112,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     )
     episode_cache = EpisodeCache(settings.episode_cache_bytes, settings.episode_ttl_s)
     service = InferenceService(settings, engine, memory, episode_cache, trigger, adapter_manager)
+    app.state.introspect_key = _introspect(client)
     await adapter_manager.restore()
     await engine.warm_up(settings.image_size)
     app.state.service = service
@@ -109,6 +121,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
     finally:
         app.state.service = None
+        app.state.introspect_key = None
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
@@ -224,6 +237,7 @@ def create_app(
 ) -> FastAPI:
     """The app; tests may hand in a loaded `policy` and a `memory_client` (e.g. over an ASGI transport)."""
     settings = settings or InferenceSettings.model_validate({})
+    app_ref: list[FastAPI] = []
     app = create_service_app(
         service=SERVICE,
         version=VERSION,
@@ -232,7 +246,9 @@ def create_app(
         lifespan=lifespan,
         readiness=_readiness,
         description=DESCRIPTION,
+        key_resolver=memory_key_resolver(lambda: getattr(app_ref[0].state, "introspect_key", None)),
     )
+    app_ref.append(app)
     app.state.policy = policy
     app.state.memory_client = memory_client
     _register_gauges(app)

@@ -117,6 +117,40 @@ adapters = Table(
     Column("created_at", Float, nullable=False),
 )
 
+# API keys (migration 0004): only a SHA-256 of each key is kept; a revoked key keeps its row (and its
+# name, which the audit trail refers to) with `revoked_at` set.
+api_keys = Table(
+    "api_keys",
+    metadata,
+    Column("id", _ROW_ID, primary_key=True),
+    Column("name", String(100), nullable=False),
+    Column("role", String(20), nullable=False),
+    Column("key_sha256", String(64), nullable=False, unique=True),
+    Column("prefix", String(20), nullable=False),
+    Column("created_at", Float, nullable=False),
+    Column("created_by", String(100), nullable=True),
+    Column("revoked_at", Float, nullable=True),
+    Index("ix_api_keys_name", "name"),
+    sqlite_autoincrement=True,
+)
+
+# The audit trail (migration 0004): every state-changing call, written before its answer is sent.
+audit_log = Table(
+    "audit_log",
+    metadata,
+    Column("id", _ROW_ID, primary_key=True),
+    Column("at", Float, nullable=False),
+    Column("service", String(40), nullable=False),
+    Column("actor", String(100), nullable=False),
+    Column("role", String(20), nullable=False),
+    Column("via", String(100), nullable=True),
+    Column("method", String(10), nullable=False),
+    Column("path", String(1000), nullable=False),
+    Column("status", Integer, nullable=False),
+    Column("request_id", String(100), nullable=True),
+    sqlite_autoincrement=True,
+)
+
 _SYNCHRONOUS_MODES = frozenset({"OFF", "NORMAL", "FULL", "EXTRA"})
 IN_MEMORY_URL = "sqlite://"
 

@@ -13,12 +13,16 @@ from prometheus_client import Gauge
 from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 
+from expres.schemas.auth import Principal
 from expres.schemas.memory import BufferName
 from expres.services.common.app import DEGRADED, create_service_app
+from expres.services.common.audit import AuditSink
+from expres.services.common.auth import Caller, KeyResolver
 from expres.services.common.errors import error_response
-from expres.services.common.exceptions import StorageFullError
+from expres.services.common.exceptions import StorageFullError, UnavailableError
+from expres.services.memory.access import AuditLog, KeyStore
 from expres.services.memory.adapter_registry import AdapterRegistry
-from expres.services.memory.api.routes import adapters, cycles, experiences, jobs, retrieval
+from expres.services.memory.api.routes import access, adapters, cycles, experiences, jobs, retrieval
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.jobs import JobQueue
 from expres.services.memory.store import BUFFERS, ExperienceStore
@@ -30,7 +34,8 @@ DESCRIPTION = """
 Stores experiences (unit-norm frame embeddings of a frozen encoder, with instruction tokens, action
 chunks and the episode's outcome) in SQLite, keeps the paper's success and failure buffers (FIFO,
 archived on eviction), retrieves similar experiences and builds the retrieval-augmented batches of
-ExpReS (paper sections 4.1-4.3). It also holds the adaptation job queue and the adapter registry.
+ExpReS (paper sections 4.1-4.3). It also holds the adaptation job queue, the adapter registry, the API
+keys and the audit trail.
 """
 
 
@@ -44,6 +49,8 @@ def _open_state(app: FastAPI, settings: MemorySettings) -> None:
     app.state.store = store
     app.state.jobs = JobQueue(store.engine, default_max_attempts=settings.job_max_attempts)
     app.state.adapters = AdapterRegistry(store.engine, settings.memory_dir / "adapters")
+    app.state.keys = KeyStore(store.engine)
+    app.state.audit = AuditLog(store.engine, SERVICE)
 
 
 def _buffer_size_reader(app: FastAPI, buffer: BufferName) -> Callable[[], float]:
@@ -110,18 +117,54 @@ def _readiness(app: FastAPI) -> Mapping[str, str]:
     return checks
 
 
+def _key_resolver(app_ref: list[FastAPI]) -> KeyResolver:
+    async def resolve(key: str) -> Principal | None:
+        keys: KeyStore | None = getattr(app_ref[0].state, "keys", None)
+        if keys is None:
+            raise UnavailableError("the memory service is still starting (keys not loaded)")
+        return await run_in_threadpool(keys.principal, key)
+
+    return resolve
+
+
+def _audit_sink(app_ref: list[FastAPI]) -> AuditSink:
+    async def record(
+        caller: Caller | None, method: str, path: str, status: int, request_id: str | None
+    ) -> None:
+        audit: AuditLog | None = getattr(app_ref[0].state, "audit", None)
+        if audit is None:
+            return  # answered before the store opened: a 503, nothing changed
+        name, role, via = (
+            (caller.name, caller.role, caller.via) if caller else ("(no valid key)", "none", None)
+        )
+        await run_in_threadpool(audit.record, name, role, via, method, path, status, request_id)
+
+    return record
+
+
 def create_app(settings: MemorySettings | None = None) -> FastAPI:
     settings = settings or MemorySettings()
+    app_ref: list[FastAPI] = []  # the resolver and the sink read the state of the app built below
     app = create_service_app(
         service=SERVICE,
         version=VERSION,
         settings=settings,
-        routers=[experiences.router, retrieval.router, cycles.router, jobs.router, adapters.router],
+        routers=[
+            experiences.router,
+            retrieval.router,
+            cycles.router,
+            jobs.router,
+            adapters.router,
+            access.router,
+        ],
+        key_resolver=_key_resolver(app_ref),
+        audit_sink=_audit_sink(app_ref),
         lifespan=lifespan,
         readiness=_readiness,
         description=DESCRIPTION,
         body_limit_overrides={"/v1/adapters": settings.max_adapter_bytes},
     )
+    app_ref.append(app)
     app.add_exception_handler(OperationalError, _on_storage_error)
     app.add_exception_handler(OSError, _on_storage_error)
     # Registered with the app, not in the lifespan: a second start of the same app (a restarted test

@@ -10,7 +10,7 @@ from typing import Any
 from pydantic import Field, model_validator
 
 from expres.schemas import defaults
-from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, ServiceSettings
+from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, MemoryCallerSettings
 
 TRAINER_PORT = defaults.TRAINER_PORT
 
@@ -19,7 +19,7 @@ def _default_worker_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-class TrainerSettings(ServiceSettings):
+class TrainerSettings(MemoryCallerSettings):
     port: int = Field(TRAINER_PORT, ge=1, le=65535, description="Port of the worker's health server.")
     memory_url: str = Field(
         defaults.MEMORY_URL,

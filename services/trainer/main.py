@@ -10,9 +10,12 @@ from fastapi import FastAPI, Request
 from starlette.concurrency import run_in_threadpool
 
 from expres.clients.sdk import MemoryClient
+from expres.schemas.auth import Principal
 from expres.schemas.inference import AdaptationProgress, TrainerStatus
 from expres.services.common.app import create_service_app
+from expres.services.common.auth import admits
 from expres.services.common.exceptions import UnavailableError
+from expres.services.common.key_directory import Introspect, memory_key_resolver
 from expres.services.common.routing import api_router
 from expres.services.policy.embedded import EmbeddedPolicy
 from expres.services.policy.protocol import AdaptablePolicy
@@ -31,6 +34,7 @@ router = api_router(tags=["worker"])
 
 
 @router.get("/v1/worker", response_model=TrainerStatus, summary="What the worker is doing.")
+@admits("operator", "service")
 async def worker_status(request: Request) -> TrainerStatus:
     worker: TrainerWorker | None = getattr(request.app.state, "worker", None)
     if worker is None:
@@ -63,8 +67,15 @@ def _load_policy(settings: TrainerSettings) -> EmbeddedPolicy:
 
 def _memory_client(settings: TrainerSettings) -> MemoryClient:
     return MemoryClient(
-        settings.memory_url, api_key=settings.api_key_value(), timeout=settings.memory_timeout_s
+        settings.memory_url, api_key=settings.memory_key_value(), timeout=settings.memory_timeout_s
     )
+
+
+def _introspect(client: MemoryClient) -> Introspect:
+    async def introspect(key: str) -> Principal | None:
+        return (await run_in_threadpool(client.introspect_key, key)).principal
+
+    return introspect
 
 
 @asynccontextmanager
@@ -76,10 +87,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     worker = TrainerWorker(settings, policy, memory, heartbeats)
     worker.start()
     app.state.worker = worker
+    app.state.introspect_key = _introspect(heartbeats)
     try:
         yield
     finally:
         app.state.worker = None
+        app.state.introspect_key = None
         # A running job is handed back to the queue at its next batch (fail with retry).
         await run_in_threadpool(worker.stop)
         memory.close()
@@ -101,6 +114,7 @@ def create_app(
     heartbeat_client: MemoryClient | None = None,
 ) -> FastAPI:
     settings = settings or TrainerSettings.model_validate({})
+    app_ref: list[FastAPI] = []
     app = create_service_app(
         service=SERVICE,
         version=VERSION,
@@ -109,7 +123,9 @@ def create_app(
         lifespan=lifespan,
         readiness=_readiness,
         description=DESCRIPTION,
+        key_resolver=memory_key_resolver(lambda: getattr(app_ref[0].state, "introspect_key", None)),
     )
+    app_ref.append(app)
     app.state.policy = policy
     app.state.memory_client = memory_client
     app.state.heartbeat_client = heartbeat_client

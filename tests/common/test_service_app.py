@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 from pydantic import BaseModel, Field
 
 from expres.services.common.app import create_service_app
+from expres.services.common.auth import admits
 from expres.services.common.exceptions import (
     ConflictError,
     InvalidInputError,
@@ -30,16 +31,19 @@ router = api_router()  # the routers of every service are made this way
 
 
 @router.post("/v1/items")
+@admits("robot")
 async def add_item(item: Item) -> dict[str, int]:
     return {"count": len(item.values)}
 
 
 @router.post("/v1/upload")
+@admits("robot")
 async def upload(item: Item) -> dict[str, int]:
     return {"count": len(item.values)}
 
 
 @router.get("/v1/fail/{kind}")
+@admits("robot")
 async def fail(kind: str) -> None:
     errors = {
         "missing": NotFoundError("item 7 not found"),

@@ -57,7 +57,8 @@ def test_a_fresh_database_is_created_at_head_and_matches_the_code_tables(engine,
 
 def _legacy_store(engine) -> None:
     """A store as `create_all` made it before migrations: revision 0001's tables, no alembic_version."""
-    tables = [table for name, table in metadata.tables.items() if name != "experience_changes"]
+    later = {"experience_changes", "api_keys", "audit_log"}  # made by revisions 0002 and 0004
+    tables = [table for name, table in metadata.tables.items() if name not in later]
     metadata.create_all(engine, tables=tables)
     with engine.begin() as connection:
         connection.execute(insert(store_meta).values(key="cycle", value="7"))
@@ -81,7 +82,8 @@ def test_a_store_made_before_migrations_is_refused_until_upgraded_and_keeps_its_
 def test_an_older_revision_is_refused_and_the_command_upgrades_it(engine, url, monkeypatch, capsys):
     ensure_schema(engine, url)
     with engine.begin() as connection:  # back to 0001, as a store of the previous release
-        connection.execute(text("DROP TABLE experience_changes"))
+        for later in ("experience_changes", "api_keys", "audit_log"):
+            connection.execute(text(f"DROP TABLE {later}"))
         connection.execute(text("UPDATE alembic_version SET version_num = '0001'"))
     with pytest.raises(SchemaError) as refused:
         ensure_schema(engine, url)
@@ -122,7 +124,8 @@ def test_database_urls_other_than_the_two_backends_are_refused_naming_the_settin
 def test_upgrading_to_sites_moves_the_active_adapter_under_its_site_and_back(engine, url):
     ensure_schema(engine, url)
     with engine.begin() as connection:  # a 0002 store whose one active adapter predates sites
-        connection.execute(text("UPDATE alembic_version SET version_num = '0002'"))
+        command.downgrade(_config(connection), "0002")
+    with engine.begin() as connection:
         for adapter_id, meta in (("old", {}), ("sited", {"site": "kitchen"})):
             connection.execute(
                 insert(adapters).values(id=adapter_id, metadata=json.dumps(meta), files="[]", created_at=1.0)

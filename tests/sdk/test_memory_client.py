@@ -228,7 +228,7 @@ def test_api_key(tmp_path: Path) -> None:
         http = in_process_client(app)
         with pytest.raises(Unauthorized, match="missing bearer token"):
             MemoryClient(http_client=http).stats()
-        with pytest.raises(Unauthorized, match="invalid bearer token"):
+        with pytest.raises(Unauthorized, match="invalid or revoked bearer token"):
             MemoryClient(http_client=http, api_key="wrong").stats()
         assert MemoryClient(http_client=http, api_key="s3cret").stats().total == 0
         assert MemoryClient(http_client=http).healthz().status == "ok"  # health stays open

@@ -11,6 +11,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from expres.services.common.exceptions import UnavailableError
+from expres.services.memory.access import AuditLog, KeyStore
 from expres.services.memory.adapter_registry import AdapterRegistry
 from expres.services.memory.jobs import JobQueue
 from expres.services.memory.store import ExperienceStore
@@ -38,3 +39,15 @@ async def get_adapters(request: Request) -> AdapterRegistry:
 Store = Annotated[ExperienceStore, Depends(get_store)]
 Jobs = Annotated[JobQueue, Depends(get_jobs)]
 Adapters = Annotated[AdapterRegistry, Depends(get_adapters)]
+
+
+async def get_keys(request: Request) -> KeyStore:
+    return _state(request, "keys")  # type: ignore[return-value]
+
+
+async def get_audit(request: Request) -> AuditLog:
+    return _state(request, "audit")  # type: ignore[return-value]
+
+
+Keys = Annotated[KeyStore, Depends(get_keys)]
+Audit = Annotated[AuditLog, Depends(get_audit)]

@@ -8,6 +8,7 @@ from fastapi import Query
 
 from expres.schemas.common import ErrorResponse
 from expres.schemas.inference import AdaptationJob, AdaptationList, AdaptationRequest, TriggerState
+from expres.services.common.auth import admits
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
 
@@ -24,11 +25,13 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "des
         409: {"model": ErrorResponse, "description": "`exclusive` and another job is queued or running."}
     },
 )
+@admits("operator")
 async def create_adaptation(request: AdaptationRequest, service: Service) -> AdaptationJob:
     return await service.create_adaptation(request)
 
 
 @router.get("/v1/adaptations", response_model=AdaptationList, summary="Adaptation jobs, newest first.")
+@admits("robot", "operator")
 async def list_adaptations(
     service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50
 ) -> AdaptationList:
@@ -40,6 +43,7 @@ async def list_adaptations(
     response_model=TriggerState,
     summary="The automatic trigger: rolling success rate over the last N_w outcomes against theta_adapt.",
 )
+@admits("robot", "operator")
 async def trigger_state(service: Service) -> TriggerState:
     return service.trigger.state()
 
@@ -50,6 +54,7 @@ async def trigger_state(service: Service) -> TriggerState:
     summary="State, progress, metrics and resulting adapter of a job.",
     responses=NOT_FOUND,
 )
+@admits("robot", "operator")
 async def get_adaptation(job_id: str, service: Service) -> AdaptationJob:
     return await service.adaptation(job_id)
 
@@ -60,5 +65,6 @@ async def get_adaptation(job_id: str, service: Service) -> AdaptationJob:
     summary="Cancel a queued or running job (a running worker stops at its next heartbeat).",
     responses={**NOT_FOUND, 409: {"model": ErrorResponse, "description": "The job already finished."}},
 )
+@admits("operator")
 async def cancel_adaptation(job_id: str, service: Service) -> AdaptationJob:
     return await service.cancel_adaptation(job_id)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from expres.schemas.inference import ActivationResponse, AdapterList, DeactivateSite, SiteServing
 from expres.schemas.jobs import CanaryStart
+from expres.services.common.auth import admits
 from expres.services.common.errors import declared
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
@@ -19,6 +20,7 @@ _NO_CANARY = declared({404: "The site has no running canary."})
 @router.get(
     "", response_model=AdapterList, summary="Adapters in the registry, with what serves at each site."
 )
+@admits("robot", "operator")
 async def list_adapters(service: Service) -> AdapterList:
     return await service.adapters.listing()
 
@@ -28,6 +30,7 @@ async def list_adapters(service: Service) -> AdapterList:
     response_model=ActivationResponse,
     summary="Serve the base model again at one site (`site`), or at every site (no body, or `site` null).",
 )
+@admits("operator")
 async def deactivate(service: Service, request: DeactivateSite | None = None) -> ActivationResponse:
     return await service.adapters.deactivate(None if request is None else request.site)
 
@@ -38,6 +41,7 @@ async def deactivate(service: Service, request: DeactivateSite | None = None) ->
     summary="Serve this adapter at its site from the next episode on; episodes in flight keep theirs.",
     responses=_ADAPTER_ERRORS,
 )
+@admits("operator")
 async def activate(adapter_id: str, service: Service) -> ActivationResponse:
     return await service.adapters.activate(adapter_id)
 
@@ -49,6 +53,7 @@ async def activate(adapter_id: str, service: Service) -> ActivationResponse:
     "promote it or roll it back.",
     responses=_ADAPTER_ERRORS,
 )
+@admits("operator")
 async def start_canary(adapter_id: str, service: Service, request: CanaryStart | None = None) -> SiteServing:
     return await service.adapters.start_canary(adapter_id, None if request is None else request.rule)
 
@@ -59,6 +64,7 @@ async def start_canary(adapter_id: str, service: Service, request: CanaryStart |
     summary="End the site's canary by hand: the candidate serves the site.",
     responses=_NO_CANARY,
 )
+@admits("operator")
 async def promote(site: str, service: Service) -> SiteServing:
     return await service.adapters.decide_canary(site, "promoted")
 
@@ -69,5 +75,6 @@ async def promote(site: str, service: Service) -> SiteServing:
     summary="End the site's canary by hand: the incumbent keeps serving.",
     responses=_NO_CANARY,
 )
+@admits("operator")
 async def rollback(site: str, service: Service) -> SiteServing:
     return await service.adapters.decide_canary(site, "rolled_back")

@@ -14,6 +14,7 @@ from expres.schemas.inference import (
     OutcomeRequest,
     OutcomeResponse,
 )
+from expres.services.common.auth import admits
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
 
@@ -38,6 +39,7 @@ WRITE_ERRORS: dict[int | str, dict[str, object]] = {
         **WRITE_ERRORS,
     },
 )
+@admits("robot", "operator")
 async def report_outcome(
     episode_id: Annotated[str, Path(pattern=EPISODE_ID_PATTERN)], request: OutcomeRequest, service: Service
 ) -> OutcomeResponse:
@@ -54,5 +56,6 @@ async def report_outcome(
         **WRITE_ERRORS,
     },
 )
+@admits("robot", "operator")
 async def add_demonstration(request: DemonstrationRequest, service: Service) -> DemonstrationResponse:
     return await service.demonstration(request)

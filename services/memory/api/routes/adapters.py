@@ -23,6 +23,7 @@ from expres.schemas.jobs import (
     SiteAdapters,
     SiteMap,
 )
+from expres.services.common.auth import admits
 from expres.services.common.encoding import decode_base64
 from expres.services.common.errors import STORAGE_FULL, declared
 from expres.services.common.exceptions import InvalidInputError
@@ -44,6 +45,7 @@ router = api_router(prefix="/v1/adapters", tags=["adapters"])
         }
     ),
 )
+@admits("service", audit=True)
 def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
     files: dict[str, bytes] = {}
     for name, encoded in request.files.items():
@@ -64,6 +66,7 @@ def upload_adapter(request: AdapterUpload, registry: Adapters) -> Adapter:
         }
     ),
 )
+@admits("service", audit=True)
 async def upload_adapter_multipart(
     registry: Adapters,
     metadata: Annotated[str, Form(description="AdapterMetadata as JSON")],
@@ -87,6 +90,7 @@ async def upload_adapter_multipart(
 
 
 @router.get("", response_model=list[Adapter], summary="Every adapter, newest first.")
+@admits("robot", "service", "operator")
 def list_adapters(registry: Adapters) -> list[Adapter]:
     return registry.list()
 
@@ -94,6 +98,7 @@ def list_adapters(registry: Adapters) -> list[Adapter]:
 @router.get(
     "/active", response_model=ActiveAdapter, summary="A site's active adapter (null: the base model)."
 )
+@admits("robot", "service", "operator")
 def active_adapter(
     registry: Adapters,
     site: Annotated[str, Query(min_length=1, max_length=200)] = DEFAULT_SITE,
@@ -106,6 +111,7 @@ def active_adapter(
     response_model=SiteMap,
     summary="What serves at every site: its active adapter, its running canary and its last decided one.",
 )
+@admits("robot", "service", "operator")
 def site_map(registry: Adapters) -> SiteMap:
     return registry.site_map()
 
@@ -115,6 +121,7 @@ def site_map(registry: Adapters) -> SiteMap:
     response_model=ActiveAdapter,
     summary="Serve the base model at one site (`site`), or at every site (no body or `site` null).",
 )
+@admits("service", "operator", audit=True)
 def deactivate_adapter(registry: Adapters, request: DeactivateRequest | None = None) -> ActiveAdapter:
     return registry.deactivate(None if request is None else request.site)
 
@@ -124,6 +131,7 @@ def deactivate_adapter(registry: Adapters, request: DeactivateRequest | None = N
     response_model=SiteAdapters,
     summary="Count one episode's outcome for its site's canary (once per episode); the rule decides.",
 )
+@admits("service")
 def canary_outcome(request: CanaryOutcome, registry: Adapters) -> SiteAdapters:
     return registry.record_outcome(request)
 
@@ -134,6 +142,7 @@ def canary_outcome(request: CanaryOutcome, registry: Adapters) -> SiteAdapters:
     summary="End the site's canary by hand: the candidate becomes the site's active adapter.",
     responses=declared({404: "The site has no running canary."}),
 )
+@admits("service", "operator", audit=True)
 def promote_canary(site: str, registry: Adapters) -> SiteAdapters:
     return registry.decide_by_hand(site, "promoted")
 
@@ -144,6 +153,7 @@ def promote_canary(site: str, registry: Adapters) -> SiteAdapters:
     summary="End the site's canary by hand: the incumbent keeps serving.",
     responses=declared({404: "The site has no running canary."}),
 )
+@admits("service", "operator", audit=True)
 def rollback_canary(site: str, registry: Adapters) -> SiteAdapters:
     return registry.decide_by_hand(site, "rolled_back")
 
@@ -154,6 +164,7 @@ def rollback_canary(site: str, registry: Adapters) -> SiteAdapters:
     summary="One adapter's metadata and file list.",
     responses=declared({404: "No adapter with this id."}),
 )
+@admits("robot", "service", "operator")
 def get_adapter(adapter_id: str, registry: Adapters) -> Adapter:
     return registry.get(adapter_id)
 
@@ -167,6 +178,7 @@ def get_adapter(adapter_id: str, registry: Adapters) -> Adapter:
         **declared({404: "No adapter with this id, or no such file in it."}),
     },
 )
+@admits("service", "operator")
 def download_adapter_file(adapter_id: str, name: str, registry: Adapters) -> Response:
     return FileResponse(
         registry.file_path(adapter_id, name), media_type="application/octet-stream", filename=name
@@ -181,6 +193,7 @@ def download_adapter_file(adapter_id: str, name: str, registry: Adapters) -> Res
         {404: "No adapter with this id.", 409: "The adapter serves at its site: deactivate it first."}
     ),
 )
+@admits("operator", audit=True)
 def delete_adapter(adapter_id: str, registry: Adapters) -> Response:
     registry.delete(adapter_id)
     return Response(status_code=204)
@@ -194,6 +207,7 @@ def delete_adapter(adapter_id: str, registry: Adapters) -> Response:
         {404: "No adapter with this id.", 409: "The adapter was trained for another checkpoint or encoder."}
     ),
 )
+@admits("service", "operator", audit=True)
 def activate_adapter(adapter_id: str, registry: Adapters) -> ActiveAdapter:
     return registry.activate(adapter_id)
 
@@ -207,5 +221,6 @@ def activate_adapter(adapter_id: str, registry: Adapters) -> ActiveAdapter:
         {404: "No adapter with this id.", 409: "The adapter is already its site's active one."}
     ),
 )
+@admits("service", "operator", audit=True)
 def start_canary(adapter_id: str, registry: Adapters, request: CanaryStart | None = None) -> SiteAdapters:
     return registry.start_canary(adapter_id, (request or CanaryStart()).rule)

@@ -19,6 +19,7 @@ from expres.schemas.memory import (
     Placement,
     Source,
 )
+from expres.services.common.auth import admits
 from expres.services.common.errors import STORAGE_FULL, declared
 from expres.services.common.routing import api_router
 from expres.services.memory.api.deps import Store
@@ -38,11 +39,13 @@ router = api_router(prefix="/v1/experiences", tags=["experiences"])
         }
     ),
 )
+@admits("service", "operator")
 def insert_experiences(request: InsertExperiencesRequest, store: Store) -> InsertExperiencesResponse:
     return store.insert(request.items, new_episodes=request.new_episodes)
 
 
 @router.get("", response_model=Page[Experience], summary="List experiences in insertion order.")
+@admits("service", "operator")
 def list_experiences(
     store: Store,
     task: str | None = None,
@@ -80,6 +83,7 @@ def list_experiences(
     summary="One experience, embedding included.",
     responses=declared({404: "No experience with this id."}),
 )
+@admits("service", "operator")
 def get_experience(
     experience_id: Annotated[int, Path(ge=0, le=SQLITE_INT_MAX)], store: Store, include_embedding: bool = True
 ) -> Experience:
@@ -92,6 +96,7 @@ def get_experience(
     summary="Delete one experience.",
     responses=declared({404: "No experience with this id."}),
 )
+@admits("operator", audit=True)
 def delete_experience(
     experience_id: Annotated[int, Path(ge=0, le=SQLITE_INT_MAX)], store: Store
 ) -> DeleteResponse:
@@ -105,6 +110,7 @@ def delete_experience(
     summary="Delete every experience of an episode.",
     responses=declared({404: "No experience of this episode is stored."}),
 )
+@admits("operator", audit=True)
 def delete_episode(
     store: Store, episode_id: Annotated[str, Query(min_length=1, description="The episode to delete")]
 ) -> DeleteResponse:

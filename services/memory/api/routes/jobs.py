@@ -18,6 +18,7 @@ from expres.schemas.jobs import (
     JobCreate,
     JobState,
 )
+from expres.services.common.auth import admits
 from expres.services.common.errors import declared
 from expres.services.common.routing import api_router
 from expres.services.memory.api.deps import Jobs, Store
@@ -38,11 +39,13 @@ router = api_router(prefix="/v1/jobs", tags=["jobs"])
         }
     ),
 )
+@admits("service", "operator", audit=True)
 def create_job(request: JobCreate, jobs: Jobs, store: Store) -> Job:
     return jobs.create(with_site(request, store))
 
 
 @router.get("", response_model=Page[Job], summary="Jobs, newest first.")
+@admits("robot", "service", "operator")
 def list_jobs(
     jobs: Jobs,
     state: JobState | None = None,
@@ -57,6 +60,7 @@ def list_jobs(
     response_model=ClaimResponse,
     summary="Claim the oldest queued job with a lease (job null when the queue is empty).",
 )
+@admits("service")
 def claim_job(request: ClaimRequest, jobs: Jobs) -> ClaimResponse:
     return ClaimResponse(job=jobs.claim(request.worker_id, request.lease_s))
 
@@ -67,6 +71,7 @@ def claim_job(request: ClaimRequest, jobs: Jobs) -> ClaimResponse:
     summary="One job: state, progress, metrics, result.",
     responses=declared({404: "No job with this id."}),
 )
+@admits("robot", "service", "operator")
 def get_job(job_id: str, jobs: Jobs) -> Job:
     return jobs.get(job_id)
 
@@ -78,6 +83,7 @@ def get_job(job_id: str, jobs: Jobs) -> Job:
     "409 when this worker no longer holds the lease.",
     responses=declared({404: "No job with this id.", 409: "This worker no longer holds the lease."}),
 )
+@admits("service")
 def heartbeat(job_id: str, request: HeartbeatRequest, jobs: Jobs) -> HeartbeatResponse:
     return jobs.heartbeat(job_id, request)
 
@@ -88,6 +94,7 @@ def heartbeat(job_id: str, request: HeartbeatRequest, jobs: Jobs) -> HeartbeatRe
     summary="Mark the job succeeded with its result.",
     responses=declared({404: "No job with this id.", 409: "This worker no longer holds the lease."}),
 )
+@admits("service")
 def complete_job(job_id: str, request: CompleteRequest, jobs: Jobs) -> Job:
     return jobs.complete(job_id, request)
 
@@ -98,6 +105,7 @@ def complete_job(job_id: str, request: CompleteRequest, jobs: Jobs) -> Job:
     summary="Mark the job failed (or re-queue it with retry).",
     responses=declared({404: "No job with this id.", 409: "This worker no longer holds the lease."}),
 )
+@admits("service")
 def fail_job(job_id: str, request: FailRequest, jobs: Jobs) -> Job:
     return jobs.fail(job_id, request)
 
@@ -108,5 +116,6 @@ def fail_job(job_id: str, request: FailRequest, jobs: Jobs) -> Job:
     summary="Cancel a queued or running job.",
     responses=declared({404: "No job with this id.", 409: "The job has already finished."}),
 )
+@admits("service", "operator", audit=True)
 def cancel_job(job_id: str, jobs: Jobs) -> Job:
     return jobs.cancel(job_id)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi.responses import Response
 
 from expres.schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
+from expres.services.common.auth import admits
 from expres.services.common.errors import declared
 from expres.services.common.routing import api_router, model_response
 from expres.services.memory.api.deps import Store
@@ -18,6 +19,7 @@ router = api_router(prefix="/v1", tags=["retrieval"])
     response_model=RetrieveResponse,
     summary="Top-k similar experiences per buffer for each query, with weights and sampling probabilities.",
 )
+@admits("service", "operator")
 def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
     return model_response(retrieve(store, request))
 
@@ -28,5 +30,6 @@ def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
     summary="For each anchor: anchor + sample(R_s, n_success) + sample(R_f, n_failure), with full records.",
     responses=declared({404: "An anchor id names no stored experience."}),
 )
+@admits("service", "operator")
 def batches(request: BatchRequest, store: Store) -> Response:
     return model_response(build_batches(store, request))

@@ -1,0 +1,181 @@
+"""API keys and the audit trail, in the memory's database (so every replica sees the same ones).
+
+A key is `expres_` + 43 url-safe characters (256 random bits), printed once at creation; the database
+keeps its SHA-256, its first 12 characters (to tell keys apart in a listing), its name and role. A
+revoked key keeps its row, so names in the audit trail still resolve; an active name is unique.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Sequence
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import Engine, desc, insert, select, update
+
+from expres.schemas.auth import KEY_PREFIX, AuditEntry, AuditPage, KeyCreated, KeyInfo, Principal, Role
+from expres.services.common.auth import key_hash
+from expres.services.common.exceptions import ConflictError, NotFoundError
+from expres.services.memory.db import api_keys, audit_log
+
+PREFIX_LENGTH = 12
+
+
+def _when(value: float | None) -> datetime | None:
+    return None if value is None else datetime.fromtimestamp(value, tz=timezone.utc)
+
+
+def _info(row: Any) -> KeyInfo:
+    return KeyInfo(
+        id=row.id,
+        name=row.name,
+        role=row.role,
+        prefix=row.prefix,
+        created_at=_when(row.created_at),
+        created_by=row.created_by,
+        revoked_at=_when(row.revoked_at),
+    )
+
+
+class KeyStore:
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+
+    def create(self, name: str, role: Role, created_by: str | None) -> KeyCreated:
+        key = KEY_PREFIX + secrets.token_urlsafe(32)
+        with self.engine.begin() as connection:
+            taken = connection.execute(
+                select(api_keys.c.id).where(api_keys.c.name == name, api_keys.c.revoked_at.is_(None))
+            ).first()
+            if taken is not None:
+                raise ConflictError(
+                    f"an active key is already named {name!r}; revoke it first or pick another name"
+                )
+            inserted = connection.execute(
+                insert(api_keys).values(
+                    name=name,
+                    role=role,
+                    key_sha256=key_hash(key),
+                    prefix=key[:PREFIX_LENGTH],
+                    created_at=time.time(),
+                    created_by=created_by,
+                )
+            )
+            row_id = inserted.inserted_primary_key[0] if inserted.inserted_primary_key else None
+            row = connection.execute(select(api_keys).where(api_keys.c.id == row_id)).one()
+        return KeyCreated(**_info(row).model_dump(), key=key)
+
+    def list(self, include_revoked: bool = False) -> list[KeyInfo]:
+        query = select(api_keys).order_by(api_keys.c.id)
+        if not include_revoked:
+            query = query.where(api_keys.c.revoked_at.is_(None))
+        with self.engine.connect() as connection:
+            return [_info(row) for row in connection.execute(query)]
+
+    def revoke(self, name: str) -> KeyInfo:
+        """Revoke the active key of this name; once revoked, the same call answers its row again."""
+        with self.engine.begin() as connection:
+            row = connection.execute(
+                select(api_keys).where(api_keys.c.name == name, api_keys.c.revoked_at.is_(None))
+            ).first()
+            if row is None:
+                revoked = connection.execute(
+                    select(api_keys).where(api_keys.c.name == name).order_by(desc(api_keys.c.id))
+                ).first()
+                if revoked is None:
+                    raise NotFoundError(f"no key is named {name!r}")
+                return _info(revoked)
+            connection.execute(update(api_keys).where(api_keys.c.id == row.id).values(revoked_at=time.time()))
+            row = connection.execute(select(api_keys).where(api_keys.c.id == row.id)).one()
+        return _info(row)
+
+    def set_role(self, name: str, role: Role) -> KeyInfo:
+        """Give the active key of this name another role: effective everywhere within the cache bound."""
+        with self.engine.begin() as connection:
+            row = connection.execute(
+                select(api_keys).where(api_keys.c.name == name, api_keys.c.revoked_at.is_(None))
+            ).first()
+            if row is None:
+                raise NotFoundError(f"no active key is named {name!r}")
+            connection.execute(update(api_keys).where(api_keys.c.id == row.id).values(role=role))
+            row = connection.execute(select(api_keys).where(api_keys.c.id == row.id)).one()
+        return _info(row)
+
+    def principal(self, key: str) -> Principal | None:
+        """Who an active key is; None for an unknown or revoked one."""
+        with self.engine.connect() as connection:
+            row = connection.execute(
+                select(api_keys.c.name, api_keys.c.role).where(
+                    api_keys.c.key_sha256 == key_hash(key), api_keys.c.revoked_at.is_(None)
+                )
+            ).first()
+        return None if row is None else Principal(name=row.name, role=row.role)
+
+
+class AuditLog:
+    def __init__(self, engine: Engine, service: str) -> None:
+        self.engine = engine
+        self.service = service
+
+    def record(
+        self,
+        actor: str,
+        role: str,
+        via: str | None,
+        method: str,
+        path: str,
+        status: int,
+        request_id: str | None,
+    ) -> None:
+        with self.engine.begin() as connection:
+            connection.execute(
+                insert(audit_log).values(
+                    at=time.time(),
+                    service=self.service,
+                    actor=actor[:100],
+                    role=role,
+                    via=via,
+                    method=method,
+                    path=path[:1000],
+                    status=status,
+                    request_id=request_id,
+                )
+            )
+
+    def page(
+        self,
+        limit: int = 100,
+        before: int | None = None,
+        actor: str | None = None,
+        path_prefix: str | None = None,
+        since: datetime | None = None,
+    ) -> AuditPage:
+        query = select(audit_log).order_by(desc(audit_log.c.id)).limit(limit + 1)
+        if before is not None:
+            query = query.where(audit_log.c.id < before)
+        if actor is not None:
+            query = query.where(audit_log.c.actor == actor)
+        if path_prefix is not None:
+            query = query.where(audit_log.c.path.startswith(path_prefix, autoescape=True))
+        if since is not None:
+            query = query.where(audit_log.c.at >= since.timestamp())
+        with self.engine.connect() as connection:
+            rows: Sequence[Any] = connection.execute(query).all()
+        items = [
+            AuditEntry(
+                id=row.id,
+                at=_when(row.at),
+                service=row.service,
+                actor=row.actor,
+                role=row.role,
+                via=row.via,
+                method=row.method,
+                path=row.path,
+                status=row.status,
+                request_id=row.request_id,
+            )
+            for row in rows[:limit]
+        ]
+        return AuditPage(items=items, next_before=items[-1].id if len(rows) > limit else None)
