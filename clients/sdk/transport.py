@@ -270,7 +270,10 @@ class _ClientBase(Generic[HttpT]):
         headers: Mapping[str, str] | None = None,
         request_id: Callable[[], str | None] | None = None,
         dynamic_headers: Callable[[], Mapping[str, str]] | None = None,
+        verify: bool | str = True,
     ) -> None:
+        """`verify`: check the server's TLS certificate (the default) against the system's authorities,
+        or against the CA bundle at this path (a private CA); False turns the check off."""
         if http_client is not None and not isinstance(http_client, self._http_type):
             given = f"{type(http_client).__module__}.{type(http_client).__name__}"
             raise TypeError(
@@ -289,6 +292,7 @@ class _ClientBase(Generic[HttpT]):
             request_id=request_id,
             dynamic_headers=dynamic_headers,
         )
+        self._verify = verify
         self._owns_http = http_client is None
         self._http: HttpT = http_client if http_client is not None else self._open()
 
@@ -316,7 +320,7 @@ class SyncClientBase(_ClientBase[httpx.Client]):
     _http_type = httpx.Client
 
     def _open(self) -> httpx.Client:
-        return httpx.Client(timeout=self._options.timeout)
+        return httpx.Client(timeout=self._options.timeout, verify=self._verify)
 
     def _send(self, call: Call[T]) -> T:
         rotation = self._replicas.rotation()
@@ -366,7 +370,7 @@ class AsyncClientBase(_ClientBase[httpx.AsyncClient]):
     _http_type = httpx.AsyncClient
 
     def _open(self) -> httpx.AsyncClient:
-        return httpx.AsyncClient(timeout=self._options.timeout)
+        return httpx.AsyncClient(timeout=self._options.timeout, verify=self._verify)
 
     async def _send(self, call: Call[T]) -> T:
         rotation = self._replicas.rotation()

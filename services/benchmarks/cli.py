@@ -30,6 +30,12 @@ def _bench_inference(args: argparse.Namespace) -> int:
     return run_benchmark(args)
 
 
+def _bench_flood(args: argparse.Namespace) -> int:
+    from expres.services.benchmarks.flood import run_benchmark
+
+    return run_benchmark(args)
+
+
 def _bench_trainer(args: argparse.Namespace) -> int:
     from expres.services.benchmarks.trainer import run_benchmark
 
@@ -201,6 +207,17 @@ def register(tree: CommandTree) -> None:
     )
     bench.add_argument("--robots", type=int, default=8, help="concurrent robots / clients / writers")
     bench.add_argument("--swaps", type=int, default=20, help="activate + deactivate pairs")
+
+    bench = tree.bench(
+        "flood",
+        "one robot flooding beside seven normal ones, per-key rate limits on and off: the normal robots' "
+        "act p50/p99 and acknowledged outcomes, quiet and during the flood",
+        _bench_flood,
+    )
+    bench.add_argument("--robots", type=int, default=7, help="normal robots")
+    bench.add_argument("--flood-threads", type=int, default=4, help="threads of the flooding robot")
+    bench.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
+    bench.add_argument("--json", default=None, help="also write the figures to this file")
 
     bench = tree.bench(
         "policy", "embed + act_from_embedding latency (batch 1) and throughput (8, 32)", _bench_policy

@@ -49,6 +49,7 @@ from expres.clients.sdk import (
     ExpresError,
     MemoryClient,
     NotFound,
+    RateLimited,
     ServiceUnavailable,
     TransportError,
     ValidationFailed,
@@ -106,6 +107,8 @@ class RobotTally:
     cut: int = 0
     unexpected: list[str] = field(default_factory=list)
     ack_times: list[float] = field(default_factory=list)
+    act_ms: list[float] = field(default_factory=list)  # latency of every answered act
+    rate_limited: int = 0  # 429 answers (act or outcome), retried after Retry-After
 
 
 def _cut_mid_request(exc: TransportError) -> bool:
@@ -125,10 +128,14 @@ class Robot(threading.Thread):
         stop: threading.Event,
         steps: int = 3,
         outcome_deadline_s: float = 60.0,
+        api_key: str | None = None,
+        pace_s: float = 0.0,  # pause after each act: a robot's control loop, not a load generator's
     ) -> None:
         super().__init__(name=f"robot-{index}", daemon=True)
+        self.pace_s = pace_s
         self.index = index
         self.url = inference_url
+        self.api_key = api_key
         self.stop_event = stop
         self.steps = steps
         self.outcome_deadline_s = outcome_deadline_s
@@ -138,7 +145,7 @@ class Robot(threading.Thread):
         self.actions = rng.uniform(-0.02, 0.02, size=(steps * STEPS_PER_QUERY, 7)).round(5)
 
     def run(self) -> None:
-        with ExpresClient(self.url, wire_format="raw", timeout=15.0, retries=0) as client:
+        with ExpresClient(self.url, wire_format="raw", timeout=15.0, retries=0, api_key=self.api_key) as client:
             episode = 0
             while not self.stop_event.is_set():
                 episode_id = f"robot{self.index}-ep{episode}"
@@ -151,8 +158,16 @@ class Robot(threading.Thread):
     def _act(self, client: ExpresClient, episode_id: str) -> bool:
         for step in range(self.steps):
             try:
+                started = time.perf_counter()
                 client.act(INSTRUCTION, self.frame, episode_id=episode_id, step_index=step * STEPS_PER_QUERY)
+                self.tally.act_ms.append(1000 * (time.perf_counter() - started))
                 self.tally.acts += 1
+                if self.pace_s:
+                    time.sleep(self.pace_s)
+            except RateLimited as exc:
+                self.tally.rate_limited += 1
+                time.sleep(min(exc.retry_after_s or 1.0, 5.0))
+                return False
             except TransportError as exc:  # the inference service is down (acts are idempotent reads)
                 self.tally.cut += int(_cut_mid_request(exc))
                 self.tally.act_refused += 1
@@ -184,6 +199,9 @@ class Robot(threading.Thread):
                 else:
                     self.tally.unexpected.append(f"outcome {episode_id}: {exc}")
                 return
+            except RateLimited as exc:
+                self.tally.rate_limited += 1
+                wait = min(exc.retry_after_s or 1.0, 5.0)
             except ServiceUnavailable as exc:
                 self.tally.refusals += 1
                 if exc.retry_after_s is None:

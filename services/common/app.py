@@ -13,6 +13,7 @@ from expres.schemas.common import ErrorResponse, HealthResponse, ReadinessRespon
 from expres.services.common.audit import AuditMiddleware, AuditSink
 from expres.services.common.auth import Authenticator, KeyResolver, RouteAccess
 from expres.services.common.errors import install_error_handlers
+from expres.services.common.limits import RateLimiter, parse_limits
 from expres.services.common.metrics import HttpMetrics, metrics_endpoint
 from expres.services.common.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
 from expres.services.common.settings import ServiceSettings
@@ -75,6 +76,7 @@ def create_service_app(
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.authenticator = authenticator
+    app.state.limiter = RateLimiter(parse_limits(settings.rate_limits)) if settings.rate_limits else None
     install_error_handlers(app)
     # Added innermost first: the request-context middleware wraps everything, 413s included.
     app.add_middleware(

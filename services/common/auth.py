@@ -29,6 +29,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
 
 from expres.schemas.auth import ON_BEHALF_OF_HEADER, ROLES, Principal, Role
+from expres.services.common.limits import Budget, RateLimiter, retry_after_header
 
 # Health checks stay open so that orchestrators (docker, `expres up`) can probe without the secret.
 PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})
@@ -69,6 +70,7 @@ class KeyResolver(Protocol):
 class RouteAccess:
     roles: frozenset[Role]
     audit: bool
+    limit: Budget | None = None  # the rate budget each call draws on (expres.services.common.limits)
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.roles) - set(ROLES))
@@ -82,15 +84,36 @@ class RouteAccess:
             raise HTTPException(
                 403, f"this route needs the role {needed}; key {caller.name!r} has the role {caller.role!r}"
             )
+        limiter: RateLimiter | None = getattr(request.app.state, "limiter", None)
+        if self.limit is None or limiter is None or caller.via is not None:
+            return
+        wait = limiter.take(caller.name, caller.role, self.limit)
+        if wait is not None:
+            rate = limiter.rates[(caller.role, self.limit)]
+            raise HTTPException(
+                429,
+                f"rate limit: key {caller.name!r} (role {caller.role}) may make {rate.per_s:g} {self.limit} "
+                f"calls per second (burst {rate.burst:g}); retry after {wait:.2f} s",
+                headers={"Retry-After": retry_after_header(wait)},
+            )
 
     def openapi(self) -> dict[str, Any]:
-        return {"x-expres-roles": [r for r in ROLES if r in self.roles], "x-expres-audited": self.audit}
+        extra: dict[str, Any] = {
+            "x-expres-roles": [r for r in ROLES if r in self.roles],
+            "x-expres-audited": self.audit,
+        }
+        if self.limit is not None:
+            extra["x-expres-rate-budget"] = self.limit
+        return extra
 
 
-def admits(*roles: Role, audit: bool = False) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+def admits(
+    *roles: Role, audit: bool = False, limit: Budget | None = None
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Declare who may call the route below (admin always may); `audit`: every call, refused or not,
-    goes to the audit trail. Put it under the router's decorator."""
-    access = RouteAccess(frozenset((*roles, "admin")), audit)
+    goes to the audit trail; `limit`: the per-key rate budget each call draws on. Put it under the
+    router's decorator."""
+    access = RouteAccess(frozenset((*roles, "admin")), audit, limit)
 
     def mark(endpoint: Callable[..., Any]) -> Callable[..., Any]:
         setattr(endpoint, ACCESS_ATTRIBUTE, access)

@@ -19,6 +19,12 @@ from pydantic import BaseModel
 from expres.schemas.common import ErrorResponse
 from expres.services.common.auth import route_access
 
+LIMITED_RESPONSE: dict[int | str, dict[str, Any]] = {
+    429: {
+        "model": ErrorResponse,
+        "description": "The key's rate budget is spent; retry after Retry-After seconds.",
+    }
+}
 FORBIDDEN_RESPONSE: dict[int | str, dict[str, Any]] = {
     403: {
         "model": ErrorResponse,
@@ -49,7 +55,8 @@ class JiterRoute(APIRoute):
             raise TypeError(f"route {path} declares no roles: put @admits(...) under its router decorator")
         kwargs["dependencies"] = [*(kwargs.get("dependencies") or []), Depends(access.check)]
         kwargs["openapi_extra"] = {**(kwargs.get("openapi_extra") or {}), **access.openapi()}
-        kwargs["responses"] = {**FORBIDDEN_RESPONSE, **(kwargs.get("responses") or {})}
+        limited = LIMITED_RESPONSE if access.limit is not None else {}
+        kwargs["responses"] = {**FORBIDDEN_RESPONSE, **limited, **(kwargs.get("responses") or {})}
         super().__init__(path, endpoint, **kwargs)
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:

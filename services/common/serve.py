@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -20,6 +21,9 @@ def add_serve_arguments(parser: argparse.ArgumentParser, default_port: int) -> N
     )
 
 
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
 def run_service(
     service: str,
     settings: ServiceSettings,
@@ -33,8 +37,20 @@ def run_service(
 
     host = getattr(args, "host", None) or settings.host
     port = getattr(args, "port", None) or settings.port
+    if not settings.authenticates and host not in LOOPBACK_HOSTS:
+        print(
+            f"error: the {service} service has no key (EXPRES_API_KEY or EXPRES_AUTH_KEYS) and would "
+            f"accept anyone on {host}; set a key, or bind a loopback address ({', '.join(LOOPBACK_HOSTS)})",
+            file=sys.stderr,
+        )
+        return 2
     configure_logging(service, settings.log_level)
     app = create_app(settings)
+    tls = (
+        {"ssl_certfile": str(settings.tls_certfile), "ssl_keyfile": str(settings.tls_keyfile)}
+        if settings.tls_certfile is not None
+        else {}
+    )
     # log_config=None keeps the JSON logging configured above instead of uvicorn's own format.
     uvicorn.run(
         app,
@@ -43,6 +59,7 @@ def run_service(
         log_config=None,
         log_level=settings.log_level.lower(),
         timeout_graceful_shutdown=10,
+        **tls,
     )
     return 0
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from expres.schemas import defaults
+from expres.services.common.limits import parse_limits
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 
@@ -40,6 +41,16 @@ class ServiceSettings(BaseSettings):
         description="How long a service keeps what it learnt about a key: a revoked key is refused by "
         "every service and replica within this many seconds.",
     )
+    rate_limits: dict[str, str] = Field(
+        default_factory=lambda: {"robot.act": "50/s burst 100", "robot.write": "20/s burst 40"},
+        description="Per-key rate budgets by role (JSON): `ROLE.act` (act queries) and `ROLE.write` "
+        "(outcomes, demonstrations, experiences) -> `RATE/s` or `RATE/s burst N`; over it, 429 with "
+        "Retry-After. A role not listed is not limited; `{}` turns limits off. Per process (replica).",
+    )
+    tls_certfile: Path | None = Field(
+        default=None, description="PEM certificate (chain): with `tls_keyfile`, the service speaks HTTPS."
+    )
+    tls_keyfile: Path | None = Field(default=None, description="PEM private key of `tls_certfile`.")
     log_level: LogLevel = Field(default="INFO", description="Minimum level of the JSON log lines.")
     max_request_bytes: int = Field(
         default=32 * 1024 * 1024, ge=1024, description="Request bodies larger than this are refused with 413."
@@ -48,6 +59,27 @@ class ServiceSettings(BaseSettings):
     port: int = Field(
         default=defaults.INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve` listens on."
     )
+
+    @field_validator("rate_limits")
+    @classmethod
+    def _rates_parse(cls, value: dict[str, str]) -> dict[str, str]:
+        parse_limits(value)  # raises naming the entry
+        return value
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> ServiceSettings:
+        if (self.tls_certfile is None) != (self.tls_keyfile is None):
+            missing = "tls_keyfile" if self.tls_keyfile is None else "tls_certfile"
+            raise ValueError(f"{missing} is missing: HTTPS needs both tls_certfile and tls_keyfile")
+        for name in ("tls_certfile", "tls_keyfile"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"{name}: no file at {path}")
+        return self
+
+    @property
+    def authenticates(self) -> bool:
+        return self.api_key_value() is not None or self.auth_keys
 
     def api_key_value(self) -> str | None:
         """The API key in clear, or None when auth is off (an empty string also means off)."""

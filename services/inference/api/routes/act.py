@@ -25,7 +25,7 @@ router = api_router(tags=["act"])
     response_model=ActResponse,
     summary="The action chunk (H x 7) for a frame and an instruction, with the adapter that computed it.",
 )
-@admits("robot", "operator")
+@admits("robot", "operator", limit="act")
 async def act(request: ActRequest, service: Service) -> Response:
     return model_response(await service.act(request))
 
@@ -42,7 +42,7 @@ async def act(request: ActRequest, service: Service) -> Response:
     response_description='json_numpy array {"__numpy__": ..., "dtype": "<f4", "shape": [7]} (a JSON '
     "string of it when the request was double-encoded).",
 )
-@admits("robot", "operator")
+@admits("robot", "operator", limit="act")
 async def act_openvla(request: Request, service: Service) -> Response:
     payload, double_encoded = _openvla_payload(await request.body())
     limit = service.settings.max_image_pixels

@@ -39,7 +39,7 @@ WRITE_ERRORS: dict[int | str, dict[str, object]] = {
         **WRITE_ERRORS,
     },
 )
-@admits("robot", "operator")
+@admits("robot", "operator", limit="write")
 async def report_outcome(
     episode_id: Annotated[str, Path(pattern=EPISODE_ID_PATTERN)], request: OutcomeRequest, service: Service
 ) -> OutcomeResponse:
@@ -56,6 +56,6 @@ async def report_outcome(
         **WRITE_ERRORS,
     },
 )
-@admits("robot", "operator")
+@admits("robot", "operator", limit="write")
 async def add_demonstration(request: DemonstrationRequest, service: Service) -> DemonstrationResponse:
     return await service.demonstration(request)

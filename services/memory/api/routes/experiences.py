@@ -39,7 +39,7 @@ router = api_router(prefix="/v1/experiences", tags=["experiences"])
         }
     ),
 )
-@admits("service", "operator")
+@admits("service", "operator", limit="write")
 def insert_experiences(request: InsertExperiencesRequest, store: Store) -> InsertExperiencesResponse:
     return store.insert(request.items, new_episodes=request.new_episodes)
 

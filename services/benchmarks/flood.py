@@ -1,0 +1,195 @@
+"""`expres bench flood`: one robot flooding the inference service beside seven normal ones, with keys
+per robot and the per-key rate limits on, then off: the normal robots' act latency and how many of
+their outcome reports were acknowledged, quiet and during the flood.
+
+The stack runs as child processes (`LocalStack`) with `EXPRES_AUTH_KEYS=true`; the normal robots are
+`expres.services.benchmarks.faults.Robot` threads (act every query of an episode, then report its
+outcome, retrying a 429 or 503 after its Retry-After); the flooder acts and reports outcomes in a
+tight loop, ignoring Retry-After, on several threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from expres.clients.sdk import ExpresClient, ExpresError, MemoryClient, RateLimited
+from expres.clients.supervisor import LocalStack
+from expres.services.benchmarks.faults import FAST_SERVICE_ENV, STEPS_PER_QUERY, Robot, _merge
+from expres.services.benchmarks.trainer import INSTRUCTION
+
+ADMIN_KEY = "bench-flood-admin-key"
+
+
+@dataclass(frozen=True)
+class FloodSettings:
+    checkpoint: Path | None = None  # None: the shipped one
+    service_env: dict[str, str] = field(default_factory=dict)
+    normal_robots: int = 7
+    flood_threads: int = 4
+    phase_s: float = 20.0
+    # A normal robot queries every EXECUTE_STEPS control steps: at 20 Hz, 5 queries a second.
+    robot_pace_s: float = 0.2
+    rate_limits: dict[str, str] | None = None  # None: the services' defaults
+
+
+class Flooder(threading.Thread):
+    """Act then report, as fast as the answers come, never waiting for Retry-After."""
+
+    def __init__(self, url: str, key: str, stop: threading.Event, index: int) -> None:
+        super().__init__(name=f"flooder-{index}", daemon=True)
+        self.url, self.key, self.stop_event, self.index = url, key, stop, index
+        self.sent = self.refused = self.acknowledged = self.failed = 0
+        rng = np.random.default_rng(1000 + index)
+        self.frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
+        self.actions = rng.uniform(-0.02, 0.02, size=(STEPS_PER_QUERY, 7)).round(5)
+
+    def run(self) -> None:
+        with ExpresClient(self.url, wire_format="raw", timeout=15.0, retries=0, api_key=self.key) as client:
+            episode = 0
+            while not self.stop_event.is_set():
+                episode_id = f"flood{self.index}-ep{episode}"
+                episode += 1
+                for call in (
+                    lambda: client.act(INSTRUCTION, self.frame, episode_id=episode_id, step_index=0),
+                    lambda: client.report_outcome(
+                        episode_id, success=True, executed_actions=self.actions, task="bench_task"
+                    ),
+                ):
+                    self.sent += 1
+                    try:
+                        call()
+                        self.acknowledged += 1
+                    except RateLimited:
+                        self.refused += 1
+                        break
+                    except ExpresError:
+                        self.failed += 1
+                        break
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _phase(url: str, keys: list[str], flood_key: str | None, settings: FloodSettings) -> dict[str, Any]:
+    stop = threading.Event()
+    robots = [Robot(100 + i, url, stop, api_key=key, pace_s=settings.robot_pace_s) for i, key in enumerate(keys)]
+    flooders = [Flooder(url, flood_key, stop, i) for i in range(settings.flood_threads)] if flood_key else []
+    for thread in (*robots, *flooders):
+        thread.start()
+    time.sleep(settings.phase_s)
+    stop.set()
+    for thread in (*robots, *flooders):
+        thread.join(timeout=120)
+    tally = _merge([robot.tally for robot in robots])
+    reported = len(tally.acknowledged) + len(tally.unacknowledged) + len(tally.unexpected)
+    return {
+        "normal_acts": tally.acts,
+        "act_p50_ms": _percentile(tally.act_ms, 50),
+        "act_p99_ms": _percentile(tally.act_ms, 99),
+        "outcomes_reported": reported,
+        "outcomes_acknowledged": len(tally.acknowledged),
+        "normal_rate_limited": tally.rate_limited,
+        "act_failures": len(tally.act_failures),
+        "flood_sent": sum(f.sent for f in flooders),
+        "flood_refused_429": sum(f.refused for f in flooders),
+        "flood_acknowledged": sum(f.acknowledged for f in flooders),
+    }
+
+
+def _stack_phases(root: Path, settings: FloodSettings, limits: dict[str, str] | None) -> dict[str, Any]:
+    env = {
+        **FAST_SERVICE_ENV,
+        **settings.service_env,
+        "EXPRES_API_KEY": ADMIN_KEY,
+        "EXPRES_AUTH_KEYS": "true",
+    }
+    if settings.checkpoint is not None:
+        env["EXPRES_CHECKPOINT"] = str(settings.checkpoint)
+    if limits is not None:
+        env["EXPRES_RATE_LIMITS"] = json.dumps(limits)
+    with LocalStack(root, env) as stack:
+        stack.memory.start(wait_for="/readyz")
+        with MemoryClient(stack.memory.url, api_key=ADMIN_KEY) as admin:
+            service_key = admin.create_key("inference-1", "service").key
+            keys = [admin.create_key(f"arm-{i}", "robot").key for i in range(settings.normal_robots + 1)]
+        inference = stack.service("inference", EXPRES_MEMORY_API_KEY=service_key).start(wait_for="/readyz")
+        quiet = _phase(inference.url, keys[:-1], None, settings)
+        flood = _phase(inference.url, keys[:-1], keys[-1], settings)
+    return {"quiet": quiet, "flood": flood}
+
+
+def run_flood(settings: FloodSettings, root: Path | None = None) -> dict[str, Any]:
+    """Quiet and flooded phases with the rate limits (`settings.rate_limits`, else the defaults), then the
+    flooded phase again with the limits off."""
+    with tempfile.TemporaryDirectory(prefix="expres-flood-") as scratch:
+        base = Path(root or scratch)
+        limited = _stack_phases(base / "limited", settings, settings.rate_limits)
+        unlimited = _stack_phases(base / "unlimited", settings, {})
+    return {
+        "settings": {
+            "normal_robots": settings.normal_robots,
+            "flood_threads": settings.flood_threads,
+            "phase_s": settings.phase_s,
+            "rate_limits": settings.rate_limits or "defaults",
+        },
+        "with_limits": limited,
+        "without_limits": unlimited,
+    }
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.1f}" if isinstance(value, float) else str(value)
+
+
+def format_flood(report: dict[str, Any]) -> str:
+    columns = [
+        ("quiet", report["with_limits"]["quiet"]),
+        ("flood, limits on", report["with_limits"]["flood"]),
+        ("quiet (limits off)", report["without_limits"]["quiet"]),
+        ("flood, limits off", report["without_limits"]["flood"]),
+    ]
+    rows = [
+        ("normal robots' act p50 (ms)", "act_p50_ms"),
+        ("normal robots' act p99 (ms)", "act_p99_ms"),
+        ("normal robots' acts", "normal_acts"),
+        ("normal outcomes acknowledged / reported", None),
+        ("normal robots' 429s", "normal_rate_limited"),
+        ("flooder's calls sent", "flood_sent"),
+        ("flooder's calls refused 429", "flood_refused_429"),
+        ("flooder's calls answered", "flood_acknowledged"),
+    ]
+    lines = ["| | " + " | ".join(name for name, _ in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for label, key in rows:
+        if key is None:
+            cells = [f"{c['outcomes_acknowledged']} / {c['outcomes_reported']}" for _, c in columns]
+        else:
+            cells = [_cell(c[key]) for _, c in columns]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    quiet, flood = report["with_limits"]["quiet"]["act_p99_ms"], report["with_limits"]["flood"]["act_p99_ms"]
+    if quiet and flood:
+        lines.append("")
+        lines.append(f"act p99 during the flood / quiet, limits on: {flood / quiet:.2f}x (target <= 1.5x)")
+    return "\n".join(lines)
+
+
+def run_benchmark(args: argparse.Namespace) -> int:
+    settings = FloodSettings(
+        normal_robots=args.robots, flood_threads=args.flood_threads, phase_s=args.seconds
+    )
+    report = run_flood(settings)
+    print(format_flood(report))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
