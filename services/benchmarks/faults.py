@@ -145,7 +145,9 @@ class Robot(threading.Thread):
         self.actions = rng.uniform(-0.02, 0.02, size=(steps * STEPS_PER_QUERY, 7)).round(5)
 
     def run(self) -> None:
-        with ExpresClient(self.url, wire_format="raw", timeout=15.0, retries=0, api_key=self.api_key) as client:
+        with ExpresClient(
+            self.url, wire_format="raw", timeout=15.0, retries=0, api_key=self.api_key
+        ) as client:
             episode = 0
             while not self.stop_event.is_set():
                 episode_id = f"robot{self.index}-ep{episode}"

@@ -16,6 +16,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -58,12 +59,17 @@ class Flooder(threading.Thread):
             while not self.stop_event.is_set():
                 episode_id = f"flood{self.index}-ep{episode}"
                 episode += 1
-                for call in (
-                    lambda: client.act(INSTRUCTION, self.frame, episode_id=episode_id, step_index=0),
-                    lambda: client.report_outcome(
-                        episode_id, success=True, executed_actions=self.actions, task="bench_task"
+                calls = (
+                    partial(client.act, INSTRUCTION, self.frame, episode_id=episode_id, step_index=0),
+                    partial(
+                        client.report_outcome,
+                        episode_id,
+                        success=True,
+                        executed_actions=self.actions,
+                        task="bench_task",
                     ),
-                ):
+                )
+                for call in calls:
                     self.sent += 1
                     try:
                         call()
@@ -80,9 +86,15 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def _phase(url: str, keys: list[str], flood_key: str | None, settings: FloodSettings) -> dict[str, Any]:
+def _phase(
+    url: str, keys: list[str], flood_key: str | None, settings: FloodSettings, first_robot: int
+) -> dict[str, Any]:
+    """`first_robot`: the index of the first normal robot (its episode ids), distinct per phase."""
     stop = threading.Event()
-    robots = [Robot(100 + i, url, stop, api_key=key, pace_s=settings.robot_pace_s) for i, key in enumerate(keys)]
+    robots = [
+        Robot(first_robot + i, url, stop, api_key=key, pace_s=settings.robot_pace_s)
+        for i, key in enumerate(keys)
+    ]
     flooders = [Flooder(url, flood_key, stop, i) for i in range(settings.flood_threads)] if flood_key else []
     for thread in (*robots, *flooders):
         thread.start()
@@ -123,8 +135,8 @@ def _stack_phases(root: Path, settings: FloodSettings, limits: dict[str, str] | 
             service_key = admin.create_key("inference-1", "service").key
             keys = [admin.create_key(f"arm-{i}", "robot").key for i in range(settings.normal_robots + 1)]
         inference = stack.service("inference", EXPRES_MEMORY_API_KEY=service_key).start(wait_for="/readyz")
-        quiet = _phase(inference.url, keys[:-1], None, settings)
-        flood = _phase(inference.url, keys[:-1], keys[-1], settings)
+        quiet = _phase(inference.url, keys[:-1], None, settings, first_robot=100)
+        flood = _phase(inference.url, keys[:-1], keys[-1], settings, first_robot=200)
     return {"quiet": quiet, "flood": flood}
 
 

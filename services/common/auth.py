@@ -44,11 +44,19 @@ BearerCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bear
 
 @dataclass(frozen=True)
 class Caller:
-    """The principal of a request; `via` is the service key that relayed it on `name`'s behalf."""
+    """The principal of a request; `via` is the service key that relayed it on `name`'s behalf.
+
+    A relayed caller is who the audit trail names; what the request may do is still decided by the key
+    that was presented (`key_role`): a service cannot gain an operator's rights by naming one."""
 
     name: str
     role: Role
     via: str | None = None
+    via_role: Role | None = None
+
+    @property
+    def key_role(self) -> Role:
+        return self.via_role if self.via_role is not None else self.role
 
 
 LOCAL_ADMIN = Caller("local", "admin")
@@ -79,10 +87,11 @@ class RouteAccess:
 
     async def check(self, request: Request) -> None:
         caller = caller_of(request)
-        if caller.role not in self.roles:
+        if caller.key_role not in self.roles:
             needed = " or ".join(r for r in ROLES if r in self.roles)
+            key = caller.via or caller.name
             raise HTTPException(
-                403, f"this route needs the role {needed}; key {caller.name!r} has the role {caller.role!r}"
+                403, f"this route needs the role {needed}; key {key!r} has the role {caller.key_role!r}"
             )
         limiter: RateLimiter | None = getattr(request.app.state, "limiter", None)
         if self.limit is None or limiter is None or caller.via is not None:
@@ -196,7 +205,7 @@ def _relayed(header: str, service: Caller) -> Caller:
     name, _, role = header.partition(":")
     if not name or role not in ROLES:
         return service
-    return Caller(name[:100], role, via=service.name)
+    return Caller(name[:100], role, via=service.name, via_role=service.role)
 
 
 def relay_headers() -> Mapping[str, str]:

@@ -49,7 +49,10 @@ def parse_limits(spec: Mapping[str, str]) -> dict[tuple[str, Budget], Rate]:
             raise ValueError(
                 f"rate limit {name!r}: expected 'RATE/s' or 'RATE/s burst N', got {text!r}"
             ) from None
-        rates[(role, budget)] = Rate(per_s, burst)  # type: ignore[index]
+        try:
+            rates[(role, budget)] = Rate(per_s, burst)
+        except ValueError as exc:
+            raise ValueError(f"rate limit {name!r}: {exc}") from None
     return rates
 
 

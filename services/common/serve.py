@@ -46,11 +46,8 @@ def run_service(
         return 2
     configure_logging(service, settings.log_level)
     app = create_app(settings)
-    tls = (
-        {"ssl_certfile": str(settings.tls_certfile), "ssl_keyfile": str(settings.tls_keyfile)}
-        if settings.tls_certfile is not None
-        else {}
-    )
+    certfile = None if settings.tls_certfile is None else str(settings.tls_certfile)
+    keyfile = None if settings.tls_keyfile is None else str(settings.tls_keyfile)
     # log_config=None keeps the JSON logging configured above instead of uvicorn's own format.
     uvicorn.run(
         app,
@@ -59,7 +56,8 @@ def run_service(
         log_config=None,
         log_level=settings.log_level.lower(),
         timeout_graceful_shutdown=10,
-        **tls,
+        ssl_certfile=certfile,
+        ssl_keyfile=keyfile,
     )
     return 0
 

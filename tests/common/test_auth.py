@@ -23,6 +23,13 @@ async def act(request: Request) -> dict[str, str | None]:
     return {"name": caller.name, "role": caller.role, "via": caller.via, **relay_headers()}
 
 
+@router.post("/v1/relayed")
+@admits("robot", "service")
+async def relayed(request: Request) -> dict[str, str | None]:
+    caller = caller_of(request)
+    return {"name": caller.name, "role": caller.role, "via": caller.via}
+
+
 @router.post("/v1/activate")
 @admits("operator", audit=True)
 async def activate(request: Request) -> dict[str, str]:
@@ -101,14 +108,17 @@ def test_single_key_mode_knows_only_the_shared_key() -> None:
 def test_a_service_may_relay_its_caller_and_nobody_else_may() -> None:
     demo = client(Directory())
     relayed = {ON_BEHALF_OF_HEADER: "alice:operator"}
-    by_service = demo.post("/v1/activate", headers={**bearer("svc-key"), **relayed})
-    assert by_service.status_code == 200 and by_service.json() == {"name": "alice"}
-    assert demo.post("/v1/act", headers={**bearer("svc-key"), **relayed}).json()["via"] == "inf"
+    # The relayed name is who the request is for (the audit trail's actor)...
+    by_service = demo.post("/v1/relayed", headers={**bearer("svc-key"), **relayed})
+    assert by_service.json() == {"name": "alice", "role": "operator", "via": "inf"}
+    # ...but the key decides what it may do: a service naming an operator gains no operator rights.
+    refused = demo.post("/v1/activate", headers={**bearer("svc-key"), **relayed})
+    assert refused.status_code == 403 and "key 'inf' has the role 'service'" in refused.json()["detail"]
     # A robot claiming to relay an operator stays a robot.
-    assert demo.post("/v1/activate", headers={**bearer("robot-key"), **relayed}).status_code == 403
+    assert demo.post("/v1/relayed", headers={**bearer("robot-key"), **relayed}).json()["name"] == "r1"
     # A malformed relay keeps the service itself as the caller.
-    odd = demo.post("/v1/act", headers={**bearer("svc-key"), ON_BEHALF_OF_HEADER: "alice:king"})
-    assert odd.status_code == 403  # the service role may not act
+    odd = demo.post("/v1/relayed", headers={**bearer("svc-key"), ON_BEHALF_OF_HEADER: "alice:king"})
+    assert odd.json() == {"name": "inf", "role": "service", "via": None}
 
 
 def test_the_served_caller_is_relayed_to_the_memory_calls_made_meanwhile() -> None:

@@ -84,7 +84,9 @@ def test_half_a_tls_pair_is_refused_naming_the_missing_file(tmp_path: Path) -> N
         ServiceSettings(tls_certfile=tmp_path / "nope.pem", tls_keyfile=tmp_path / "cert.pem")
 
 
-def test_a_service_without_a_key_refuses_to_listen_beyond_loopback(capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_service_without_a_key_refuses_to_listen_beyond_loopback(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     def never(_: ServiceSettings) -> None:
         raise AssertionError("the app must not be built")
 

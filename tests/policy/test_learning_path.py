@@ -80,8 +80,9 @@ def test_adaptation_learns_from_demonstrations_and_the_gate_tells_good_from_harm
     }
     config = job_config(AdaptationSpec(method="no_contrastive"), policy_defaults=defaults)
     rng = np.random.default_rng(0)
+    n_replay = 10  # an adapter shared by both sites, as before adapters were per site, replays them
     batches = [
-        TrainingBatch(anchor=r, replayed=[replay[j] for j in rng.choice(len(replay), config.knobs.n_replay)])
+        TrainingBatch(anchor=r, replayed=[replay[j] for j in rng.choice(len(replay), n_replay)])
         for e in train
         for r in e
     ]
