@@ -24,7 +24,9 @@ x-expres-image: &expres-image
 
 # The fleet profile's memory: PostgreSQL (the same image's psycopg) and the adapter files on one volume
 # that both memory replicas mount, as the registry's rows are in the shared database.
-x-fleet-database-url: &fleet-database-url postgresql+psycopg://expres:${EXPRES_POSTGRES_PASSWORD:?set EXPRES_POSTGRES_PASSWORD}@postgres:5432/expres
+# Compose interpolates every service whatever the profile, so the password cannot be `:?`-required here
+# (the default profile would refuse to start without it): the postgres container refuses an empty one.
+x-fleet-database-url: &fleet-database-url postgresql+psycopg://expres:${EXPRES_POSTGRES_PASSWORD:-}@postgres:5432/expres
 
 x-healthcheck-timing: &healthcheck-timing
   interval: 10s
@@ -148,7 +150,7 @@ services:
     environment:
       POSTGRES_USER: expres
       POSTGRES_DB: expres
-      POSTGRES_PASSWORD: ${EXPRES_POSTGRES_PASSWORD:?set EXPRES_POSTGRES_PASSWORD}
+      POSTGRES_PASSWORD: ${EXPRES_POSTGRES_PASSWORD:-}
     volumes:
       - postgres-data:/var/lib/postgresql/data
     healthcheck:

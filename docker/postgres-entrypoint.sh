@@ -2,7 +2,11 @@
 # First start on an empty volume: a cluster with POSTGRES_USER (password POSTGRES_PASSWORD, scram) owning
 # POSTGRES_DB, reachable from the compose network; then (and on every later start) the server itself.
 set -eu
-: "${POSTGRES_USER:?}" "${POSTGRES_DB:?}" "${POSTGRES_PASSWORD:?}"
+: "${POSTGRES_USER:?}" "${POSTGRES_DB:?}"
+if [ -z "${POSTGRES_PASSWORD:-}" ]; then
+    echo "postgres: no password: set EXPRES_POSTGRES_PASSWORD for the fleet profile (docs/fleet.md)" >&2
+    exit 1
+fi
 if [ ! -s "$PGDATA/PG_VERSION" ]; then
     pwfile="$(mktemp)"
     printf '%s\n' "$POSTGRES_PASSWORD" >"$pwfile"

@@ -212,14 +212,18 @@ def test_the_fleet_profile_is_postgres_and_two_of_each_service_on_it():
     assert postgres["build"]["dockerfile"] == "docker/postgres.Dockerfile"
     assert (REPO_ROOT / "docker" / "postgres.Dockerfile").exists()
     assert "pg_isready" in postgres["healthcheck"]["test"]
+    # Not `:?`-required (compose interpolates every profile's services, so the default profile would
+    # refuse to start); never defaulted to a value; the container refuses an empty one.
     password = postgres["environment"]["POSTGRES_PASSWORD"]
-    assert re.fullmatch(r"\$\{EXPRES_POSTGRES_PASSWORD:\?[^}]+\}", password), "the password must be required"
+    assert password == "${EXPRES_POSTGRES_PASSWORD:-}", password
+    entrypoint = (REPO_ROOT / "docker" / "postgres-entrypoint.sh").read_text()
+    assert 'if [ -z "${POSTGRES_PASSWORD:-}" ]' in entrypoint and "exit 1" in entrypoint
     memories = [name for name in FLEET - {"postgres"} if _serve_target(name) == "memory"]
     urls = {_environment(SERVICES[name])["EXPRES_DATABASE_URL"] for name in memories}
     assert len(urls) == 1, "every memory replica on the same database"
     (url,) = urls
     assert interpolate(url).startswith("postgresql+psycopg://expres:@postgres:5432/expres")
-    assert "${EXPRES_POSTGRES_PASSWORD:?" in url  # the same secret, never a default
+    assert "${EXPRES_POSTGRES_PASSWORD:-}@" in url  # the same secret, never a default
     data = {_mounts(SERVICES[name])["/data"] for name in memories}
     assert len(data) == 1, "the memory replicas share the adapter files' volume"
     for name in memories:
@@ -245,15 +249,22 @@ def test_compose_itself_accepts_the_file():
         command = ["docker", "compose"]
     else:
         pytest.skip("no docker compose / docker-compose binary")
-    env = {"PATH": "/usr/bin:/bin:/usr/local/bin", "EXPRES_API_KEY": "k", "EXPRES_POSTGRES_PASSWORD": "p"}
-    for profile in ([], ["--profile", "fleet"], ["--profile", "gpu"]):
-        result = subprocess.run(
-            [*command, "-f", str(COMPOSE_FILE), *profile, "config", "-q"],
-            capture_output=True,
-            text=True,
-            env=env,
-        )
-        assert result.returncode == 0, result.stderr
+    path = {"PATH": "/usr/bin:/bin:/usr/local/bin"}
+    # Each profile with only the variables its docs set (docs/deployment.md, docs/fleet.md).
+    for profile, variables in (
+        ([], {"EXPRES_API_KEY": "k"}),
+        (["--profile", "gpu"], {"EXPRES_API_KEY": "k"}),
+        (["--profile", "fleet"], {"EXPRES_API_KEY": "k", "EXPRES_POSTGRES_PASSWORD": "p"}),
+    ):
+        for action in (["config", "-q"], ["config", "--services"]):
+            result = subprocess.run(
+                [*command, "-f", str(COMPOSE_FILE), *profile, *action],
+                capture_output=True,
+                text=True,
+                env={**path, **variables},
+            )
+            assert result.returncode == 0, f"{profile} {action}: {result.stderr}"
+    env = path
     missing = subprocess.run(
         [*command, "-f", str(COMPOSE_FILE), "config", "-q"],
         capture_output=True,
