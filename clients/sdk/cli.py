@@ -82,8 +82,10 @@ def _connection(parser: argparse.ArgumentParser) -> None:
 
 
 def register(tree: CommandTree) -> None:
-    roles = "; ".join(f"{role}: {duty}" for role, duty in ROLE_DUTIES.items())
-    keys = tree.command("keys", f"API keys with roles, kept by the memory service ({roles})", _keys)
+    keys = tree.command(
+        "keys", "API keys with roles (robot, operator, service, admin), kept by the memory", _keys
+    )
+    keys.epilog = "roles: " + "; ".join(f"{role}: {duty}" for role, duty in ROLE_DUTIES.items())
     actions = keys.add_subparsers(dest="keys_action", metavar="ACTION", required=True)
     create = actions.add_parser("create", help="a new key, printed once")
     create.add_argument("--name", required=True, help="who holds it, e.g. robot-7 (letters, digits, . _ -)")

@@ -166,8 +166,11 @@ def adapt(
     progress: ProgressCallback | None = None,
     should_stop: StopCallback | None = None,
     output_dir: Path | None = None,
+    init_adapter_dir: Path | None = None,
 ) -> AdaptationResult:
-    """Train a fresh LoRA adapter on `batches` (Algorithm 1) and save it in PEFT format.
+    """Train a LoRA adapter on `batches` (Algorithm 1) and save it in PEFT format: a fresh one, or one
+    that starts from the adapter in `init_adapter_dir` (a warm start; it must have this config's LoRA
+    rank, alpha and target modules).
 
     progress(done, total) is called after every optimiser step; should_stop() is polled before every
     step and a True answer raises AdaptationCancelled. The serving trunk of `policy` is never touched.
@@ -179,6 +182,8 @@ def adapt(
     started = time.perf_counter()
     torch.manual_seed(config.seed)
     model = _fresh_lora_trunk(policy, config)
+    if init_adapter_dir is not None:
+        _load_warm_start(policy, model, Path(init_adapter_dir), config)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=config.learning_rate, weight_decay=config.weight_decay)
     total_steps = config.optimizer_steps(len(batches))
@@ -335,6 +340,43 @@ def _fresh_lora_trunk(policy: AdaptablePolicy, config: AdaptationConfig) -> Any:
         init_lora_weights="gaussian",
     )
     return get_peft_model(trunk, lora)
+
+
+def warm_start_mismatch(adapter_dir: Path, config: AdaptationConfig) -> str | None:
+    """Why the adapter in `adapter_dir` cannot be a warm start for `config` (None: it can)."""
+    try:
+        saved = json.loads((Path(adapter_dir) / "adapter_config.json").read_text())
+    except (OSError, ValueError) as exc:
+        return f"no readable adapter_config.json ({exc})"
+    mine = {
+        "r": config.lora_rank,
+        "lora_alpha": config.lora_alpha,
+        "target_modules": sorted(config.target_modules),
+    }
+    theirs = {
+        "r": saved.get("r"),
+        "lora_alpha": saved.get("lora_alpha"),
+        "target_modules": sorted(saved.get("target_modules") or []),
+    }
+    differing = [name for name in mine if mine[name] != theirs[name]]
+    return f"its LoRA {', '.join(differing)} differ from this job's" if differing else None
+
+
+def _load_warm_start(
+    policy: AdaptablePolicy, model: Any, adapter_dir: Path, config: AdaptationConfig
+) -> None:
+    from peft import set_peft_model_state_dict
+    from safetensors.torch import load_file
+
+    check_adapter_directory(adapter_dir, policy.checkpoint_id, policy.encoder_id)
+    reason = warm_start_mismatch(adapter_dir, config)
+    if reason is not None:
+        raise ValueError(f"cannot warm-start from {adapter_dir.name}: {reason}")
+    weights = load_file(str(adapter_dir / "adapter_model.safetensors"), device=str(policy.device))
+    outcome = set_peft_model_state_dict(model, weights)
+    unexpected = [k for k in getattr(outcome, "unexpected_keys", []) if "lora_" in k]
+    if unexpected:
+        raise ValueError(f"cannot warm-start from {adapter_dir.name}: unexpected weights {unexpected[:3]}")
 
 
 def _group_losses(

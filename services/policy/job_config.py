@@ -41,6 +41,9 @@ class TrainerKnobs:
     # The site's demonstrations are anchors of every job, whichever episodes it was asked to train on:
     # a later cycle's adapter, trained on the robot's own successes alone, drifts from the expert.
     demo_anchors: bool = False
+    # Start from the site's serving adapter (when its LoRA shape matches) instead of a fresh LoRA: a
+    # later cycle refines what serves rather than relearning it from the round's data alone.
+    warm_start: bool = False
     gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
     gate_z: float = (
         2.0  # ... or z standard errors of the per-episode rise, if larger (expres.services.trainer.gate)

@@ -19,8 +19,8 @@ from typing import Any, Protocol
 from expres.clients.sdk import Conflict, MemoryClient
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import Adapter, AdapterMetadata, Job
-from expres.services.policy.adaptation import AdaptationCancelled, adapt
-from expres.services.policy.job_config import job_config
+from expres.services.policy.adaptation import AdaptationCancelled, adapt, warm_start_mismatch
+from expres.services.policy.job_config import JobConfig, job_config
 from expres.services.policy.protocol import AdaptablePolicy
 from expres.services.trainer import data, gate
 
@@ -85,19 +85,26 @@ def run_job(
     output = work_dir / job.id
     shutil.rmtree(output, ignore_errors=True)
     total = config.adaptation.optimizer_steps(len(batches))
-    reporter.stage("training", 0, total)
-    result = adapt(
-        policy,
-        batches,
-        config.adaptation,
-        progress=lambda done, count: reporter.stage("training", done, count),
-        should_stop=reporter.should_stop,
-        output_dir=output,
-    )
+    site = spec.site or DEFAULT_SITE
+    with tempfile.TemporaryDirectory(prefix="expres-warm-") as scratch:
+        start_from = (
+            _warm_start(policy, memory, site, config, Path(scratch), reporter)
+            if config.knobs.warm_start
+            else None
+        )
+        reporter.stage("training", 0, total)
+        result = adapt(
+            policy,
+            batches,
+            config.adaptation,
+            progress=lambda done, count: reporter.stage("training", done, count),
+            should_stop=reporter.should_stop,
+            output_dir=output,
+            init_adapter_dir=start_from,
+        )
     summary = {k: v for k, v in result.metrics.items() if k not in _PER_BATCH_METRICS}
     reporter.metrics(summary)
     reporter.stage("gating against the serving adapter", total, total)
-    site = spec.site or DEFAULT_SITE
     verdict = _gate(
         policy, memory, site, result.adapter_dir, job_data, config.knobs.gate_epsilon, config.knobs.gate_z
     )
@@ -125,6 +132,33 @@ def run_job(
         adapter = published
     shutil.rmtree(output, ignore_errors=True)
     return _finish(memory, adapter, cycle, spec.activate, {**summary, "gate": verdict}, started)
+
+
+def _warm_start(
+    policy: AdaptablePolicy,
+    memory: MemoryClient,
+    site: str,
+    config: JobConfig,
+    scratch: Path,
+    reporter: Reporter,
+) -> Path | None:
+    """The site's serving adapter, downloaded, when it can start this job; None (a fresh LoRA) when the
+    site serves the base or an adapter of another checkpoint or LoRA shape (the reason is reported)."""
+    active = memory.active_adapter(site).adapter
+    reason = None
+    if active is None:
+        reason = "the site serves the base model"
+    elif active.base_checkpoint_id != policy.checkpoint_id or active.encoder_id != policy.encoder_id:
+        reason = f"adapter {active.id} was trained on another checkpoint"
+    directory = None
+    if reason is None and active is not None:
+        directory = memory.download_adapter(active.id, scratch / active.id)
+        reason = warm_start_mismatch(directory, config.adaptation)
+    if reason is not None:
+        reporter.metrics({"warm_start_from": None, "warm_start_skipped": reason})
+        return None
+    reporter.metrics({"warm_start_from": active.id if active else None})
+    return directory
 
 
 def _published_adapter(memory: MemoryClient, job_id: str) -> Adapter | None:

@@ -39,7 +39,7 @@ from expres.services.policy.thcl import THCLConfig
 from expres.services.policy.trunk import bc_loss
 from tests.inference.support import write_lora_adapter
 
-from .conftest import STATE_DIM, random_batches, random_record
+from .conftest import FAST_ADAPTATION, STATE_DIM, random_batches, random_record
 
 LAMBDA = 0.3
 
@@ -782,6 +782,28 @@ def test_a_records_source_says_whether_it_is_a_demonstration() -> None:
     assert not TrainingRecord.from_mapping(row).demonstration
     with pytest.raises(ValueError, match=r"^record.source must be 'demonstration' or 'policy', got 'human'$"):
         TrainingRecord.from_mapping({**row, "source": "human"})
+
+
+def test_a_warm_start_begins_where_the_given_adapter_ends(
+    tiny_policy: EmbeddedPolicy, tmp_path: Path
+) -> None:
+    batches = random_batches(tiny_policy, 6, seed=5)
+    records = [r for b in batches for r in b.records if r.success]
+    trained = adapt(tiny_policy, batches, FAST_ADAPTATION, output_dir=tmp_path / "first").adapter_dir
+    # One step at a vanishing learning rate: a warm start keeps the first adapter's behaviour, a fresh
+    # LoRA (B = 0) the base's.
+    still = dataclasses.replace(FAST_ADAPTATION, learning_rate=1e-12, steps=1)
+    warm = adapt(
+        tiny_policy, batches, still, output_dir=tmp_path / "warm", init_adapter_dir=trained
+    ).adapter_dir
+    fresh = adapt(tiny_policy, batches, still, output_dir=tmp_path / "fresh").adapter_dir
+    first_bc = score_bc(tiny_policy, records, trained)
+    assert score_bc(tiny_policy, records, warm) == pytest.approx(first_bc, rel=1e-4)
+    assert score_bc(tiny_policy, records, fresh) == pytest.approx(score_bc(tiny_policy, records), rel=1e-4)
+    assert abs(first_bc - score_bc(tiny_policy, records)) > 1e-3  # the check above can fail
+    other_rank = dataclasses.replace(still, lora_rank=8)
+    with pytest.raises(ValueError, match=r"cannot warm-start from first: its LoRA r differ"):
+        adapt(tiny_policy, batches, other_rank, output_dir=tmp_path / "x", init_adapter_dir=trained)
 
 
 def test_adapting_on_nothing_is_refused_with_a_reason(tiny_policy: EmbeddedPolicy, tmp_path: Path) -> None:

@@ -245,6 +245,29 @@ def test_a_later_job_is_gated_against_the_serving_adapter(memory, policy, report
         assert abs(scores["current_bc"] - scores["base_bc"]) > 0.01  # the serving adapter's, not the base's
 
 
+def test_warm_start_begins_from_the_sites_serving_adapter_when_its_shape_matches(
+    memory, policy, reporter, tmp_path
+):
+    store_episodes(memory, policy, successes=3, failures=1, seed=1)
+    first = run_job(policy, memory, queued(memory, warm_start=True), reporter, tmp_path)
+    assert reporter.values["warm_start_skipped"] == "the site serves the base model"
+    memory.activate_adapter(first.result["adapter_id"])
+    store_episodes(memory, policy, successes=3, failures=1, seed=2)
+    second = RecordingReporter()
+    run_job(policy, memory, queued(memory, warm_start=True), second, tmp_path)
+    assert second.values["warm_start_from"] == first.result["adapter_id"]
+    # An adapter of another LoRA shape (rank 4) serving: a fresh LoRA, and why.
+    other = memory.upload_adapter(
+        write_lora_adapter(policy, tmp_path / "rank4"),
+        AdapterMetadata(site="target", base_checkpoint_id=policy.checkpoint_id, encoder_id=policy.encoder_id),
+    ).id
+    memory.activate_adapter(other)
+    store_episodes(memory, policy, successes=3, failures=1, seed=3)
+    third = RecordingReporter()
+    run_job(policy, memory, queued(memory, warm_start=True), third, tmp_path)
+    assert third.values["warm_start_from"] is None and "differ" in third.values["warm_start_skipped"]
+
+
 def test_no_data_and_cancellation(memory, policy, tmp_path):
     with pytest.raises(NoTrainingData):
         run_job(policy, memory, queued(memory), RecordingReporter(), tmp_path)
