@@ -1,11 +1,14 @@
 # The ExpReS stack: memory service, inference service, trainer worker, all from one image.
 #
 #   docker/build-wheelhouse.sh && docker compose build      # or docker-compose (v1) build
-#   EXPRES_API_KEY=change-me docker compose up -d
+#   EXPRES_API_KEY=... EXPRES_INFERENCE_KEY=... EXPRES_TRAINER_KEY=... docker compose up -d
+#   (the admin key, and the keys of the `service` role the inference service and the trainers send to the
+#   memory, which holds them from EXPRES_SERVICE_KEYS; robots and operators get keys from `expres keys
+#   create`: docs/security.md)
 #   docker compose --profile gpu up -d memory trainer inference-gpu    # GPU inference instead of CPU
 #
 # A fleet on one PostgreSQL (docs/fleet.md): two memory replicas, two inference replicas, two trainers.
-#   EXPRES_API_KEY=change-me EXPRES_POSTGRES_PASSWORD=change-me docker compose --profile fleet up -d \
+#   (the same keys and EXPRES_POSTGRES_PASSWORD) docker compose --profile fleet up -d \
 #     postgres memory-1 memory-2 inference-1 inference-2 trainer-1 trainer-2
 #
 # Published ports default to 8000 (inference, all interfaces: robots call it), 8001 (memory) and 8002
@@ -42,6 +45,8 @@ services:
       EXPRES_HOST: 0.0.0.0
       EXPRES_DATA_DIR: /data
       EXPRES_API_KEY: ${EXPRES_API_KEY:?set EXPRES_API_KEY}
+      EXPRES_AUTH_KEYS: "true"
+      EXPRES_SERVICE_KEYS: '{"inference": "${EXPRES_INFERENCE_KEY:?set EXPRES_INFERENCE_KEY}", "trainer": "${EXPRES_TRAINER_KEY:?set EXPRES_TRAINER_KEY}"}'
       EXPRES_LOG_LEVEL: ${EXPRES_LOG_LEVEL:-INFO}
     volumes:
       - memory-data:/data          # SQLite, FAISS indexes, jobs and adapters
@@ -63,6 +68,8 @@ services:
       EXPRES_DATA_DIR: /data
       EXPRES_MEMORY_URL: http://memory:8001
       EXPRES_API_KEY: ${EXPRES_API_KEY:?set EXPRES_API_KEY}
+      EXPRES_AUTH_KEYS: "true"
+      EXPRES_MEMORY_API_KEY: ${EXPRES_INFERENCE_KEY:?set EXPRES_INFERENCE_KEY}
       EXPRES_LOG_LEVEL: ${EXPRES_LOG_LEVEL:-INFO}
       # Unset: the checkpoint shipped in the image. Another one: put it in the `models` volume (or bind
       # a host directory on /models) and set EXPRES_CHECKPOINT=/models/<name>.
@@ -125,6 +132,8 @@ services:
       EXPRES_DATA_DIR: /data
       EXPRES_MEMORY_URL: http://memory:8001
       EXPRES_API_KEY: ${EXPRES_API_KEY:?set EXPRES_API_KEY}
+      EXPRES_AUTH_KEYS: "true"
+      EXPRES_MEMORY_API_KEY: ${EXPRES_TRAINER_KEY:?set EXPRES_TRAINER_KEY}
       EXPRES_LOG_LEVEL: ${EXPRES_LOG_LEVEL:-INFO}
       EXPRES_CHECKPOINT:
     volumes:
@@ -173,6 +182,8 @@ services:
       EXPRES_DATA_DIR: /data
       EXPRES_DATABASE_URL: *fleet-database-url
       EXPRES_API_KEY: ${EXPRES_API_KEY:?set EXPRES_API_KEY}
+      EXPRES_AUTH_KEYS: "true"
+      EXPRES_SERVICE_KEYS: '{"inference": "${EXPRES_INFERENCE_KEY:?set EXPRES_INFERENCE_KEY}", "trainer": "${EXPRES_TRAINER_KEY:?set EXPRES_TRAINER_KEY}"}'
       EXPRES_LOG_LEVEL: ${EXPRES_LOG_LEVEL:-INFO}
     volumes:
       - fleet-memory-data:/data    # adapter files, shared by both replicas
@@ -203,6 +214,8 @@ services:
       # Both replicas: the SDK fails over to the other one (reads, and writes that were never sent).
       EXPRES_MEMORY_URL: http://memory-1:8001,http://memory-2:8001
       EXPRES_API_KEY: ${EXPRES_API_KEY:?set EXPRES_API_KEY}
+      EXPRES_AUTH_KEYS: "true"
+      EXPRES_MEMORY_API_KEY: ${EXPRES_INFERENCE_KEY:?set EXPRES_INFERENCE_KEY}
       EXPRES_LOG_LEVEL: ${EXPRES_LOG_LEVEL:-INFO}
       EXPRES_CHECKPOINT:
     volumes:
@@ -241,6 +254,8 @@ services:
       EXPRES_DATA_DIR: /data
       EXPRES_MEMORY_URL: http://memory-1:8001,http://memory-2:8001
       EXPRES_API_KEY: ${EXPRES_API_KEY:?set EXPRES_API_KEY}
+      EXPRES_AUTH_KEYS: "true"
+      EXPRES_MEMORY_API_KEY: ${EXPRES_TRAINER_KEY:?set EXPRES_TRAINER_KEY}
       EXPRES_LOG_LEVEL: ${EXPRES_LOG_LEVEL:-INFO}
       EXPRES_CHECKPOINT:
     volumes:

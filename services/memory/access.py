@@ -67,6 +67,40 @@ class KeyStore:
             row = connection.execute(select(api_keys).where(api_keys.c.id == row_id)).one()
         return KeyCreated(**_info(row).model_dump(), key=key)
 
+    def provision(self, name: str, role: Role, key: str) -> bool:
+        """Hold `key` under `name` (a key handed to a service in its environment): nothing when it is
+        already the active key of that name; else the old one is revoked and this one stored. True when
+        something changed. Replicas starting together: the unique hash lets one insert win."""
+        digest = key_hash(key)
+        with self.engine.begin() as connection:
+            current = connection.execute(
+                select(api_keys).where(api_keys.c.name == name, api_keys.c.revoked_at.is_(None))
+            ).first()
+            if current is not None and current.key_sha256 == digest and current.role == role:
+                return False
+            holder = connection.execute(select(api_keys).where(api_keys.c.key_sha256 == digest)).first()
+            if holder is not None and holder.name != name:
+                raise ConflictError(f"the key given for {name!r} is already the key of {holder.name!r}")
+            now = time.time()
+            if current is not None:
+                connection.execute(update(api_keys).where(api_keys.c.id == current.id).values(revoked_at=now))
+            if holder is not None:  # this very key, revoked earlier or with another role: active again
+                connection.execute(
+                    update(api_keys).where(api_keys.c.id == holder.id).values(role=role, revoked_at=None)
+                )
+            else:
+                connection.execute(
+                    insert(api_keys).values(
+                        name=name,
+                        role=role,
+                        key_sha256=digest,
+                        prefix=key[:PREFIX_LENGTH],
+                        created_at=now,
+                        created_by="(service_keys setting)",
+                    )
+                )
+        return True
+
     def list(self, include_revoked: bool = False) -> list[KeyInfo]:
         query = select(api_keys).order_by(api_keys.c.id)
         if not include_revoked:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr, field_validator
 
 from expres.schemas import defaults
 from expres.schemas.memory import DEFAULT_EMBEDDING_DIM
@@ -13,6 +13,9 @@ from expres.services.common.settings import ServiceSettings
 
 MEMORY_PORT = defaults.MEMORY_PORT
 DB_FILE_NAME = "memory.sqlite3"  # in memory_dir, when database_url is unset
+
+
+MIN_PROVISIONED_KEY_LENGTH = 32
 
 
 class MemorySettings(ServiceSettings):
@@ -53,6 +56,12 @@ class MemorySettings(ServiceSettings):
             "SQLAlchemy URL of the memory's database. Unset: the SQLite file in EXPRES_DATA_DIR (one "
             "machine). `postgresql+psycopg://user:pass@host/db`: a database several replicas share."
         ),
+    )
+    service_keys: dict[str, SecretStr] = Field(
+        default_factory=dict,
+        description="Keys of the role `service` to hold at start-up, by name (JSON), for a deployment "
+        'that hands each service its key in its environment (compose): `{"inference": KEY, ...}`; a '
+        "name's key that changed replaces the old one, which is revoked. Keys: 32 characters or more.",
     )
     replication_poll_s: float = Field(
         default=1.0,
@@ -97,3 +106,13 @@ class MemorySettings(ServiceSettings):
         if self.database_url is not None:
             return self.database_url
         return f"sqlite:///{self.memory_dir / DB_FILE_NAME}"
+
+    @field_validator("service_keys")
+    @classmethod
+    def _keys_long_enough(cls, keys: dict[str, SecretStr]) -> dict[str, SecretStr]:
+        for name, key in keys.items():
+            if len(key.get_secret_value()) < MIN_PROVISIONED_KEY_LENGTH:
+                raise ValueError(
+                    f"service_keys[{name!r}] is shorter than {MIN_PROVISIONED_KEY_LENGTH} characters"
+                )
+        return keys

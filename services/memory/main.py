@@ -10,7 +10,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from prometheus_client import Gauge
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from starlette.concurrency import run_in_threadpool
 
 from expres.schemas.auth import Principal
@@ -50,6 +50,11 @@ def _open_state(app: FastAPI, settings: MemorySettings) -> None:
     app.state.jobs = JobQueue(store.engine, default_max_attempts=settings.job_max_attempts)
     app.state.adapters = AdapterRegistry(store.engine, settings.memory_dir / "adapters")
     app.state.keys = KeyStore(store.engine)
+    for name, key in settings.service_keys.items():
+        try:
+            app.state.keys.provision(name, "service", key.get_secret_value())
+        except IntegrityError:  # a replica starting beside this one stored it first: now it is there
+            app.state.keys.provision(name, "service", key.get_secret_value())
     app.state.audit = AuditLog(store.engine, SERVICE)
 
 

@@ -220,3 +220,27 @@ def test_the_audit_trail_names_the_operator_behind_the_inference_service(
     # The operator reads it; a robot may not.
     assert clients["memory"].get("/v1/audit", headers=bearer(keys["operator"])).status_code == 200
     assert clients["memory"].get("/v1/audit", headers=bearer(keys["robot"])).status_code == 403
+
+
+def test_service_keys_from_the_environment_are_held_and_rotated(tmp_path: Path) -> None:
+    first, second = "k" * 40, "j" * 40
+    with TestClient(
+        memory_app(tmp_path, api_key=ADMIN_KEY, auth_keys=True, service_keys={"inference": first})
+    ) as app:
+        assert app.get("/v1/stats", headers=bearer(first)).status_code == 200
+        assert app.get("/v1/audit", headers=bearer(first)).status_code == 403  # a service key, not more
+    # A restart with the same key changes nothing; with a new one, the old one is revoked.
+    with TestClient(
+        memory_app(tmp_path, api_key=ADMIN_KEY, auth_keys=True, service_keys={"inference": first})
+    ) as app:
+        admin = MemoryClient(http_client=in_process_client(app), api_key=ADMIN_KEY)
+        assert [(k.name, k.role) for k in admin.list_keys(include_revoked=True).items] == [
+            ("inference", "service")
+        ]
+    with TestClient(
+        memory_app(tmp_path, api_key=ADMIN_KEY, auth_keys=True, service_keys={"inference": second})
+    ) as app:
+        assert app.get("/v1/stats", headers=bearer(second)).status_code == 200
+        assert app.get("/v1/stats", headers=bearer(first)).status_code == 401
+    with pytest.raises(ValueError, match="shorter than 32"):
+        memory_app(tmp_path, service_keys={"inference": "short"})

@@ -13,6 +13,7 @@ import argparse
 import fnmatch
 import importlib
 import inspect
+import json
 import re
 from pathlib import Path
 from typing import Any
@@ -235,6 +236,23 @@ def test_the_fleet_profile_is_postgres_and_two_of_each_service_on_it():
     assert len(published) == len(set(published)), "no two services publish the same host port"
 
 
+# What docs/deployment.md has a new operator export: the admin key and the two service keys.
+KEYS = {"EXPRES_API_KEY": "k", "EXPRES_INFERENCE_KEY": "i", "EXPRES_TRAINER_KEY": "t"}
+
+
+@pytest.mark.parametrize("name", _service_ids())
+def test_each_service_uses_issued_keys_and_its_own_key_to_the_memory(name):
+    environment = _environment(SERVICES[name])
+    assert environment.get("EXPRES_AUTH_KEYS") == "true", name
+    target = _serve_target(name)
+    if target == "memory":
+        held = json.loads(_VARIABLE.sub(lambda m: KEYS[m.group("name")], environment["EXPRES_SERVICE_KEYS"]))
+        assert held == {"inference": "i", "trainer": "t"}
+    else:
+        own = {"inference": "${EXPRES_INFERENCE_KEY:?", "trainer": "${EXPRES_TRAINER_KEY:?"}[target]
+        assert environment["EXPRES_MEMORY_API_KEY"].startswith(own), name
+
+
 def test_compose_itself_accepts_the_file():
     """`docker compose config` (or docker-compose v1), where a compose binary is installed."""
     import shutil
@@ -252,9 +270,9 @@ def test_compose_itself_accepts_the_file():
     path = {"PATH": "/usr/bin:/bin:/usr/local/bin"}
     # Each profile with only the variables its docs set (docs/deployment.md, docs/fleet.md).
     for profile, variables in (
-        ([], {"EXPRES_API_KEY": "k"}),
-        (["--profile", "gpu"], {"EXPRES_API_KEY": "k"}),
-        (["--profile", "fleet"], {"EXPRES_API_KEY": "k", "EXPRES_POSTGRES_PASSWORD": "p"}),
+        ([], KEYS),
+        (["--profile", "gpu"], KEYS),
+        (["--profile", "fleet"], {**KEYS, "EXPRES_POSTGRES_PASSWORD": "p"}),
     ):
         for action in (["config", "-q"], ["config", "--services"]):
             result = subprocess.run(
