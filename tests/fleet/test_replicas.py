@@ -170,12 +170,17 @@ def test_a_replica_restarted_mid_load_catches_up_with_nothing_missing(replicas, 
             replication_poll_s=0.2,
             success_capacity=100_000,
         )
-        for _ in range(3):  # start, serve a moment under load, stop: a restart each round
+
+        def more_writes(count: int = 5) -> None:
+            """Until the writer has had `count` more inserts acknowledged: load while a replica serves."""
+            seen = len(acknowledged)
+            wait_for(lambda: len(acknowledged) >= seen + count)
+
+        for _ in range(3):  # start, serve a while under load, stop: a restart each round
             with TestClient(create_app(settings)) as reader:
-                wait_for(lambda: len(acknowledged) > 0)
-                time.sleep(0.3)
+                more_writes()
         with TestClient(create_app(settings)) as reader:
-            time.sleep(0.3)
+            more_writes()
             stop.set()
             thread.join()
             final = set(acknowledged)

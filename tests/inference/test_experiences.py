@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -105,13 +104,21 @@ def test_outcome_with_no_labelled_step_is_422_and_keeps_the_episode(inference):
 
 
 def test_expired_episode_is_404(make_inference):
-    client = make_inference(episode_ttl_s=0.05)
+    client = make_inference(episode_ttl_s=30.0)
+    now = [1000.0]
+    client.app.state.service.episodes._clock = lambda: now[0]  # the cache's injected clock, advanced by hand
     query(client, "ep-old", 0)
-    time.sleep(0.1)
+    now[0] += 29.0
+    query(client, "ep-fresh", 0)
+    now[0] += 2.0
     answer = client.post(
         "/v1/episodes/ep-old/outcome", json={"success": True, "executed_actions": actions(2), "task": "t"}
     )
     assert answer.status_code == 404 and "expired" in answer.json()["detail"]
+    fresh = client.post(
+        "/v1/episodes/ep-fresh/outcome", json={"success": True, "executed_actions": actions(2), "task": "t"}
+    )
+    assert fresh.status_code == 201, fresh.text
 
 
 def test_demonstration_is_stored_as_successes(inference, registry, policy):
