@@ -197,19 +197,5 @@ class AuditLog:
             query = query.where(audit_log.c.at >= since.timestamp())
         with self.engine.connect() as connection:
             rows: Sequence[Any] = connection.execute(query).all()
-        items = [
-            AuditEntry(
-                id=row.id,
-                at=_when(row.at),
-                service=row.service,
-                actor=row.actor,
-                role=row.role,
-                via=row.via,
-                method=row.method,
-                path=row.path,
-                status=row.status,
-                request_id=row.request_id,
-            )
-            for row in rows[:limit]
-        ]
+        items = [AuditEntry(**{**row._mapping, "at": _when(row.at)}) for row in rows[:limit]]
         return AuditPage(items=items, next_before=items[-1].id if len(rows) > limit else None)
