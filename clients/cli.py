@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 # server packages on a robot that installed only `expres-vla[client,sim]`) is skipped.
 COMMAND_MODULES = (
     "expres.clients.sim.cli",
+    "expres.clients.data.cli",  # after the simulator's: it adds `expres sim record`
     "expres.services.common.cli",
     "expres.services.memory.cli",
     "expres.services.inference.cli",
@@ -48,6 +49,16 @@ class CommandTree:
         parser = self._top.add_parser(name, help=help, description=help)
         parser.set_defaults(func=handler)
         return parser
+
+    def subcommands(self, name: str, parser: argparse.ArgumentParser) -> argparse._SubParsersAction:
+        """The subcommands of the command `name` (its parser), which other packages may extend."""
+        action = parser.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND")
+        self._groups[name] = action
+        return action
+
+    def extend(self, command: str, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
+        """Another package's subcommand `expres COMMAND NAME` (for example `expres sim record`)."""
+        return self._sub(command, name, help, handler)
 
     def serve(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
         return self._sub("serve", name, help, handler)

@@ -194,6 +194,20 @@ class SteeringInfo(BaseModel):
     )
 
 
+class PolicyInfo(BaseModel):
+    """What the serving policy takes and gives: what a client must send, and how to execute a chunk."""
+
+    checkpoint_id: str = Field(description="The base checkpoint.")
+    encoder_id: str = Field(description="The frozen encoder whose embeddings the memory stores.")
+    image_size: int = Field(description="Frames are resized to this square size (pixels) before encoding.")
+    state_dim: int = Field(
+        description="Values of the proprioceptive state a query or demonstration may send; 0: none."
+    )
+    action_dim: int = Field(description=f"Values per action ({ACTION_COLUMNS}).")
+    chunk_size: int = Field(description="H, actions per chunk.")
+    execute_steps: int = Field(description="Actions of a chunk to execute before the next query.")
+
+
 class ActResponse(BaseModel):
     actions: list[list[float]] = Field(
         description=f"The de-normalised action chunk, H x {ACTION_DIM} ({ACTION_COLUMNS})."

@@ -212,6 +212,11 @@ class CanaryRule(StrictModel):
     rollback_at: float = Field(
         default=0.1, gt=0, lt=0.5, description="Roll back when P(candidate >= incumbent) falls to this."
     )
+    at_cap: Literal["incumbent", "leader"] = Field(
+        default="incumbent",
+        description="Undecided when both arms reach `max_episodes`: the incumbent stays (`incumbent`), or "
+        "the arm ahead serves, the candidate when P(candidate >= incumbent) > 0.5 (`leader`).",
+    )
 
 
 class ArmCounts(BaseModel):

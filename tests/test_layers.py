@@ -32,7 +32,8 @@ ALLOWED: dict[str, set[str]] = {
     "trainer": {"trainer", "model", "common", "sdk", "schemas"},
     # Workflows drive the simulator with the model, or the services over HTTP; nothing imports them.
     "workflows": {"workflows", "model", "common", "sim", "runtime", "schemas"},
-    "runner": {"runner", "sdk", "sim", "runtime", "supervisor", "schemas"},
+    "data": {"data", "sdk", "sim", "schemas"},  # datasets in (through the SDK) and out (the simulator's)
+    "runner": {"runner", "data", "sdk", "sim", "runtime", "supervisor", "schemas"},
     "benchmarks": {
         "benchmarks",
         "memory",
@@ -48,6 +49,7 @@ ALLOWED: dict[str, set[str]] = {
     },
     "cli": {
         "cli",
+        "data",
         "benchmarks",
         "workflows",
         "runner",
@@ -75,6 +77,7 @@ PREFIX_LAYERS = (  # the first match wins
         "supervisor",
     ),  # a throw-away PostgreSQL, like the services: a child process
     ("expres.clients.runner", "runner"),
+    ("expres.clients.data", "data"),
     ("expres.services.common", "common"),
     ("expres.services.policy", "model"),
     ("expres.services.memory", "memory"),

@@ -26,6 +26,7 @@ from expres.schemas.inference import (
     AdapterList,
     DemonstrationResponse,
     OutcomeResponse,
+    PolicyInfo,
     SiteServing,
     TriggerState,
 )
@@ -152,6 +153,10 @@ class ExpresClient(SyncClientBase):
     def rollback_canary(self, site: str) -> SiteServing:
         return self._send(inference_api.decide_canary(site, "rolled_back"))
 
+    def policy_info(self) -> PolicyInfo:
+        """What the serving policy takes (frame size, state size) and gives (chunk size, steps to run)."""
+        return self._send(inference_api.policy_info())
+
     def healthz(self) -> HealthResponse:
         return self._send(transport.healthz())
 
@@ -258,6 +263,9 @@ class AsyncExpresClient(AsyncClientBase):
 
     async def rollback_canary(self, site: str) -> SiteServing:
         return await self._send(inference_api.decide_canary(site, "rolled_back"))
+
+    async def policy_info(self) -> PolicyInfo:
+        return await self._send(inference_api.policy_info())
 
     async def healthz(self) -> HealthResponse:
         return await self._send(transport.healthz())

@@ -30,6 +30,7 @@ from expres.schemas.inference import (
     DemonstrationResponse,
     OutcomeRequest,
     OutcomeResponse,
+    PolicyInfo,
     SiteServing,
     TriggerState,
 )
@@ -143,6 +144,10 @@ def list_adaptations(limit: int | None = None) -> Call[AdaptationList]:
 
 def cancel_adaptation(job_id: str) -> Call[AdaptationJob]:
     return Call("DELETE", f"/v1/adaptations/{path_segment(job_id)}", parse_as(AdaptationJob))
+
+
+def policy_info() -> Call[PolicyInfo]:
+    return Call("GET", "/v1/policy", parse_as(PolicyInfo))
 
 
 def adaptation_trigger() -> Call[TriggerState]:

@@ -15,7 +15,7 @@ POLICIES = ("expert", "random")
 
 def register(tree: Any) -> None:
     sim = tree.command("sim", "MuJoCo Franka Panda tabletop simulator", _usage)
-    sub = sim.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
+    sub = tree.subcommands("sim", sim)
 
     tasks = sub.add_parser("tasks", help="list the tasks and their instructions")
     tasks.add_argument("--json", action="store_true", help="print one JSON object")
@@ -64,7 +64,7 @@ def register(tree: Any) -> None:
 
 
 def _usage(args: argparse.Namespace) -> int:
-    print("usage: expres sim {tasks,domains,rollout,picture} ...  (expres sim SUBCOMMAND --help)")
+    print("usage: expres sim {tasks,domains,rollout,picture,record} ...  (expres sim SUBCOMMAND --help)")
     return 2
 
 

@@ -33,7 +33,7 @@ def format_canary_benchmark(result: dict[str, Any]) -> str:
     rule = result["rule"]
     lines = [
         f"canary rule: promote at P >= {rule['promote_at']}, roll back at P <= {rule['rollback_at']}, "
-        f"{rule['min_episodes']}-{rule['max_episodes']} episodes per arm; incumbent "
+        f"{rule['min_episodes']}-{rule['max_episodes']} episodes per arm, at the cap the {rule.get('at_cap', 'incumbent')}; incumbent "
         f"{result['incumbent_rate']:.2f}; {result['runs']} simulated canaries per row",
         f"{'candidate - incumbent':>22} {'promoted':>9} {'rolled back':>12} {'kept':>6} {'episodes/arm':>13}",
     ]

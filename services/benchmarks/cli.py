@@ -74,6 +74,7 @@ def _bench_canary(args: argparse.Namespace) -> int:
         max_episodes=args.max_episodes,
         promote_at=args.promote_at,
         rollback_at=args.rollback_at,
+        at_cap=args.at_cap,
     )
     result = run_canary_benchmark(rule, args.incumbent, args.runs, args.seed)
     print(json.dumps(result, indent=2) if args.json else format_canary_benchmark(result))
@@ -217,6 +218,12 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--robots", type=int, default=7, help="normal robots")
     bench.add_argument("--flood-threads", type=int, default=4, help="threads of the flooding robot")
     bench.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
+    bench.add_argument(
+        "--rate-limits",
+        default=None,
+        metavar="JSON",
+        help="the limits of the limited phases, as EXPRES_RATE_LIMITS (default: the services' defaults)",
+    )
     bench.add_argument("--json", default=None, help="also write the figures to this file")
 
     bench = tree.bench(
@@ -239,6 +246,7 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--max-episodes", type=int, default=defaults.max_episodes)
     bench.add_argument("--promote-at", type=float, default=defaults.promote_at)
     bench.add_argument("--rollback-at", type=float, default=defaults.rollback_at)
+    bench.add_argument("--at-cap", choices=("incumbent", "leader"), default=defaults.at_cap)
     bench.add_argument("--seed", type=int, default=1)
     bench.add_argument("--json", action="store_true", help="print one JSON object")
 

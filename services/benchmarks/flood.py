@@ -5,13 +5,15 @@ their outcome reports were acknowledged, quiet and during the flood.
 The stack runs as child processes (`LocalStack`) with `EXPRES_AUTH_KEYS=true`; the normal robots are
 `expres.services.benchmarks.faults.Robot` threads (act every query of an episode, then report its
 outcome, retrying a 429 or 503 after its Retry-After); the flooder acts and reports outcomes in a
-tight loop, ignoring Retry-After, on several threads.
+tight loop, ignoring Retry-After, on several threads of a process of its own, so that its client work
+does not hold the normal robots' interpreter lock and the figures measure the services.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import tempfile
 import threading
 import time
@@ -82,6 +84,21 @@ class Flooder(threading.Thread):
                         break
 
 
+def _flood_process(url: str, key: str, threads: int, seconds: float, counts: Any) -> None:
+    """The flooding robot: `threads` Flooders for `seconds`, their summed counts put on `counts`."""
+    stop = threading.Event()
+    flooders = [Flooder(url, key, stop, i) for i in range(threads)]
+    for flooder in flooders:
+        flooder.start()
+    time.sleep(seconds)
+    stop.set()
+    for flooder in flooders:
+        flooder.join(timeout=120)
+    counts.put(
+        {name: sum(getattr(f, name) for f in flooders) for name in ("sent", "refused", "acknowledged")}
+    )
+
+
 def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
@@ -95,13 +112,26 @@ def _phase(
         Robot(first_robot + i, url, stop, api_key=key, pace_s=settings.robot_pace_s)
         for i, key in enumerate(keys)
     ]
-    flooders = [Flooder(url, flood_key, stop, i) for i in range(settings.flood_threads)] if flood_key else []
-    for thread in (*robots, *flooders):
+    spawn = multiprocessing.get_context("spawn")  # never fork a process that runs threads
+    counts = spawn.Queue()
+    flooder = (
+        spawn.Process(
+            target=_flood_process, args=(url, flood_key, settings.flood_threads, settings.phase_s, counts)
+        )
+        if flood_key
+        else None
+    )
+    if flooder is not None:
+        flooder.start()
+    for thread in robots:
         thread.start()
     time.sleep(settings.phase_s)
     stop.set()
-    for thread in (*robots, *flooders):
+    for thread in robots:
         thread.join(timeout=120)
+    flood = counts.get(timeout=180) if flooder is not None else {"sent": 0, "refused": 0, "acknowledged": 0}
+    if flooder is not None:
+        flooder.join(timeout=60)
     tally = _merge([robot.tally for robot in robots])
     reported = len(tally.acknowledged) + len(tally.unacknowledged) + len(tally.unexpected)
     return {
@@ -112,9 +142,9 @@ def _phase(
         "outcomes_acknowledged": len(tally.acknowledged),
         "normal_rate_limited": tally.rate_limited,
         "act_failures": len(tally.act_failures),
-        "flood_sent": sum(f.sent for f in flooders),
-        "flood_refused_429": sum(f.refused for f in flooders),
-        "flood_acknowledged": sum(f.acknowledged for f in flooders),
+        "flood_sent": flood["sent"],
+        "flood_refused_429": flood["refused"],
+        "flood_acknowledged": flood["acknowledged"],
     }
 
 
@@ -198,7 +228,10 @@ def format_flood(report: dict[str, Any]) -> str:
 
 def run_benchmark(args: argparse.Namespace) -> int:
     settings = FloodSettings(
-        normal_robots=args.robots, flood_threads=args.flood_threads, phase_s=args.seconds
+        normal_robots=args.robots,
+        flood_threads=args.flood_threads,
+        phase_s=args.seconds,
+        rate_limits=json.loads(args.rate_limits) if args.rate_limits else None,
     )
     report = run_flood(settings)
     print(format_flood(report))

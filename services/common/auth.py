@@ -161,6 +161,8 @@ class Authenticator:
         return self.api_key is not None or self.resolver is not None
 
     async def __call__(self, request: Request, credentials: BearerCredentials) -> None:
+        if isinstance(getattr(request.state, "caller", None), Caller):
+            return  # the route authenticated it before reading the body (authenticate_early)
         if not self.enforced or request.url.path in self.public_paths:
             request.state.caller = LOCAL_ADMIN
             return
@@ -180,6 +182,12 @@ class Authenticator:
             caller = _relayed(relayed, caller)
         request.state.caller = caller
         _current_caller.set(caller)
+
+    async def authenticate_early(self, request: Request) -> None:
+        """What the app-wide dependency does, from the raw header: a route calls it before its body is
+        read, so that a refused or rate-limited call never costs its upload."""
+        credentials = await _bearer(request)
+        await self(request, credentials)
 
     async def _caller(self, key: str) -> Caller | None:
         # Constant-time comparison: the time to refuse a key says nothing about how close it was.

@@ -12,7 +12,7 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 import pydantic_core
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.routing import APIRoute
 from pydantic import BaseModel
 
@@ -53,16 +53,22 @@ class JiterRoute(APIRoute):
         access = route_access(endpoint)
         if access is None:
             raise TypeError(f"route {path} declares no roles: put @admits(...) under its router decorator")
-        kwargs["dependencies"] = [*(kwargs.get("dependencies") or []), Depends(access.check)]
         kwargs["openapi_extra"] = {**(kwargs.get("openapi_extra") or {}), **access.openapi()}
         limited = LIMITED_RESPONSE if access.limit is not None else {}
         kwargs["responses"] = {**FORBIDDEN_RESPONSE, **limited, **(kwargs.get("responses") or {})}
+        self.access = access
         super().__init__(path, endpoint, **kwargs)
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
+        access = self.access
 
         async def parse_with_jiter(request: Request) -> Response:
+            # Key, role and rate budget before the body is read: a refused frame costs its headers only.
+            authenticator = getattr(request.app.state, "authenticator", None)
+            if authenticator is not None:
+                await authenticator.authenticate_early(request)
+            await access.check(request)
             return await handler(_JiterRequest(request.scope, request.receive, request._send))
 
         return parse_with_jiter

@@ -42,7 +42,7 @@ class ServiceSettings(BaseSettings):
         "every service and replica within this many seconds.",
     )
     rate_limits: dict[str, str] = Field(
-        default_factory=lambda: {"robot.act": "50/s burst 100", "robot.write": "20/s burst 40"},
+        default_factory=lambda: {"robot.act": "20/s burst 40", "robot.write": "20/s burst 40"},
         description="Per-key rate budgets by role (JSON): `ROLE.act` (act queries) and `ROLE.write` "
         "(outcomes, demonstrations, experiences) -> `RATE/s` or `RATE/s burst N`; over it, 429 with "
         "Retry-After. A role not listed is not limited; `{}` turns limits off. Per process (replica).",

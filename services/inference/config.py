@@ -98,7 +98,11 @@ class InferenceSettings(MemoryCallerSettings):
     )
     canary_min_episodes: int = Field(20, ge=1, description="Outcomes per arm before the rule may decide.")
     canary_max_episodes: int = Field(
-        60, ge=1, description="Outcomes per arm after which, undecided, the incumbent stays."
+        60, ge=1, description="Outcomes per arm after which the canary ends undecided (see canary_at_cap)."
+    )
+    canary_at_cap: Literal["incumbent", "leader"] = Field(
+        "incumbent",
+        description="What serves after an undecided canary: the incumbent, or the arm ahead (`leader`).",
     )
 
     steering: Literal["off", "on", "auto"] = Field(
@@ -180,6 +184,7 @@ class InferenceSettings(MemoryCallerSettings):
             share=self.canary_share,
             min_episodes=self.canary_min_episodes,
             max_episodes=max(self.canary_max_episodes, self.canary_min_episodes),
+            at_cap=self.canary_at_cap,
         )
 
     @property

@@ -27,6 +27,7 @@ from expres.schemas.inference import (
     ImageField,
     OutcomeRequest,
     OutcomeResponse,
+    PolicyInfo,
     StageTimings,
 )
 from expres.schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, CanaryOutcome, Job, JobCreate
@@ -306,9 +307,32 @@ class InferenceService:
         except ServiceError as exc:
             logger.warning("canary outcome of %s not counted: %s", episode_id, exc.detail)
 
+    def policy_info(self) -> PolicyInfo:
+        policy = self.engine.policy
+        return PolicyInfo(
+            checkpoint_id=policy.checkpoint_id,
+            encoder_id=policy.encoder_id,
+            image_size=self.settings.image_size,
+            state_dim=policy.state_dim,
+            action_dim=policy.action_dim,
+            chunk_size=policy.chunk_size,
+            execute_steps=policy.execute_steps,
+        )
+
     async def demonstration(self, request: DemonstrationRequest) -> DemonstrationResponse:
         instruction = _instruction(request.instruction, "instruction")
         episode_id = request.episode_id or f"demo-{uuid.uuid4().hex}"
+        if request.episode_id is not None:
+            # Refused before its frames are embedded: an import that resumes re-sends episodes it stored.
+            stored = await self.memory.call(
+                "look the episode up",
+                self.memory.client.list_experiences(episode_id=episode_id, limit=1),
+            )
+            if stored.items:
+                raise ConflictError(
+                    f"episode {episode_id!r} is already stored; an episode is written once, use a new "
+                    "episode id"
+                )
         states = (
             [self._state(s, f"states.{i}") for i, s in enumerate(request.states)] if request.states else None
         )

@@ -3,7 +3,8 @@
 Each arm's success rate has a Beta(1 + successes, 1 + failures) posterior (a uniform prior). After every
 counted outcome, once both arms hold `min_episodes`, the rule looks at P(candidate >= incumbent):
 promote at `promote_at` or above, roll back at `rollback_at` or below, and when both arms reach
-`max_episodes` undecided, keep the incumbent (a candidate must prove itself). Looking after every
+`max_episodes` undecided, keep the incumbent (a candidate must prove itself), or with `at_cap`
+"leader" let the arm ahead serve. Looking after every
 outcome inflates the error rates of a single test; `operating_characteristics` simulates the exact rule
 so that the defaults are chosen from what it does (docs/adaptation.md, tests/memory/test_canary.py).
 """
@@ -46,7 +47,7 @@ def decide(rule: CanaryRule, candidate: tuple[int, int], incumbent: tuple[int, i
     if p <= rule.rollback_at:
         return "rolled_back"
     if min(candidate[1], incumbent[1]) >= rule.max_episodes:
-        return "kept_incumbent"
+        return "promoted" if rule.at_cap == "leader" and p > 0.5 else "kept_incumbent"
     return "running"
 
 

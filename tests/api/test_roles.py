@@ -68,6 +68,7 @@ MATRIX: dict[tuple[str, str, str], set[str]] = {
     ("memory", "POST", "/v1/keys/introspect"): {SERVICE},
     ("memory", "GET", "/v1/audit"): {OPERATOR},
     ("inference", "POST", "/v1/act"): {ROBOT, OPERATOR},
+    ("inference", "GET", "/v1/policy"): {ROBOT, OPERATOR},
     ("inference", "POST", "/act"): {ROBOT, OPERATOR},
     ("inference", "POST", "/v1/episodes/{episode_id}/outcome"): {ROBOT, OPERATOR},
     ("inference", "POST", "/v1/demonstrations"): {ROBOT, OPERATOR},

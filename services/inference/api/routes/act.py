@@ -10,7 +10,7 @@ import numpy as np
 from fastapi import Request
 from fastapi.responses import Response
 
-from expres.schemas.inference import ActRequest, ActResponse, OpenVLAActRequest
+from expres.schemas.inference import ActRequest, ActResponse, OpenVLAActRequest, PolicyInfo
 from expres.services.common.auth import admits
 from expres.services.common.exceptions import InvalidInputError
 from expres.services.common.routing import api_router, model_response
@@ -28,6 +28,16 @@ router = api_router(tags=["act"])
 @admits("robot", "operator", limit="act")
 async def act(request: ActRequest, service: Service) -> Response:
     return model_response(await service.act(request))
+
+
+@router.get(
+    "/v1/policy",
+    response_model=PolicyInfo,
+    summary="The serving policy's inputs and outputs: frame size, state size, action chunk.",
+)
+@admits("robot", "operator")
+async def policy_info(service: Service) -> PolicyInfo:
+    return service.policy_info()
 
 
 @router.post(
