@@ -105,6 +105,7 @@ class EpisodeRecord:
     steered: list[bool] = field(default_factory=list)  # per query: whether stored successes steered it
     expert_actions: np.ndarray | None = None  # (T, 7) info["expert_action"] at each executed step
     frames: list[np.ndarray] | None = None  # every observed frame, the final one included
+    states: list[np.ndarray] | None = None  # the proprio state with each frame (when the env gives one)
     query_frames: list[np.ndarray] | None = None  # the frames that were sent, one per query
     act_latency_ms: list[float] = field(default_factory=list)
     wall_time_s: float = 0.0
@@ -239,6 +240,7 @@ class RobotRuntime:
         domain = info.get("domain")
         record = EpisodeRecord(episode_id, task, None if domain is None else str(domain), instruction, seed)
         frames: list[np.ndarray] | None = [] if record_frames else None
+        states: list[np.ndarray] | None = [] if record_frames else None
         query_frames: list[np.ndarray] | None = [] if record_frames else None
         executed: list[np.ndarray] = []
         expert: list[np.ndarray] = []
@@ -246,6 +248,7 @@ class RobotRuntime:
         while True:
             if frames is not None:
                 frames.append(_image_of(obs))
+                _keep_state(states, obs)
             if executor.due():
                 actions, execute_steps = self._query(
                     obs, instruction, episode_id, store, len(executed), record
@@ -261,12 +264,14 @@ class RobotRuntime:
             if terminated or truncated or (self.max_steps is not None and len(executed) >= self.max_steps):
                 if frames is not None:
                     frames.append(_image_of(obs))
+                    _keep_state(states, obs)
                 break
         record.success = bool(info.get("success", terminated))
         record.steps = len(executed)
         record.executed_actions = np.stack(executed).astype(np.float32)
         record.expert_actions = np.stack(expert).astype(np.float32) if record_expert else None
         record.frames = frames
+        record.states = states if states and len(states) == len(frames or ()) else None
         record.query_frames = query_frames
         if report is not None and store:
             outcome = Outcome(episode_id, record.success, record.executed_actions, task, record.domain)
@@ -372,3 +377,8 @@ def subsample_steps(length: int, every: int) -> Sequence[int]:
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     return range(0, length, every)
+
+
+def _keep_state(states: list[np.ndarray] | None, obs: Any) -> None:
+    if states is not None and isinstance(obs, dict) and obs.get("state") is not None:
+        states.append(np.asarray(obs["state"], dtype=np.float32))

@@ -326,7 +326,9 @@ def decode_segment(
                             frames[candidate] = frame.to_ndarray(format="rgb24")
                         break
     except av.error.FFmpegError as exc:
-        raise DatasetError(f"episode {episode}: {segment.path} does not decode ({exc})") from exc
+        raise DatasetError(
+            f"episode {episode}: {segment.path} does not decode, truncated or damaged? ({exc})"
+        ) from exc
     found = sum(f is not None for f in frames)
     if found != len(frames):
         first_missing = next(i for i, f in enumerate(frames) if f is None)
@@ -424,6 +426,10 @@ class LeRobotWriter:
 
     def __len__(self) -> int:
         return len(self._episodes)
+
+    def has_episode(self, column: str, value: Any) -> bool:
+        """Whether an episode written (by this writer or an earlier one) has `column` == `value`."""
+        return any(episode.columns.get(column) == value for episode in self._episodes)
 
     def add_episode(
         self,

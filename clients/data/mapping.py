@@ -56,6 +56,9 @@ class ActionMapping(_Strict):
     state_columns: list[int] | None = Field(
         None, description="With `absolute`: the 6 state values (x, y, z, roll, pitch, yaw) targets are from."
     )
+    state_feature: str = Field(
+        "observation.state", description="With `absolute`: the state feature those values are in."
+    )
 
     @model_validator(mode="after")
     def _lengths(self) -> ActionMapping:
@@ -135,24 +138,23 @@ class ResolvedMapping:
             state = dataset.features[mapping.state.feature]
             columns = mapping.state.columns or list(range(_width(state)))
             _check_columns(columns, _width(state), f"state.columns (feature {state.name!r})")
-            if state_dim is not None and state_dim and len(columns) != state_dim:
-                raise DatasetError(
-                    f"feature {state.name!r} gives {len(columns)} state values; the serving policy takes "
-                    f"{state_dim}: pick them with state.columns, or post none (state.feature null)"
-                )
             self.state_feature, self.state_columns = state.name, columns
         elif mapping.state.feature is not None and mapping.state.feature != "observation.state":
             raise DatasetError(f"state.feature {mapping.state.feature!r} is not a feature of the dataset")
         if mapping.action.absolute:
-            state_name = mapping.state.feature
-            if state_name is None or state_name not in dataset.features:
-                raise DatasetError("action.absolute needs the dataset's state feature (state.feature)")
-            _check_columns(
-                mapping.action.state_columns or [],
-                _width(dataset.features[state_name]),
-                "action.state_columns",
+            pose = _feature(dataset, mapping.action.state_feature, "action.state_feature")
+            _check_columns(mapping.action.state_columns or [], _width(pose), "action.state_columns")
+        self.check_state_dim(state_dim)
+
+    def check_state_dim(self, state_dim: int | None) -> None:
+        """`state_dim`: the serving policy's state size (0: it takes none; None: unknown)."""
+        if self.state_feature is None or not state_dim:
+            return
+        if len(self.state_columns) != state_dim:
+            raise DatasetError(
+                f"feature {self.state_feature!r} gives {len(self.state_columns)} state values; the serving "
+                f"policy takes {state_dim}: pick them with state.columns, or post none (state.feature null)"
             )
-        self.task_names: dict[str, str] = {}
 
     @staticmethod
     def _camera(mapping: DatasetMapping, dataset: LeRobotDataset) -> str:
@@ -181,9 +183,8 @@ class ResolvedMapping:
         names = [self.mapping.action.feature]
         if self.state_feature is not None:
             names.append(self.state_feature)
-        state_name = self.mapping.state.feature
-        if self.mapping.action.absolute and state_name is not None and state_name not in names:
-            names.append(state_name)
+        if self.mapping.action.absolute and self.mapping.action.state_feature not in names:
+            names.append(self.mapping.action.state_feature)
         return names
 
     def actions(self, columns: dict[str, np.ndarray]) -> np.ndarray:
@@ -192,7 +193,7 @@ class ResolvedMapping:
         )
         picked = raw[:, self.action_columns]
         if self.mapping.action.absolute:
-            state = np.asarray(columns[self.mapping.state.feature or ""], dtype=np.float32).reshape(
+            state = np.asarray(columns[self.mapping.action.state_feature], dtype=np.float32).reshape(
                 len(raw), -1
             )
             picked = picked.copy()

@@ -147,8 +147,8 @@ def import_lerobot(
     in; None: the service's default) through `client`, an `ExpresClient` of the inference service."""
     from expres.clients.sdk import Conflict
 
-    state_dim = _served_state_dim(client)
-    importer = Importer(root, mapping, dataset_id, state_dim)
+    importer = Importer(root, mapping, dataset_id)  # the dataset and mapping, before any call
+    importer.mapping.check_state_dim(_served_state_dim(client))
     indices = list(iter_episode_indices(importer.dataset, episodes))
     report = ImportReport(importer.dataset_id, site)
     with _bar(len(indices), "checking", progress) as tick:
@@ -244,6 +244,7 @@ def rollout_writer(
             "domain": "string",
             "env_seed": "int64",
             "policy": "string",
+            "episode_key": "string",  # a unit of an experiment (`expres experiment --keep-rollouts`)
         },
     )
 

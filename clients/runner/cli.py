@@ -170,6 +170,11 @@ def register(tree: Any) -> None:
         "--videos", type=int, default=None, help="rollout videos per evaluated model (first tasks)"
     )
     parser.add_argument(
+        "--keep-rollouts",
+        action="store_true",
+        help="keep every evaluation episode in reports/RUN/rollouts as a LeRobotDataset v3 (docs/data.md)",
+    )
+    parser.add_argument(
         "--adaptation-timeout", type=float, default=900.0, help="seconds to wait for one adaptation"
     )
     parser.add_argument(
@@ -234,6 +239,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.videos is not None:
         changes["videos"] = args.videos
+    if args.keep_rollouts:
+        changes["keep_rollouts"] = True
     if args.online:
         changes["online_cycles"] = args.online
         changes.setdefault("methods", ("naive", "full"))

@@ -135,6 +135,7 @@ class ExperimentConfig:
     overrides: dict[str, Any] = field(default_factory=dict)  # adaptation hyper-parameters for every job
     adaptation_timeout_s: float = 900.0
     videos: int = 2  # rollout videos per evaluated model (first in-distribution episodes)
+    keep_rollouts: bool = False  # every evaluation episode into run_dir/rollouts, a LeRobotDataset
     preset: str = "full"
     adaptation_preset: AdaptationPreset = "default"  # the jobs' preset: `default` (tuned) or `paper`
     # > 0: the online loop (paper 4.5) instead of one-shot adaptation: this many adaptation cycles, each
@@ -272,6 +273,7 @@ class ExperimentConfig:
         data = self.to_dict()
         data.pop("adaptation_timeout_s")
         data.pop("videos")
+        data.pop("keep_rollouts")
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

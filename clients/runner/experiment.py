@@ -65,6 +65,11 @@ class Experiment:
 
     def __post_init__(self) -> None:
         self.pool = EnvPool(self.config.image_size)
+        self.rollouts: Any = None  # a LeRobotWriter when the config keeps rollouts
+        if self.config.keep_rollouts:
+            from expres.clients.data.transfer import rollout_writer  # pyarrow and PyAV, only when kept
+
+            self.rollouts = rollout_writer(self.run_dir / "rollouts", self.config.image_size)
 
     # --- plan ------------------------------------------------------------------------------------------
     def total_units(self) -> int:
@@ -103,6 +108,8 @@ class Experiment:
                     self.run_seed(seed)
         finally:
             self.pool.close()
+            if self.rollouts is not None and len(self.rollouts):
+                self.rollouts.finish()
 
     def seed_memory(self) -> None:
         """Step 0: source-domain demonstrations of every task, shared by all experiment seeds, then one
@@ -195,8 +202,16 @@ class Experiment:
                         continue
                     env_seed = plan.evaluation("in_distribution", task_index, episode)
                     record = self._unstored_rollout(
-                        key, task, TARGET_DOMAIN, env_seed, serving, steer=self._steer(kind != "eval")
+                        key,
+                        task,
+                        TARGET_DOMAIN,
+                        env_seed,
+                        serving,
+                        record_frames=self.rollouts is not None,
+                        steer=self._steer(kind != "eval"),
                     )
+                    if self.rollouts is not None:
+                        self._keep_rollout(key, f"{method}/c{cycle}", record, env_seed)
                     self.ledger.finish(
                         key,
                         {
@@ -463,9 +478,11 @@ class Experiment:
             domain,
             env_seed,
             adapter_id,
-            record_frames=video_path is not None,
+            record_frames=video_path is not None or self.rollouts is not None,
             steer=self._steer(model.endswith(STEERED)),
         )
+        if self.rollouts is not None:
+            self._keep_rollout(key, model, record, env_seed)
         video = None
         if video_path is not None and record.frames:
             from expres.clients.sim import write_video  # MuJoCo's video helpers, only when one is kept
@@ -494,6 +511,26 @@ class Experiment:
             },
         )
         self.progress(f"{model} {split} {task}: {'success' if record.success else 'failure'}")
+
+    def _keep_rollout(self, key: str, model: str, record: EpisodeRecord, env_seed: int) -> None:
+        """The episode into the run's rollout dataset, unless a resumed run wrote it before it crashed."""
+        if self.rollouts.has_episode("episode_key", key) or not record.frames:
+            return
+        steps = record.steps
+        from expres.clients.data.transfer import CAMERA_KEY
+
+        self.rollouts.add_episode(
+            {CAMERA_KEY: np.stack(record.frames[:steps])},
+            record.executed_actions,
+            record.instruction,
+            states=None if record.states is None else np.stack(record.states[:steps]),
+            success=record.success,
+            expres_task=record.task,
+            domain=record.domain or "",
+            env_seed=env_seed,
+            policy=model,
+            episode_key=key,
+        )
 
     def _video_path(self, seed: int, model: str, split: Split, task: str, episode: int) -> Path | None:
         wanted_models = {BASE, self.config.adapted_models[-1]} if self.config.adapted_models else {BASE}

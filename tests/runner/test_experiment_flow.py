@@ -187,6 +187,9 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
             adapter_ids=[inference.active] * 3,
             routes=[(site or "target", "explicit" if site else "routed")] * 3,
         )
+        if record_frames:  # the runtime's record: T + 1 frames and states, the final one included
+            record.frames = [np.full((16, 16, 3), env_seed % 256, np.uint8) for _ in range(11)]
+            record.states = [np.full(18, step, np.float32) for step in range(11)]
         if store:
             memory.episodes[episode_id] = 3
             inference.count_outcome()
@@ -376,6 +379,32 @@ def test_memory_that_changed_between_methods_stops_the_run(tmp_path: Path, fakes
     inference.wait_for_adaptation = leaky_wait
     with pytest.raises(ExperimentError, match="same memory"):
         _experiment(tmp_path, fakes).run()
+
+
+def test_kept_rollouts_are_a_lerobot_dataset_of_every_evaluation(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    from expres.clients.data import LeRobotDataset
+
+    experiment = _experiment(tmp_path, fakes, keep_rollouts=True, image_size=16)
+    experiment.run()
+    evals = [r for r in fakes["calls"]["rollouts"] if not r["store"]]
+    dataset = LeRobotDataset(tmp_path / "rollouts")
+    assert len(dataset.episodes) == len(evals) == 24
+    policies = [dataset.meta(i).extra["policy"] for i in dataset.episodes]
+    assert sorted(set(policies)) == ["base", "full", "naive"]
+    for index, call in zip(dataset.episodes, evals, strict=True):
+        meta = dataset.meta(index)
+        assert meta.length == 10  # the executed steps, not the final frame
+        assert (meta.extra["domain"], meta.extra["env_seed"]) == (call["domain"], call["env_seed"])
+        assert meta.extra["success"] == (call["env_seed"] % 2 == 0)
+        read = dataset.read_episode(index, ["observation.images.front"], ["observation.state"])
+        assert read.columns["observation.state"][:, 0].tolist() == list(range(10))
+    # A resumed run (every unit done) keeps the dataset as it is.
+    experiment.ledger.close()
+    again = _experiment(tmp_path, fakes, keep_rollouts=True, image_size=16)
+    again.run()
+    assert len(LeRobotDataset(tmp_path / "rollouts").episodes) == 24
 
 
 def test_rerun_resumes_without_redoing_units(tmp_path: Path, fakes: dict[str, Any]) -> None:
