@@ -219,11 +219,20 @@ class LeRobotDataset:
         if not meta.data_path.is_file():
             raise DatasetError(f"episode {index}: its data file {meta.data_path} is missing")
         wanted = sorted({*names, "episode_index", "frame_index", "timestamp", "task_index"})
-        table = _read_table(pq, meta.data_path)
-        missing = [n for n in wanted if n not in table.column_names]
+        try:
+            present = pq.read_schema(meta.data_path).names
+        except Exception as exc:  # pyarrow's own types for a truncated or foreign file
+            raise DatasetError(f"{meta.data_path}: not a readable parquet file ({exc})") from exc
+        missing = [n for n in wanted if n not in present]
         if missing:
-            raise DatasetError(f"{meta.data_path}: no column {missing[0]!r} (columns: {table.column_names})")
-        rows = table.filter(pc.equal(table.column("episode_index"), index)).select(wanted)
+            raise DatasetError(f"{meta.data_path}: no column {missing[0]!r} (columns: {present})")
+        # One file holds many episodes (LeRobot fills files up to 100 MB): read this episode's row
+        # groups and columns only.
+        try:
+            table = pq.read_table(meta.data_path, columns=wanted, filters=[("episode_index", "=", index)])
+        except Exception as exc:
+            raise DatasetError(f"{meta.data_path}: not a readable parquet file ({exc})") from exc
+        rows = table.filter(pc.equal(table.column("episode_index"), index))
         if rows.num_rows != meta.length:
             raise DatasetError(
                 f"episode {index}: {meta.data_path.name} has {rows.num_rows} rows, its metadata says "

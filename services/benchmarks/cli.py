@@ -219,6 +219,9 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--flood-threads", type=int, default=4, help="threads of the flooding robot")
     bench.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
     bench.add_argument(
+        "--repeats", type=int, default=3, help="alternating quiet/flood phases per stack (medians reported)"
+    )
+    bench.add_argument(
         "--rate-limits",
         default=None,
         metavar="JSON",

@@ -42,6 +42,9 @@ class FloodSettings:
     # A normal robot queries every EXECUTE_STEPS control steps: at 20 Hz, 5 queries a second.
     robot_pace_s: float = 0.2
     rate_limits: dict[str, str] | None = None  # None: the services' defaults
+    # Quiet and flooded phases alternate this many times per stack; the report gives each figure's
+    # median over them (a 20 s phase's p99 rests on a handful of samples, and this VM's speed drifts).
+    repeats: int = 1
 
 
 class Flooder(threading.Thread):
@@ -165,9 +168,31 @@ def _stack_phases(root: Path, settings: FloodSettings, limits: dict[str, str] | 
             service_key = admin.create_key("inference-1", "service").key
             keys = [admin.create_key(f"arm-{i}", "robot").key for i in range(settings.normal_robots + 1)]
         inference = stack.service("inference", EXPRES_MEMORY_API_KEY=service_key).start(wait_for="/readyz")
-        quiet = _phase(inference.url, keys[:-1], None, settings, first_robot=100)
-        flood = _phase(inference.url, keys[:-1], keys[-1], settings, first_robot=200)
-    return {"quiet": quiet, "flood": flood}
+        quiet: list[dict[str, Any]] = []
+        flood: list[dict[str, Any]] = []
+        for repeat in range(settings.repeats):
+            quiet.append(_phase(inference.url, keys[:-1], None, settings, first_robot=1000 * repeat + 100))
+            flood.append(
+                _phase(inference.url, keys[:-1], keys[-1], settings, first_robot=1000 * repeat + 200)
+            )
+    return {
+        "quiet": _median_phase(quiet),
+        "flood": _median_phase(flood),
+        "repeats": {"quiet": quiet, "flood": flood},
+    }
+
+
+def _median_phase(phases: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each figure's median over the repeats (counts too: a typical phase)."""
+    if len(phases) == 1:
+        return dict(phases[0])
+    merged: dict[str, Any] = {}
+    for key in phases[0]:
+        values = [p[key] for p in phases if p[key] is not None]
+        merged[key] = float(np.median(values)) if values else None
+        if values and all(isinstance(v, int) for v in values):
+            merged[key] = int(round(merged[key]))
+    return merged
 
 
 def run_flood(settings: FloodSettings, root: Path | None = None) -> dict[str, Any]:
@@ -183,6 +208,7 @@ def run_flood(settings: FloodSettings, root: Path | None = None) -> dict[str, An
             "flood_threads": settings.flood_threads,
             "phase_s": settings.phase_s,
             "rate_limits": settings.rate_limits or "defaults",
+            "repeats": settings.repeats,
         },
         "with_limits": limited,
         "without_limits": unlimited,
@@ -223,6 +249,25 @@ def format_flood(report: dict[str, Any]) -> str:
     if quiet and flood:
         lines.append("")
         lines.append(f"act p99 during the flood / quiet, limits on: {flood / quiet:.2f}x (target <= 1.5x)")
+    quiet_off = report["without_limits"]["quiet"]["act_p99_ms"]
+    flood_off = report["without_limits"]["flood"]["act_p99_ms"]
+    if quiet_off and flood_off:
+        lines.append(f"act p99 during the flood / quiet, limits off: {flood_off / quiet_off:.2f}x")
+    repeats = report["settings"].get("repeats", 1)
+    if repeats > 1:
+        ratios = [
+            f["act_p99_ms"] / q["act_p99_ms"]
+            for q, f in zip(
+                report["with_limits"]["repeats"]["quiet"],
+                report["with_limits"]["repeats"]["flood"],
+                strict=True,
+            )
+            if q["act_p99_ms"] and f["act_p99_ms"]
+        ]
+        lines.append(
+            f"(medians of {repeats} alternating quiet/flood phases per stack; the limits-on ratio of each "
+            f"pair: {', '.join(f'{r:.2f}x' for r in ratios)})"
+        )
     return "\n".join(lines)
 
 
@@ -232,6 +277,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         flood_threads=args.flood_threads,
         phase_s=args.seconds,
         rate_limits=json.loads(args.rate_limits) if args.rate_limits else None,
+        repeats=args.repeats,
     )
     report = run_flood(settings)
     print(format_flood(report))

@@ -21,6 +21,7 @@ def test_the_flooder_is_limited_and_the_normal_robots_are_not(tmp_path: Path) ->
         flood_threads=2,
         phase_s=3.0,
         rate_limits={"robot.act": "40/s burst 40", "robot.write": "8/s burst 8"},
+        repeats=2,
     )
     report = run_flood(settings, root=tmp_path / "run")
     limited, unlimited = report["with_limits"]["flood"], report["without_limits"]["flood"]
@@ -30,4 +31,5 @@ def test_the_flooder_is_limited_and_the_normal_robots_are_not(tmp_path: Path) ->
         assert phase["outcomes_acknowledged"] == phase["outcomes_reported"] > 0
         assert phase["normal_rate_limited"] == 0
     assert unlimited["flood_refused_429"] == 0 and unlimited["flood_acknowledged"] > 0
+    assert len(report["with_limits"]["repeats"]["flood"]) == 2
     assert "act p99 during the flood" in format_flood(report)
