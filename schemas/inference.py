@@ -27,6 +27,7 @@ ImageFormat = Literal["auto", "png", "jpeg", "raw"]
 BufferName = Literal["success", "failure"]
 # Episode ids travel in URL paths: keep them to characters that need no escaping.
 EPISODE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,199}$"
+MAX_DEMO_FRAMES = 2000  # frames one demonstration request may carry
 
 
 def _check_action_rows(rows: list[list[float]], what: str) -> list[list[float]]:
@@ -288,7 +289,9 @@ class DemonstrationRequest(StrictModel):
     task: str = Field(min_length=1, max_length=200)
     domain: str | None = Field(None, min_length=1, max_length=200, description="Default: the service's.")
     frames: list[ImageField] = Field(
-        min_length=1, max_length=2000, description="Camera frames, each a base64 PNG/JPEG or an `ImageIn`."
+        min_length=1,
+        max_length=MAX_DEMO_FRAMES,
+        description="Camera frames, each a base64 PNG/JPEG or an `ImageIn`.",
     )
     actions: list[list[float]] = Field(
         min_length=1,

@@ -30,6 +30,7 @@ from expres.clients.data.lerobot import (
     iter_episode_indices,
 )
 from expres.clients.data.mapping import DatasetMapping, ResolvedMapping
+from expres.schemas.inference import MAX_DEMO_FRAMES
 from expres.schemas.memory import ACTION_COLUMNS
 
 ACTION_NAMES = [name.strip() for name in ACTION_COLUMNS.split(",")]
@@ -91,6 +92,7 @@ class Importer:
         self.mapping = ResolvedMapping(mapping or DatasetMapping(), self.dataset, state_dim)
         self.dataset_id = dataset_id_of(self.dataset.root, dataset_id)
         self.known_tasks = known_tasks if known_tasks is not None else _simulator_tasks()
+        self.frame_size: int | None = None  # frames are resized to it when set (the policy's input)
 
     def mapped(self, index: int) -> MappedEpisode:
         episode = self.dataset.read_episode(index, [self.mapping.camera], self.mapping.columns)
@@ -110,12 +112,17 @@ class Importer:
         states = self.mapping.states(episode.columns)
         every = self.mapping.mapping.frame_every
         steps = list(range(0, episode.length, every))
+        if len(steps) > MAX_DEMO_FRAMES:
+            raise DatasetError(
+                f"episode {index}: {len(steps)} frames to post, a demonstration takes at most {MAX_DEMO_FRAMES}; "
+                f"post every Nth with --frame-every {-(-len(steps) * every // MAX_DEMO_FRAMES)}"
+            )
         return MappedEpisode(
             index=index,
             episode_id=episode_id_of(self.dataset_id, index),
             instruction=instruction,
             task=self.mapping.task_name(instruction, self.known_tasks),
-            frames=episode.frames[self.mapping.camera][steps],
+            frames=_resized(episode.frames[self.mapping.camera][steps], self.frame_size),
             step_indices=steps,
             actions=actions,
             states=None if states is None else states[steps],
@@ -148,7 +155,11 @@ def import_lerobot(
     from expres.clients.sdk import Conflict
 
     importer = Importer(root, mapping, dataset_id)  # the dataset and mapping, before any call
-    importer.mapping.check_state_dim(_served_state_dim(client))
+    served = _served_policy(client)
+    importer.mapping.check_state_dim(None if served is None else served.state_dim)
+    # The service resizes every frame to the policy's input (PIL, bilinear); done here the same way, a
+    # 480 x 640 camera's episode uploads a small fraction of its bytes.
+    importer.frame_size = None if served is None else served.image_size
     indices = list(iter_episode_indices(importer.dataset, episodes))
     report = ImportReport(importer.dataset_id, site)
     with _bar(len(indices), "checking", progress) as tick:
@@ -182,10 +193,20 @@ def import_lerobot(
     return report
 
 
-def _served_state_dim(client: Any) -> int | None:
-    """The serving policy's state size (0: it takes none); None when the client cannot ask."""
+def _served_policy(client: Any) -> Any:
+    """The serving policy's `PolicyInfo` (state size, frame size); None when the client cannot ask."""
     policy_info = getattr(client, "policy_info", None)
-    return None if policy_info is None else int(policy_info().state_dim)
+    return None if policy_info is None else policy_info()
+
+
+def _resized(frames: np.ndarray, size: int | None) -> np.ndarray:
+    if size is None or frames.shape[1:3] == (size, size):
+        return frames
+    from PIL import Image
+
+    return np.stack(
+        [np.asarray(Image.fromarray(f).resize((size, size), Image.Resampling.BILINEAR)) for f in frames]
+    )
 
 
 def _simulator_tasks() -> dict[str, str]:

@@ -218,6 +218,18 @@ def test_absolute_targets_become_the_projects_relative_commands() -> None:
     assert episode.states is None
 
 
+def test_frames_are_resized_to_the_policys_input_before_they_are_sent() -> None:
+    from expres.services.inference.images import resize
+
+    importer = Importer(FIXTURE, DatasetMapping(), state_dim=0)
+    full = importer.mapped(1).frames
+    importer.frame_size = 24
+    small = importer.mapped(1).frames
+    assert full.shape[1:] == (64, 64, 3) and small.shape == (len(full), 24, 24, 3)
+    # The very pixels the service would have made of the full frame.
+    np.testing.assert_array_equal(small[3], resize(full[3], 24))
+
+
 def test_the_command_refuses_an_unmappable_dataset_before_it_calls_the_service(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
