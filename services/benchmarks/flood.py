@@ -18,18 +18,21 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 
-from expres.clients.sdk import ExpresClient, ExpresError, MemoryClient, RateLimited
+from expres.clients.sdk import MemoryClient
+from expres.clients.sdk.inference_api import act as act_call
+from expres.clients.sdk.inference_api import report_outcome as outcome_call
 from expres.clients.supervisor import LocalStack
 from expres.services.benchmarks.faults import FAST_SERVICE_ENV, STEPS_PER_QUERY, Robot, _merge
 from expres.services.benchmarks.trainer import INSTRUCTION
 
 ADMIN_KEY = "bench-flood-admin-key"
+EPISODE_MARK = "flood-episode-id"  # replaced by each episode's id in the pre-encoded bodies
 
 
 @dataclass(frozen=True)
@@ -48,43 +51,48 @@ class FloodSettings:
 
 
 class Flooder(threading.Thread):
-    """Act then report, as fast as the answers come, never waiting for Retry-After."""
+    """Act then report, as fast as the answers come, never waiting for Retry-After. The request bodies
+    are encoded once and sent as bytes: on one shared machine the flooder's own encoding would compete
+    with the services for the cores, and the bench would measure the flooder's client instead of how
+    the services protect the other robots."""
 
     def __init__(self, url: str, key: str, stop: threading.Event, index: int) -> None:
         super().__init__(name=f"flooder-{index}", daemon=True)
         self.url, self.key, self.stop_event, self.index = url, key, stop, index
         self.sent = self.refused = self.acknowledged = self.failed = 0
         rng = np.random.default_rng(1000 + index)
-        self.frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
-        self.actions = rng.uniform(-0.02, 0.02, size=(STEPS_PER_QUERY, 7)).round(5)
+        frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
+        actions = rng.uniform(-0.02, 0.02, size=(STEPS_PER_QUERY, 7)).round(5)
+        self.act_call = act_call(INSTRUCTION, frame, episode_id=EPISODE_MARK, step_index=0, wire_format="raw")
+        self.outcome_call = outcome_call(
+            EPISODE_MARK, success=True, executed_actions=actions, task="bench_task"
+        )
 
     def run(self) -> None:
-        with ExpresClient(self.url, wire_format="raw", timeout=15.0, retries=0, api_key=self.key) as client:
+        headers = {"Authorization": f"Bearer {self.key}", "Content-Type": "application/json"}
+        with httpx.Client(base_url=self.url, timeout=15.0, headers=headers) as http:
             episode = 0
             while not self.stop_event.is_set():
                 episode_id = f"flood{self.index}-ep{episode}"
                 episode += 1
-                calls = (
-                    partial(client.act, INSTRUCTION, self.frame, episode_id=episode_id, step_index=0),
-                    partial(
-                        client.report_outcome,
-                        episode_id,
-                        success=True,
-                        executed_actions=self.actions,
-                        task="bench_task",
-                    ),
-                )
-                for call in calls:
+                for call in (self.act_call, self.outcome_call):
                     self.sent += 1
                     try:
-                        call()
-                        self.acknowledged += 1
-                    except RateLimited:
-                        self.refused += 1
-                        break
-                    except ExpresError:
+                        answer = http.request(
+                            call.method,
+                            call.path.replace(EPISODE_MARK, episode_id),
+                            content=(call.content or b"").replace(EPISODE_MARK.encode(), episode_id.encode()),
+                        )
+                    except httpx.HTTPError:
                         self.failed += 1
                         break
+                    if answer.status_code == 429:
+                        self.refused += 1
+                        break
+                    if answer.status_code >= 400:
+                        self.failed += 1
+                        break
+                    self.acknowledged += 1
 
 
 def _flood_process(url: str, key: str, threads: int, seconds: float, counts: Any) -> None:

@@ -28,6 +28,15 @@ def test_the_rule_waits_for_both_arms_then_decides():
     assert decide(rule, (30, 60), (30, 60)) == "kept_incumbent"
 
 
+def test_at_the_cap_the_leader_rule_lets_the_arm_ahead_serve():
+    leader = CanaryRule(min_episodes=20, max_episodes=60, at_cap="leader")
+    assert decide(leader, (27, 60), (25, 60)) == "promoted"  # ahead, undecided by promote_at
+    assert decide(leader, (30, 60), (30, 60)) == "kept_incumbent"  # a tie keeps the incumbent
+    assert decide(leader, (25, 60), (27, 60)) == "kept_incumbent"
+    assert decide(leader, (27, 59), (25, 59)) == "running"  # before the cap it is the default rule
+    assert decide(CanaryRule(), (27, 60), (25, 60)) == "kept_incumbent"
+
+
 @pytest.mark.slow
 def test_the_defaults_rarely_promote_a_worse_candidate_and_usually_promote_a_clearly_better_one():
     rule = CanaryRule()  # what every site gets
