@@ -352,3 +352,21 @@ def test_the_site_map_and_its_canaries_are_the_same_on_every_replica(replicas):
         assert canary["candidate"]["episodes"] == 2 and canary["incumbent"]["episodes"] == 2
     assert first.post("/v1/adapters/deactivate", json={"site": "lab"}).status_code == 200
     assert second.get("/v1/adapters/active", params={"site": "lab"}).json()["adapter"] is None
+
+
+def test_a_key_revoked_through_one_replica_is_refused_by_the_other_within_the_cache_bound(replicas):
+    cache_s = 1.0
+    settings = {"api_key": "fleet-admin-key-for-the-test", "auth_keys": True, "auth_cache_s": cache_s}
+    first, second = replicas(**settings), replicas(**settings)
+    admin = {"Authorization": "Bearer fleet-admin-key-for-the-test"}
+    created = first.post("/v1/keys", json={"name": "operator-7", "role": "operator"}, headers=admin)
+    assert created.status_code == 201, created.text
+    operator = {"Authorization": f"Bearer {created.json()['key']}"}
+    assert second.get("/v1/experiences", headers=operator).status_code == 200  # issued on one, known to both
+    assert first.post("/v1/keys/operator-7/revoke", headers=admin).status_code == 200
+    assert first.get("/v1/experiences", headers=operator).status_code == 401
+    # The other replica may answer from its cache for at most auth_cache_s, then refuses too.
+    elapsed = wait_for(
+        lambda: second.get("/v1/experiences", headers=operator).status_code == 401, timeout=5.0
+    )
+    assert elapsed <= cache_s + 0.5
