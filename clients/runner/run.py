@@ -7,6 +7,7 @@ import json
 import shlex
 import sys
 import time
+from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -78,7 +79,7 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
         with (
             sigterm_as_interrupt(),
             stack as endpoints,
-            _clients(endpoints, args.api_key) as (
+            _clients(endpoints, endpoints.api_key or args.api_key) as (
                 inference,
                 memory,
             ),
@@ -98,6 +99,8 @@ def run_experiment(config: ExperimentConfig, args: argparse.Namespace) -> int:
                 experiment.progress = advance
                 experiment.run()
             status = 0
+            if owned:
+                experiment.notes.extend(audit_notes(memory, run_dir))
     except (ExperimentError, ServiceError) as exc:
         print(f"[experiment] stopped: {exc}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
@@ -145,6 +148,37 @@ def _check_memory_holds_run(ledger: Ledger, memory: Any) -> None:
                 "resume against the services (or --state-dir) the run started with, or use a new --run-id"
             )
         return
+
+
+AUDITED_ADAPTER_CHANGES = ("activate", "deactivate", "canary", "promote", "rollback")
+
+
+def audit_notes(memory: Any, run_dir: Path) -> list[str]:
+    """The memory's audit trail of the run's adapter changes (activations, deactivations, canaries and
+    their decisions by hand) into `audit.json`, and one line for the report saying who made them."""
+    entries: list[Any] = []
+    before = None
+    while True:
+        page = memory.audit(limit=1000, before=before, path_prefix="/v1/adapters")
+        entries.extend(page.items)
+        if page.next_before is None:
+            break
+        before = page.next_before
+    changes = [
+        e
+        for e in reversed(entries)  # oldest first
+        if e.method == "POST" and e.path.rsplit("/", 1)[-1] in AUDITED_ADAPTER_CHANGES and e.status < 400
+    ]
+    (run_dir / "audit.json").write_text(json.dumps([e.model_dump(mode="json") for e in changes], indent=1))
+    kinds = Counter(e.path.rsplit("/", 1)[-1] for e in changes)
+    callers = Counter(f"key {e.actor!r} ({e.role}{', via ' + e.via if e.via else ''})" for e in changes)
+    if not changes:
+        return ["audit trail: no adapter state changes recorded"]
+    return [
+        f"audit trail (`audit.json`, from the memory's `GET /v1/audit`): {len(changes)} adapter state changes "
+        f"({', '.join(f'{n} {kind}' for kind, n in sorted(kinds.items()))}), made by "
+        + "; ".join(f"{who}: {n}" for who, n in callers.most_common())
+    ]
 
 
 class _clients:

@@ -8,6 +8,8 @@ nothing the run stores is evicted, so that deleting a seed's episodes returns th
 
 from __future__ import annotations
 
+import json
+import secrets
 import sys
 import threading
 import time
@@ -30,6 +32,7 @@ class Endpoints:
     inference_url: str
     memory_url: str
     owned: bool  # started by this run (and stopped after it)
+    api_key: str | None = None  # the run's own operator key, on a stack it started (keys with roles)
 
 
 class ServiceError(RuntimeError):
@@ -97,7 +100,22 @@ class RunStack:
             }
         )
         env.update(self.extra_env)
-        services = [ServiceProcess(name, env, host=host, port=ports[name]) for name in SERVICE_ORDER]
+        per_service: dict[str, dict[str, str]] = {name: {} for name in SERVICE_ORDER}
+        admin_key = env.get("EXPRES_API_KEY")
+        if admin_key is None:
+            # Keys with roles, as a fleet runs them: a service key each for the inference service and the
+            # trainer, and an operator key for this run (made below), so that the memory's audit trail
+            # names who activated what.
+            admin_key = secrets.token_urlsafe(32)
+            service_keys = {name: secrets.token_urlsafe(32) for name in ("inference", "trainer")}
+            env.update({"EXPRES_API_KEY": admin_key, "EXPRES_AUTH_KEYS": "true"})
+            per_service["memory"]["EXPRES_SERVICE_KEYS"] = json.dumps(service_keys)
+            for name, key in service_keys.items():
+                per_service[name]["EXPRES_MEMORY_API_KEY"] = key
+        services = [
+            ServiceProcess(name, {**env, **per_service[name]}, host=host, port=ports[name])
+            for name in SERVICE_ORDER
+        ]
         by_name = {s.name: s for s in services}
         self._stack = Supervisor(services, self.startup_timeout_s)
         self._thread = threading.Thread(target=self._stack.run, name="expres-stack", daemon=True)
@@ -108,6 +126,8 @@ class RunStack:
                 if not self._thread.is_alive() or time.monotonic() > deadline:
                     raise ServiceError("the services did not all become healthy; see their output above")
                 time.sleep(0.5)
+            memory_url = by_name["memory"].url
+            run_key = self._operator_key(memory_url, admin_key) if "EXPRES_AUTH_KEYS" in env else None
         except BaseException:  # a failed start or an interrupt here: `with` calls no __exit__ for us
             self._shutdown()
             raise
@@ -118,7 +138,15 @@ class RunStack:
             file=sys.stderr,
             flush=True,
         )
-        return Endpoints(by_name["inference"].url, by_name["memory"].url, owned=True)
+        return Endpoints(by_name["inference"].url, by_name["memory"].url, owned=True, api_key=run_key)
+
+    @staticmethod
+    def _operator_key(memory_url: str, admin_key: str) -> str:
+        """A new operator key for this invocation (a resumed run makes its own: keys are shown once)."""
+        from expres.clients.sdk import MemoryClient
+
+        with MemoryClient(memory_url, api_key=admin_key) as admin:
+            return admin.create_key(f"experiment-runner-{int(time.time())}", "operator").key
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None

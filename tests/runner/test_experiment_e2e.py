@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -153,6 +154,15 @@ def test_toy_experiment_through_live_services_and_resume(tmp_path: Path) -> None
     for figure in ("learning_curve.png", "success_bars.png", "secondary.png"):
         assert (run_dir / figure).stat().st_size > 5_000
     assert list((run_dir / "videos").glob("*.mp4"))
+    # The stack ran with keys per role: the audit trail names the run's operator key behind every
+    # adapter change, relayed by the inference service.
+    audit = json.loads((run_dir / "audit.json").read_text())
+    activations = [e for e in audit if e["path"].endswith("/activate")]
+    assert {e["path"].rsplit("/", 2)[-2] for e in activations} == {a["adapter_id"] for a in adapters.values()}
+    assert {(re.sub(r"-\d+$", "", e["actor"]), e["role"], e["via"]) for e in audit} == {
+        ("experiment-runner", "operator", "inference")
+    }
+    assert "audit trail" in markdown and "'experiment-runner-" in markdown
 
     second = _experiment(tmp_path, "toy")
     assert second.returncode == 0, second.stderr[-4000:]
