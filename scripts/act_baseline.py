@@ -12,7 +12,7 @@ venv (scripts/interop_env.sh: LeRobot 0.4.4 with its own torch, and the project'
 posts (`expres experiment`): 4 source demonstrations per task and the 12 `target` ones, the same seeds
 and retries. `train` runs LeRobot's own `lerobot-train` (ACT, CPU, no pretrained backbone: nothing is
 downloaded). `eval` runs the trained policy in the simulator on the seed's evaluation layouts
-(in-distribution `target` and `source`), through the adapter below: the camera frame and the state in
+(in-distribution `target`, the paired OOD variants and `source`), through the adapter below: the camera frame and the state in
 LeRobot's feature names, one 7-D action out per step.
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 
 IMAGE_SIZE = 96  # rendered for ACT directly (the VLA gets 224 and resizes to its 80)
 CAMERA = "observation.images.front"
-SPLIT_DOMAINS = {"in_distribution": "target", "source": "source"}
+SPLITS = ("in_distribution", "ood", "source")
 
 
 def _data(args: argparse.Namespace) -> int:
@@ -142,7 +142,7 @@ class ActAdapter:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from expres.clients.runner.config import FULL_COUNTS, TASKS
+    from expres.clients.runner.config import TASKS, domain_of
     from expres.clients.runner.seeds import SeedPlan
     from expres.clients.sim import make_env
     from expres.clients.sim.rollout import run_episode
@@ -150,10 +150,11 @@ def _eval(args: argparse.Namespace) -> int:
     checkpoint = Path(args.train) / "checkpoints" / "last" / "pretrained_model"
     act = ActAdapter(checkpoint)
     plan = SeedPlan(args.seed, "evaluation")
-    counts = {"in_distribution": FULL_COUNTS.eval_in_distribution, "source": FULL_COUNTS.eval_source}
+    counts = {"in_distribution": args.eval_in, "ood": args.eval_ood, "source": args.eval_source}
     rows: list[dict[str, Any]] = []
-    for split, domain in SPLIT_DOMAINS.items():
+    for split in SPLITS:
         for task_index, task in enumerate(TASKS):
+            domain = domain_of(task, split)  # type: ignore[arg-type]
             env = make_env(task=task, domain=domain, image_size=IMAGE_SIZE)
             try:
                 for episode in range(min(counts[split], args.max_per_task or counts[split])):
@@ -161,7 +162,13 @@ def _eval(args: argparse.Namespace) -> int:
                     act.reset()
                     result = run_episode(env, env_seed, act, record=False)
                     rows.append(
-                        {"split": split, "task": task, "env_seed": env_seed, "success": bool(result.success)}
+                        {
+                            "split": split,
+                            "task": task,
+                            "domain": domain,
+                            "env_seed": env_seed,
+                            "success": bool(result.success),
+                        }
                     )
             finally:
                 env.close()
@@ -172,7 +179,7 @@ def _eval(args: argparse.Namespace) -> int:
             "successes": sum(r["success"] for r in rows if r["split"] == split),
             "episodes": sum(1 for r in rows if r["split"] == split),
         }
-        for split in SPLIT_DOMAINS
+        for split in SPLITS
     }
     Path(args.out).write_text(
         json.dumps({"seed": args.seed, "summary": summary, "episodes": rows}, indent=1) + "\n"
@@ -203,6 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     evaluate.add_argument("train", type=Path)
     evaluate.add_argument("out", type=Path)
     evaluate.add_argument("--seed", type=int, default=0)
+    # The reported run's counts (reports/full-2026-12-20: --eval-in 20 --eval-ood 10 --eval-source 10):
+    # the first N layouts of each split are the same layouts.
+    evaluate.add_argument("--eval-in", type=int, default=20)
+    evaluate.add_argument("--eval-ood", type=int, default=10)
+    evaluate.add_argument("--eval-source", type=int, default=10)
     evaluate.add_argument("--max-per-task", type=int, default=None, help="a smoke test: fewer episodes")
     evaluate.set_defaults(func=_eval)
     args = parser.parse_args(argv)
