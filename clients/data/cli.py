@@ -10,7 +10,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from expres.schemas import defaults
 
@@ -137,25 +137,14 @@ def _import(args: argparse.Namespace) -> int:
 def run_record(args: argparse.Namespace) -> int:
     """`expres data export` and `expres sim record --format lerobot`."""
     from expres.clients.data import record_expert
-    from expres.clients.sim.domains import DomainError, load_domain
-    from expres.clients.sim.tasks import TaskError, get_task, task_names
+    from expres.clients.sim.cli import tasks_and_domain
 
-    try:
-        tasks = task_names() if args.task == "all" else [get_task(args.task).name]
-        domain = load_domain(args.domain)
-    except (TaskError, DomainError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    resolved = tasks_and_domain(args.task, args.domain)
+    if resolved is None:
         return 2
-    out: Path = args.out
-    summary: dict[str, Any] = record_expert(
-        out,
-        tasks,
-        domain.name if not str(args.domain).endswith((".json", ".yaml", ".yml")) else args.domain,
-        args.episodes,
-        args.seed,
-        args.image_size,
-        args.images,
-        progress=print,
+    tasks, domain = resolved
+    summary = record_expert(
+        args.out, tasks, domain, args.episodes, args.seed, args.image_size, args.images, progress=print
     )
-    print(f"wrote {summary['episodes']} episodes to {out} (LeRobotDataset v3)")
+    print(f"wrote {summary['episodes']} episodes to {args.out} (LeRobotDataset v3)")
     return 0

@@ -281,7 +281,7 @@ def _state_names(layout: dict[str, slice]) -> list[str]:
 def record_expert(
     out: str | Path,
     tasks: Iterable[str],
-    domain: str,
+    domain: Any,  # a preset name, a domain file or a DomainSpec
     episodes: int,
     seed: int = 0,
     image_size: int = 224,
@@ -325,4 +325,9 @@ def record_expert(
         if progress is not None:
             progress(f"{task:<22} {kept} episodes ({tried} tries)")
     writer.finish()
-    return {"out": str(Path(out)), "domain": domain, "tasks": counts, "episodes": len(writer)}
+    return {
+        "out": str(Path(out)),
+        "domain": getattr(domain, "name", str(domain)),
+        "tasks": counts,
+        "episodes": len(writer),
+    }

@@ -99,16 +99,24 @@ def _domains(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rollout(args: argparse.Namespace) -> int:
+def tasks_and_domain(task: str, domain: str) -> tuple[list[str], Any] | None:
+    """`--task` (a name or "all") and `--domain` (a preset or a file) resolved, or None with the error
+    printed (the command then exits 2)."""
     from expres.clients.sim.domains import DomainError, load_domain
     from expres.clients.sim.tasks import TaskError, get_task, task_names
 
     try:
-        tasks = task_names() if args.task == "all" else [get_task(args.task).name]
-        domain = load_domain(args.domain)
+        return (task_names() if task == "all" else [get_task(task).name]), load_domain(domain)
     except (TaskError, DomainError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return None
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    resolved = tasks_and_domain(args.task, args.domain)
+    if resolved is None:
         return 2
+    tasks, domain = resolved
     if args.noise < 0:
         print(f"error: --noise must be >= 0, got {args.noise}", file=sys.stderr)
         return 2
