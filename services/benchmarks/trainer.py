@@ -80,6 +80,9 @@ def run_benchmark(args: argparse.Namespace) -> int:
     env = {
         "EXPRES_ADAPTER_POLL_S": "0.2",
         "EXPRES_AUTO_ADAPT": "false",
+        # Activated as soon as its gate passes, so that "activated" is when it serves every query; under
+        # a canary (the default) it starts serving half the site's episodes at that moment instead.
+        "EXPRES_CANARY": "false",
         "EXPRES_POLL_S": "0.2",
         "EXPRES_HEARTBEAT_S": "1",
     }
