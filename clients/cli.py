@@ -64,12 +64,25 @@ class CommandTree:
         return self._sub("serve", name, help, handler)
 
     def bench(self, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
-        return self._sub("bench", name, help, handler)
+        return self._sub("bench", name, help, _stopping_children_on_sigterm(handler))
 
     def _sub(self, group: str, name: str, help: str, handler: Handler) -> argparse.ArgumentParser:
         parser = self._groups[group].add_parser(name, help=help, description=help)
         parser.set_defaults(func=handler)
         return parser
+
+
+def _stopping_children_on_sigterm(handler: Handler) -> Handler:
+    """A bench starts services as children in their own sessions: `kill` (or `timeout`) of the bench
+    must stop them as Ctrl-C does, not leave them running."""
+
+    def run(args: argparse.Namespace) -> int | None:
+        from expres.clients.supervisor import sigterm_as_interrupt
+
+        with sigterm_as_interrupt():
+            return handler(args)
+
+    return run
 
 
 def _usage_of(parser: argparse.ArgumentParser) -> Handler:
