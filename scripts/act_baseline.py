@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     evaluate.add_argument("train", type=Path)
     evaluate.add_argument("out", type=Path)
     evaluate.add_argument("--seed", type=int, default=0)
-    # The reported run's counts (reports/full-2026-12-20: --eval-in 20 --eval-ood 10 --eval-source 10):
+    # The headline run's counts (docs/results.md: --eval-in 20 --eval-ood 10 --eval-source 10):
     # the first N layouts of each split are the same layouts.
     evaluate.add_argument("--eval-in", type=int, default=20)
     evaluate.add_argument("--eval-ood", type=int, default=10)
