@@ -24,16 +24,16 @@ COPY pyproject.toml README.m[d] /src/
 COPY schemas /src/schemas
 COPY services /src/services
 COPY clients /src/clients
-# Non-editable install; build isolation takes setuptools/wheel from the wheelhouse too. Files keep
+# Non-editable install; build isolation takes the build backend (hatchling) from the wheelhouse too. Files keep
 # their mode from the source tree: make everything readable by the non-root runtime user.
 RUN /opt/expres/bin/pip install "/src[client,server,sim,postgres]" \
     && chmod -R a+rX /opt/expres \
     && /opt/expres/bin/expres --help >/dev/null \
-    && if [ -d /src/services/policy/checkpoints/default ]; then \
+    && if [ -d /src/services/src/expres/services/policy/checkpoints/default ]; then \
         installed="$(/opt/expres/bin/python -c 'from expres.services.policy.checkpoint import default_checkpoint_dir as d; print(d())')" \
-        && (cd /src/services/policy/checkpoints/default && find . -type f ! -name '*.pyc' ! -path '*/__pycache__/*') \
+        && (cd /src/services/src/expres/services/policy/checkpoints/default && find . -type f ! -name '*.pyc' ! -path '*/__pycache__/*') \
             | while read -r file; do \
-                cmp "/src/services/policy/checkpoints/default/${file}" "${installed}/${file}" \
+                cmp "/src/services/src/expres/services/policy/checkpoints/default/${file}" "${installed}/${file}" \
                 || { echo "shipped checkpoint file ${file} is not installed in ${installed}" >&2; exit 1; }; \
             done; \
     fi

@@ -55,8 +55,10 @@ while wanted:
 print("\n".join(sorted(set(requirements))))
 PY
 echo "==> wheels for $(wc -l <"${requirements}") requirements of expres-vla[${EXTRAS}] into ${WHEELHOUSE}"
-# setuptools and wheel are the project's build backend: the Dockerfile builds the project itself from
-# the copied source, and build isolation finds them in the wheelhouse.
-"${PYTHON}" -m pip wheel --wheel-dir "${WHEELHOUSE}" -r "${requirements}" "setuptools>=68" wheel
+# The build backend (pyproject's build-system, with its dependencies): the Dockerfile builds the project
+# itself from the copied source, and build isolation finds it in the wheelhouse.
+backend="$("${PYTHON}" -c 'import sys, tomllib; print(*tomllib.load(open(sys.argv[1], "rb"))["build-system"]["requires"])' "${REPO_ROOT}/pyproject.toml")"
+# shellcheck disable=SC2086  # one argument per requirement
+"${PYTHON}" -m pip wheel --wheel-dir "${WHEELHOUSE}" -r "${requirements}" ${backend}
 count="$(find "${WHEELHOUSE}" -name '*.whl' | wc -l)"
 echo "==> ${count} wheels, $(du -sh "${WHEELHOUSE}" | cut -f1)"

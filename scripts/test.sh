@@ -9,11 +9,8 @@ export EXPRES_TEST_POSTGRES="${EXPRES_TEST_POSTGRES:-require}"
 # The habits of CONTRIBUTING.md, enforced: lint, format and types first (seconds), then the suite.
 python -m ruff check . || exit 1
 python -m ruff format --check . || exit 1
-# mypy finds modules by path, and the folders install as `expres.schemas`, `expres.clients` and
-# `expres.services` (pyproject's package-dir): it checks them through links laid out in that shape.
-mkdir -p build/typecheck/expres
-for package in schemas clients services; do ln -sfn "../../../$package" "build/typecheck/expres/$package"; done
-MYPYPATH=build/typecheck python -m mypy build/typecheck/expres || exit 1
+# mypy reads its paths from pyproject.toml ([tool.mypy] files, mypy_path): the src trees.
+python -m mypy || exit 1
 python -m pytest "$@"
 status=$?
 if [ "$status" -eq 5 ]; then

@@ -1,5 +1,5 @@
 """A second policy backend, as small as one can be: proof that the services and the trainer run on the
-`Policy` / `AdaptablePolicy` seams (services/policy/protocol.py), not on the embedded VLA.
+`Policy` / `AdaptablePolicy` seams (services/src/expres/services/policy/protocol.py), not on the embedded VLA.
 
 Embedding: the frame average-pooled to a 4x4 grid, projected by a fixed random matrix, unit length.
 Trunk: two linear layers (`fc_in`, `fc_hidden`: what LoRA targets) and a head of binned actions; h is

@@ -13,7 +13,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("schemas", "clients", "services")  # the folders; installed as expres.schemas, ...
+PACKAGES = ("schemas", "clients", "services")  # the folders: src trees of expres.schemas, ...
 NAMESPACE = "expres"
 PROJECT_ROOTS = [[NAMESPACE, package] for package in PACKAGES]
 MODULE_NAME = re.compile(r"^expres\.(schemas|clients|services)(\.[a-z_][a-z0-9_]*)+$")
@@ -104,7 +104,9 @@ def layer_of(module: str) -> str:
 
 
 def module_name(path: Path) -> str:
-    parts = [NAMESPACE, *path.relative_to(ROOT).with_suffix("").parts]
+    # Each folder is a src tree whose path is the import name: <folder>/src/expres/<folder>/...
+    package = path.relative_to(ROOT).parts[0]
+    parts = list(path.relative_to(ROOT / package / "src").with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
@@ -123,7 +125,7 @@ def imports_of(source: str) -> Iterator[str]:
 def project_imports() -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for package in PACKAGES:
-        for path in sorted((ROOT / package).rglob("*.py")):
+        for path in sorted((ROOT / package / "src").rglob("*.py")):
             # A bare package (`expres.clients`, `expres.services`) is a namespace, not a layer.
             bare = {f"{NAMESPACE}.clients", f"{NAMESPACE}.services"}
             ours = {name for name in imports_of(path.read_text()) if name.split(".")[:2] in PROJECT_ROOTS}

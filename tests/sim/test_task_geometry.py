@@ -1,5 +1,5 @@
 """The tasks' goal, grasp and push geometry pinned on hand-made world states (no simulator): every helper
-of clients/sim/tasks.py against values computed by hand, and the success rule's force term for a task
+of clients/src/expres/clients/sim/tasks.py against values computed by hand, and the success rule's force term for a task
 that expects a non-zero force."""
 
 from __future__ import annotations

@@ -1,1 +1,0 @@
-"""Alembic script directory of the memory's database (run through services/memory/migrations.py)."""

@@ -1,0 +1,254 @@
+"""The embedded default policy: a checkpoint plus instruction encoder and LoRA adapters, behind `Policy`.
+
+Forward passes share a readers-writer lock and adapter changes take it alone, so several threads can run
+forward passes at once, an adapter swap waits for the ones in flight, and none sees a half-applied
+adapter. Tensors are created on the policy's device; inputs and
+outputs are numpy.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from expres.services.common.rwlock import ReadWriteLock
+from expres.services.policy.checkpoint import Checkpoint, load_checkpoint
+from expres.services.policy.encoder import resize_images, to_unit_float
+from expres.services.policy.language import InstructionEncoder, shared_instruction_encoder
+from expres.services.policy.lora import AdapterSet
+from expres.services.policy.steering import SteeringPrior
+from expres.services.policy.traced import TracedForward
+from expres.services.policy.trunk import ActionTrunk
+
+MAX_BATCH = 1024  # a guard against accidental giant batches, far above what serving uses
+
+
+class EmbeddedPolicy:
+    def __init__(
+        self,
+        checkpoint: Checkpoint,
+        instruction_encoder: InstructionEncoder | None = None,
+        device: str = "cpu",
+        traced: bool = True,
+    ) -> None:
+        self._checkpoint = checkpoint
+        self._device = torch.device(device)
+        self._model = checkpoint.model.to(self._device).eval().requires_grad_(False)
+        self._language = instruction_encoder or shared_instruction_encoder()
+        # The pristine trunk weights, so trainers can build fresh LoRA copies however many adapters are in.
+        self._base_trunk_state = {k: v.detach().clone() for k, v in self._model.trunk.state_dict().items()}
+        self._adapters = AdapterSet(self._model.trunk, checkpoint.checkpoint_id, checkpoint.encoder_id)
+        # `embed` and `act_from_embedding` run traced graphs (see services/src/expres/services/policy/traced.py).
+        self.serving = TracedForward(self._model.encoder, self._model.trunk, enabled=traced)
+        self._lock = ReadWriteLock()
+        config = checkpoint.config
+        self.encoder_id: str = checkpoint.encoder_id
+        self.checkpoint_id: str = checkpoint.checkpoint_id
+        self.embed_dim: int = config.encoder.embed_dim
+        self.chunk_size: int = config.action.chunk_size
+        self.action_dim: int = config.action.action_dim
+        self.state_dim: int = config.trunk.state_dim
+        self.execute_steps: int = checkpoint.execute_steps  # actions to execute per query (receding horizon)
+
+    # --- Policy protocol -------------------------------------------------------------------------------
+    def embed(self, images: np.ndarray) -> np.ndarray:
+        images = _check_images(images)
+        with self._lock.reading():
+            return self._embed(images)
+
+    def act_from_embedding(
+        self, embeddings: np.ndarray, instructions: Sequence[str], states: np.ndarray | None = None
+    ) -> np.ndarray:
+        with self._lock.reading():
+            return self._act(embeddings, instructions, states, self._adapters.active)
+
+    def act_with_adapter(
+        self,
+        adapter: str | None,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None = None,
+        priors: Sequence[SteeringPrior | None] | None = None,
+    ) -> np.ndarray:
+        if self.serving.has_trunk(adapter, states is not None):
+            with self._lock.reading():  # the trace computes `adapter`, whichever one is active
+                return self._act(embeddings, instructions, states, adapter, priors)
+        # No trace yet (or eager serving): the module must compute `adapter` while this forward (and
+        # the trace it makes) runs, so alone, and the active adapter is put back after.
+        with self._lock.writing():
+            previous = self._adapters.active
+            self._adapters.set(adapter)
+            try:
+                return self._act(embeddings, instructions, states, adapter, priors)
+            finally:
+                self._adapters.set(previous)
+
+    def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
+        if not isinstance(observation, Mapping):
+            raise ValueError(
+                f"observation must be a mapping with 'image' and 'instruction', got {type(observation).__name__}"
+            )
+        for key in ("image", "instruction"):
+            if key not in observation:
+                raise ValueError(f"observation is missing field {key!r}")
+        image = np.asarray(observation["image"])
+        if image.ndim != 3:
+            raise ValueError(f"observation['image'] must have shape (H, W, 3), got {image.shape}")
+        state = observation.get("state")
+        states = None if state is None else np.asarray(state, dtype=np.float32)[None]
+        images = _check_images(image[None])
+        with self._lock.reading():  # both steps on one adapter
+            return self._act(
+                self._embed(images), [observation["instruction"]], states, self._adapters.active
+            )[0]
+
+    def tokenize(self, instruction: str) -> list[int]:
+        return self._language.tokenize(instruction)
+
+    def reset(self) -> None:
+        """The embedded policy is stateless between queries; nothing to forget."""
+
+    def _embed(self, images: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            pixels = resize_images(
+                torch.from_numpy(images).to(self._device), self._checkpoint.config.encoder.image_size
+            )
+            return self.serving.encode(to_unit_float(pixels)).float().cpu().numpy()
+
+    def _act(
+        self,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        adapter: str | None,
+        priors: Sequence[SteeringPrior | None] | None = None,
+    ) -> np.ndarray:
+        with torch.inference_mode():
+            embedding_tensor, instruction_tensor, state_tensor, _ = self._trunk_inputs(
+                embeddings, instructions, states, None
+            )
+            logits, _ = self.serving.trunk(embedding_tensor, instruction_tensor, state_tensor, adapter)
+            if priors is not None and any(prior is not None for prior in priors):
+                return self._checkpoint.action_space.decode_steered(logits, priors)
+            return self._checkpoint.action_space.decode_logits(logits)
+
+    # --- adapters --------------------------------------------------------------------------------------
+    @property
+    def adapter_names(self) -> list[str]:
+        return self._adapters.names
+
+    @property
+    def active_adapter(self) -> str | None:
+        return self._adapters.active
+
+    def load_adapter(self, name: str, directory: Path) -> None:
+        with self._lock.writing():
+            self.serving.forget_trunk()  # PEFT rebuilds the trunk's layers on the first load
+            self._adapters.load(name, directory)
+
+    def set_adapter(self, name: str | None) -> None:
+        with self._lock.writing():  # traces are per adapter: switching keeps them
+            self._adapters.set(name)
+
+    def delete_adapter(self, name: str) -> None:
+        with self._lock.writing():
+            self.serving.forget_trunk()
+            self._adapters.delete(name)
+
+    # --- what the trainer builds on --------------------------------------------------------------------
+    @property
+    def checkpoint(self) -> Checkpoint:
+        return self._checkpoint
+
+    @property
+    def device(self) -> torch.device:
+        return self._device
+
+    @property
+    def adaptation_defaults(self) -> dict[str, Any]:
+        """The adaptation hyper-parameters tuned for this checkpoint (the trainer's `default` preset)."""
+        return dict(self._checkpoint.adaptation_defaults)
+
+    def target_bins(self, chunks: np.ndarray) -> np.ndarray:
+        return self._checkpoint.action_space.target_bins(chunks)
+
+    def fresh_base_trunk(self) -> ActionTrunk:
+        """A private copy of the base trunk (no adapters) for training; the serving trunk is untouched."""
+        config = self._checkpoint.config
+        trunk = ActionTrunk(config.trunk, config.action, config.encoder.embed_dim)
+        trunk.load_state_dict(copy.deepcopy(self._base_trunk_state))
+        return trunk.to(self._device)
+
+    def trunk_forward(
+        self,
+        trunk: torch.nn.Module,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        state_present: np.ndarray | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validate inputs and run `trunk` (serving or a training copy) eagerly -> (logits, h)."""
+        return trunk(*self._trunk_inputs(embeddings, instructions, states, state_present))
+
+    def _trunk_inputs(
+        self,
+        embeddings: np.ndarray,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        state_present: np.ndarray | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        embeddings = _check_embeddings(embeddings, self.embed_dim)
+        batch = embeddings.shape[0]
+        if isinstance(instructions, str) or len(instructions) != batch:
+            raise ValueError(f"instructions must be a list of {batch} strings (one per embedding)")
+        instruction_vectors = self._language.encode(list(instructions))
+        normalized = self._checkpoint.action_space.normalized_states(states, batch)
+        device = self._device
+        state_tensor = None if normalized is None else torch.from_numpy(normalized).to(device)
+        present = (
+            None if state_present is None else torch.from_numpy(np.asarray(state_present, bool)).to(device)
+        )
+        return (
+            torch.from_numpy(embeddings).to(device),
+            torch.from_numpy(instruction_vectors).to(device),
+            state_tensor,
+            present,
+        )
+
+
+def load_policy(
+    checkpoint_dir: Path | str | None = None, device: str = "cpu", traced: bool = True
+) -> EmbeddedPolicy:
+    """Load a checkpoint directory (None: the one shipped in the repository) as a ready policy;
+    `traced=False` serves from the eager modules (same outputs, slower under a busy event loop)."""
+    checkpoint = load_checkpoint(Path(checkpoint_dir) if checkpoint_dir is not None else None, device=device)
+    return EmbeddedPolicy(checkpoint, device=device, traced=traced)
+
+
+def _check_images(images: Any) -> np.ndarray:
+    images = np.asarray(images)
+    if images.dtype != np.uint8:
+        raise ValueError(f"images must be uint8, got {images.dtype}")
+    if images.ndim != 4 or images.shape[-1] != 3 or images.shape[1] < 8 or images.shape[2] < 8:
+        raise ValueError(f"images must have shape (B, H >= 8, W >= 8, 3), got {images.shape}")
+    if not 1 <= images.shape[0] <= MAX_BATCH:
+        raise ValueError(f"image batch size must be in [1, {MAX_BATCH}], got {images.shape[0]}")
+    images = np.ascontiguousarray(images)
+    # torch.from_numpy needs a writable buffer (decoded frames are often read-only views).
+    return images if images.flags.writeable else images.copy()
+
+
+def _check_embeddings(embeddings: Any, dim: int) -> np.ndarray:
+    embeddings = np.asarray(embeddings, dtype=np.float32)
+    if embeddings.ndim != 2 or embeddings.shape[1] != dim:
+        raise ValueError(f"embeddings must have shape (B, {dim}), got {embeddings.shape}")
+    if not 1 <= embeddings.shape[0] <= MAX_BATCH:
+        raise ValueError(f"embedding batch size must be in [1, {MAX_BATCH}], got {embeddings.shape[0]}")
+    if not np.all(np.isfinite(embeddings)):
+        raise ValueError("embeddings contain NaN or infinite values")
+    return np.ascontiguousarray(embeddings)
