@@ -178,3 +178,68 @@ def test_nothing_imports_a_workflow_or_a_benchmark_from_below() -> None:
         if layer_of(module) in ("cli", "workflows", "benchmarks", "runner"):
             continue
         assert not {layer_of(name) for name in imported} & {"workflows", "benchmarks", "runner"}, module
+
+
+def module_edges() -> dict[str, set[str]]:
+    """Every import between the project's modules, lazy ones included: `from pkg import mod` is an
+    edge to `pkg.mod` when that is a module, else to `pkg` (a name its `__init__` defines)."""
+    sources = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package / "src").rglob("*.py")):
+            sources[module_name(path)] = path.read_text()
+    edges: dict[str, set[str]] = {name: set() for name in sources}
+    for name, source in sources.items():
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, ast.Import):
+                targets = {alias.name for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                submodules = {f"{node.module}.{alias.name}" for alias in node.names}
+                targets = (submodules & sources.keys()) or {node.module}
+                if submodules - sources.keys():
+                    targets.add(node.module)
+            else:
+                continue
+            edges[name] |= {target for target in targets if target in sources and target != name}
+    return edges
+
+
+def cycles(edges: Mapping[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for target in sorted(edges.get(node, ())):
+            if target not in index:
+                visit(target)
+                low[node] = min(low[node], low[target])
+            elif target in stack:
+                low[node] = min(low[node], index[target])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in sorted(edges):
+        if node not in index:
+            visit(node)
+    return found
+
+
+def test_no_import_cycle_anywhere_lazy_imports_included() -> None:
+    assert cycles(module_edges()) == []
+
+
+def test_a_cycle_is_found() -> None:
+    edges = module_edges()
+    edges["expres.clients.runner.figures"] |= {"expres.clients.runner.report"}
+    assert ["expres.clients.runner.figures", "expres.clients.runner.report"] in cycles(edges)

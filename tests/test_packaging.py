@@ -103,6 +103,7 @@ def test_the_tools_read_the_same_src_trees() -> None:
     assert wheel["dev-mode-dirs"] == trees  # the editable install: a .pth of the trees, no import hook
     assert config["tool"]["mypy"]["mypy_path"] == trees
     assert config["tool"]["mypy"]["files"] == trees
+    assert config["tool"]["pyright"]["extraPaths"] == trees
 
 
 def test_the_entry_point_names_the_namespaced_cli() -> None:

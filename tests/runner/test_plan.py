@@ -184,6 +184,8 @@ def test_config_refuses_bad_variants(variants: dict, match: str) -> None:
         ({"seeds": 0}, "seeds"),
         ({"sweep": "lr"}, "sweep"),
         ({"replan_every": 0}, "replan_every"),
+        ({"replan_every": "sometimes"}, "replan_every"),
+        ({"replan_every": None}, "replan_every"),
     ],
 )
 def test_config_refuses_bad_values(changes: dict, match: str) -> None:
@@ -231,8 +233,17 @@ def test_the_cli_reads_variants_and_their_settings() -> None:
     }
 
 
+@pytest.mark.parametrize(("flag", "expected"), [([], "server"), (["--replan-every", "3"], 3)])
+def test_the_runtime_replans_as_the_server_says_unless_told(flag: list[str], expected: object) -> None:
+    from expres.clients.cli import build_parser
+    from expres.clients.runner.cli import config_from_args
+
+    config = config_from_args(build_parser().parse_args(["experiment", "--quick", *flag]))
+    assert config.replan_every == expected
+
+
 def test_a_variant_is_labelled_as_its_method_and_name() -> None:
-    from expres.clients.runner.report import label
+    from expres.clients.runner.labels import label
 
     assert label("full@d3") == "ExpReS (full) @d3"
     assert label("full@d3+steer") == "ExpReS (full) @d3 + steering"

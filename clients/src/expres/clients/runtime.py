@@ -28,7 +28,6 @@ import numpy as np
 from expres.schemas.defaults import EXECUTE_STEPS
 
 ACTION_DIM = 7
-DEFAULT_REPLAN_EVERY = EXECUTE_STEPS  # where an answer does not say its own
 SERVER: Literal["server"] = "server"  # replan as each answer's `execute_steps` says
 ReplanEvery = int | Literal["server"] | None
 
@@ -138,10 +137,10 @@ class ChunkExecutor:
     `due()` is true before the first chunk and once `replan_every` of the current chunk's actions (or
     all of them, if the chunk is shorter or `replan_every` is None) have run; `load` takes a new chunk
     and `next_action` hands out its actions in order. `SERVER` replans as each chunk's `execute_steps`
-    (given to `load`) says, DEFAULT_REPLAN_EVERY where it says nothing.
+    (given to `load`) says, the default horizon (`EXECUTE_STEPS`) where it says nothing.
     """
 
-    def __init__(self, replan_every: ReplanEvery = DEFAULT_REPLAN_EVERY) -> None:
+    def __init__(self, replan_every: ReplanEvery = SERVER) -> None:
         valid_int = isinstance(replan_every, int) and not isinstance(replan_every, bool) and replan_every >= 1
         if replan_every not in (None, SERVER) and not valid_int:
             raise ValueError(
@@ -162,7 +161,7 @@ class ChunkExecutor:
         self._cursor = 0
         if self.replan_every == SERVER:
             self._budget = (
-                execute_steps if execute_steps is not None and execute_steps >= 1 else DEFAULT_REPLAN_EVERY
+                execute_steps if execute_steps is not None and execute_steps >= 1 else EXECUTE_STEPS
             )
         else:
             self._budget = self.replan_every

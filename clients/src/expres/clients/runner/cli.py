@@ -141,9 +141,10 @@ def register(tree: Any) -> None:
     )
     parser.add_argument(
         "--replan-every",
-        type=int,
-        default=defaults.EXECUTE_STEPS,
-        help="receding horizon: re-query every r steps",
+        default=None,
+        metavar="R",
+        help="receding horizon: re-query every R steps (default: as each answer's execute_steps says, "
+        "the checkpoint's horizon)",
     )
     parser.add_argument(
         "--run-id", default=None, help="reports/<run-id>/; an existing run with this id is resumed"
@@ -178,7 +179,9 @@ def register(tree: Any) -> None:
         "--adaptation-timeout", type=float, default=900.0, help="seconds to wait for one adaptation"
     )
     parser.add_argument(
-        "--report-only", action="store_true", help="rewrite results.md and figures from results.json (or a packed results.json.gz)"
+        "--report-only",
+        action="store_true",
+        help="rewrite results.md and figures from results.json (or a packed results.json.gz)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -224,13 +227,14 @@ def config_from_args(args: argparse.Namespace) -> Any:
     from expres.clients.runner.config import preset
 
     changes: dict[str, Any] = {
-        "replan_every": args.replan_every,
         "adaptation_timeout_s": args.adaptation_timeout,
         "overrides": _overrides(args.override),
         "sweep": args.sweep,
         "adaptation_preset": args.adaptation_preset,
         "seed_plan": args.seed_plan,
     }
+    if args.replan_every is not None:
+        changes["replan_every"] = int(args.replan_every) if args.replan_every.isdigit() else args.replan_every
     if args.seeds is not None:
         changes["seeds"] = args.seeds
     if args.tasks:

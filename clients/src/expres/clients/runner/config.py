@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from expres.schemas.defaults import EXECUTE_STEPS
+from expres.clients.runtime import SERVER, ReplanEvery
 from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationPreset
 
 TASKS: tuple[str, ...] = (
@@ -127,7 +127,8 @@ class ExperimentConfig:
     tasks: tuple[str, ...] = TASKS
     methods: tuple[str, ...] = METHODS
     sweep: SweepName | None = None
-    replan_every: int = EXECUTE_STEPS
+    # "server": as many actions per query as each answer's `execute_steps` says (the checkpoint's horizon)
+    replan_every: ReplanEvery = SERVER
     image_size: int = 224
     # Every frame of a demonstration is posted (an expert recording has them all; the adaptation defaults
     # were tuned with them). Up to the 2026-12-17-v3 reports: every 4th, the runtime's query cadence.
@@ -220,8 +221,12 @@ class ExperimentConfig:
             raise ValueError("the online loop needs attempts_per_task >= 1")
         if self.demo_frame_every < 1:
             raise ValueError(f"demo_frame_every must be >= 1, got {self.demo_frame_every}")
-        if self.replan_every < 1:
-            raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
+        if self.replan_every != SERVER and not (
+            isinstance(self.replan_every, int)
+            and not isinstance(self.replan_every, bool)
+            and self.replan_every >= 1
+        ):
+            raise ValueError(f"replan_every must be an integer >= 1 or {SERVER!r}, got {self.replan_every!r}")
         for name, value in dataclasses.asdict(self.counts).items():
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")

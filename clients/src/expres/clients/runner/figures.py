@@ -10,7 +10,7 @@ import numpy as np
 
 from expres.clients.runner import stats
 from expres.clients.runner.config import SPLITS
-from expres.clients.runner.report import SPLIT_SHORT, label
+from expres.clients.runner.labels import SPLIT_SHORT, label
 
 CURVE_WINDOW = 10  # the paper's Figure 3 smoothing
 

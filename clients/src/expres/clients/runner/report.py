@@ -11,21 +11,15 @@ from pathlib import Path
 from typing import Any
 
 from expres.clients.runner import stats
-from expres.clients.runner.config import METHOD_LABELS, OOD_DOMAIN, SPLITS, TASK_LABELS, unsteered
+from expres.clients.runner.config import OOD_DOMAIN, SPLITS, TASK_LABELS, unsteered
+from expres.clients.runner.figures import write_figures
+from expres.clients.runner.labels import SPLIT_SHORT, label
 
 SPLIT_TITLES = {
     "in_distribution": "In-Distribution Tasks (target domain)",
     "ood": "Out-of-Distribution Tasks (paired OOD domain)",
     "source": "Source domain (forgetting: the pre-training environment)",
 }
-SPLIT_SHORT = {"in_distribution": "In-dist", "ood": "OOD", "source": "Source"}
-
-
-def label(model: str) -> str:
-    plain = unsteered(model)
-    method, at, variant = plain.partition("@")
-    name = METHOD_LABELS.get(method, method) + (f" @{variant}" if at else "")
-    return name if plain == model else f"{name} + steering"
 
 
 def _task_row_label(task: str, split: str) -> str:
@@ -191,7 +185,7 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         f"and {counts.get('attempts_per_task', '?')} base-policy attempts per task reported as outcomes.",
         f"- Evaluation per task and seed: {counts.get('eval_in_distribution', '?')} in-distribution (target), "
         f"{counts.get('eval_ood', '?')} OOD, {counts.get('eval_source', '?')} source episodes; OOD pairing: {pairing}.",
-        f"- Receding horizon: re-query every {config.get('replan_every', '?')} steps; t_max = 100 control steps.",
+        f"- Receding horizon: {_horizon(config.get('replan_every', '?'))}; t_max = 100 control steps.",
         "- Evaluations go through the inference service with `record: false`, so they leave the memory "
         "untouched: every method adapts from the same memory. Evaluation seeds are disjoint from "
         "demonstration, attempt and probe seeds (`clients/src/expres/clients/runner/seeds.py`).",
@@ -322,6 +316,12 @@ def _arms(canary: Mapping[str, Any]) -> str:
     return f"candidate {c.get('successes', 0)}/{c.get('episodes', 0)}, incumbent {i.get('successes', 0)}/{i.get('episodes', 0)}"
 
 
+def _horizon(replan_every: Any) -> str:
+    if replan_every == "server":
+        return "re-query after as many steps as each answer's `execute_steps` says (the checkpoint's)"
+    return f"re-query every {replan_every} steps"
+
+
 def _routing_line(routing: Any) -> str:
     if routing == "global":
         return (
@@ -447,8 +447,6 @@ def render_markdown(results: Mapping[str, Any], figures: Sequence[str] = ()) -> 
 
 def write_report(results: Mapping[str, Any], out_dir: Path) -> list[Path]:
     """results.md and the figures in `out_dir`; returns the paths written."""
-    from expres.clients.runner.figures import write_figures
-
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = write_figures(results, out_dir)
     markdown = render_markdown(results, [f.name for f in figures])

@@ -9,7 +9,14 @@ from typing import Any
 
 import numpy as np
 
-from expres.clients.runtime import EpisodeRecord, RobotRuntime, client_act, client_report, subsample_steps
+from expres.clients.runtime import (
+    EpisodeRecord,
+    ReplanEvery,
+    RobotRuntime,
+    client_act,
+    client_report,
+    subsample_steps,
+)
 
 DEMO_RETRIES = 3  # expert seeds tried (i, i + 100, i + 200) before a demonstration is given up
 RETRY_STRIDE = 100
@@ -89,7 +96,7 @@ def rollout(
     domain: str,
     env_seed: int,
     episode_id: str,
-    replan_every: int,
+    replan_every: ReplanEvery,
     store: bool,
     record_frames: bool = False,
     site: str | None = None,

@@ -59,7 +59,6 @@ from expres.schemas.defaults import DEFAULT_SITE, EXECUTE_STEPS
 from expres.schemas.inference import ActResponse
 from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
-STEPS_PER_QUERY = EXECUTE_STEPS  # the robots query as the policy's receding horizon says
 FAST_SERVICE_ENV = {  # short polls and leases, so that recovery is measured in seconds
     "EXPRES_AUTO_ADAPT": "false",
     "EXPRES_ADAPTER_POLL_S": "0.2",
@@ -142,7 +141,7 @@ class Robot(threading.Thread):
         self.tally = RobotTally()
         rng = np.random.default_rng(index)
         self.frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
-        self.actions = rng.uniform(-0.02, 0.02, size=(steps * STEPS_PER_QUERY, 7)).round(5)
+        self.actions = rng.uniform(-0.02, 0.02, size=(steps * EXECUTE_STEPS, 7)).round(5)
 
     def run(self) -> None:
         with ExpresClient(
@@ -161,7 +160,7 @@ class Robot(threading.Thread):
         for step in range(self.steps):
             try:
                 started = time.perf_counter()
-                client.act(INSTRUCTION, self.frame, episode_id=episode_id, step_index=step * STEPS_PER_QUERY)
+                client.act(INSTRUCTION, self.frame, episode_id=episode_id, step_index=step * EXECUTE_STEPS)
                 self.tally.act_ms.append(1000 * (time.perf_counter() - started))
                 self.tally.acts += 1
                 if self.pace_s:
@@ -528,7 +527,7 @@ def _experiences(episode: str, count: int, dim: int, rng: np.random.Generator) -
             "task": "bench_task",
             "domain": "target",
             "episode_id": episode,
-            "step_index": STEPS_PER_QUERY * i,
+            "step_index": EXECUTE_STEPS * i,
             "action_chunk": [[0.01, 0.0, -0.01, 0.0, 0.0, 0.02, 1.0]] * 4,
             "state": [0.0] * 9,
             "success": True,

@@ -34,8 +34,9 @@ import numpy as np
 from expres.clients.pg_cluster import PostgresCluster
 from expres.clients.sdk import ExpresClient, ExpresError, MemoryClient, ServiceUnavailable, TransportError
 from expres.clients.supervisor import ServiceProcess
+from expres.schemas.defaults import EXECUTE_STEPS
 from expres.services.benchmarks.faults import count_by_episode
-from expres.services.benchmarks.trainer import INSTRUCTION, STEPS_PER_FRAME, post_adaptation_data
+from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
 FLEET_SERVICE_ENV = {
     "HF_HUB_OFFLINE": "1",
@@ -67,7 +68,7 @@ def _robot(index: int, url: str, seconds: float, steps: int, results: Any) -> No
     """One robot process: episodes of `steps` acts and one outcome until `seconds` have passed."""
     rng = np.random.default_rng(index)
     frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
-    actions = rng.uniform(-0.02, 0.02, size=(steps * STEPS_PER_FRAME, 7)).round(5)
+    actions = rng.uniform(-0.02, 0.02, size=(steps * EXECUTE_STEPS, 7)).round(5)
     tally: dict[str, Any] = {"act_ms": [], "outcome_ms": [], "failed": [], "refused": 0, "acknowledged": {}}
     deadline = time.monotonic() + seconds
     with ExpresClient(url, wire_format="raw", timeout=30.0, retries=0) as client:
@@ -78,7 +79,7 @@ def _robot(index: int, url: str, seconds: float, steps: int, results: Any) -> No
             try:
                 for step in range(steps):
                     start = time.perf_counter()
-                    client.act(INSTRUCTION, frame, episode_id=episode_id, step_index=step * STEPS_PER_FRAME)
+                    client.act(INSTRUCTION, frame, episode_id=episode_id, step_index=step * EXECUTE_STEPS)
                     tally["act_ms"].append(1000 * (time.perf_counter() - start))
                 while True:
                     start = time.perf_counter()

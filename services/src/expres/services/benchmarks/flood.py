@@ -28,7 +28,8 @@ from expres.clients.sdk import MemoryClient
 from expres.clients.sdk.inference_api import act as act_call
 from expres.clients.sdk.inference_api import report_outcome as outcome_call
 from expres.clients.supervisor import LocalStack
-from expres.services.benchmarks.faults import FAST_SERVICE_ENV, STEPS_PER_QUERY, Robot, _merge
+from expres.schemas.defaults import EXECUTE_STEPS
+from expres.services.benchmarks.faults import FAST_SERVICE_ENV, Robot, _merge
 from expres.services.benchmarks.trainer import INSTRUCTION
 
 ADMIN_KEY = "bench-flood-admin-key"
@@ -62,7 +63,7 @@ class Flooder(threading.Thread):
         self.sent = self.refused = self.acknowledged = self.failed = 0
         rng = np.random.default_rng(1000 + index)
         frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
-        actions = rng.uniform(-0.02, 0.02, size=(STEPS_PER_QUERY, 7)).round(5)
+        actions = rng.uniform(-0.02, 0.02, size=(EXECUTE_STEPS, 7)).round(5)
         self.act_call = act_call(INSTRUCTION, frame, episode_id=EPISODE_MARK, step_index=0, wire_format="raw")
         self.outcome_call = outcome_call(
             EPISODE_MARK, success=True, executed_actions=actions, task="bench_task"

@@ -22,7 +22,6 @@ from expres.schemas.defaults import EXECUTE_STEPS
 from expres.services.inference.images import encode_png
 
 INSTRUCTION = "put the red cube in the bowl"
-STEPS_PER_FRAME = EXECUTE_STEPS  # the policy's receding horizon: one query per horizon
 
 
 def random_frame(rng: np.random.Generator) -> str:
@@ -39,14 +38,14 @@ def random_actions(rng: np.random.Generator, count: int) -> list[list[float]]:
 def post_adaptation_data(api: httpx.Client, demonstrations: int, failures: int, frames: int) -> None:
     """Demonstrations and failed policy episodes of noise frames: what one adaptation job trains on."""
     rng = np.random.default_rng(0)
-    steps = [i * STEPS_PER_FRAME for i in range(frames)]
+    steps = [i * EXECUTE_STEPS for i in range(frames)]
     for index in range(demonstrations):
         demo = {
             "instruction": INSTRUCTION,
             "task": "cube_in_bowl",
             "frames": [random_frame(rng) for _ in steps],
             "step_indices": steps,
-            "actions": random_actions(rng, frames * STEPS_PER_FRAME),
+            "actions": random_actions(rng, frames * EXECUTE_STEPS),
             "episode_id": f"bench-demo-{index}",
         }
         api.post("/v1/demonstrations", json=demo).raise_for_status()
@@ -62,7 +61,7 @@ def post_adaptation_data(api: httpx.Client, demonstrations: int, failures: int, 
             api.post("/v1/act", json=body).raise_for_status()
         outcome = {
             "success": False,
-            "executed_actions": random_actions(rng, frames * STEPS_PER_FRAME),
+            "executed_actions": random_actions(rng, frames * EXECUTE_STEPS),
             "task": "cube_in_bowl",
         }
         api.post(f"/v1/episodes/{episode}/outcome", json=outcome).raise_for_status()

@@ -29,7 +29,6 @@ FORMAT = "expres-vla-checkpoint"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-DEFAULT_EXECUTE_STEPS = EXECUTE_STEPS  # actions executed per query (receding horizon)
 
 
 class CheckpointError(ValueError):
@@ -54,7 +53,7 @@ class Checkpoint:
     action_space: ActionSpace
     encoder_id: str
     checkpoint_id: str
-    execute_steps: int = DEFAULT_EXECUTE_STEPS
+    execute_steps: int = EXECUTE_STEPS
     state_layout: list[str] | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
     # Adaptation hyper-parameters tuned for this model (the trainer's `default` preset); {}: the paper's.
@@ -105,7 +104,7 @@ def save_checkpoint(
     model: VLAModel,
     action_space: ActionSpace,
     provenance: Mapping[str, Any],
-    execute_steps: int = DEFAULT_EXECUTE_STEPS,
+    execute_steps: int = EXECUTE_STEPS,
     state_layout: list[str] | None = None,
     adaptation_defaults: Mapping[str, Any] | None = None,
 ) -> Checkpoint:
@@ -163,7 +162,7 @@ def load_checkpoint(directory: Path | None = None, device: str = "cpu") -> Check
             f"{directory}: encoder weights hash to {encoder_id} but config.json says {config['encoder_id']}; "
             "the weights were replaced or damaged"
         )
-    execute_steps = config.get("execute_steps", DEFAULT_EXECUTE_STEPS)
+    execute_steps = config.get("execute_steps", EXECUTE_STEPS)
     if not isinstance(execute_steps, int) or not 1 <= execute_steps <= architecture.action.chunk_size:
         raise CheckpointError(
             f"{directory}: execute_steps must be an integer in [1, {architecture.action.chunk_size}], "

@@ -101,7 +101,7 @@ def tiny_pretrain_config(**overrides: Any) -> PretrainConfig:
         "frozen_steps": 20,
         "frozen_batch_size": 32,
         "frozen_augmentations": 1,
-        "execute_steps": 4,
+        "execute_steps": EXECUTE_STEPS,
         "eval_episodes": 1,
         "midpoint_eval": False,
         "dagger_episodes_per_task": 2,
