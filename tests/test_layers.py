@@ -243,3 +243,11 @@ def test_a_cycle_is_found() -> None:
     edges = module_edges()
     edges["expres.clients.runner.figures"] |= {"expres.clients.runner.report"}
     assert ["expres.clients.runner.figures", "expres.clients.runner.report"] in cycles(edges)
+
+
+def test_the_plumbing_imports_no_service_not_even_from_a_cli_module() -> None:
+    graph = module_edges()
+    plumbing = [name for name in graph if name.startswith("expres.services.common")]
+    assert plumbing
+    for module in plumbing:
+        assert {layer_of(name) for name in graph[module]} <= {"common", "schemas"}, module

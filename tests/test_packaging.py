@@ -6,11 +6,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tomllib
 from importlib.machinery import SOURCE_SUFFIXES, FileFinder, SourceFileLoader
 from pathlib import Path
 
 import pytest
+
+try:
+    import tomllib
+except ImportError:  # Python 3.10: mypy's dependency, in the dev install
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("schemas", "clients", "services")

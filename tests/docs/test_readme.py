@@ -3,7 +3,7 @@ tables (docs/api.md) and the README's two commands."""
 
 from pathlib import Path
 
-from expres.services.common.cli import api_markdown, configuration_markdown
+from expres.services.cli import api_markdown, configuration_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()

@@ -1,4 +1,4 @@
-"""Several memory replicas on one PostgreSQL database (issue 17): what one replica acknowledges, every
+"""Several memory replicas on one PostgreSQL database: what one replica acknowledges, every
 replica retrieves; the FIFO buffers, the cycle counter, the job queue and the adapter registry stay
 correct with writers in several processes' worth of stores; a replica restarted mid-load catches up.
 

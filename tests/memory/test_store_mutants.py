@@ -1,6 +1,5 @@
-"""The store's replication seam, a deleted hit and the size on disk, pinned exactly (issue 16: mutants
-of `services/src/expres/services/memory/store.py` and `retrieval.py` the memory suite let pass). Both backends, like every
-test of this directory."""
+"""The store's replication seam, a deleted hit and the size on disk, pinned exactly. Both backends, like
+every test of this directory."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Loss composition of one adaptation step, pinned exactly (issue 16: mutants the suite let pass).
+"""Loss composition of one adaptation step, pinned exactly.
 
 L = L_BC + lambda * L_THCL per batch, with L_THCL on (h of the anchor, h of its first retrieved success,
 h of its retrieved failures and nothing else). Spies on the policy's trunk forward and on `thcl_loss`

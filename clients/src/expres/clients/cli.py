@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 COMMAND_MODULES = (
     "expres.clients.sim.cli",
     "expres.clients.data.cli",  # after the simulator's: it adds `expres sim record`
-    "expres.services.common.cli",
+    "expres.services.cli",  # expres config, expres api: every service's settings and endpoints
     "expres.services.memory.cli",
     "expres.services.inference.cli",
     "expres.services.trainer.cli",

@@ -130,8 +130,8 @@ class ExperimentConfig:
     # "server": as many actions per query as each answer's `execute_steps` says (the checkpoint's horizon)
     replan_every: ReplanEvery = SERVER
     image_size: int = 224
-    # Every frame of a demonstration is posted (an expert recording has them all; the adaptation defaults
-    # were tuned with them). Up to the 2026-12-17-v3 reports: every 4th, the runtime's query cadence.
+    # Every frame of a demonstration is posted: an expert recording has them all, and the adaptation
+    # defaults were tuned with them.
     demo_frame_every: int = 1
     overrides: dict[str, Any] = field(default_factory=dict)  # adaptation hyper-parameters for every job
     adaptation_timeout_s: float = 900.0

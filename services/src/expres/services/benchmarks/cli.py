@@ -81,6 +81,17 @@ def _bench_canary(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fault_scenarios(value: str) -> list[str]:
+    """argparse's `type` for --scenarios (it also converts the default): names of `faults.SCENARIOS`."""
+    from expres.services.benchmarks.faults import SCENARIOS
+
+    names = list(SCENARIOS) if value == "all" else [n.strip() for n in value.split(",") if n.strip()]
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown scenario(s) {unknown}; choose from {', '.join(SCENARIOS)}")
+    return names
+
+
 def _bench_sim(args: argparse.Namespace) -> int:
     if args.steps < 1:
         raise SystemExit(f"error: --steps must be >= 1, got {args.steps}")
@@ -202,9 +213,9 @@ def register(tree: CommandTree) -> None:
     bench.add_argument("--checkpoint", default=None, help="checkpoint directory (default: the shipped one)")
     bench.add_argument(
         "--scenarios",
+        type=_fault_scenarios,
         default="all",
-        help="comma-separated: memory_kill, trainer_kill, adapter_swaps, disk_full, sigterm_memory, "
-        "sigterm_inference, sigterm_trainer (default: all)",
+        help="comma-separated scenario names (default: all; a wrong name is answered with the list)",
     )
     bench.add_argument("--robots", type=int, default=8, help="concurrent robots / clients / writers")
     bench.add_argument("--swaps", type=int, default=20, help="activate + deactivate pairs")

@@ -6,7 +6,7 @@ failed, what was refused and retried, how long recovery took, and the named inva
 integration tests (`tests/integration/test_faults.py`) run the same functions with a tiny checkpoint and
 assert the invariants; this command runs them with the shipped checkpoint and prints the table.
 
-Scenarios (issue 16):
+Scenarios:
 - `memory_kill`: kill -9 of the memory service while robots act and report outcomes through the
   inference service. `/v1/act` must keep answering; outcome reports get 503 with `Retry-After` and the
   robot retries them (the SDK never retries a write itself); after the restart every acknowledged
@@ -783,10 +783,7 @@ def format_results(results: list[FaultResult]) -> str:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    names = list(SCENARIOS) if args.scenarios == "all" else args.scenarios.split(",")
-    unknown = [n for n in names if n not in SCENARIOS]
-    if unknown:
-        raise SystemExit(f"error: unknown scenario(s) {unknown}; expected some of {list(SCENARIOS)}")
+    names = args.scenarios  # checked by the parser (expres.services.benchmarks.cli)
     settings = FaultSettings(
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
         robots=args.robots,

@@ -1,8 +1,7 @@
 """The benchmarks' lean HTTP client: the standard library's `http.client` on one kept-alive connection.
 
 A server's overhead is what a request costs beyond the work it asks for. Measured through httpx (the
-SDK's client) it would include ~1.5-2 ms per request of client-side Python on the 2-core machine, time
-the server never sees, so the benchmarks time the server through this client and report httpx beside it.
+SDK's client) it would include the client-side Python of every request, time the server never sees, so the benchmarks time the server through this client and report httpx beside it.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ successes of the command, the prior over the bins) against the same query unstee
 
 The 1-client HTTP latency is measured twice, through httpx (what the SDK sends with) and through the
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
-target's ratio), the first adds what the client library costs (~1.5-2 ms per request on this machine).
+target's ratio), the first adds what the client library costs.
 
 The memory and inference services run as child processes; request bodies are encoded before the
 clock starts, so the figures are the service's, not the benchmark client's PNG encoder.

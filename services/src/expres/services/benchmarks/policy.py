@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-LATENCY_TARGET_MS = 15.0  # issue 4: batch-1 image -> chunk p50 on the 2-core machine
+LATENCY_TARGET_MS = 15.0  # the policy's budget: batch-1 image -> chunk p50 on the 2-core machine
 INSTRUCTION = "put the mug in the bowl"
 
 

@@ -1,8 +1,8 @@
 """Text from a request turned into values: base64 payloads (camera frames, adapter files) -> bytes, and
 decimal counters (cursors, lengths) -> ints, or a 422 naming the field.
 
-pybase64 (SIMD) instead of the standard library: a 224x224 raw frame (200 kB of base64) decoded in
-0.02 ms against 4.6 ms with `base64.b64decode` on this machine, a quarter of a /v1/act round trip.
+pybase64 (SIMD) instead of the standard library: with `base64.b64decode`, decoding a 224x224 raw frame
+(200 kB of base64) is a sizeable share of a /v1/act round trip; with pybase64 it is negligible.
 """
 
 from __future__ import annotations

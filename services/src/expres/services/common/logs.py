@@ -2,8 +2,7 @@
 
 Records are formatted and written on a listener thread (`logging.handlers.QueueHandler`): the event loop
 only enqueues them, so a slow or full stderr pipe never stalls request handling, and the JSON encoding
-of the access line (about a quarter of a millisecond per request on the 2-core machine) leaves the
-request path. Lines still queued when the process is killed with SIGKILL are lost; a normal exit
+of the access line (a measurable share of a small request) leaves the request path. Lines still queued when the process is killed with SIGKILL are lost; a normal exit
 flushes them.
 """
 

@@ -1,8 +1,7 @@
 """API routes whose JSON bodies are parsed by pydantic-core (jiter) instead of the standard `json`.
 
-A camera frame arrives as a ~200 kB base64 string and an experience as 1024 floats: on this machine
-`json.loads` + validation of a `/v1/act` body measured 1.47 ms against 0.17 ms with
-`pydantic_core.from_json` (the same model validation runs afterwards, the same 422s come back).
+A camera frame arrives as a ~200 kB base64 string and an experience as 1024 floats: `json.loads` +
+validation of a `/v1/act` body costs several times what `pydantic_core.from_json` does (the same model validation runs afterwards, the same 422s come back).
 """
 
 from __future__ import annotations

@@ -100,7 +100,18 @@ TORCH_THREADS_DESCRIPTION = (
 
 
 class MemoryCallerSettings(ServiceSettings):
-    """The settings of a service that calls the memory service (inference, trainer)."""
+    """The settings of a service that holds the policy and calls the memory service (inference, trainer)."""
+
+    memory_url: str = Field(
+        defaults.MEMORY_URL,
+        description="Base URL of the memory service; several replicas comma-separated (the SDK fails over).",
+    )
+    memory_timeout_s: float = Field(10.0, gt=0, description="Timeout of each call to the memory service.")
+    checkpoint: Path | None = Field(
+        None, description="Base checkpoint directory; unset: the shipped default."
+    )
+    device: str = Field("cpu", description="Torch device of the policy (`cpu`, `cuda`, `cuda:1`, ...).")
+    torch_threads: int | None = Field(1, ge=1, le=1024, description=TORCH_THREADS_DESCRIPTION)
 
     memory_api_key: SecretStr | None = Field(
         default=None,

@@ -9,34 +9,18 @@ from pydantic import Field
 
 from expres.schemas import defaults
 from expres.schemas.jobs import AdaptationMethod, CanaryRule
-from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, MemoryCallerSettings
+from expres.services.common.settings import MemoryCallerSettings
 
 INFERENCE_PORT = defaults.INFERENCE_PORT
 
 
 class InferenceSettings(MemoryCallerSettings):
     port: int = Field(INFERENCE_PORT, ge=1, le=65535, description="Port `expres serve inference` listens on.")
-    memory_url: str = Field(
-        defaults.MEMORY_URL,
-        description="Base URL of the memory service; several replicas comma-separated (the SDK fails over).",
-    )
-    memory_timeout_s: float = Field(10.0, gt=0, description="Timeout of each call to the memory service.")
-    checkpoint: Path | None = Field(
-        None, description="Base checkpoint directory; unset: the shipped default."
-    )
-    device: str = Field("cpu", description="Torch device of the policy (`cpu`, `cuda`, `cuda:1`, ...).")
     traced_forward: bool = Field(
         True,
         description="Serve from TorchScript traces of the encoder and trunk: bitwise the same outputs, "
         "faster, and one GIL round trip per graph instead of one per op. false: the eager modules.",
     )
-    torch_threads: int | None = Field(
-        1,
-        ge=1,
-        le=1024,
-        description=TORCH_THREADS_DESCRIPTION,
-    )
-
     batch_workers: int = Field(
         2,
         ge=1,

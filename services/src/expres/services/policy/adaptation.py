@@ -90,7 +90,7 @@ class AdaptationConfig:
     lora_dropout: float = 0.0
     target_modules: tuple[str, ...] = ("q_proj", "v_proj")
     # None = auto: bf16 autocast on CUDA (the paper's mixed precision); fp32 on CPU, where bf16 matmuls
-    # are emulated and a measured 100-batch adaptation took 1.6x longer (61 s vs 38 s) with it.
+    # are emulated and an adaptation runs slower with it, not faster.
     bf16_autocast: bool | None = None
     seed: int = 0
 

@@ -4,8 +4,7 @@ Why: eager PyTorch gives up and retakes the GIL around each of the forward's few
 runs Python for every module call. In the inference service the batcher threads share the interpreter
 with the event loop, which holds the GIL for milliseconds at a time while it parses requests and writes
 responses, so every op could wait for it. A traced graph runs all its ops in C++ after one release of the
-GIL, and it skips the per-module Python besides: `expres bench policy` times both in rotation (batch 1
-on the 2-core machine: 12.5 ms traced, 16.0 ms eager). Outputs are bitwise those of the eager modules
+GIL, and it skips the per-module Python besides: `expres bench policy` times both in rotation. Outputs are bitwise those of the eager modules
 (tests), so embeddings and actions do not move.
 
 The trunk's trace bakes in which PEFT adapter was active (PEFT picks it in Python, which the tracer

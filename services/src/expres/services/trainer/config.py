@@ -10,7 +10,7 @@ from typing import Any
 from pydantic import Field, model_validator
 
 from expres.schemas import defaults
-from expres.services.common.settings import TORCH_THREADS_DESCRIPTION, MemoryCallerSettings
+from expres.services.common.settings import MemoryCallerSettings
 
 TRAINER_PORT = defaults.TRAINER_PORT
 
@@ -21,16 +21,8 @@ def _default_worker_id() -> str:
 
 class TrainerSettings(MemoryCallerSettings):
     port: int = Field(TRAINER_PORT, ge=1, le=65535, description="Port of the worker's health server.")
-    memory_url: str = Field(
-        defaults.MEMORY_URL,
-        description="Base URL of the memory service (queue, data); several replicas comma-separated.",
-    )
+    # Longer than the inference service's: a job's batches and adapter uploads are large calls.
     memory_timeout_s: float = Field(30.0, gt=0, description="Timeout of each call to the memory service.")
-    checkpoint: Path | None = Field(
-        None, description="Base checkpoint directory; unset: the shipped default."
-    )
-    device: str = Field("cpu", description="Torch device adaptation runs on.")
-    torch_threads: int | None = Field(1, ge=1, le=1024, description=TORCH_THREADS_DESCRIPTION)
     worker_id: str = Field(
         default_factory=_default_worker_id,
         min_length=1,

@@ -115,7 +115,37 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _lora_sweep(args: argparse.Namespace) -> int:
+    from expres.services.workflows.sweep import run
+
+    return run(args)
+
+
 def register(tree: CommandTree) -> None:
+    sweep = tree.command(
+        "lora-sweep",
+        "which LoRA targets and learning rate suit the embedded default: fresh adapters on expert "
+        "demonstrations, each evaluated closed-loop in the deployment and the source domain",
+        _lora_sweep,
+    )
+    sweep.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
+    sweep.add_argument("--domain", default="target")
+    sweep.add_argument("--demos-per-task", type=int, default=6)
+    sweep.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and domain")
+    sweep.add_argument("--learning-rates", default="2e-5,1e-3")
+    sweep.add_argument(
+        "--targets", default="q_proj+v_proj,embed_proj", help="comma-separated; '+' joins modules"
+    )
+    sweep.add_argument("--epochs", type=int, default=2)
+    sweep.add_argument("--workers", type=int, default=2)
+    sweep.add_argument(
+        "--replay",
+        help="demonstrations.npz of the source domain: each batch then adds --replay-per-batch uniformly "
+        "sampled source successes (replay without retrieval, the paper's -R), so L_BC guards the old skill",
+    )
+    sweep.add_argument("--replay-per-batch", type=int, default=3)
+    sweep.add_argument("--replay-frames", type=int, default=3000, help="source frames embedded for replay")
+    sweep.add_argument("--out", required=True)
     pretrain = tree.command("pretrain", "pre-train the embedded VLA on simulator demonstrations", _pretrain)
     pretrain.add_argument(
         "--out", required=True, help="output directory (checkpoint/, report.md, PNGs, data)"

@@ -1,6 +1,6 @@
 """Which LoRA targets and learning rate suit the embedded default: a small, rerunnable measurement.
 
-    python -m expres.services.workflows.sweep --demos-per-task 6 --episodes 10 --out runs/adapt_sweep
+    expres lora-sweep --demos-per-task 6 --episodes 10 --out runs/adapt_sweep
 
 Collects expert demonstrations in the deployment domain (seeds 200000+, disjoint from pre-training and
 evaluation), embeds them with the frozen encoder, trains one fresh LoRA adapter per setting on those
@@ -57,30 +57,8 @@ def dataset_records(policy: Any, data: Any) -> list[Any]:
     ]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--checkpoint", help="base checkpoint (default: the shipped one)")
-    parser.add_argument("--domain", default="target")
-    parser.add_argument("--demos-per-task", type=int, default=6)
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task and domain")
-    parser.add_argument("--learning-rates", default="2e-5,1e-3")
-    parser.add_argument(
-        "--targets", default="q_proj+v_proj,embed_proj", help="comma-separated; '+' joins modules"
-    )
-    parser.add_argument("--epochs", type=int, default=2)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument(
-        "--replay",
-        help="demonstrations.npz of the source domain: each batch then adds --replay-per-batch uniformly "
-        "sampled source successes (replay without retrieval, the paper's -R), so L_BC guards the old skill",
-    )
-    parser.add_argument("--replay-per-batch", type=int, default=3)
-    parser.add_argument("--replay-frames", type=int, default=3000, help="source frames embedded for replay")
-    parser.add_argument("--out", required=True)
-    args = parser.parse_args(argv)
-
+def run(args: argparse.Namespace) -> int:
+    """`expres lora-sweep` (its arguments: `expres.services.workflows.cli`)."""
     import torch
 
     torch.set_num_threads(1)
@@ -170,7 +148,3 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print(f"{row['setting']:<28} {100 * row[args.domain]:7.0f}% {100 * row['source']:7.0f}%")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Strong photometric and geometric augmentation for pre-training the encoder that is frozen afterwards.
 
-A frozen encoder has to be robust the way SigLIP/DINOv2 are (issue 4): the deployment domain changes
+A frozen encoder has to be robust the way SigLIP/DINOv2 are: the deployment domain changes
 lighting, colours, textures and the camera pose a little, and the embedding must still locate objects.
 Everything runs batched in torch on uint8-derived float images (B, 3, S, S) in [0, 1], with a generator
 so that runs are reproducible.

@@ -16,12 +16,12 @@ from expres.services.workflows.pretrain.augment import AugmentConfig
 class PretrainConfig:
     tasks: tuple[str, ...] = ()  # empty: every simulator task
     domain: str = "source"
-    # The defaults are the recipe of the shipped checkpoint (one run, 57 min wall on the 2-core machine):
+    # The defaults are the recipe of the shipped checkpoint (its report: pretrain_report/):
     # 1000 demonstrations and one long end-to-end stage; stage B is off (it lowered success when tried).
     clean_episodes_per_task: int = 140  # scripted expert, seeds [0, n)
     noisy_episodes_per_task: int = 60  # DART: executed-motion noise, clean labels, seeds after the clean ones
     noise: float = 0.1  # std of the executed-motion noise, fraction of each action bound
-    # Each training episode's camera pose jittered around the domain's (issue 15, item 4): the camera
+    # Each training episode's camera pose jittered around the domain's: the camera
     # offset was the costliest part of the `target` shift for an encoder that only ever saw one pose.
     camera: CameraRandomization = field(default_factory=lambda: CameraRandomization(0.04, 4.0))
     architecture: PolicyConfig = field(default_factory=PolicyConfig)
