@@ -32,10 +32,9 @@ import httpx
 import numpy as np
 
 from expres.clients.pg_cluster import PostgresCluster
-from expres.clients.sdk import ExpresClient, ExpresError, MemoryClient, ServiceUnavailable, TransportError
+from expres.clients.sdk import ExpresClient, MemoryClient
 from expres.clients.supervisor import ServiceProcess
-from expres.schemas.defaults import EXECUTE_STEPS
-from expres.services.benchmarks.faults import count_by_episode
+from expres.services.benchmarks.robots import RobotTally, count_by_episode, merge_tallies, robot_process
 from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
 FLEET_SERVICE_ENV = {
@@ -61,42 +60,6 @@ class FleetSettings:
     service_env: dict[str, str] = field(default_factory=dict)  # e.g. EXPRES_EMBEDDING_DIM of a tiny one
     probe_every_s: float = 0.25
     demonstrations: int = 6  # what the jobs train on (with the robots' outcomes)
-
-
-# --- robots (processes) --------------------------------------------------------------------------------
-def _robot(index: int, url: str, seconds: float, steps: int, results: Any) -> None:
-    """One robot process: episodes of `steps` acts and one outcome until `seconds` have passed."""
-    rng = np.random.default_rng(index)
-    frame = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
-    actions = rng.uniform(-0.02, 0.02, size=(steps * EXECUTE_STEPS, 7)).round(5)
-    tally: dict[str, Any] = {"act_ms": [], "outcome_ms": [], "failed": [], "refused": 0, "acknowledged": {}}
-    deadline = time.monotonic() + seconds
-    with ExpresClient(url, wire_format="raw", timeout=30.0, retries=0) as client:
-        episode = 0
-        while time.monotonic() < deadline:
-            episode_id = f"fleet-r{index}-e{episode}"
-            episode += 1
-            try:
-                for step in range(steps):
-                    start = time.perf_counter()
-                    client.act(INSTRUCTION, frame, episode_id=episode_id, step_index=step * EXECUTE_STEPS)
-                    tally["act_ms"].append(1000 * (time.perf_counter() - start))
-                while True:
-                    start = time.perf_counter()
-                    try:
-                        answer = client.report_outcome(
-                            episode_id, success=episode % 3 == 0, executed_actions=actions, task="bench_task"
-                        )
-                    except ServiceUnavailable as refused:
-                        tally["refused"] += 1
-                        time.sleep(min(refused.retry_after_s or 0.5, 1.0))
-                        continue
-                    tally["outcome_ms"].append(1000 * (time.perf_counter() - start))
-                    tally["acknowledged"][episode_id] = len(answer.experience_ids)
-                    break
-            except (ExpresError, TransportError) as error:
-                tally["failed"].append(f"{episode_id}: {error}")
-    results.put(tally)
 
 
 # --- the stack -----------------------------------------------------------------------------------------
@@ -230,8 +193,15 @@ def _run_layout(
         results = context.Queue()
         robots = [
             context.Process(
-                target=_robot,
-                args=(i, node.inferences[i % replicas].url, settings.seconds, settings.steps, results),
+                target=robot_process,
+                args=(
+                    i,
+                    node.inferences[i % replicas].url,
+                    settings.seconds,
+                    settings.steps,
+                    results,
+                    "fleet-r",
+                ),
                 daemon=True,
             )
             for i in range(settings.robots)
@@ -255,7 +225,7 @@ def _run_layout(
                     method="full", episode_ids=episodes, overrides=settings.job_overrides
                 )
                 job_ids.append(job.id)
-        tallies = [results.get(timeout=settings.seconds + 300) for _ in robots]
+        tally = merge_tallies([RobotTally(**results.get(timeout=settings.seconds + 300)) for _ in robots])
         elapsed = time.monotonic() - started
         for robot in robots:
             robot.join(timeout=30)
@@ -263,12 +233,11 @@ def _run_layout(
             probe.stop_event.set()
             probe.join(timeout=30)
         jobs = _jobs_outcome(node, job_ids)
-        stored = _stored_once(node.memories[0].url, tallies)
+        stored = _stored_once(node.memories[0].url, tally)
     finally:
         node.close()
-    act_ms = [v for t in tallies for v in t["act_ms"]]
-    outcome_ms = [v for t in tallies for v in t["outcome_ms"]]
-    failed = [f for t in tallies for f in t["failed"]]
+    act_ms, outcome_ms = tally.act_ms, tally.outcome_ms
+    failed = tally.act_failures + tally.unexpected + [f"{e}: not acknowledged" for e in tally.unacknowledged]
     return {
         "layout": f"{replicas} memory + {replicas} inference + {replicas} trainer"
         + (" on PostgreSQL" if database_url else " on SQLite"),
@@ -285,7 +254,7 @@ def _run_layout(
         "replication_probes": len(probe.delays_ms) if probe else 0,
         "replication_missed": probe.missed if probe else 0,
         "failed_requests": len(failed),
-        "refused_and_retried": sum(t["refused"] for t in tallies),
+        "refused_and_retried": tally.refusals + tally.act_refused + tally.rate_limited,
         "failures": failed[:5],
         **jobs,
         **stored,
@@ -314,8 +283,8 @@ def _jobs_outcome(node: Node, job_ids: list[str], timeout_s: float = 600.0) -> d
     }
 
 
-def _stored_once(memory_url: str, tallies: list[dict[str, Any]]) -> dict[str, Any]:
-    acknowledged = {episode: n for t in tallies for episode, n in t["acknowledged"].items()}
+def _stored_once(memory_url: str, tally: RobotTally) -> dict[str, Any]:
+    acknowledged = tally.acknowledged
     with MemoryClient(memory_url, timeout=60.0) as memory:
         counts = count_by_episode(memory)
     missing = [episode for episode, n in acknowledged.items() if counts.get(episode, 0) < n]

@@ -3,7 +3,7 @@ per robot and the per-key rate limits on, then off: the normal robots' act laten
 their outcome reports were acknowledged, quiet and during the flood.
 
 The stack runs as child processes (`LocalStack`) with `EXPRES_AUTH_KEYS=true`; the normal robots are
-`expres.services.benchmarks.faults.Robot` threads (act every query of an episode, then report its
+`expres.services.benchmarks.robots.Robot` threads (act every query of an episode, then report its
 outcome, retrying a 429 or 503 after its Retry-After); the flooder acts and reports outcomes in a
 tight loop, ignoring Retry-After, on several threads of a process of its own, so that its client work
 does not hold the normal robots' interpreter lock and the figures measure the services.
@@ -29,7 +29,8 @@ from expres.clients.sdk.inference_api import act as act_call
 from expres.clients.sdk.inference_api import report_outcome as outcome_call
 from expres.clients.supervisor import LocalStack
 from expres.schemas.defaults import EXECUTE_STEPS
-from expres.services.benchmarks.faults import FAST_SERVICE_ENV, Robot, _merge
+from expres.services.benchmarks.faults import FAST_SERVICE_ENV
+from expres.services.benchmarks.robots import Robot, merge_tallies
 from expres.services.benchmarks.trainer import INSTRUCTION
 
 ADMIN_KEY = "bench-flood-admin-key"
@@ -144,7 +145,7 @@ def _phase(
     flood = counts.get(timeout=180) if flooder is not None else {"sent": 0, "refused": 0, "acknowledged": 0}
     if flooder is not None:
         flooder.join(timeout=60)
-    tally = _merge([robot.tally for robot in robots])
+    tally = merge_tallies([robot.tally for robot in robots])
     reported = len(tally.acknowledged) + len(tally.unacknowledged) + len(tally.unexpected)
     return {
         "normal_acts": tally.acts,
