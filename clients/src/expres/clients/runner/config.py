@@ -12,10 +12,13 @@ import dataclasses
 import hashlib
 import json
 import re
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import field
+from typing import Annotated, Any, Literal
 
-from expres.clients.runtime import SERVER, ReplanEvery
+from pydantic import Field, NonNegativeInt, PositiveInt
+from pydantic.dataclasses import dataclass
+
+from expres.clients.runtime import SERVER
 from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationPreset
 
 TASKS: tuple[str, ...] = (
@@ -85,15 +88,21 @@ SWEEP_VALUES: dict[str, tuple[float, ...]] = {"beta": (0.5, 0.75, 1.0, 1.25, 1.5
 SWEEP_OVERRIDE: dict[str, str] = {"beta": "threshold", "k": "k"}
 
 
+# Receding horizon of the run's robots: every R actions, or "server", as each answer's `execute_steps` says.
+RunReplanEvery = Annotated[int, Field(ge=1)] | Literal["server"]
+
+
+# The configs are pydantic dataclasses: types, ranges and choices are checked from the annotations;
+# `__post_init__` holds only the rules that relate several fields.
 @dataclass(frozen=True)
 class EpisodeCounts:
-    source_demos_per_task: int  # step 0: the replay buffer's prior tasks (source domain)
-    target_demos: int  # step 2: expert demonstrations in the target domain, spread over the tasks
-    attempts_per_task: int  # step 2: the base robot's own tries in target, reported as outcomes
-    eval_in_distribution: int  # per task, target domain
-    eval_ood: int  # per task, its paired OOD domain
-    eval_source: int  # per task, source domain (forgetting)
-    retrieval_probes_per_task: int  # OOD episodes stored briefly to measure retrieval quality
+    source_demos_per_task: NonNegativeInt  # step 0: the replay buffer's prior tasks (source domain)
+    target_demos: NonNegativeInt  # step 2: expert demonstrations in the target domain, spread over the tasks
+    attempts_per_task: NonNegativeInt  # step 2: the base robot's own tries in target, reported as outcomes
+    eval_in_distribution: PositiveInt  # per task, target domain
+    eval_ood: NonNegativeInt  # per task, its paired OOD domain
+    eval_source: NonNegativeInt  # per task, source domain (forgetting)
+    retrieval_probes_per_task: NonNegativeInt  # OOD episodes stored briefly to measure retrieval quality
 
 
 # The quick run adapts from the full protocol's data (the adaptation defaults were tuned on it: 4 source
@@ -123,16 +132,16 @@ FULL_COUNTS = EpisodeCounts(
 @dataclass(frozen=True)
 class ExperimentConfig:
     counts: EpisodeCounts = FULL_COUNTS
-    seeds: int = 3
+    seeds: PositiveInt = 3
     tasks: tuple[str, ...] = TASKS
     methods: tuple[str, ...] = METHODS
     sweep: SweepName | None = None
     # "server": as many actions per query as each answer's `execute_steps` says (the checkpoint's horizon)
-    replan_every: ReplanEvery = SERVER
+    replan_every: RunReplanEvery = SERVER
     image_size: int = 224
     # Every frame of a demonstration is posted: an expert recording has them all, and the adaptation
     # defaults were tuned with them.
-    demo_frame_every: int = 1
+    demo_frame_every: PositiveInt = 1
     overrides: dict[str, Any] = field(default_factory=dict)  # adaptation hyper-parameters for every job
     adaptation_timeout_s: float = 900.0
     videos: int = 2  # rollout videos per evaluated model (first in-distribution episodes)
@@ -141,7 +150,7 @@ class ExperimentConfig:
     adaptation_preset: AdaptationPreset = "default"  # the jobs' preset: `default` (tuned) or `paper`
     # > 0: the online loop (paper 4.5) instead of one-shot adaptation: this many adaptation cycles, each
     # after a round of `attempts_per_task` attempts per task (one more round measures the last adapter).
-    online_cycles: int = 0
+    online_cycles: Annotated[int, Field(ge=0, le=20)] = 0
     # What an online adaptation trains on: `cycle` (the paper's Algorithm 1), only the last round's
     # episodes, the earlier ones reaching it through retrieval and replay alone; `site`, every episode
     # stored at the site so far (the 12 demonstrations and every round's attempts). On validation seeds
@@ -170,24 +179,6 @@ class ExperimentConfig:
         bad = sorted(set(self.methods) - set(METHODS))
         if bad:
             raise ValueError(f"methods must be some of {list(METHODS)}, got {bad}")
-        if self.seeds < 1:
-            raise ValueError(f"seeds must be >= 1, got {self.seeds}")
-        if self.sweep is not None and self.sweep not in SWEEP_VALUES:
-            raise ValueError(f"sweep must be one of {list(SWEEP_VALUES)}, got {self.sweep!r}")
-        if self.adaptation_preset not in ("default", "paper"):
-            raise ValueError(
-                f"adaptation_preset must be 'default' or 'paper', got {self.adaptation_preset!r}"
-            )
-        if self.seed_plan not in ("evaluation", "validation"):
-            raise ValueError(f"seed_plan must be 'evaluation' or 'validation', got {self.seed_plan!r}")
-        if not 0 <= self.online_cycles <= 20:
-            raise ValueError(f"online_cycles must be in [0, 20], got {self.online_cycles}")
-        if self.online_promotion not in ("canary", "gate"):
-            raise ValueError(f"online_promotion must be 'canary' or 'gate', got {self.online_promotion!r}")
-        if self.routing not in ("routed", "global"):
-            raise ValueError(f"routing must be 'routed' or 'global', got {self.routing!r}")
-        if self.online_anchors not in ("site", "cycle"):
-            raise ValueError(f"online_anchors must be 'site' or 'cycle', got {self.online_anchors!r}")
         for model, settings in self.variants.items():
             method, at, name = model.partition("@")
             if not at or method not in METHODS or not VARIANT_NAME.fullmatch(name):
@@ -204,8 +195,6 @@ class ExperimentConfig:
             raise ValueError(f"steer names models not in this run: {unknown_steer}")
         if self.online_cycles and BASE in self.steer:
             raise ValueError("the online loop's round 0 is the base: steer its methods (naive, full)")
-        if self.steering_mode not in ("on", "auto"):
-            raise ValueError(f"steering_mode must be 'on' or 'auto', got {self.steering_mode!r}")
         bad_steering = sorted(set(self.steering) - set(STEERING_SETTINGS))
         if bad_steering:
             raise ValueError(
@@ -219,19 +208,6 @@ class ExperimentConfig:
             )
         if self.online_cycles and self.counts.attempts_per_task < 1:
             raise ValueError("the online loop needs attempts_per_task >= 1")
-        if self.demo_frame_every < 1:
-            raise ValueError(f"demo_frame_every must be >= 1, got {self.demo_frame_every}")
-        if self.replan_every != SERVER and not (
-            isinstance(self.replan_every, int)
-            and not isinstance(self.replan_every, bool)
-            and self.replan_every >= 1
-        ):
-            raise ValueError(f"replan_every must be an integer >= 1 or {SERVER!r}, got {self.replan_every!r}")
-        for name, value in dataclasses.asdict(self.counts).items():
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value}")
-        if self.counts.eval_in_distribution < 1:
-            raise ValueError("eval_in_distribution must be >= 1")
 
     @property
     def models(self) -> tuple[str, ...]:

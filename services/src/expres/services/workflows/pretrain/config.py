@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import field
+from typing import Annotated, Any
+
+from pydantic import Field, NonNegativeInt, PositiveInt
+from pydantic.dataclasses import dataclass
 
 from expres.clients.sim.domains import CameraRandomization
 from expres.schemas.defaults import EXECUTE_STEPS
@@ -12,14 +15,18 @@ from expres.services.policy.config import PolicyConfig
 from expres.services.workflows.pretrain.augment import AugmentConfig
 
 
+# A pydantic dataclass: ranges come from the annotations; `validate` holds the rules across fields. The
+# model's own configs (architecture) and the simulator's camera keep their own checks.
 @dataclass(frozen=True)
 class PretrainConfig:
     tasks: tuple[str, ...] = ()  # empty: every simulator task
     domain: str = "source"
     # The defaults are the recipe of the shipped checkpoint (its report: pretrain_report/):
     # 1000 demonstrations and one long end-to-end stage; stage B is off (it lowered success when tried).
-    clean_episodes_per_task: int = 140  # scripted expert, seeds [0, n)
-    noisy_episodes_per_task: int = 60  # DART: executed-motion noise, clean labels, seeds after the clean ones
+    clean_episodes_per_task: NonNegativeInt = 140  # scripted expert, seeds [0, n)
+    noisy_episodes_per_task: NonNegativeInt = (
+        60  # DART: executed-motion noise, clean labels, seeds after the clean ones
+    )
     noise: float = 0.1  # std of the executed-motion noise, fraction of each action bound
     # Each training episode's camera pose jittered around the domain's: the camera
     # offset was the costliest part of the `target` shift for an encoder that only ever saw one pose.
@@ -27,52 +34,40 @@ class PretrainConfig:
     architecture: PolicyConfig = field(default_factory=PolicyConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     # Stage A: encoder + trunk + auxiliary object-position head, end to end on augmented frames.
-    steps: int = 20000  # an upper bound: the stage also ends after stage_a_minutes
+    steps: NonNegativeInt = 20000  # an upper bound: the stage also ends after stage_a_minutes
     stage_a_minutes: float | None = 50.0
-    batch_size: int = 32
+    batch_size: PositiveInt = 32
     learning_rate: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 200
     aux_weight: float = 1.0  # object positions from the embedding (pre-training only)
-    state_dropout: float = 0.1  # so the policy still acts when a robot sends no proprio state
+    state_dropout: Annotated[float, Field(ge=0, lt=1)] = (
+        0.1  # so the policy still acts when a robot sends no proprio state
+    )
     # Stage B: encoder frozen, trunk trained on cached embeddings of augmented frames (what adaptation sees).
-    frozen_steps: int = 0  # 20000 with stage_b_minutes 10 was the first recipe's stage B
+    frozen_steps: NonNegativeInt = 0  # 20000 with stage_b_minutes 10 was the first recipe's stage B
     stage_b_minutes: float | None = 10.0
-    frozen_batch_size: int = 256
+    frozen_batch_size: PositiveInt = 256
     frozen_learning_rate: float = 3e-4
     frozen_augmentations: int = 1  # augmented copies of every frame besides the clean one
     # DAgger: roll out the policy, label the visited states with the expert, train on them too.
-    dagger_rounds: int = 0
+    dagger_rounds: NonNegativeInt = 0
     dagger_episodes_per_task: int = 20
     dagger_steps: int = 20000  # an upper bound: each round's training also ends after dagger_minutes
     dagger_minutes: float | None = 8.0
-    execute_steps: int = EXECUTE_STEPS
-    eval_episodes: int = 4  # per task at every evaluation point of the success-vs-time curve
+    execute_steps: PositiveInt = EXECUTE_STEPS
+    eval_episodes: PositiveInt = 4  # per task at every evaluation point of the success-vs-time curve
     midpoint_eval: bool = True  # an extra evaluation point halfway through stage A (the curve's middle)
-    workers: int = 2
+    workers: PositiveInt = 2
     seed: int = 0
     max_minutes: float = 58.0  # the training loops stop early (and say so) past this wall time
 
     def validate(self) -> PretrainConfig:
         self.architecture.validate()
-        for name in ("batch_size", "frozen_batch_size", "workers", "eval_episodes", "execute_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in (
-            "steps",
-            "frozen_steps",
-            "clean_episodes_per_task",
-            "noisy_episodes_per_task",
-            "dagger_rounds",
-        ):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.clean_episodes_per_task + self.noisy_episodes_per_task < 1:
             raise ValueError("at least one demonstration per task is needed")
         if not 1 <= self.execute_steps <= self.architecture.action.chunk_size:
             raise ValueError(f"execute_steps must be in [1, {self.architecture.action.chunk_size}]")
-        if not 0 <= self.state_dropout < 1:
-            raise ValueError(f"state_dropout must be in [0, 1), got {self.state_dropout}")
         return self
 
     def to_dict(self) -> dict[str, Any]:
