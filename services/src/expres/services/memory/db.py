@@ -69,6 +69,20 @@ experiences = Table(
 # The change feed of the buffers (PostgreSQL only; migration 0002): one row per experience inserted,
 # archived or deleted, written in the same transaction. Writers hold one advisory lock until they
 # commit, so `seq` order is commit order and a replica that has applied every seq <= s has missed nothing.
+# What an index row needs of an experience (its vector and the metadata filters and summaries read).
+SUMMARY_COLUMNS = (
+    experiences.c.id,
+    experiences.c.embedding,
+    experiences.c.task,
+    experiences.c.domain,
+    experiences.c.source,
+    experiences.c.episode_id,
+    experiences.c.cycle,
+    experiences.c.step_index,
+    experiences.c.instruction,
+)
+ID_CHUNK = 1000  # ids per IN (...) query: well under SQLite's bound parameters limit
+
 experience_changes = Table(
     "experience_changes",
     metadata,

@@ -8,8 +8,12 @@ On SQLite one process owns the file and applies its own writes to its indexes. O
 replicas share the database: every write transaction first takes one advisory lock (so the FIFO
 counts, the cycle counter and the episode checks see every other replica's committed writes) and
 records the ids it touched in `experience_changes`; each replica, its own writes included, brings its
-indexes up to date by reading that feed in `seq` order (`catch_up`), prompted by NOTIFY
-(services/src/expres/services/memory/replication.py).
+indexes up to date by reading that feed in `seq` order (`catch_up`), prompted by NOTIFY. What the
+feed holds, how it is written and read, and the thread that listens: `expres.services.memory.replication`.
+
+The tables are `expres.services.memory.db`'s, the indexes `expres.services.memory.index`'s and retrieval
+`expres.services.memory.retrieval`'s; what stays here is one invariant, kept in one class on purpose:
+rows commit before any index changes, under the write lock, and readers see the indexes whole.
 """
 
 from __future__ import annotations
@@ -44,7 +48,9 @@ from expres.services.common.exceptions import ConflictError, InvalidInputError, 
 from expres.services.common.rwlock import ReadWriteLock
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.db import (
+    ID_CHUNK,
     IN_MEMORY_URL,
+    SUMMARY_COLUMNS,
     WRITE_LOCK,
     create_store_engine,
     experience_changes,
@@ -55,6 +61,7 @@ from expres.services.memory.db import (
 )
 from expres.services.memory.index import ExactIndex, RowFilter, RowMeta, RowSummary, make_index
 from expres.services.memory.migrations import ensure_schema
+from expres.services.memory.replication import live_rows, log_changes, notify_replicas, read_changes
 from expres.services.memory.vectors import (
     decode_actions,
     decode_embedding,
@@ -70,20 +77,7 @@ from expres.services.memory.vectors import (
 _log = logging.getLogger("expres.memory")
 
 BUFFERS: tuple[BufferName, ...] = ("success", "failure")
-CHANGES_CHANNEL = "expres_experience_changes"
 _LOAD_CHUNK = 10_000
-_ID_CHUNK = 1000  # ids per IN (...) query: well under SQLite's bound parameters limit
-_SUMMARY_COLUMNS = (
-    experiences.c.id,
-    experiences.c.embedding,
-    experiences.c.task,
-    experiences.c.domain,
-    experiences.c.source,
-    experiences.c.episode_id,
-    experiences.c.cycle,
-    experiences.c.step_index,
-    experiences.c.instruction,
-)
 
 
 @dataclass
@@ -186,14 +180,8 @@ class ExperienceStore:
         self.encoder_id = self._meta(connection, "encoder_id")
 
     def _log_changes(self, connection: Connection, ids: Sequence[int]) -> None:
-        """Records touched ids in the change feed and wakes the other replicas (on commit)."""
-        if not self.replicated or not ids:
-            return
-        now = time.time()
-        connection.execute(
-            insert(experience_changes), [{"experience_id": int(i), "created_at": now} for i in ids]
-        )
-        connection.execute(text("SELECT pg_notify(:channel, '')"), {"channel": CHANGES_CHANNEL})
+        if self.replicated:
+            log_changes(connection, ids)
 
     def catch_up(self) -> int:
         """Brings the indexes up to the change feed's head (PostgreSQL); returns the changes applied.
@@ -208,24 +196,9 @@ class ExperienceStore:
 
     def _catch_up_locked(self) -> int:
         with self.engine.connect() as connection:
-            changes = list(
-                connection.execute(
-                    select(experience_changes.c.seq, experience_changes.c.experience_id)
-                    .where(experience_changes.c.seq > self.applied_seq)
-                    .order_by(experience_changes.c.seq)
-                )
-            )
-            touched = sorted({int(row.experience_id) for row in changes})
-            live: list[Any] = []
-            for start in range(0, len(touched), _ID_CHUNK):
-                live.extend(
-                    connection.execute(
-                        select(*_SUMMARY_COLUMNS, experiences.c.success).where(
-                            experiences.c.id.in_(touched[start : start + _ID_CHUNK]),
-                            experiences.c.archived.is_(False),
-                        )
-                    )
-                )
+            changes = read_changes(connection, self.applied_seq)
+            touched = sorted({change.experience_id for change in changes})
+            live = live_rows(connection, touched)
             self._refresh_meta(connection)
         with self._index_lock.writing():
             for buffer in BUFFERS:
@@ -234,7 +207,7 @@ class ExperienceStore:
                 if rows:
                     self._add_rows(buffer, rows)
         if changes:  # the head read, whatever order the rows came in
-            self.applied_seq = max(int(row.seq) for row in changes)
+            self.applied_seq = max(change.seq for change in changes)
         self.last_catch_up = time.time()
         return len(changes)
 
@@ -281,7 +254,7 @@ class ExperienceStore:
             self._set_meta(connection, "encoder_id", configured)
 
     def _add_rows(self, buffer: BufferName, rows: Sequence[Any]) -> None:
-        """Adds database rows (the _SUMMARY_COLUMNS) to a buffer's index."""
+        """Adds database rows (the SUMMARY_COLUMNS) to a buffer's index."""
         vectors = np.stack([decode_embedding(row.embedding, self.dim) for row in rows])
         metas = [
             RowMeta(
@@ -301,7 +274,7 @@ class ExperienceStore:
                 head = connection.execute(select(func.max(experience_changes.c.seq))).scalar()
             for buffer in BUFFERS:
                 query = (
-                    select(*_SUMMARY_COLUMNS)
+                    select(*SUMMARY_COLUMNS)
                     .where(experiences.c.success == (buffer == "success"), experiences.c.archived.is_(False))
                     .order_by(experiences.c.id)
                 )
@@ -512,7 +485,7 @@ class ExperienceStore:
                     )
                 self._set_meta(connection, "cycle", str(cycle + 1))
                 if self.replicated:  # the other replicas refresh their counter on the wake-up
-                    connection.execute(text("SELECT pg_notify(:channel, '')"), {"channel": CHANGES_CHANNEL})
+                    notify_replicas(connection)
             self.cycle = cycle + 1
             return self.cycle
 
@@ -633,11 +606,11 @@ class ExperienceStore:
                 )
             else:
                 unique = sorted(set(episode_ids))
-                for start in range(0, len(unique), _ID_CHUNK):
+                for start in range(0, len(unique), ID_CHUNK):
                     query = (
                         select(experiences.c.domain)
                         .distinct()
-                        .where(experiences.c.episode_id.in_(unique[start : start + _ID_CHUNK]), *conditions)
+                        .where(experiences.c.episode_id.in_(unique[start : start + ID_CHUNK]), *conditions)
                     )
                     found.update(connection.execute(query).scalars())
         return sorted(found)
