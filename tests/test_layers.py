@@ -181,15 +181,27 @@ def test_nothing_imports_a_workflow_or_a_benchmark_from_below() -> None:
 
 
 def module_edges() -> dict[str, set[str]]:
-    """Every import between the project's modules, lazy ones included: `from pkg import mod` is an
-    edge to `pkg.mod` when that is a module, else to `pkg` (a name its `__init__` defines)."""
+    """Every import between the project's modules that runs, lazy ones included: `from pkg import mod`
+    is an edge to `pkg.mod` when that is a module, else to `pkg` (a name its `__init__` defines)."""
     sources = {}
     for package in PACKAGES:
         for path in sorted((ROOT / package / "src").rglob("*.py")):
             sources[module_name(path)] = path.read_text()
     edges: dict[str, set[str]] = {name: set() for name in sources}
     for name, source in sources.items():
-        for node in ast.walk(ast.parse(source)):
+        tree = ast.parse(source)
+        # Imports for type checkers only (`if TYPE_CHECKING:`) never run, so they make no cycle.
+        typing_only = {
+            id(inner)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If)
+            and ast.unparse(node.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING")
+            for statement in node.body
+            for inner in ast.walk(statement)
+        }
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
             if isinstance(node, ast.Import):
                 targets = {alias.name for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:

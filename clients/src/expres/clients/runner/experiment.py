@@ -28,9 +28,6 @@ import numpy as np
 
 from expres.clients.runner.config import (
     BASE,
-    CANARY_ATTEMPT_BASE,
-    CANARY_EXTRA_ATTEMPTS,
-    ONLINE_STEERED_EVAL,
     STEERED,
     TARGET_DOMAIN,
     ExperimentConfig,
@@ -38,17 +35,14 @@ from expres.clients.runner.config import (
     domain_of,
     steered,
 )
-from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.ledger import ExperimentError, Ledger, json_number, json_scalars
+from expres.clients.runner.online import OnlineLoop
 from expres.clients.runner.retrieval_quality import buffer_contents, measure
 from expres.clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout
 from expres.clients.runner.seeds import SeedPlan, demo_assignment
 from expres.clients.runtime import EpisodeRecord
 
 Progress = Callable[[str], None]  # called once per unit, done or skipped, with a short description
-
-
-class ExperimentError(RuntimeError):
-    pass
 
 
 @dataclass
@@ -103,7 +97,7 @@ class Experiment:
                 self.seed_memory()
             for seed in range(self.config.seeds):
                 if self.config.online_cycles:
-                    self.run_online_seed(seed)
+                    OnlineLoop(self).run_seed(seed)
                 else:
                     self.run_seed(seed)
         finally:
@@ -154,224 +148,6 @@ class Experiment:
         with self._timed(f"{prefix}/retrieval_s"):
             self.measure_retrieval(seed, plan)
         self.cleanup(seed)
-
-    # --- the online loop (paper 4.5) --------------------------------------------------------------------
-    def run_online_seed(self, seed: int) -> None:
-        """Per method, from the same 12 demonstrations and the step-0 memory: rounds of attempts in
-        `target` with whatever adapter serves, each round's outcomes reported, and an adaptation on that
-        round's data whenever the service's trigger rule holds (activated if the gate passes). Every
-        method meets the same layouts in the same round; its episodes are deleted afterwards."""
-        plan = SeedPlan(seed, self.config.seed_plan)
-        for method in self.config.adapted_models:
-            prefix = f"s{seed}/online/{method}"
-            self.inference.deactivate_adapter()
-            for task_index, episode in demo_assignment(
-                self.config.counts.target_demos, len(self.config.tasks)
-            ):
-                task = self.config.tasks[task_index]
-                self._demo(
-                    f"{prefix}/demo/{task}/{episode}",
-                    task,
-                    TARGET_DOMAIN,
-                    plan.target_demo(task_index, episode),
-                )
-            for cycle in range(self.config.online_cycles + 1):
-                # The round's attempts first: under canary promotion they are the evidence that
-                # decides the last adaptation's candidate, so the evaluation after them measures what
-                # the site serves once it decided (with the gate alone, the order changes nothing).
-                self._online_round(seed, plan, prefix, cycle)
-                self._online_evaluate(seed, plan, prefix, cycle)
-                if cycle < self.config.online_cycles:
-                    self._online_adapt(seed, method, prefix, cycle)
-            self.inference.deactivate_adapter()
-            self._cleanup_prefix(f"{prefix}/")
-
-    def _online_evaluate(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
-        """The serving policy of round `cycle` on the same target layouts every round (the single-shot
-        evaluation's in-distribution layouts), stored nowhere: the curve then compares policies, not
-        the luck of each round's layouts."""
-        serving = self._serve(self._online_serving(prefix, cycle))
-        method = prefix.rsplit("/", 1)[-1]
-        kinds = ("eval", ONLINE_STEERED_EVAL) if method in self.config.steer else ("eval",)
-        for kind in kinds:
-            for episode in range(self.config.counts.eval_in_distribution):
-                for task_index, task in enumerate(self.config.tasks):
-                    key = f"{prefix}/c{cycle}/{kind}/{task}/{episode}"
-                    if key in self.ledger:
-                        self.progress(f"skip {key}")
-                        continue
-                    env_seed = plan.evaluation("in_distribution", task_index, episode)
-                    record = self._unstored_rollout(
-                        key,
-                        task,
-                        TARGET_DOMAIN,
-                        env_seed,
-                        serving,
-                        record_frames=self.rollouts is not None,
-                        steer=self._steer(kind != "eval"),
-                    )
-                    if self.rollouts is not None:
-                        self._keep_rollout(key, f"{method}/c{cycle}", record, env_seed)
-                    self.ledger.finish(
-                        key,
-                        {
-                            "seed": seed,
-                            "online": prefix,
-                            "cycle": cycle,
-                            "task": task,
-                            "env_seed": env_seed,
-                            "episode": episode,
-                            "success": record.success,
-                            "adapter_id": serving,
-                            "steered_queries": record.steered_queries,
-                            **self._route_facts(record),
-                        },
-                    )
-                    self.progress(f"online {kind} {task}: {'success' if record.success else 'failure'}")
-
-    def _online_round(self, seed: int, plan: SeedPlan, prefix: str, cycle: int) -> None:
-        """The round's attempts in `target`, stored. While the last adaptation's candidate is on canary
-        at the site, the service splits these episodes between it and the incumbent, and the round goes
-        on past its planned attempts (on layouts of their own) until the outcomes decide."""
-        per_task = self.config.counts.attempts_per_task
-        canary_key = f"{prefix}/c{cycle}/canary"
-        candidate = self._online_candidate(prefix, cycle)
-        if candidate is None or canary_key in self.ledger:
-            serving = self._serve(self._online_serving(prefix, cycle))  # a resumed run serves what it served
-        else:
-            serving = None  # both arms serve: each attempt records which one it got
-        extra = {"cycle": cycle, "online": prefix}
-        for episode in range(per_task):
-            for task_index, task in enumerate(self.config.tasks):
-                self._stored_rollout(
-                    f"{prefix}/c{cycle}/attempt/{task}/{episode}",
-                    seed,
-                    task,
-                    TARGET_DOMAIN,
-                    plan.attempt(task_index, cycle * per_task + episode),
-                    extra={**extra, "adapter_id": serving},
-                )
-        if candidate is None or canary_key in self.ledger:
-            return
-        more = 0
-        while self._canary_running():
-            if more >= CANARY_EXTRA_ATTEMPTS:
-                raise ExperimentError(
-                    f"{canary_key}: the canary did not decide in {more} extra attempts per task"
-                )
-            for task_index, task in enumerate(self.config.tasks):
-                self._stored_rollout(
-                    f"{prefix}/c{cycle}/attempt/{task}/x{more}",
-                    seed,
-                    task,
-                    TARGET_DOMAIN,
-                    plan.attempt(task_index, CANARY_ATTEMPT_BASE + cycle * CANARY_EXTRA_ATTEMPTS + more),
-                    extra={**extra, "adapter_id": None, "canary_extra": True},
-                )
-                if not self._canary_running():
-                    break
-            more += 1
-        site = self._site_state()
-        decided = site.last_canary if site is not None else None
-        serving_now = site.adapter.id if site is not None and site.adapter is not None else None
-        self.ledger.finish(
-            canary_key,
-            {
-                "seed": seed,
-                "online": prefix,
-                "cycle": cycle,
-                "candidate": candidate,
-                "decision": None if decided is None else decided.decision,
-                "candidate_arm": None if decided is None else decided.candidate.model_dump(),
-                "incumbent_arm": None if decided is None else decided.incumbent.model_dump(),
-                "p_candidate_better": None if decided is None else decided.p_candidate_better,
-                "extra_rounds": more,
-                "serving_adapter_id": serving_now,
-            },
-        )
-        self.progress(f"online canary cycle {cycle}: {None if decided is None else decided.decision}")
-
-    def _site_state(self) -> Any:
-        return next((s for s in self.memory.site_map().sites if s.site == TARGET_DOMAIN), None)
-
-    def _canary_running(self) -> bool:
-        site = self._site_state()
-        return site is not None and site.canary is not None
-
-    def _online_candidate(self, prefix: str, cycle: int) -> str | None:
-        """The candidate the previous cycle's adaptation put on canary, if it did."""
-        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
-        return previous.get("canary_candidate") if previous else None
-
-    def _online_adapt(self, seed: int, model: str, prefix: str, cycle: int) -> None:
-        key = f"{prefix}/c{cycle}/adapt"
-        if key in self.ledger:
-            self.progress(f"skip {key}")
-            return
-        serving = self._online_serving(prefix, cycle)
-        trigger = self.inference.adaptation_trigger()
-        result: dict[str, Any] = {
-            "seed": seed,
-            "model": model,
-            "cycle": cycle,
-            "online": prefix,
-            "trigger_success_rate": trigger.success_rate,
-            "fired": trigger.fires,
-        }
-        if trigger.fires:
-            method_name, overrides = self.config.adaptation_of(model)
-            job = self._resume_job(key)
-            if job is None:
-                job = self.inference.create_adaptation(
-                    method=method_name,
-                    preset=self.config.adaptation_preset,
-                    overrides=overrides,
-                    episode_ids=self._site_episodes(prefix) if self.config.online_anchors == "site" else None,
-                    activate=False,  # activated below when the gate passes, before the next round
-                    exclusive=True,
-                )
-                self.ledger.start(key, job_id=job.id)
-            job = self.inference.wait_for_adaptation(job.id, timeout=self.config.adaptation_timeout_s)
-            gate = job.gate or {}
-            result.update(
-                job_id=job.id,
-                state=job.state,
-                adapter_id=job.adapter_id if job.state == "succeeded" else None,
-                gate_passed=gate.get("passed"),
-                gate=_scalars(gate),
-                wall_time_s=_number((job.metrics or {}).get("wall_time_s")),
-                error=job.error,
-            )
-            if job.state == "succeeded" and gate.get("passed") and job.adapter_id is not None:
-                if self.config.online_promotion == "canary":
-                    # It serves half of the next round's episodes; their outcomes decide.
-                    self.inference.start_canary(job.adapter_id)
-                    result["canary_candidate"] = job.adapter_id
-                else:
-                    serving = job.adapter_id
-            else:
-                self.notes.append(f"{key}: adaptation {job.state}, gate {gate.get('passed')}: kept {serving}")
-        result["serving_adapter_id"] = serving
-        self.ledger.finish(key, result)
-        self.progress(f"online {model} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
-
-    def _site_episodes(self, prefix: str) -> list[str]:
-        """Every episode the loop has stored at the site so far: the demonstrations the expert completed
-        and every attempt of every round (failures included: THCL's negatives)."""
-        return [
-            data["episode_id"]
-            for unit, data in self.ledger.items(f"{prefix}/")
-            if ("/attempt/" in unit or ("/demo/" in unit and data.get("success")))
-        ]
-
-    def _online_serving(self, prefix: str, cycle: int) -> str | None:
-        """The adapter that serves at the site after round `cycle`'s attempts: what its canary decided,
-        else what the previous cycle's adaptation left serving."""
-        decided = self.ledger.get(f"{prefix}/c{cycle}/canary")
-        if decided is not None:
-            return decided.get("serving_adapter_id")
-        previous = self.ledger.get(f"{prefix}/c{cycle - 1}/adapt") if cycle else None
-        return previous.get("serving_adapter_id") if previous else None
 
     def _cleanup_prefix(self, prefix: str) -> None:
         key = prefix + "cleanup"
@@ -684,13 +460,13 @@ class Experiment:
             "state": job.state,
             "adapter_id": job.adapter_id if job.state == "succeeded" else None,
             "error": job.error,
-            "wall_time_s": _number(metrics.get("wall_time_s")),
+            "wall_time_s": json_number(metrics.get("wall_time_s")),
             "client_wall_time_s": round(time.monotonic() - started, 3),
-            "triplet_fraction": _number(metrics.get("triplet_fraction")),
-            "train_examples": _number(metrics.get("anchors", metrics.get("train_examples"))),
+            "triplet_fraction": json_number(metrics.get("triplet_fraction")),
+            "train_examples": json_number(metrics.get("anchors", metrics.get("train_examples"))),
             "gate_passed": gate.get("passed"),
-            "gate": _scalars(gate),
-            "metrics": _scalars(metrics),
+            "gate": json_scalars(gate),
+            "metrics": json_scalars(metrics),
             "episodes": len(episode_ids),
         }
         if result["adapter_id"] is None:
@@ -789,12 +565,3 @@ class _Timer:
 
     def __exit__(self, *_: object) -> None:
         self.sink[self.name] = round(self.sink.get(self.name, 0.0) + time.monotonic() - self.started, 2)
-
-
-def _number(value: Any) -> float | None:
-    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
-
-
-def _scalars(data: dict[str, Any]) -> dict[str, Any]:
-    """The JSON scalars of a metrics dict (per-batch loss lists are left to the service's own record)."""
-    return {k: v for k, v in data.items() if isinstance(v, str | int | float | bool) or v is None}

@@ -15,6 +15,19 @@ from pathlib import Path
 from typing import Any
 
 
+class ExperimentError(RuntimeError):
+    """A run cannot go on (a service answered what the protocol cannot use); rerun to resume."""
+
+
+def json_number(value: Any) -> float | None:
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
+
+
+def json_scalars(data: dict[str, Any]) -> dict[str, Any]:
+    """The JSON scalars of a metrics dict (per-batch loss lists are left to the service's own record)."""
+    return {k: v for k, v in data.items() if isinstance(v, str | int | float | bool) or v is None}
+
+
 class Ledger:
     def __init__(self, path: Path) -> None:
         self.path = path

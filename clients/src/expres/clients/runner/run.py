@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from expres.clients.runner.config import ExperimentConfig
-from expres.clients.runner.experiment import Experiment, ExperimentError
-from expres.clients.runner.ledger import Ledger
+from expres.clients.runner.experiment import Experiment
+from expres.clients.runner.ledger import ExperimentError, Ledger
 from expres.clients.runner.report import write_report
 from expres.clients.runner.results import build_results
 from expres.clients.runner.stack import RunStack, ServiceError
