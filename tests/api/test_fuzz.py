@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,7 +26,9 @@ from expres.services.inference.main import create_app as create_inference_app
 from expres.services.policy.embedded import load_policy
 from expres.services.trainer.config import TrainerSettings
 from expres.services.trainer.main import create_app as create_trainer_app
-from tests.inference.support import asgi_memory_client, make_tiny_checkpoint, memory_app
+from tests.support.memory import asgi_memory_client, memory_app
+from tests.support.policy import make_tiny_checkpoint
+from tests.support.waiting import wait_for
 
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 
@@ -68,12 +69,9 @@ def tiny_checkpoint() -> Path:
     return make_tiny_checkpoint(_DATA / "checkpoint")
 
 
-def _wait_ready(client: TestClient, timeout_s: float = 120.0) -> None:
+def _wait_ready(client: TestClient) -> None:
     """The cases test a serving service, not its start-up (whose 503s are declared and tested elsewhere)."""
-    deadline = time.monotonic() + timeout_s
-    while client.get("/readyz").status_code != 200:
-        assert time.monotonic() < deadline, "the service did not become ready"
-        time.sleep(0.1)
+    wait_for(lambda: client.get("/readyz").status_code == 200, timeout=120.0, poll=0.1, what="readiness")
 
 
 def _validate(case: schemathesis.Case, client: TestClient) -> None:

@@ -23,7 +23,8 @@ from expres.services.inference.main import create_app as create_inference_app
 from expres.services.policy.embedded import load_policy
 from expres.services.trainer.config import TrainerSettings
 from expres.services.trainer.main import create_app as create_trainer_app
-from tests.inference.support import adapter_metadata, make_tiny_checkpoint, memory_app, write_lora_adapter
+from tests.support.memory import memory_app
+from tests.support.policy import adapter_metadata, make_tiny_checkpoint, write_lora_adapter
 
 ADMIN_KEY = "bootstrap-admin-key-5e1f"
 ROBOT, OPERATOR, SERVICE = "robot", "operator", "service"

@@ -20,13 +20,8 @@ from expres.services.inference.main import create_app as create_inference_app
 from expres.services.policy.embedded import load_policy
 from expres.services.trainer.config import TrainerSettings
 from expres.services.trainer.main import create_app as create_trainer_app
-from tests.inference.support import (
-    adapter_metadata,
-    asgi_memory_client,
-    make_tiny_checkpoint,
-    memory_app,
-    write_lora_adapter,
-)
+from tests.support.memory import asgi_memory_client, memory_app
+from tests.support.policy import adapter_metadata, make_tiny_checkpoint, write_lora_adapter
 
 KEY = "s3cret-key-8f1d2c"
 

@@ -23,8 +23,8 @@ from expres.clients.data.transfer import Importer, episode_id_of
 from expres.clients.sdk import ExpresClient, MemoryClient
 from expres.clients.sdk.testing import in_process_client
 from expres.services.policy.embedded import EmbeddedPolicy, load_policy
-from tests.policy.conftest import make_tiny_checkpoint
-from tests.sdk.services import _apps
+from tests.support.policy import make_tiny_checkpoint
+from tests.support.services import in_process_apps
 
 HERE = Path(__file__).resolve().parent
 FIXTURE = HERE / "lerobot_fixture"
@@ -41,7 +41,7 @@ def policy(tmp_path_factory: pytest.TempPathFactory) -> EmbeddedPolicy:
 
 @pytest.fixture
 def services(tmp_path: Path, policy: EmbeddedPolicy) -> Iterator[dict[str, Any]]:
-    memory_app, inference_app = _apps(tmp_path, policy)
+    memory_app, inference_app = in_process_apps(tmp_path, policy)
     with TestClient(memory_app) as memory, TestClient(inference_app) as inference:
         yield {
             "robot": ExpresClient(http_client=in_process_client(inference)),

@@ -23,19 +23,13 @@ from expres.services.memory.config import MemorySettings
 from expres.services.memory.jobs import JobQueue
 from expres.services.memory.main import create_app
 from expres.services.memory.store import ExperienceStore
-from tests.memory.conftest import DIM, ENCODER, basis, experience_payload
+from tests.support.memory import DIM, ENCODER, basis, experience_payload, peft_files
+from tests.support.waiting import wait_for
 
 SPEC = {"spec": {"episode_ids": ["ep-0"]}}
 
 
-def wait_for(condition: Callable[[], bool], timeout: float = 10.0) -> float:
-    """Seconds until `condition` held; fails the test after `timeout`."""
-    start = time.monotonic()
-    while not condition():
-        if time.monotonic() - start > timeout:
-            pytest.fail(f"not within {timeout} s")
-        time.sleep(0.01)
-    return time.monotonic() - start
+POLL_S = 0.01  # the replicas' feeds deliver in milliseconds: look often
 
 
 @pytest.fixture
@@ -86,12 +80,14 @@ def store_of(client: TestClient) -> ExperienceStore:
 def test_a_write_through_one_replica_is_retrieved_through_the_other(replicas):
     first, second = replicas(), replicas()
     (written,) = post(first, "ep-a", [basis(3)])
-    delay = wait_for(lambda: written in retrieved_ids(second, basis(3)))
+    start = time.monotonic()
+    wait_for(lambda: written in retrieved_ids(second, basis(3)), poll=POLL_S)
+    delay = time.monotonic() - start
     assert retrieved_ids(second, basis(3))[0] == written  # the best hit, similarity 1
     assert delay < 5.0  # NOTIFY-driven; the 0.2 s poll is only the safety net
     # Deletion travels the same way.
     assert first.delete(f"/v1/experiences/{written}").status_code == 200
-    wait_for(lambda: written not in retrieved_ids(second, basis(3)))
+    wait_for(lambda: written not in retrieved_ids(second, basis(3)), poll=POLL_S)
     assert store_of(second).verify() == {}
 
 
@@ -174,7 +170,7 @@ def test_a_replica_restarted_mid_load_catches_up_with_nothing_missing(replicas, 
         def more_writes(count: int = 5) -> None:
             """Until the writer has had `count` more inserts acknowledged: load while a replica serves."""
             seen = len(acknowledged)
-            wait_for(lambda: len(acknowledged) >= seen + count)
+            wait_for(lambda: len(acknowledged) >= seen + count, poll=POLL_S)
 
         for _ in range(3):  # start, serve a while under load, stop: a restart each round
             with TestClient(create_app(settings)) as reader:
@@ -184,10 +180,10 @@ def test_a_replica_restarted_mid_load_catches_up_with_nothing_missing(replicas, 
             stop.set()
             thread.join()
             final = set(acknowledged)
-            wait_for(lambda: final <= set(store_of(reader).indexes["success"].rows.row_of))
+            wait_for(lambda: final <= set(store_of(reader).indexes["success"].rows.row_of), poll=POLL_S)
             assert store_of(reader).verify() == {}
             health = reader.get("/readyz").json()
-            wait_for(lambda: reader.get("/readyz").json()["checks"]["replication"] == "ok")
+            wait_for(lambda: reader.get("/readyz").json()["checks"]["replication"] == "ok", poll=POLL_S)
             assert health["ready"] is True
     finally:
         stop.set()
@@ -228,8 +224,6 @@ def test_two_trainers_racing_claim_each_job_exactly_once(database):
 
 
 def test_the_active_adapter_is_the_same_on_every_replica(replicas):
-    from tests.memory.test_adapters import peft_files
-
     first, second = replicas(), replicas()
     body = {
         "metadata": {"job_id": "j1", "base_checkpoint_id": "b", "encoder_id": ENCODER},
@@ -284,7 +278,7 @@ def test_a_lagging_replica_drops_hits_deleted_elsewhere_instead_of_failing(repli
     notification were lost): B's retrieval and batches leave the hit out, they never answer 404."""
     first, second = replicas(), replicas()
     kept, doomed = post(first, "ep-kept", [basis(0)]), post(first, "ep-doomed", [basis(1)])
-    wait_for(lambda: set(kept + doomed) <= set(retrieved_ids(second, basis(0))))
+    wait_for(lambda: set(kept + doomed) <= set(retrieved_ids(second, basis(0))), poll=POLL_S)
     second.app.state.change_feed.stop()
     assert first.delete(f"/v1/experiences/{doomed[0]}").status_code == 200
     assert doomed[0] in store_of(second).indexes["success"].rows.row_of  # B has not caught up
@@ -317,8 +311,6 @@ def test_readiness_reports_a_replica_whose_feed_fell_behind(replicas):
 
 
 def test_the_site_map_and_its_canaries_are_the_same_on_every_replica(replicas):
-    from tests.memory.test_adapters import peft_files
-
     first, second = replicas(), replicas()
     files = {name: base64.b64encode(content).decode() for name, content in peft_files().items()}
     ids = {}
@@ -368,5 +360,7 @@ def test_a_key_revoked_through_one_replica_is_refused_by_the_other_within_the_ca
     # The other replica may answer from its cache for auth_cache_s (the cache's TTL is tested with a
     # clock of its own in tests/common/test_auth.py), then refuses too; no wall-clock bound is asserted.
     wait_for(
-        lambda: second.get("/v1/experiences", headers=operator).status_code == 401, timeout=cache_s + 9.0
+        lambda: second.get("/v1/experiences", headers=operator).status_code == 401,
+        timeout=cache_s + 9.0,
+        poll=POLL_S,
     )

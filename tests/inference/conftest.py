@@ -14,7 +14,8 @@ from expres.clients.sdk.testing import in_process_client
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.main import create_app
 from expres.services.policy.embedded import EmbeddedPolicy, load_policy
-from tests.inference.support import asgi_memory_client, make_tiny_checkpoint, memory_app
+from tests.support.memory import asgi_memory_client, memory_app
+from tests.support.policy import make_tiny_checkpoint
 
 AppFactory = Callable[..., TestClient]
 

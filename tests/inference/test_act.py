@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.inference.support import CHUNK, INSTRUCTION, STATE_DIM, png_b64, random_frame, raw_image
+from tests.support.policy import CHUNK, INSTRUCTION, STATE_DIM, png_b64, random_frame, raw_image
 
 
 def act(client, **fields):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from expres.schemas.jobs import JobProgress
-from tests.inference.support import (
+from tests.support.policy import (
     INSTRUCTION,
     actions,
     adapter_metadata,

@@ -9,7 +9,7 @@ import numpy as np
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.services.policy.embedded import load_policy
-from tests.inference.support import INSTRUCTION, adapter_metadata, png_b64, random_frame, write_lora_adapter
+from tests.support.policy import INSTRUCTION, adapter_metadata, png_b64, random_frame, write_lora_adapter
 
 FRAME = png_b64(random_frame(42))
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from expres.clients.cli import main
-from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
+from tests.support.policy import EMBED_DIM, make_tiny_checkpoint
 
 
 @pytest.mark.integration

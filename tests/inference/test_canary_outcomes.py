@@ -11,8 +11,8 @@ import pytest
 
 from expres.schemas.jobs import JobCreate
 from expres.services.trainer.runner import run_job
-from tests.inference.support import CHUNK, INSTRUCTION, STATE_DIM, png_b64
-from tests.trainer.conftest import RecordingReporter
+from tests.support.policy import CHUNK, INSTRUCTION, STATE_DIM, png_b64
+from tests.support.trainer import RecordingReporter
 
 LAYOUTS = 12
 SITE = "kitchen"

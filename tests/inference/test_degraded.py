@@ -4,7 +4,7 @@ auth, health and metrics of the inference app."""
 from __future__ import annotations
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
-from tests.inference.support import INSTRUCTION, actions, png_b64, random_frame
+from tests.support.policy import INSTRUCTION, actions, png_b64, random_frame
 
 DOWN = "http://127.0.0.1:9"  # the discard port: nothing listens, connections are refused at once
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.inference.support import CHUNK, INSTRUCTION, STATE_DIM, actions, png_b64, random_frame
+from tests.support.policy import CHUNK, INSTRUCTION, STATE_DIM, actions, png_b64, random_frame
 
 
 def query(client, episode_id, step, seed=0, state=None):

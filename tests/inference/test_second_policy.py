@@ -1,6 +1,6 @@
-"""The services and the trainer on a second policy backend (`tests/pooled_policy.py`), not the embedded
-VLA: what the `Policy` and `AdaptablePolicy` seams promise. The inference service serves it and stores
-its embeddings; a trainer job adapts it with the backend's own defaults; the adapter it publishes is
+"""The services and the trainer on a second policy backend (`tests/support/pooled_policy.py`), not the
+embedded VLA: what the `Policy` and `AdaptablePolicy` seams promise. The inference service serves it and
+stores its embeddings; a trainer job adapts it with the backend's own defaults; the adapter it publishes is
 activated and changes what the service answers."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import numpy as np
 from expres.schemas.jobs import JobCreate
 from expres.services.policy.protocol import AdaptablePolicy, Policy
 from expres.services.trainer.runner import run_job
-from tests.inference.support import CHUNK, EMBED_DIM, INSTRUCTION, STATE_DIM, png_b64, random_frame
-from tests.pooled_policy import PooledPolicy
-from tests.trainer.conftest import RecordingReporter, store_episodes
+from tests.support.policy import CHUNK, EMBED_DIM, INSTRUCTION, STATE_DIM, png_b64, random_frame
+from tests.support.pooled_policy import PooledPolicy
+from tests.support.trainer import RecordingReporter, store_episodes
 
 
 def test_a_second_backend_is_served_adapted_and_hot_swapped(make_inference, registry, tmp_path):

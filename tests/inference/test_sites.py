@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tests.inference.support import (
+from tests.support.policy import (
     INSTRUCTION,
     actions,
     adapter_metadata,

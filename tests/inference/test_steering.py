@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
-from tests.inference.support import INSTRUCTION, png_b64, random_frame
+from tests.support.policy import INSTRUCTION, png_b64, random_frame
 
 FRAME = random_frame(5)
 

@@ -4,35 +4,21 @@ activated and serving; and a trainer killed mid-job whose job a restarted worker
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import pytest
 
 from expres.clients.supervisor import LocalStack, ServiceProcess
-from tests.inference.support import (
-    EMBED_DIM,
-    INSTRUCTION,
-    actions,
-    make_tiny_checkpoint,
-    png_b64,
-    random_frame,
-)
+from tests.support.policy import EMBED_DIM, INSTRUCTION, actions, make_tiny_checkpoint, png_b64, random_frame
+from tests.support.trainer import FAST
+from tests.support.waiting import wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-FAST = {"epochs": 1, "grad_accumulation": 2}
-
-
-def wait_for(condition: Callable[[], Any], timeout: float = 180.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"{what} not met in {timeout:.0f} s"
-        time.sleep(0.2)
+# Services as processes: their background work takes minutes, not seconds.
+STACK_WAIT_S = 180.0
+STACK_POLL_S = 0.2
 
 
 @pytest.fixture(scope="module")
@@ -122,6 +108,8 @@ def test_outcomes_trigger_an_adaptation_that_ends_up_serving(
     assert job_id is not None
     job = wait_for(
         lambda: (j := api.get(f"/v1/adaptations/{job_id}").json())["state"] in {"succeeded", "failed"} and j,
+        timeout=STACK_WAIT_S,
+        poll=STACK_POLL_S,
         what="job end",
     )
     assert job["state"] == "succeeded", job
@@ -134,13 +122,18 @@ def test_outcomes_trigger_an_adaptation_that_ends_up_serving(
 
     # A gate-passed adapter first serves as its site's canary; an operator promotes it here (its
     # outcomes would, given enough episodes).
-    canary = wait_for(canary_of_site, what="canary started")
+    canary = wait_for(canary_of_site, timeout=STACK_WAIT_S, poll=STACK_POLL_S, what="canary started")
     assert canary["candidate"]["adapter_id"] == adapter_id and canary["incumbent"]["adapter_id"] is None
     assert api.post("/v1/adapters/sites/deployment/promote").status_code == 200
-    wait_for(lambda: serving_adapter(api) == adapter_id, what="activation")
+    wait_for(
+        lambda: serving_adapter(api) == adapter_id, timeout=STACK_WAIT_S, poll=STACK_POLL_S, what="activation"
+    )
     assert api.get("/v1/adapters").json()["active_adapter_id"] == adapter_id
     wait_for(
-        lambda: api.get("/v1/adaptation-trigger").json()["pending_job_id"] is None, what="trigger released"
+        lambda: api.get("/v1/adaptation-trigger").json()["pending_job_id"] is None,
+        timeout=STACK_WAIT_S,
+        poll=STACK_POLL_S,
+        what="trigger released",
     )
 
 
@@ -156,6 +149,8 @@ def test_a_killed_trainer_s_job_is_finished_by_a_restarted_worker(
     ).json()
     wait_for(
         lambda: api.get(f"/v1/adaptations/{job['id']}").json()["progress"]["step"] > 0,
+        timeout=STACK_WAIT_S,
+        poll=STACK_POLL_S,
         what="training started",
     )
     worker.kill()  # SIGKILL mid-job: no handler runs, the lease just stops being renewed
@@ -165,6 +160,7 @@ def test_a_killed_trainer_s_job_is_finished_by_a_restarted_worker(
             (j := api.get(f"/v1/adaptations/{job['id']}").json())["state"] in {"succeeded", "failed"} and j
         ),
         timeout=300,
+        poll=STACK_POLL_S,
         what="job finished on the second worker",
     )
     assert done["state"] == "succeeded", done

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from expres.clients.supervisor import LocalStack
-from tests.inference.support import EMBED_DIM, INSTRUCTION, make_tiny_checkpoint
+from tests.support.policy import EMBED_DIM, INSTRUCTION, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration]
 CLIENT_PYTHON = Path(__file__).resolve().parents[2] / ".venv-client" / "bin" / "python"

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from expres.services.benchmarks.faults import SCENARIOS, FaultResult, FaultSettings
-from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
+from tests.support.policy import EMBED_DIM, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from expres.services.benchmarks.fleet import FleetSettings, format_fleet, run_fleet
-from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
+from tests.support.policy import EMBED_DIM, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from expres.services.benchmarks.flood import FloodSettings, format_flood, run_flood
-from tests.inference.support import EMBED_DIM, make_tiny_checkpoint
+from tests.support.policy import EMBED_DIM, make_tiny_checkpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from expres.clients.supervisor import free_port, http_status
-from tests.processes import alive, children_of
+from tests.support.processes import alive, children_of
 
 pytestmark = pytest.mark.integration
 

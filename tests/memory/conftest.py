@@ -3,7 +3,8 @@
 Every test of this directory runs twice: on SQLite (the embedded default: EXPRES_DATABASE_URL unset,
 the file in the test's data directory) and on a fresh database of the session's PostgreSQL cluster
 (EXPRES_DATABASE_URL set, so every MemorySettings the test builds, in process or in a child service,
-uses it). A test about the SQLite file itself says so with `@pytest.mark.sqlite_only`."""
+uses it). A test about the SQLite file itself says so with `@pytest.mark.sqlite_only`. The experiences,
+`basis` vectors and DIM come from tests/support/memory.py (the replica tests use them too)."""
 
 from __future__ import annotations
 
@@ -20,28 +21,7 @@ from expres.services.memory.config import MemorySettings
 from expres.services.memory.db import create_store_engine
 from expres.services.memory.migrations import ensure_schema
 from expres.services.memory.store import ExperienceStore
-
-DIM = 8
-ENCODER = "test-encoder"
-
-
-def experience_payload(embedding: list[float], **overrides: Any) -> dict[str, Any]:
-    payload: dict[str, Any] = {
-        "embedding": embedding,
-        "encoder_id": ENCODER,
-        "instruction": "put the mug on the plate",
-        "instruction_tokens": [5, 17, 3],
-        "task": "mug",
-        "domain": "target",
-        "episode_id": "ep-0",
-        "step_index": 0,
-        "action_chunk": [[0.1, 0.0, -0.1, 0.0, 0.0, 0.2, 1.0]] * 4,
-        "state": [0.0] * 9,
-        "success": True,
-        "source": "policy",
-    }
-    payload.update(overrides)
-    return payload
+from tests.support.memory import DIM, experience_payload
 
 
 @pytest.fixture(autouse=True, params=["sqlite", "postgresql"])
@@ -100,9 +80,3 @@ def make_store(tmp_path: Path) -> Callable[..., ExperienceStore]:
     yield make  # type: ignore[misc]
     for store in opened:
         store.close()
-
-
-def basis(index: int, dim: int = DIM) -> list[float]:
-    vector = [0.0] * dim
-    vector[index] = 1.0
-    return vector

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import struct
 import time
@@ -12,20 +11,7 @@ import pytest
 from expres.schemas.jobs import AdapterMetadata
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from expres.services.memory.adapter_registry import ORPHAN_AGE_S, AdapterRegistry
-
-
-def safetensors_bytes() -> bytes:
-    header = json.dumps({"w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}}).encode()
-    return struct.pack("<Q", len(header)) + header + struct.pack("<2f", 1.0, 2.0)
-
-
-def peft_files() -> dict[str, bytes]:
-    config = {"peft_type": "LORA", "r": 32, "target_modules": ["q_proj", "v_proj"]}
-    return {
-        "adapter_config.json": json.dumps(config).encode(),
-        "adapter_model.safetensors": safetensors_bytes(),
-    }
-
+from tests.support.memory import peft_files, safetensors_bytes
 
 METADATA = AdapterMetadata(job_id="job1", base_checkpoint_id="base-v1", encoder_id="enc", metrics={"bc": 0.2})
 

@@ -9,8 +9,7 @@ from fastapi.testclient import TestClient
 
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.main import create_app
-from tests.memory.conftest import DIM, ENCODER, basis, experience_payload
-from tests.memory.test_adapters import peft_files
+from tests.support.memory import DIM, ENCODER, basis, experience_payload, peft_files
 
 
 @pytest.fixture

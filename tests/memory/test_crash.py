@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.memory.conftest import experience_payload
+from tests.support.memory import experience_payload
 
 pytestmark = pytest.mark.integration
 

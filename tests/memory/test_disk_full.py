@@ -11,7 +11,7 @@ from sqlalchemy import event
 
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.main import create_app
-from tests.memory.conftest import DIM, experience_payload
+from tests.support.memory import DIM, experience_payload
 
 
 def _items(rng: np.random.Generator, episode: str, count: int) -> dict:

@@ -29,7 +29,7 @@ from expres.services.memory.migrations import (
     schema_state,
     upgrade,
 )
-from tests.memory.conftest import DIM
+from tests.support.memory import DIM
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import pytest
 from expres.schemas.memory import BatchRequest, RetrievalFilters, RetrieveRequest
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from expres.services.memory.retrieval import build_batches, draw, retrieve, sampling_probabilities
-from tests.memory.conftest import DIM, ENCODER, basis
+from tests.support.memory import DIM, ENCODER, basis
 
 
 def test_probabilities_follow_similarity_times_weight():

@@ -8,7 +8,7 @@ import pytest
 from expres.schemas.jobs import AdapterMetadata, CanaryOutcome, CanaryRule
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from expres.services.memory.adapter_registry import AdapterRegistry
-from tests.memory.test_adapters import peft_files
+from tests.support.memory import peft_files
 
 RULE = CanaryRule(min_episodes=5, max_episodes=12)
 

@@ -13,7 +13,7 @@ from expres.services.memory.config import MemorySettings
 from expres.services.memory.db import IN_MEMORY_URL
 from expres.services.memory.index import RowFilter, RowMeta, RowSummary
 from expres.services.memory.store import ExperienceStore, default_k
-from tests.memory.conftest import DIM, basis
+from tests.support.memory import DIM, basis
 
 
 def test_fifo_keeps_the_newest_within_capacity_and_archives_the_rest(make_store, make_item):
@@ -461,7 +461,7 @@ def test_ivf_padding_of_unprobed_hits_is_dropped_with_cycle_0(make_store, make_i
     0, and retrieval reports only the real hits."""
     from expres.schemas.memory import RetrieveRequest
     from expres.services.memory.retrieval import retrieve
-    from tests.memory.conftest import ENCODER
+    from tests.support.memory import ENCODER
 
     store = make_store(index_kind="ivf", ivf_nlist=2, ivf_nprobe=1, success_capacity=100)
     rng = np.random.default_rng(6)

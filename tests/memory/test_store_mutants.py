@@ -14,7 +14,7 @@ from sqlalchemy.exc import OperationalError
 from expres.schemas.memory import BatchRequest, RetrieveRequest
 from expres.services.memory.db import experiences
 from expres.services.memory.retrieval import build_batches, retrieve
-from tests.memory.conftest import ENCODER, basis
+from tests.support.memory import ENCODER, basis
 
 
 def test_catch_up_applies_another_writers_rows_on_postgresql_and_nothing_on_sqlite(

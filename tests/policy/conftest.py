@@ -1,4 +1,4 @@
-"""Tiny policies for fast tests: a few thousand parameters, random weights, synthetic statistics."""
+"""Tiny policies for fast tests (tests/support/policy.py's checkpoint), random batches, two adapters."""
 
 from __future__ import annotations
 
@@ -6,44 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from expres.services.policy.action_tokenizer import ActionTokenizer
 from expres.services.policy.adaptation import AdaptationConfig, adapt
-from expres.services.policy.checkpoint import save_checkpoint
-from expres.services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
 from expres.services.policy.embedded import EmbeddedPolicy, load_policy
-from expres.services.policy.model import ActionSpace, VLAModel
-from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 from expres.services.policy.records import TrainingBatch, TrainingRecord
-
-STATE_DIM = 5
-
-TINY = PolicyConfig(
-    encoder=EncoderConfig(image_size=32, channels=(8, 16), semantic_dim=24, spatial_dim=8, keypoint_stage=0),
-    trunk=TrunkConfig(
-        d_model=32, n_layers=2, n_heads=2, mlp_ratio=2, embedding_tokens=2, hidden_dim=16, state_dim=STATE_DIM
-    ),
-    action=ActionConfig(chunk_size=4, action_dim=7, n_bins=32),
-)
-
-
-def tiny_action_space(seed: int = 0) -> ActionSpace:
-    rng = np.random.default_rng(seed)
-    actions = rng.uniform(-0.05, 0.05, size=(500, 7)).astype(np.float32)
-    actions[:, 6] = np.where(rng.random(500) > 0.5, 1.0, -1.0)
-    states = rng.normal(size=(200, STATE_DIM)).astype(np.float32)
-    return ActionSpace(
-        ActionNormalizer.fit(actions, 6), ActionTokenizer(TINY.action.n_bins), StateNormalizer.fit(states)
-    )
-
-
-def make_tiny_checkpoint(directory: Path, seed: int = 0) -> Path:
-    torch.manual_seed(seed)
-    save_checkpoint(
-        directory, VLAModel(TINY), tiny_action_space(seed), {"data": "synthetic test", "seed": seed}
-    )
-    return directory
+from tests.support.policy import STATE_DIM, make_tiny_checkpoint
 
 
 @pytest.fixture

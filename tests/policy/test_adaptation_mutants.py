@@ -37,9 +37,9 @@ from expres.services.policy.lora import ADAPTER_METADATA_FILE, AdapterError
 from expres.services.policy.records import TrainingBatch, TrainingRecord
 from expres.services.policy.thcl import THCLConfig
 from expres.services.policy.trunk import bc_loss
-from tests.inference.support import write_lora_adapter
+from tests.support.policy import STATE_DIM, write_lora_adapter
 
-from .conftest import FAST_ADAPTATION, STATE_DIM, random_batches, random_record
+from .conftest import FAST_ADAPTATION, random_batches, random_record
 
 LAMBDA = 0.3
 

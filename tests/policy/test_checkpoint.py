@@ -6,8 +6,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from expres.services.policy.checkpoint import CheckpointError, load_checkpoint
-
-from .conftest import TINY, make_tiny_checkpoint
+from tests.support.policy import TINY, make_tiny_checkpoint
 
 
 def test_round_trip_preserves_weights_ids_and_statistics(tiny_checkpoint: Path):

@@ -3,8 +3,7 @@ import pytest
 
 from expres.services.policy.embedded import EmbeddedPolicy
 from expres.services.policy.protocol import Policy
-
-from .conftest import STATE_DIM
+from tests.support.policy import STATE_DIM
 
 INSTRUCTION = "put the mug in the bowl"
 

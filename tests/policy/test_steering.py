@@ -14,7 +14,7 @@ from expres.services.policy.steering import (
     log_prior,
     steer_logits,
 )
-from tests.policy.conftest import tiny_action_space
+from tests.support.policy import tiny_action_space
 
 
 def test_the_prior_is_a_distribution_peaked_at_the_neighbours_bins() -> None:

@@ -8,8 +8,7 @@ import torch
 
 from expres.services.policy.embedded import EmbeddedPolicy, load_policy
 from expres.services.policy.traced import TracedForward
-
-from .conftest import STATE_DIM
+from tests.support.policy import STATE_DIM
 
 INSTRUCTIONS = ["stack the bowls", "knock over the can", "stack the bowls", "push the box"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.processes import alive, children_of
+from tests.support.processes import alive, children_of
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from expres.clients.sdk import AsyncMemoryClient, NotFound, ValidationFailed
-from tests.sdk.memory_app import ENCODER, experience, memory_app, write_adapter
+from tests.support.memory import ENCODER, SMALL_DIM, experience, memory_app, write_adapter
 
 pytestmark = pytest.mark.anyio
 
 
 @pytest.fixture
 async def memory(tmp_path: Path) -> AsyncIterator[AsyncMemoryClient]:
-    app = memory_app(tmp_path)
+    app = memory_app(tmp_path, embedding_dim=SMALL_DIM)
     async with app.router.lifespan_context(app):
         http = httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://memory")
         async with http, AsyncMemoryClient(http_client=http) as client:

@@ -23,8 +23,8 @@ from expres.clients.sdk import (
 )
 from expres.clients.sdk.testing import in_process_client
 from expres.services.policy.embedded import EmbeddedPolicy, load_policy
-from tests.policy.conftest import make_tiny_checkpoint
-from tests.sdk.services import running_services, running_services_sync
+from tests.support.policy import make_tiny_checkpoint
+from tests.support.services import running_services, running_services_sync
 
 pytestmark = pytest.mark.anyio
 INSTRUCTION = "put the mug on the plate"

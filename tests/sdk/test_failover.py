@@ -9,8 +9,8 @@ import pytest
 from expres.clients.sdk import AsyncMemoryClient, MemoryClient, ServiceUnavailable, TransportError
 from expres.clients.sdk.errors import REQUEST_ID_HEADER
 from expres.clients.sdk.transport import base_urls_of
-from tests.sdk.conftest import reply
-from tests.sdk.memory_app import experience
+from tests.support.memory import experience
+from tests.support.transport import reply
 
 A, B = "http://replica-a:8001", "http://replica-b:8001"
 HEALTH = {"status": "ok", "service": "memory", "version": "0.1.0"}

@@ -25,12 +25,15 @@ from expres.clients.sdk import (
 from expres.clients.sdk.testing import in_process_client
 from expres.schemas.jobs import JobProgress
 from expres.schemas.memory import BatchRequest
-from tests.sdk.memory_app import ENCODER, experience, memory_app, write_adapter
+from tests.support.memory import ENCODER, SMALL_DIM, experience, memory_app, write_adapter
 
 
 @pytest.fixture
 def memory(tmp_path: Path) -> Iterator[MemoryClient]:
-    with TestClient(memory_app(tmp_path)) as app, MemoryClient(http_client=in_process_client(app)) as client:
+    with (
+        TestClient(memory_app(tmp_path, embedding_dim=SMALL_DIM)) as app,
+        MemoryClient(http_client=in_process_client(app)) as client,
+    ):
         yield client
 
 
@@ -224,7 +227,7 @@ def test_a_corrupt_download_is_not_left_in_place(memory: MemoryClient, tmp_path:
 
 
 def test_api_key(tmp_path: Path) -> None:
-    with TestClient(memory_app(tmp_path, api_key="s3cret")) as app:
+    with TestClient(memory_app(tmp_path, embedding_dim=SMALL_DIM, api_key="s3cret")) as app:
         http = in_process_client(app)
         with pytest.raises(Unauthorized, match="missing bearer token"):
             MemoryClient(http_client=http).stats()
@@ -235,7 +238,7 @@ def test_api_key(tmp_path: Path) -> None:
 
 
 def test_an_oversized_body_is_payload_too_large(tmp_path: Path) -> None:
-    with TestClient(memory_app(tmp_path, max_request_bytes=4096)) as app:
+    with TestClient(memory_app(tmp_path, embedding_dim=SMALL_DIM, max_request_bytes=4096)) as app:
         memory = MemoryClient(http_client=in_process_client(app))
         with pytest.raises(PayloadTooLarge, match="4096"):
             memory.insert_experiences([experience([1.0, 0, 0, 0], step=i) for i in range(50)])

@@ -20,7 +20,7 @@ from expres.clients.sdk import (
     Unauthorized,
     ValidationFailed,
 )
-from tests.sdk.conftest import ScriptedTransport, reply
+from tests.support.transport import ScriptedTransport, reply
 
 Script = Callable[..., ScriptedTransport]
 STATS = {

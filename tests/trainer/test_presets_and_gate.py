@@ -13,7 +13,7 @@ from expres.services.policy.adaptation import AdaptationConfig, adapt
 from expres.services.policy.job_config import TrainerKnobs, job_config
 from expres.services.policy.records import TrainingBatch, TrainingRecord
 from expres.services.trainer import gate
-from tests.inference.support import write_lora_adapter
+from tests.support.policy import write_lora_adapter
 
 TUNED = {"steps": 40, "learning_rate": 1e-3, "n_replay": 2, "failure_anchors": False}
 

@@ -13,8 +13,8 @@ from expres.services.policy.adaptation import AdaptationCancelled, score_bc
 from expres.services.trainer import gate
 from expres.services.trainer.data import NoTrainingData
 from expres.services.trainer.runner import run_job
-from tests.inference.support import write_lora_adapter
-from tests.trainer.conftest import FAST, RecordingReporter, store_episodes
+from tests.support.policy import write_lora_adapter
+from tests.support.trainer import FAST, RecordingReporter, store_episodes
 
 
 def queued(memory, method="full", **overrides):

@@ -3,9 +3,6 @@ the forgetting gate on its own."""
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
-
 import pytest
 from fastapi.testclient import TestClient
 
@@ -18,15 +15,11 @@ from expres.services.trainer import gate
 from expres.services.trainer.config import TrainerSettings
 from expres.services.trainer.data import records
 from expres.services.trainer.main import create_app
-from tests.inference.support import write_lora_adapter
-from tests.trainer.conftest import FAST, store_episodes
+from tests.support.policy import write_lora_adapter
+from tests.support.trainer import FAST, store_episodes
+from tests.support.waiting import wait_for
 
-
-def wait_for(condition: Callable[[], bool], timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.05)
+JOB_WAIT_S = 120.0  # a job's training, on a loaded machine
 
 
 @pytest.fixture
@@ -47,7 +40,7 @@ def trainer(memory_test_client, policy, tmp_path):
 def test_worker_runs_a_job_to_completion(trainer, memory, policy):
     store_episodes(memory, policy, successes=3, failures=2)
     job = memory.create_job(JobCreate.model_validate({"spec": {"overrides": FAST}}))
-    wait_for(lambda: memory.get_job(job.id).state == "succeeded")
+    wait_for(lambda: memory.get_job(job.id).state == "succeeded", timeout=JOB_WAIT_S)
     done = memory.get_job(job.id)
     assert done.worker_id is None or done.worker_id == "w-test"
     assert done.result["adapter_id"] in {a.id for a in memory.list_adapters()}
@@ -63,9 +56,9 @@ def test_cancel_is_honoured_mid_job(trainer, memory, policy):
     job = memory.create_job(
         JobCreate.model_validate({"spec": {"overrides": {"epochs": 200, "grad_accumulation": 1}}})
     )
-    wait_for(lambda: memory.get_job(job.id).progress.step > 0)
+    wait_for(lambda: memory.get_job(job.id).progress.step > 0, timeout=JOB_WAIT_S)
     memory.cancel_job(job.id)
-    wait_for(lambda: trainer.get("/v1/worker").json()["state"] == "idle")
+    wait_for(lambda: trainer.get("/v1/worker").json()["state"] == "idle", timeout=JOB_WAIT_S)
     assert memory.get_job(job.id).state == "cancelled"
     assert trainer.get("/v1/worker").json()["jobs_abandoned"] == 1
     assert memory.list_adapters() == [] and memory.stats().cycle == 0
@@ -73,7 +66,7 @@ def test_cancel_is_honoured_mid_job(trainer, memory, policy):
 
 def test_a_job_without_data_fails_without_retry(trainer, memory):
     job = memory.create_job(JobCreate())
-    wait_for(lambda: memory.get_job(job.id).state == "failed")
+    wait_for(lambda: memory.get_job(job.id).state == "failed", timeout=JOB_WAIT_S)
     failed = memory.get_job(job.id)
     assert "NoTrainingData" in failed.error and failed.attempts == 1
 

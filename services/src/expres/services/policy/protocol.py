@@ -7,7 +7,7 @@
   on it.
 
 The embedded default (`expres.services.policy.embedded.EmbeddedPolicy`) implements both; a hub backend (OpenVLA,
-pi0) implements the same methods without the services changing. `tests/policy/pooled_policy.py` is a
+pi0) implements the same methods without the services changing. `tests/support/pooled_policy.py` is a
 second, tiny implementation that runs through the inference service and the trainer in the tests.
 """
 

@@ -1,27 +1,25 @@
-"""What the inference, trainer and integration tests share: a tiny policy checkpoint (32-d embeddings,
-chunks of 4), the real memory app over an ASGI transport, adapters, and encoded frames."""
+"""A tiny policy checkpoint (32-d embeddings, chunks of 4, a few thousand parameters, random weights,
+synthetic statistics), LoRA adapters for it, and encoded frames.
+
+torch and the model are imported by the functions that need them: the constants (EMBED_DIM: the memory
+apps' default dimension) import without torch, so the memory and SDK suites do not load it."""
 
 from __future__ import annotations
 
 import base64
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import httpx
 import numpy as np
-import torch
 
-from expres.clients.sdk import AsyncMemoryClient
 from expres.services.inference.images import encode_png
-from expres.services.memory.config import MemorySettings
-from expres.services.memory.main import create_app as create_memory_app
 from expres.services.policy.action_tokenizer import ActionTokenizer
-from expres.services.policy.adaptation import write_random_adapter
-from expres.services.policy.checkpoint import save_checkpoint
 from expres.services.policy.config import ActionConfig, EncoderConfig, PolicyConfig, TrunkConfig
-from expres.services.policy.embedded import EmbeddedPolicy
-from expres.services.policy.model import ActionSpace, VLAModel
 from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
+
+if TYPE_CHECKING:
+    from expres.services.policy.embedded import EmbeddedPolicy
+    from expres.services.policy.model import ActionSpace
 
 STATE_DIM = 5
 CHUNK = 4
@@ -36,31 +34,28 @@ EMBED_DIM = TINY.encoder.embed_dim
 INSTRUCTION = "put the cube in the bowl"
 
 
-def make_tiny_checkpoint(directory: Path, seed: int = 0) -> Path:
+def tiny_action_space(seed: int = 0) -> ActionSpace:
+    from expres.services.policy.model import ActionSpace
+
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-0.05, 0.05, size=(500, 7)).astype(np.float32)
     actions[:, 6] = np.where(rng.random(500) > 0.5, 1.0, -1.0)
     states = rng.normal(size=(200, STATE_DIM)).astype(np.float32)
-    space = ActionSpace(
+    return ActionSpace(
         ActionNormalizer.fit(actions, 6), ActionTokenizer(TINY.action.n_bins), StateNormalizer.fit(states)
     )
+
+
+def make_tiny_checkpoint(directory: Path, seed: int = 0) -> Path:
+    import torch
+
+    from expres.services.policy.checkpoint import save_checkpoint
+    from expres.services.policy.model import VLAModel
+
+    space = tiny_action_space(seed)
     torch.manual_seed(seed)
     save_checkpoint(directory, VLAModel(TINY), space, {"data": "synthetic test", "seed": seed})
     return directory
-
-
-def memory_settings(data_dir: Path, **overrides: Any) -> MemorySettings:
-    return MemorySettings(data_dir=data_dir, embedding_dim=EMBED_DIM, **overrides)
-
-
-def asgi_memory_client(memory_app: Any) -> AsyncMemoryClient:
-    """An async SDK client that calls `memory_app` in-process (its lifespan must already run)."""
-    http = httpx.AsyncClient(transport=httpx.ASGITransport(app=memory_app), base_url="http://memory")
-    return AsyncMemoryClient(http_client=http)
-
-
-def memory_app(data_dir: Path, **overrides: Any) -> Any:
-    return create_memory_app(memory_settings(data_dir, **overrides))
 
 
 def random_frame(seed: int, size: int = 48) -> np.ndarray:
@@ -84,6 +79,8 @@ def actions(count: int, seed: int = 0) -> list[list[float]]:
 def write_lora_adapter(policy: EmbeddedPolicy, directory: Path, seed: int = 0, scale: float = 3.0) -> Path:
     """A PEFT adapter for `policy` whose LoRA weights are random and large, so it visibly changes the
     chunks (a freshly trained one starts at B = 0, i.e. the base model)."""
+    from expres.services.policy.adaptation import write_random_adapter
+
     return write_random_adapter(policy, directory, seed, ["q_proj", "v_proj"], scale)
 
 
