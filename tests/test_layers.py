@@ -263,3 +263,14 @@ def test_the_plumbing_imports_no_service_not_even_from_a_cli_module() -> None:
     assert plumbing
     for module in plumbing:
         assert {layer_of(name) for name in graph[module]} <= {"common", "schemas"}, module
+
+
+def test_a_test_module_imports_shared_helpers_from_tests_support_only() -> None:
+    """A suite's own helpers stay in its conftest (pytest's fixtures); what several suites share lives
+    in tests/support/, never in another suite's module."""
+    offenders = []
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        for name in imports_of(path.read_text()):
+            if name.startswith("tests.") and not name.startswith("tests.support"):
+                offenders.append(f"{path.relative_to(ROOT)} imports {name}")
+    assert offenders == []
