@@ -7,6 +7,8 @@ import sys
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from expres.schemas import defaults
+
 if TYPE_CHECKING:
     from fastapi import FastAPI
 
@@ -15,13 +17,15 @@ if TYPE_CHECKING:
 
 def add_serve_arguments(parser: argparse.ArgumentParser, default_port: int) -> None:
     """`--host` and `--port`; when omitted, EXPRES_HOST / EXPRES_PORT or the service's defaults apply."""
-    parser.add_argument("--host", default=None, help="interface to bind (default: EXPRES_HOST or 127.0.0.1)")
+    parser.add_argument(
+        "--host", default=None, help=f"interface to bind (default: EXPRES_HOST or {defaults.HOST})"
+    )
     parser.add_argument(
         "--port", type=int, default=None, help=f"port to listen on (default: EXPRES_PORT or {default_port})"
     )
 
 
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")  # what counts as loopback, whatever the default host
 
 
 def run_service(
