@@ -21,20 +21,13 @@ from expres.services.memory.config import MemorySettings
 from expres.services.memory.db import create_store_engine
 from expres.services.memory.migrations import ensure_schema
 from expres.services.memory.store import ExperienceStore
-from tests.support.memory import DIM, experience_payload
+from tests.support.memory import DIM, experience_payload, select_backend
 
 
 @pytest.fixture(autouse=True, params=["sqlite", "postgresql"])
 def database_url(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str | None:
     """The backend of this run of the test: None for SQLite, else the PostgreSQL database's URL."""
-    monkeypatch.delenv("EXPRES_DATABASE_URL", raising=False)
-    if request.param == "sqlite":
-        return None
-    if request.node.get_closest_marker("sqlite_only"):
-        pytest.skip("about the SQLite file itself")
-    url: str = request.getfixturevalue("new_postgres_database")()
-    monkeypatch.setenv("EXPRES_DATABASE_URL", url)
-    return url
+    return select_backend(request, monkeypatch)
 
 
 @pytest.fixture

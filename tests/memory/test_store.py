@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlalchemy.engine import make_url
 
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from expres.services.memory.config import MemorySettings
@@ -387,6 +389,20 @@ def test_an_in_memory_store_has_no_bytes_on_disk(tmp_path, make_item):
         assert store.bytes_on_disk() == 0 and store.stats().bytes_on_disk == 0
     finally:
         store.close()
+
+
+def test_bytes_on_disk_is_the_database_itself(make_store, make_item, database_url):
+    store = make_store()
+    store.insert([make_item(basis(0), success=True)])
+    if database_url is None:
+        path = Path(make_url(store.url).database or "")
+        files = [path, Path(f"{path}-wal"), Path(f"{path}-shm")]
+        assert path.is_file()
+        assert store.bytes_on_disk() == sum(f.stat().st_size for f in files if f.exists())
+    else:
+        with store.engine.connect() as connection:
+            size = connection.exec_driver_sql("SELECT pg_database_size(current_database())").scalar_one()
+        assert store.bytes_on_disk() == size > 0
 
 
 def test_created_at_is_an_aware_utc_time(make_store, make_item):

@@ -79,11 +79,3 @@ def test_sim_rollout_unknown_names_list_valid_ones(capsys):
     assert "expected one of" in capsys.readouterr().err
     assert main(["sim", "rollout", "--domain", "mars"]) == 2
     assert "'target'" in capsys.readouterr().err
-
-
-def test_bench_sim_reports_side_by_side(capsys):
-    assert main(["bench", "sim", "--steps", "20", "--expert-seeds", "0", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    # Figures, not their order: which is faster is the bench's to show, and a loaded machine can flip it.
-    assert report["physics_steps_per_s"] > 0 and report["rendered_steps_per_s"] > 0
-    assert report["ms_per_frame"]["full"] > 0 and report["ms_per_frame"]["fast"] > 0

@@ -1,5 +1,6 @@
 """The real memory app and what the tests store in it: the app in a temporary directory (in-process, or
-behind an async SDK client over an ASGI transport), experiences, PEFT-shaped adapter files.
+behind an async SDK client over an ASGI transport), experiences, PEFT-shaped adapter files, and the
+backend (SQLite or PostgreSQL) a test of the memory runs on.
 
 Three embedding dimensions are in use: EMBED_DIM (32, the tiny policy's: the default of `memory_app`),
 DIM (8: the memory suite's stores, and the replica tests') and SMALL_DIM (4: the SDK and client
@@ -14,6 +15,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pytest
 
 from expres.clients.sdk import AsyncMemoryClient
 from expres.services.memory.config import MemorySettings
@@ -31,6 +33,20 @@ def memory_settings(data_dir: Path, embedding_dim: int = EMBED_DIM, **overrides:
 
 def memory_app(data_dir: Path, embedding_dim: int = EMBED_DIM, **settings: Any) -> Any:
     return create_memory_app(memory_settings(data_dir, embedding_dim, **settings))
+
+
+def select_backend(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str | None:
+    """The memory backend of this run of a test parametrized over "sqlite" and "postgresql": None for
+    SQLite (EXPRES_DATABASE_URL unset), else a fresh database of the session's PostgreSQL cluster, whose
+    URL it sets in EXPRES_DATABASE_URL. A test marked `sqlite_only` is skipped on PostgreSQL."""
+    monkeypatch.delenv("EXPRES_DATABASE_URL", raising=False)
+    if request.param == "sqlite":
+        return None
+    if request.node.get_closest_marker("sqlite_only"):
+        pytest.skip("about the SQLite file itself")
+    url: str = request.getfixturevalue("new_postgres_database")()
+    monkeypatch.setenv("EXPRES_DATABASE_URL", url)
+    return url
 
 
 def asgi_memory_client(memory_app: Any) -> AsyncMemoryClient:

@@ -1,5 +1,4 @@
-"""The adaptation trigger pinned exactly: its validation at the bounds, its defaults, the state it reports
-and the file it writes and restores (mutants the rule tests in test_core.py let pass)."""
+"""The adaptation trigger: its rule, validation at the bounds, defaults, its state and state file."""
 
 from __future__ import annotations
 
@@ -8,6 +7,75 @@ import json
 import pytest
 
 from expres.services.inference.trigger import AdaptationTrigger
+
+
+def test_trigger_rule():
+    trigger = AdaptationTrigger(window=10, threshold=0.8)
+    for success in [True] * 8 + [False]:
+        trigger.record_outcome(success)
+    trigger.record_experiences(5)
+    assert not trigger.should_adapt()  # 9 outcomes: not a full window
+    trigger.record_outcome(True)
+    assert trigger.success_rate == 0.9 and not trigger.should_adapt()
+    trigger.record_outcome(False)
+    trigger.record_outcome(False)  # last 10: 7 successes = 0.7 < 0.8
+    assert trigger.should_adapt()
+    trigger.job_queued("job-1")
+    assert not trigger.should_adapt() and trigger.state().pending_job_id == "job-1"
+    for _ in range(10):
+        trigger.record_outcome(False)
+    assert not trigger.should_adapt()  # one job at a time
+    trigger.job_finished("job-1")
+    assert not trigger.should_adapt()  # ... and only with data not adapted on yet
+    trigger.record_experiences(1)
+    assert trigger.should_adapt()
+
+
+def test_trigger_window_restarts_when_the_serving_adapter_changes(tmp_path):
+    """Outcomes of the previous adapter no longer count: the window empties (on disk too) and must fill
+    again with the new adapter's outcomes; the experiences not yet adapted on are kept."""
+    path = tmp_path / "trigger.json"
+    trigger = AdaptationTrigger(window=3, threshold=0.8, path=path)
+    for _ in range(3):
+        trigger.record_outcome(False, experiences=2)
+    assert trigger.should_adapt()
+    trigger.adapter_changed()
+    state = trigger.state()
+    assert state.outcomes_in_window == 0 and state.success_rate is None and not state.fires
+    assert state.new_experiences == 6 and not trigger.should_adapt()
+    assert AdaptationTrigger(window=3, threshold=0.8, path=path).state() == state
+    trigger.record_outcome(False)
+    trigger.record_outcome(False)
+    assert not trigger.should_adapt()  # two outcomes of the new adapter: not a full window
+    trigger.record_outcome(False)
+    assert trigger.should_adapt()
+
+
+def test_trigger_state_survives_a_restart(tmp_path):
+    path = tmp_path / "inference" / "trigger.json"
+    trigger = AdaptationTrigger(window=4, threshold=0.8, path=path)
+    for success in (True, False, False):
+        trigger.record_outcome(success)
+    trigger.record_experiences(7)
+    restarted = AdaptationTrigger(window=4, threshold=0.8, path=path)
+    assert restarted.state() == trigger.state()
+    restarted.record_outcome(False)
+    assert restarted.should_adapt()  # the window filled across the restart
+    restarted.job_queued("job-9")
+    again = AdaptationTrigger(window=4, threshold=0.8, path=path)
+    assert again.pending_job_id == "job-9" and not again.should_adapt()  # never a second job at once
+    smaller = AdaptationTrigger(window=2, threshold=0.8, path=path)
+    assert smaller.state().outcomes_in_window == 0 and smaller.last_job_id == "job-9"
+
+
+def test_trigger_ignores_a_corrupt_state_file(tmp_path):
+    path = tmp_path / "trigger.json"
+    path.write_text("{half a json")
+    trigger = AdaptationTrigger(window=3, path=path)
+    assert trigger.state().outcomes_in_window == 0
+    trigger.record_outcome(True)
+    assert AdaptationTrigger(window=3, path=path).state().outcomes_in_window == 1
+
 
 MESSAGE = r"^window must be >= 1 and threshold in \[0, 1\]$"
 

@@ -6,6 +6,14 @@ import numpy as np
 import pytest
 
 from expres.services.benchmarks.memory import bench_float16, bench_ivf, parse_sizes
+from tests.support.memory import select_backend
+
+
+@pytest.fixture(autouse=True, params=["sqlite", "postgresql"])
+def database_url(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str | None:
+    """Each test runs on both memory backends, as the memory suite's do (the stores the benchmarks open
+    read EXPRES_DATABASE_URL)."""
+    return select_backend(request, monkeypatch)
 
 
 def test_sizes_parse_and_refuse_nonsense():

@@ -1,14 +1,11 @@
-"""The store's replication seam, a deleted hit and the size on disk, pinned exactly. Both backends, like
-every test of this directory."""
+"""A store beside other writers: catch-up with the change feed, rows deleted behind the index."""
 
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import pytest
 from sqlalchemy import delete
-from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 
 from expres.schemas.memory import BatchRequest, RetrieveRequest
@@ -80,20 +77,6 @@ def test_a_drawn_experience_deleted_behind_the_index_is_left_out_of_its_batch(ma
     drawn = [sample.record.id for sample in batch.successes]
     assert drawn and successes[1] not in drawn
     assert len(batch.failures) == 2
-
-
-def test_bytes_on_disk_is_the_database_itself(make_store, make_item, database_url):
-    store = make_store()
-    store.insert([make_item(basis(0), success=True)])
-    if database_url is None:
-        path = Path(make_url(store.url).database or "")
-        files = [path, Path(f"{path}-wal"), Path(f"{path}-shm")]
-        assert path.is_file()
-        assert store.bytes_on_disk() == sum(f.stat().st_size for f in files if f.exists())
-    else:
-        with store.engine.connect() as connection:
-            size = connection.exec_driver_sql("SELECT pg_database_size(current_database())").scalar_one()
-        assert store.bytes_on_disk() == size > 0
 
 
 def test_a_write_whose_catch_up_fails_is_acknowledged_and_the_failure_logged(

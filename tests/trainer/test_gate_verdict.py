@@ -1,6 +1,4 @@
-"""The forgetting gate's arithmetic pinned exactly, on hand-set per-record L_BC values (a stand-in for
-`score_bc_per_record`): regression, the per-episode standard error, the margin at its boundary, which
-sets are judged, the worst set named in the reason, and the verdict's fields."""
+"""The forgetting gate's verdict on hand-set L_BC values: regression, noise, margin, reason, fields."""
 
 from __future__ import annotations
 
@@ -15,6 +13,8 @@ import pytest
 from expres.services.trainer import gate
 
 POLICY = object()
+
+
 CANDIDATE, SERVING = Path("candidate"), Path("serving")
 
 
