@@ -61,3 +61,24 @@ def test_sq8_is_timed_beside_exact_in_process_and_over_http_with_its_recall():
     assert figures["N_per_buffer"] == 1500 and 0.95 <= figures["recall_at_5"] <= 1.0
     for name in ("in_process_exact", "in_process_sq8", "http_exact", "http_sq8"):
         assert 0 < figures[name]["p50_ms"] <= figures[name]["p99_ms"]
+
+
+def test_alternate_timing_switches_stores_by_blocks_and_times_each_warm(monkeypatch):
+    from expres.services.benchmarks import memory as bench
+
+    calls: list[str] = []
+    timed: list[int] = []
+    real_percentiles = bench._percentiles
+
+    def counting(samples):
+        timed.append(len(samples))
+        return real_percentiles(samples)
+
+    monkeypatch.setattr(bench, "_percentiles", counting)
+    bench._time_alternately(lambda: calls.append("a"), lambda: calls.append("b"), repeats=6, block=3)
+    # warm-up a b, then per round one untimed refill and 3 timed calls of each; 2 rounds
+    assert "".join(calls) == "ab" + ("a" * 4 + "b" * 4) * 2
+    assert timed == [6, 6]
+    calls.clear()
+    bench._time_alternately(lambda: calls.append("a"), lambda: calls.append("b"), repeats=2)
+    assert "".join(calls) == "ab" + "abab"  # block 1: strict rotation, every call timed

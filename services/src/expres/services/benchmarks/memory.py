@@ -45,16 +45,23 @@ def _time(call: Callable[[], Any], repeats: int) -> dict[str, float]:
 
 
 def _time_alternately(
-    first: Callable[[], Any], second: Callable[[], Any], repeats: int
+    first: Callable[[], Any], second: Callable[[], Any], repeats: int, block: int = 1
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """Both calls timed in rotation, so that other load on the machine hits them alike."""
+    """Both calls timed in rotation, so that other load on the machine hits them alike: `block` calls
+    of one, then `block` of the other. With `block` > 1 the first call of each block is not timed: two
+    stores of 82 MB each evict each other from the cache, which a deployment (one store) never sees, so
+    a block times each warm, as it serves."""
     first(), second()  # warm-up
     samples: tuple[list[float], list[float]] = ([], [])
-    for _ in range(repeats):
+    rounds = -(-repeats // block)
+    for _ in range(rounds):
         for call, into in ((first, samples[0]), (second, samples[1])):
-            started = time.perf_counter()
-            call()
-            into.append(time.perf_counter() - started)
+            if block > 1:
+                call()  # refills the cache the other store's block emptied
+            for _ in range(block):
+                started = time.perf_counter()
+                call()
+                into.append(time.perf_counter() - started)
     return _percentiles(samples[0]), _percentiles(samples[1])
 
 
@@ -275,6 +282,9 @@ def bench_ivf(
     return figures
 
 
+SQ8_BLOCK = 10  # calls per store before the rotation switches (see _time_alternately)
+
+
 def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
     """The `sq8` index against `exact` on the same clustered data (both buffers, N each), side by side:
     in-process search and HTTP retrieve timed in rotation, and recall@5 of the quantised scan with its
@@ -315,7 +325,7 @@ def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
             return search
 
         exact_search, sq8_search = _time_alternately(
-            searcher(stores["exact"]), searcher(stores["sq8"]), repeats
+            searcher(stores["exact"]), searcher(stores["sq8"]), repeats, block=SQ8_BLOCK
         )
         for store in stores.values():
             store.close()
@@ -332,6 +342,7 @@ def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
                     lambda: exact_http.post("/v1/retrieve", body),
                     lambda: sq8_http.post("/v1/retrieve", body),
                     repeats,
+                    block=SQ8_BLOCK,
                 )
         finally:
             for child in children.values():
