@@ -224,7 +224,7 @@ def _steering(pairs: list[str]) -> dict[str, float]:
 def config_from_args(args: argparse.Namespace) -> Any:
     import dataclasses
 
-    from expres.clients.runner.config import preset
+    from expres.clients.runner.config import ONLINE_METHODS, preset
 
     changes: dict[str, Any] = {
         "adaptation_timeout_s": args.adaptation_timeout,
@@ -247,7 +247,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["keep_rollouts"] = True
     if args.online:
         changes["online_cycles"] = args.online
-        changes.setdefault("methods", ("naive", "full"))
+        changes.setdefault("methods", ONLINE_METHODS)
     if args.online_anchors is not None:
         changes["online_anchors"] = args.online_anchors
     if args.online_promotion != "canary":

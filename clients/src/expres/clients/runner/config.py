@@ -65,6 +65,8 @@ METHOD_LABELS: dict[str, str] = {
     "no_contrastive": "ExpReS (-C)",
     "full": "ExpReS (full)",
 }
+# What `--online` compares unless told `--methods`: plain fine-tuning against the full method.
+ONLINE_METHODS: tuple[str, ...] = ("naive", "full")
 SweepName = Literal["beta", "k"]
 VARIANT_NAME = re.compile(r"[A-Za-z0-9_]{1,40}")
 OnlineAnchors = Literal["site", "cycle"]
