@@ -1,16 +1,19 @@
-"""Suite-wide fixtures: the throw-away PostgreSQL cluster that the memory suite's second backend uses."""
+"""Suite-wide fixtures: the throw-away PostgreSQL cluster of the memory suite's second backend, and the tiny
+policy most suites test with."""
 
 from __future__ import annotations
 
 import itertools
 import os
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
 
 if TYPE_CHECKING:
     from expres.clients.pg_cluster import PostgresCluster
+    from expres.services.policy.embedded import EmbeddedPolicy
 
 
 # scripts/test.sh (the README's test command, and so CI) sets it: there a missing PostgreSQL is a
@@ -43,3 +46,19 @@ def new_postgres_database(postgres_cluster: PostgresCluster) -> Callable[[], str
         return postgres_cluster.create_database(f"t{os.getpid()}_{next(counter)}")
 
     return create
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path: Path) -> Path:
+    """tests/support/policy.py's tiny checkpoint, fresh per test (a suite may override it with a
+    longer-lived one, as the inference and trainer suites do)."""
+    from tests.support.policy import make_tiny_checkpoint
+
+    return make_tiny_checkpoint(tmp_path / "tiny")
+
+
+@pytest.fixture
+def tiny_policy(tiny_checkpoint: Path) -> EmbeddedPolicy:
+    from expres.services.policy.embedded import load_policy
+
+    return load_policy(tiny_checkpoint)

@@ -8,19 +8,9 @@ import numpy as np
 import pytest
 
 from expres.services.policy.adaptation import AdaptationConfig, adapt
-from expres.services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.services.policy.embedded import EmbeddedPolicy
 from expres.services.policy.records import TrainingBatch, TrainingRecord
-from tests.support.policy import STATE_DIM, make_tiny_checkpoint
-
-
-@pytest.fixture
-def tiny_checkpoint(tmp_path: Path) -> Path:
-    return make_tiny_checkpoint(tmp_path / "tiny")
-
-
-@pytest.fixture
-def tiny_policy(tiny_checkpoint: Path) -> EmbeddedPolicy:
-    return load_policy(tiny_checkpoint)
+from tests.support.policy import STATE_DIM
 
 
 def random_record(
