@@ -60,7 +60,7 @@ from expres.services.benchmarks.robots import (
     cut_mid_request,
     merge_tallies,
     robots,
-    steps_by_episode,
+    stored_once,
 )
 from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
@@ -88,16 +88,6 @@ class FaultResult:
     @property
     def passed(self) -> bool:
         return self.skipped is None and all(self.checks.values())
-
-
-def _stored_once(memory_url: str, tally: RobotTally) -> dict[str, Any]:
-    """Every acknowledged outcome stored with the experiences its answer listed, no (episode, step) twice."""
-    with MemoryClient(memory_url, timeout=30.0) as memory:
-        by_episode = steps_by_episode(memory)
-    duplicated = [e for e, steps in by_episode.items() if len(steps) != len(set(steps))]
-    missing = [e for e, n in tally.acknowledged.items() if len(by_episode.get(e, [])) != n]
-    missing += [e for e in tally.stored_earlier if e not in by_episode]
-    return {"stored_episodes": len(by_episode), "duplicated": duplicated, "missing": missing}
 
 
 def _robot_result(result: FaultResult, tally: RobotTally, stored: dict[str, Any]) -> None:
@@ -179,7 +169,7 @@ def _under_robots(
         back = time.monotonic()
         time.sleep(settings.after_s)
     tally = merge_tallies([robot.tally for robot in load])
-    return tally, _stored_once(stack.memory.url, tally), back, back - started
+    return tally, stored_once(stack.memory.url, tally), back, back - started
 
 
 # --- scenarios -----------------------------------------------------------------------------------------

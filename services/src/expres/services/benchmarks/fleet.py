@@ -34,7 +34,7 @@ import numpy as np
 from expres.clients.pg_cluster import PostgresCluster
 from expres.clients.sdk import ExpresClient, MemoryClient
 from expres.clients.supervisor import ServiceProcess
-from expres.services.benchmarks.robots import RobotTally, count_by_episode, merge_tallies, robot_process
+from expres.services.benchmarks.robots import RobotTally, merge_tallies, robot_process, stored_once
 from expres.services.benchmarks.trainer import INSTRUCTION, post_adaptation_data
 
 FLEET_SERVICE_ENV = {
@@ -233,7 +233,12 @@ def _run_layout(
             probe.stop_event.set()
             probe.join(timeout=30)
         jobs = _jobs_outcome(node, job_ids)
-        stored = _stored_once(node.memories[0].url, tally)
+        checked = stored_once(node.memories[0].url, tally)
+        stored = {
+            "acknowledged_outcomes": len(tally.acknowledged),
+            "missing": len(checked["missing"]),
+            "duplicated": len(checked["duplicated"]),
+        }
     finally:
         node.close()
     act_ms, outcome_ms = tally.act_ms, tally.outcome_ms
@@ -280,19 +285,6 @@ def _jobs_outcome(node: Node, job_ids: list[str], timeout_s: float = 600.0) -> d
         "jobs_without_exactly_one_adapter": sum(count != 1 for count in per_job.values()),
         "trainers_that_ran_jobs": len(workers - {None}),
         "job_errors": [job.error for job in jobs if job.error][:3],
-    }
-
-
-def _stored_once(memory_url: str, tally: RobotTally) -> dict[str, Any]:
-    acknowledged = tally.acknowledged
-    with MemoryClient(memory_url, timeout=60.0) as memory:
-        counts = count_by_episode(memory)
-    missing = [episode for episode, n in acknowledged.items() if counts.get(episode, 0) < n]
-    duplicated = [episode for episode, n in acknowledged.items() if counts.get(episode, 0) > n]
-    return {
-        "acknowledged_outcomes": len(acknowledged),
-        "missing": len(missing),
-        "duplicated": len(duplicated),
     }
 
 

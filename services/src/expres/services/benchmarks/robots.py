@@ -231,3 +231,13 @@ def steps_by_episode(memory: MemoryClient) -> dict[str, list[int]]:
 def count_by_episode(memory: MemoryClient) -> dict[str, int]:
     """Stored experiences per episode (one pass over the memory)."""
     return {episode: len(steps) for episode, steps in steps_by_episode(memory).items()}
+
+
+def stored_once(memory_url: str, tally: RobotTally) -> dict[str, Any]:
+    """Every acknowledged outcome stored with the experiences its answer listed, no (episode, step) twice."""
+    with MemoryClient(memory_url, timeout=60.0) as memory:
+        by_episode = steps_by_episode(memory)
+    duplicated = [e for e, steps in by_episode.items() if len(steps) != len(set(steps))]
+    missing = [e for e, n in tally.acknowledged.items() if len(by_episode.get(e, [])) != n]
+    missing += [e for e in tally.stored_earlier if e not in by_episode]
+    return {"stored_episodes": len(by_episode), "duplicated": duplicated, "missing": missing}
