@@ -1,6 +1,6 @@
 """Pack experiment reports for git: the per-episode files compressed, the readable ones as they are.
 
-    python scripts/pack_report.py reports/full-2026-12-20 [...]
+    python scripts/pack_report.py reports/RUN_ID [...]
 
 A report directory keeps `results.md`, `config.json` and the figures as written. Its per-episode data
 goes in gzip: `results.json` (every rollout, what `expres experiment --report-only` rewrites the report
