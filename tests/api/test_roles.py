@@ -9,24 +9,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from expres.clients.sdk import AsyncMemoryClient, MemoryClient
+from expres.clients.sdk import MemoryClient
 from expres.clients.sdk.testing import in_process_client
-from expres.schemas.auth import ROLES
-from expres.services.common.auth import PUBLIC_PATHS, relay_headers
-from expres.services.inference.config import InferenceSettings
-from expres.services.inference.main import create_app as create_inference_app
+from expres.services.common.auth import PUBLIC_PATHS
 from expres.services.policy.embedded import load_policy
-from expres.services.trainer.config import TrainerSettings
-from expres.services.trainer.main import create_app as create_trainer_app
+from tests.support.keyed_stack import ADMIN_KEY, bearer, keyed_stack
 from tests.support.memory import memory_app
-from tests.support.policy import adapter_metadata, make_tiny_checkpoint, write_lora_adapter
+from tests.support.policy import adapter_metadata, write_lora_adapter
 
-ADMIN_KEY = "bootstrap-admin-key-5e1f"
 ROBOT, OPERATOR, SERVICE = "robot", "operator", "service"
 # Who may call what, besides admin (who may call everything): the deployment's contract.
 MATRIX: dict[tuple[str, str, str], set[str]] = {
@@ -88,44 +82,10 @@ MATRIX: dict[tuple[str, str, str], set[str]] = {
 }
 
 
-def bearer(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
-
-
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    root = tmp_path_factory.mktemp("roles")
-    checkpoint = make_tiny_checkpoint(root / "checkpoint")
-    memory = TestClient(memory_app(root / "memory", api_key=ADMIN_KEY, auth_keys=True, auth_cache_s=0.0))
-    memory.__enter__()
-    admin = MemoryClient(http_client=in_process_client(memory), api_key=ADMIN_KEY)
-    keys = {role: admin.create_key(f"{role}-1", role).key for role in ROLES}
-    inference_key = admin.create_key("inference-1", "service").key
-    trainer_key = admin.create_key("trainer-1", "service").key
-    to_memory = httpx.AsyncClient(transport=httpx.ASGITransport(app=memory.app), base_url="http://memory")
-    inference_app: FastAPI = create_inference_app(
-        InferenceSettings(
-            data_dir=root / "inference", auth_keys=True, auth_cache_s=0.0, adapter_poll_s=3600.0
-        ),
-        policy=load_policy(checkpoint),
-        memory_client=AsyncMemoryClient(
-            http_client=to_memory, api_key=inference_key, dynamic_headers=relay_headers
-        ),
-    )
-    trainer_memory = MemoryClient(http_client=in_process_client(memory), api_key=trainer_key)
-    trainer_app = create_trainer_app(
-        TrainerSettings(data_dir=root / "trainer", auth_keys=True, auth_cache_s=0.0, poll_s=3600.0),
-        policy=load_policy(checkpoint),
-        memory_client=trainer_memory,
-        heartbeat_client=trainer_memory,
-    )
-    clients = {"memory": memory, "inference": TestClient(inference_app), "trainer": TestClient(trainer_app)}
-    clients["inference"].__enter__()
-    clients["trainer"].__enter__()
-    yield {"clients": clients, "keys": keys, "admin": admin, "root": root, "checkpoint": checkpoint}
-    clients["trainer"].__exit__(None, None, None)
-    clients["inference"].__exit__(None, None, None)
-    memory.__exit__(None, None, None)
+    with keyed_stack(tmp_path_factory.mktemp("roles")) as services:
+        yield services
 
 
 def _operations(app: FastAPI) -> list[tuple[str, str, list[str]]]:

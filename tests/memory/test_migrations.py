@@ -61,7 +61,14 @@ def _legacy_store(engine) -> None:
     tables = [table for name, table in metadata.tables.items() if name not in later]
     metadata.create_all(engine, tables=tables)
     with engine.begin() as connection:
+        _drop_later_job_columns(connection)
         connection.execute(insert(store_meta).values(key="cycle", value="7"))
+
+
+def _drop_later_job_columns(connection) -> None:
+    """What revision 0005 added to the jobs table, gone again (as in a store of an earlier release)."""
+    connection.execute(text("DROP INDEX ix_jobs_site_created"))
+    connection.execute(text("ALTER TABLE jobs DROP COLUMN site"))
 
 
 def test_a_store_made_before_migrations_is_refused_until_upgraded_and_keeps_its_rows(engine, url):
@@ -84,6 +91,7 @@ def test_an_older_revision_is_refused_and_the_command_upgrades_it(engine, url, m
     with engine.begin() as connection:  # back to 0001, as a store of the previous release
         for later in ("experience_changes", "api_keys", "audit_log"):
             connection.execute(text(f"DROP TABLE {later}"))
+        _drop_later_job_columns(connection)
         connection.execute(text("UPDATE alembic_version SET version_num = '0001'"))
     with pytest.raises(SchemaError) as refused:
         ensure_schema(engine, url)
@@ -146,3 +154,36 @@ def test_upgrading_to_sites_moves_the_active_adapter_under_its_site_and_back(eng
         rows = dict(connection.execute(select(store_meta.c.key, store_meta.c.value)).all())
     assert SITE_ADAPTERS_KEY not in rows
     assert json.loads(rows["active_adapter"]) == {"id": "old", "activated_at": 5.0}
+
+
+def test_upgrading_to_site_bound_keys_gives_jobs_their_site_and_keeps_every_row(engine, url):
+    ensure_schema(engine, url)
+    with engine.begin() as connection:  # a 0004 store with jobs of two sites and a key
+        command.downgrade(_config(connection), "0004")
+    with engine.begin() as connection:
+        for job_id, spec in (("j1", {"site": "kitchen"}), ("j2", {"site": "lab"}), ("j3", {})):
+            connection.execute(
+                text(
+                    "INSERT INTO jobs (id, state, spec, progress, metrics, attempts, max_attempts, "
+                    "created_at, updated_at) VALUES (:id, 'queued', :spec, '{}', '{}', 0, 3, 1.0, 1.0)"
+                ),
+                {"id": job_id, "spec": json.dumps(spec)},
+            )
+        connection.execute(
+            text(
+                "INSERT INTO api_keys (name, role, key_sha256, prefix, created_at) "
+                "VALUES ('arm-1', 'robot', :digest, 'expres_abc', 1.0)"
+            ),
+            {"digest": "d" * 64},
+        )
+    upgrade(engine)
+    with engine.connect() as connection:
+        sites = dict(connection.execute(text("SELECT id, site FROM jobs")).all())
+        keys = connection.execute(text("SELECT name, role, site FROM api_keys")).all()
+    assert sites == {"j1": "kitchen", "j2": "lab", "j3": None}
+    assert [tuple(row) for row in keys] == [("arm-1", "robot", None)]
+    with engine.begin() as connection:
+        command.downgrade(_config(connection), "0004")
+    with engine.connect() as connection:
+        assert connection.execute(text("SELECT count(*) FROM jobs")).scalar() == 3
+        assert connection.execute(text("SELECT name FROM api_keys")).scalar() == "arm-1"

@@ -5,14 +5,15 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationInfo, field_validator, model_validator
 
 from expres.schemas.common import StrictModel
 
 Role = Literal["robot", "operator", "service", "admin"]
 ROLES: tuple[Role, ...] = ("robot", "operator", "service", "admin")
 ROLE_DUTIES: dict[Role, str] = {
-    "robot": "act, report outcomes, post demonstrations, read jobs and adapters",
+    "robot": "act, report outcomes, post demonstrations, read jobs and adapters (of its site only, when "
+    "the key is bound to one)",
     "operator": "what a robot may, plus adaptations, activation, canaries, deletion, cycles, the audit trail",
     "service": "what the inference service and trainers call on the memory: experiences, retrieval, "
     "batches, job claims and heartbeats, adapter publication",
@@ -23,15 +24,57 @@ ROLE_DUTIES: dict[Role, str] = {
 ON_BEHALF_OF_HEADER = "X-Expres-On-Behalf-Of"
 KEY_PREFIX = "expres_"
 KeyName = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+# Only a robot is bound to a site: an operator, a service or an admin acts for the whole fleet.
+SITE_BOUND_ROLES: tuple[Role, ...] = ("robot",)
+_SITE_DESCRIPTION = (
+    "The one site this robot key acts for (its `domain` label): it acts, reports and demonstrates only "
+    "there, and reads only that site's jobs and adapters. null: every site."
+)
+
+
+def check_site_binding(role: Role | None, site: str | None) -> None:
+    """A site is a robot key's binding; refusing it for other roles keeps a bound operator (which would
+    half-work: adaptations and activations name sites the binding cannot check) from existing."""
+    if site is not None and role is not None and role not in SITE_BOUND_ROLES:
+        raise ValueError(f"only a robot key is bound to a site ({role} keys act for every site)")
 
 
 class KeyCreate(StrictModel):
     name: str = KeyName
     role: Role
+    site: str | None = Field(None, min_length=1, max_length=200, description=_SITE_DESCRIPTION)
+
+    @field_validator("site")
+    @classmethod
+    def _site_for_robots(cls, site: str | None, info: ValidationInfo) -> str | None:
+        check_site_binding(info.data.get("role"), site)
+        return site
 
 
 class KeyUpdate(StrictModel):
-    role: Role
+    """What to change of an active key; a field left out stays as it is (`site: null` unbinds)."""
+
+    role: Role | None = None
+    site: str | None = Field(None, min_length=1, max_length=200, description=_SITE_DESCRIPTION)
+
+    @field_validator("role")
+    @classmethod
+    def _a_role(cls, role: Role | None) -> Role | None:
+        if role is None:
+            raise ValueError("a key always has a role: leave `role` out to keep it")
+        return role
+
+    @field_validator("site")
+    @classmethod
+    def _site_for_robots(cls, site: str | None, info: ValidationInfo) -> str | None:
+        check_site_binding(info.data.get("role"), site)
+        return site
+
+    @model_validator(mode="after")
+    def _something(self) -> KeyUpdate:
+        if not self.model_fields_set:
+            raise ValueError("expected `role`, `site` or both")
+        return self
 
 
 class KeyInfo(BaseModel):
@@ -40,6 +83,7 @@ class KeyInfo(BaseModel):
     id: int
     name: str
     role: Role
+    site: str | None = Field(None, description="The site a robot key is bound to; null: every site.")
     prefix: str = Field(description="The key's first 12 characters.")
     created_at: datetime
     created_by: str | None = Field(description="The key name that created it.")
@@ -63,6 +107,7 @@ class Principal(BaseModel):
 
     name: str
     role: Role
+    site: str | None = Field(None, description="The site the key is bound to; null: every site.")
 
 
 class IntrospectResponse(BaseModel):

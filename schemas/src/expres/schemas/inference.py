@@ -392,6 +392,7 @@ class AdaptationJob(BaseModel):
 
     id: str
     state: JobState
+    site: str | None = Field(None, description="The site the job adapts for.")
     method: AdaptationMethod
     preset: AdaptationPreset = "default"
     overrides: dict[str, Any]
@@ -443,8 +444,12 @@ class SiteServing(BaseModel):
 
 class AdapterList(BaseModel):
     items: list[AdapterInfo]
-    active_adapter_id: str | None = Field(description="The default site's adapter; null: the base model.")
-    sites: list[SiteServing] = Field(default_factory=list, description="What serves at every site.")
+    active_adapter_id: str | None = Field(
+        description="The default site's adapter; null: the base model (or a key bound to another site)."
+    )
+    sites: list[SiteServing] = Field(
+        default_factory=list, description="What serves at every site (a site-bound key: its own)."
+    )
 
 
 class ActivationResponse(BaseModel):

@@ -18,8 +18,9 @@ from expres.schemas.auth import (
 )
 
 
-def create_key(name: str, role: Role) -> Call[KeyCreated]:
-    return Call("POST", "/v1/keys", parse_as(KeyCreated), content=json_body(KeyCreate(name=name, role=role)))
+def create_key(name: str, role: Role, site: str | None = None) -> Call[KeyCreated]:
+    body = json_body(KeyCreate(name=name, role=role, site=site))
+    return Call("POST", "/v1/keys", parse_as(KeyCreated), content=body)
 
 
 def list_keys(include_revoked: bool = False) -> Call[KeyList]:
@@ -31,8 +32,9 @@ def revoke_key(name: str) -> Call[KeyInfo]:
     return Call("POST", f"/v1/keys/{path_segment(name)}/revoke", parse_as(KeyInfo), idempotent=True)
 
 
-def set_key_role(name: str, role: Role) -> Call[KeyInfo]:
-    body = json_body(KeyUpdate(role=role))
+def update_key(name: str, change: KeyUpdate) -> Call[KeyInfo]:
+    """Only the fields the change was given are sent: the others stay as stored (`site` None unbinds)."""
+    body = change.model_dump_json(exclude_unset=True).encode()
     return Call("PATCH", f"/v1/keys/{path_segment(name)}", parse_as(KeyInfo), content=body, idempotent=True)
 
 

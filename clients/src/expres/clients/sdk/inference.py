@@ -110,8 +110,9 @@ class ExpresClient(SyncClientBase):
     def get_adaptation(self, job_id: str) -> AdaptationJob:
         return self._send(inference_api.get_adaptation(job_id))
 
-    def list_adaptations(self, limit: int | None = None) -> AdaptationList:
-        return self._send(inference_api.list_adaptations(limit))
+    def list_adaptations(self, limit: int | None = None, site: str | None = None) -> AdaptationList:
+        """Newest first; `site`: only that site's (a key bound to a site sees its own only)."""
+        return self._send(inference_api.list_adaptations(limit, site))
 
     def wait_for_adaptation(
         self, job_id: str, timeout: float = 600.0, poll_s: float = DEFAULT_POLL_S
@@ -134,8 +135,8 @@ class ExpresClient(SyncClientBase):
     def adaptation_trigger(self) -> TriggerState:
         return self._send(inference_api.adaptation_trigger())
 
-    def list_adapters(self) -> AdapterList:
-        return self._send(inference_api.list_adapters())
+    def list_adapters(self, site: str | None = None) -> AdapterList:
+        return self._send(inference_api.list_adapters(site))
 
     def activate_adapter(self, adapter_id: str) -> ActivationResponse:
         return self._send(inference_api.activate_adapter(adapter_id))
@@ -224,8 +225,9 @@ class AsyncExpresClient(AsyncClientBase):
     async def get_adaptation(self, job_id: str) -> AdaptationJob:
         return await self._send(inference_api.get_adaptation(job_id))
 
-    async def list_adaptations(self, limit: int | None = None) -> AdaptationList:
-        return await self._send(inference_api.list_adaptations(limit))
+    async def list_adaptations(self, limit: int | None = None, site: str | None = None) -> AdaptationList:
+        """Newest first; `site`: only that site's (a key bound to a site sees its own only)."""
+        return await self._send(inference_api.list_adaptations(limit, site))
 
     async def wait_for_adaptation(
         self, job_id: str, timeout: float = 600.0, poll_s: float = DEFAULT_POLL_S
@@ -246,8 +248,8 @@ class AsyncExpresClient(AsyncClientBase):
     async def adaptation_trigger(self) -> TriggerState:
         return await self._send(inference_api.adaptation_trigger())
 
-    async def list_adapters(self) -> AdapterList:
-        return await self._send(inference_api.list_adapters())
+    async def list_adapters(self, site: str | None = None) -> AdapterList:
+        return await self._send(inference_api.list_adapters(site))
 
     async def activate_adapter(self, adapter_id: str) -> ActivationResponse:
         return await self._send(inference_api.activate_adapter(adapter_id))

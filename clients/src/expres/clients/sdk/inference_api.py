@@ -16,7 +16,7 @@ import numpy as np
 from typing_extensions import Required, TypedDict
 
 from expres.clients.sdk.images import Frame, WireFormat, encode_frame
-from expres.clients.sdk.transport import Call, json_body, parse_as, path_segment, plain, request_model
+from expres.clients.sdk.transport import Call, json_body, parse_as, path_segment, plain, query, request_model
 from expres.schemas.inference import (
     ActivationResponse,
     ActRequest,
@@ -137,9 +137,8 @@ def get_adaptation(job_id: str) -> Call[AdaptationJob]:
     return Call("GET", f"/v1/adaptations/{path_segment(job_id)}", parse_as(AdaptationJob))
 
 
-def list_adaptations(limit: int | None = None) -> Call[AdaptationList]:
-    params = {} if limit is None else {"limit": limit}
-    return Call("GET", "/v1/adaptations", parse_as(AdaptationList), params=params)
+def list_adaptations(limit: int | None = None, site: str | None = None) -> Call[AdaptationList]:
+    return Call("GET", "/v1/adaptations", parse_as(AdaptationList), params=query(limit=limit, site=site))
 
 
 def cancel_adaptation(job_id: str) -> Call[AdaptationJob]:
@@ -154,8 +153,8 @@ def adaptation_trigger() -> Call[TriggerState]:
     return Call("GET", "/v1/adaptation-trigger", parse_as(TriggerState))
 
 
-def list_adapters() -> Call[AdapterList]:
-    return Call("GET", "/v1/adapters", parse_as(AdapterList))
+def list_adapters(site: str | None = None) -> Call[AdapterList]:
+    return Call("GET", "/v1/adapters", parse_as(AdapterList), params=query(site=site))
 
 
 def activate_adapter(adapter_id: str) -> Call[ActivationResponse]:

@@ -57,9 +57,13 @@ def get_job(job_id: str) -> Call[Job]:
 
 
 def list_jobs(
-    state: JobState | None = None, cursor: str | None = None, limit: int | None = None
+    state: JobState | None = None,
+    cursor: str | None = None,
+    limit: int | None = None,
+    site: str | None = None,
 ) -> Call[Page[Job]]:
-    return Call("GET", "/v1/jobs", parse_as(Page[Job]), params=query(state=state, cursor=cursor, limit=limit))
+    params = query(state=state, cursor=cursor, limit=limit, site=site)
+    return Call("GET", "/v1/jobs", parse_as(Page[Job]), params=params)
 
 
 def claim_job(worker_id: str, lease_s: float = 60.0) -> Call[ClaimResponse]:
@@ -103,8 +107,8 @@ def upload_adapter(upload: AdapterUpload) -> Call[Adapter]:
     )
 
 
-def list_adapters() -> Call[list[Adapter]]:
-    return Call("GET", "/v1/adapters", parse_as(list[Adapter]))
+def list_adapters(site: str | None = None) -> Call[list[Adapter]]:
+    return Call("GET", "/v1/adapters", parse_as(list[Adapter]), params=query(site=site))
 
 
 def get_adapter(adapter_id: str) -> Call[Adapter]:
@@ -132,8 +136,9 @@ def deactivate_adapter(site: str | None = None) -> Call[ActiveAdapter]:
     )
 
 
-def active_adapter(site: str = DEFAULT_SITE) -> Call[ActiveAdapter]:
-    return Call("GET", "/v1/adapters/active", parse_as(ActiveAdapter), params={"site": site})
+def active_adapter(site: str | None = DEFAULT_SITE) -> Call[ActiveAdapter]:
+    """None: the server's choice (the site the key is bound to, else the default site)."""
+    return Call("GET", "/v1/adapters/active", parse_as(ActiveAdapter), params=query(site=site))
 
 
 def site_map() -> Call[SiteMap]:

@@ -19,7 +19,15 @@ from expres.clients.sdk.adapter_files import adapter_upload, prepare_directory, 
 from expres.clients.sdk.memory_api import ExperienceQuery
 from expres.clients.sdk.transport import AsyncClientBase, SyncClientBase
 from expres.schemas import defaults
-from expres.schemas.auth import AuditPage, IntrospectResponse, KeyCreated, KeyInfo, KeyList, Role
+from expres.schemas.auth import (
+    AuditPage,
+    IntrospectResponse,
+    KeyCreated,
+    KeyInfo,
+    KeyList,
+    KeyUpdate,
+    Role,
+)
 from expres.schemas.common import HealthResponse, Page, ReadinessResponse
 from expres.schemas.jobs import (
     ActiveAdapter,
@@ -127,9 +135,13 @@ class MemoryClient(SyncClientBase):
         return self._send(jobs_api.get_job(job_id))
 
     def list_jobs(
-        self, state: JobState | None = None, cursor: str | None = None, limit: int | None = None
+        self,
+        state: JobState | None = None,
+        cursor: str | None = None,
+        limit: int | None = None,
+        site: str | None = None,
     ) -> Page[Job]:
-        return self._send(jobs_api.list_jobs(state, cursor, limit))
+        return self._send(jobs_api.list_jobs(state, cursor, limit, site))
 
     def claim_job(self, worker_id: str, lease_s: float = 60.0) -> Job | None:
         """The oldest queued job, now running under this worker's lease; None when the queue is empty."""
@@ -174,8 +186,8 @@ class MemoryClient(SyncClientBase):
         """Publishes the PEFT adapter in `directory` (every top-level file) with its metadata."""
         return self._send(jobs_api.upload_adapter(adapter_upload(directory, _metadata(metadata))))
 
-    def list_adapters(self) -> list[Adapter]:
-        return self._send(jobs_api.list_adapters())
+    def list_adapters(self, site: str | None = None) -> list[Adapter]:
+        return self._send(jobs_api.list_adapters(site))
 
     def get_adapter(self, adapter_id: str) -> Adapter:
         return self._send(jobs_api.get_adapter(adapter_id))
@@ -216,9 +228,10 @@ class MemoryClient(SyncClientBase):
         return self._send(jobs_api.decide_canary(site, "rolled_back"))
 
     # Keys (admin) and the audit trail (operator)
-    def create_key(self, name: str, role: Role) -> KeyCreated:
-        """A new key with `role`; the answer's `key` is the only time it is shown."""
-        return self._send(access_api.create_key(name, role))
+    def create_key(self, name: str, role: Role, site: str | None = None) -> KeyCreated:
+        """A new key with `role` (a robot's bound to `site` if given); the answer's `key` is the only
+        time it is shown."""
+        return self._send(access_api.create_key(name, role, site))
 
     def list_keys(self, include_revoked: bool = False) -> KeyList:
         return self._send(access_api.list_keys(include_revoked))
@@ -227,7 +240,15 @@ class MemoryClient(SyncClientBase):
         return self._send(access_api.revoke_key(name))
 
     def set_key_role(self, name: str, role: Role) -> KeyInfo:
-        return self._send(access_api.set_key_role(name, role))
+        return self._send(access_api.update_key(name, KeyUpdate(role=role)))
+
+    def bind_key(self, name: str, site: str | None) -> KeyInfo:
+        """Bind a robot key to `site` (None: unbind it, every site again)."""
+        return self._send(access_api.update_key(name, KeyUpdate(site=site)))
+
+    def update_key(self, name: str, change: KeyUpdate) -> KeyInfo:
+        """Role and site at once (a bound robot key made an operator needs `site=None` with it)."""
+        return self._send(access_api.update_key(name, change))
 
     def introspect_key(self, key: str) -> IntrospectResponse:
         return self._send(access_api.introspect_key(key))
@@ -302,9 +323,13 @@ class AsyncMemoryClient(AsyncClientBase):
         return await self._send(jobs_api.get_job(job_id))
 
     async def list_jobs(
-        self, state: JobState | None = None, cursor: str | None = None, limit: int | None = None
+        self,
+        state: JobState | None = None,
+        cursor: str | None = None,
+        limit: int | None = None,
+        site: str | None = None,
     ) -> Page[Job]:
-        return await self._send(jobs_api.list_jobs(state, cursor, limit))
+        return await self._send(jobs_api.list_jobs(state, cursor, limit, site))
 
     async def claim_job(self, worker_id: str, lease_s: float = 60.0) -> Job | None:
         answer: ClaimResponse = await self._send(jobs_api.claim_job(worker_id, lease_s))
@@ -345,8 +370,8 @@ class AsyncMemoryClient(AsyncClientBase):
     async def upload_adapter(self, directory: PathLike, metadata: Metadata) -> Adapter:
         return await self._send(jobs_api.upload_adapter(adapter_upload(directory, _metadata(metadata))))
 
-    async def list_adapters(self) -> list[Adapter]:
-        return await self._send(jobs_api.list_adapters())
+    async def list_adapters(self, site: str | None = None) -> list[Adapter]:
+        return await self._send(jobs_api.list_adapters(site))
 
     async def get_adapter(self, adapter_id: str) -> Adapter:
         return await self._send(jobs_api.get_adapter(adapter_id))
@@ -384,8 +409,8 @@ class AsyncMemoryClient(AsyncClientBase):
     async def rollback_canary(self, site: str) -> SiteAdapters:
         return await self._send(jobs_api.decide_canary(site, "rolled_back"))
 
-    async def create_key(self, name: str, role: Role) -> KeyCreated:
-        return await self._send(access_api.create_key(name, role))
+    async def create_key(self, name: str, role: Role, site: str | None = None) -> KeyCreated:
+        return await self._send(access_api.create_key(name, role, site))
 
     async def list_keys(self, include_revoked: bool = False) -> KeyList:
         return await self._send(access_api.list_keys(include_revoked))
@@ -394,7 +419,13 @@ class AsyncMemoryClient(AsyncClientBase):
         return await self._send(access_api.revoke_key(name))
 
     async def set_key_role(self, name: str, role: Role) -> KeyInfo:
-        return await self._send(access_api.set_key_role(name, role))
+        return await self._send(access_api.update_key(name, KeyUpdate(role=role)))
+
+    async def bind_key(self, name: str, site: str | None) -> KeyInfo:
+        return await self._send(access_api.update_key(name, KeyUpdate(site=site)))
+
+    async def update_key(self, name: str, change: KeyUpdate) -> KeyInfo:
+        return await self._send(access_api.update_key(name, change))
 
     async def introspect_key(self, key: str) -> IntrospectResponse:
         return await self._send(access_api.introspect_key(key))

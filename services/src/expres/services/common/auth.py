@@ -6,7 +6,9 @@ Three ways a service can run:
 - `EXPRES_AUTH_KEYS=true`: keys the memory service issued (`expres keys create`), each with a role; the
   memory looks them up in its database (shared by its replicas), the other services ask the memory and
   keep each answer for `auth_cache_s` seconds, so a revoked key is refused everywhere within that bound.
-  `EXPRES_API_KEY` stays valid beside them, as the admin.
+  `EXPRES_API_KEY` stays valid beside them, as the admin. A robot key may be bound to one site: it then
+  acts, reports and demonstrates for that site only and reads only that site's jobs and adapters
+  (`Caller.site_for`, `Caller.sees`, applied by the routes that take a site).
 
 Each route declares the roles it admits with `@admits(...)` under its router decorator; the route class
 (`expres.services.common.routing`) turns that into the check and into `x-expres-roles` in the OpenAPI
@@ -29,6 +31,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
 
 from expres.schemas.auth import ON_BEHALF_OF_HEADER, ROLES, Principal, Role
+from expres.services.common.exceptions import ForbiddenError
 from expres.services.common.limits import Budget, RateLimiter, retry_after_header
 
 # Health checks stay open so that orchestrators (docker, `expres up`) can probe without the secret.
@@ -47,16 +50,34 @@ class Caller:
     """The principal of a request; `via` is the service key that relayed it on `name`'s behalf.
 
     A relayed caller is who the audit trail names; what the request may do is still decided by the key
-    that was presented (`key_role`): a service cannot gain an operator's rights by naming one."""
+    that was presented (`key_role`): a service cannot gain an operator's rights by naming one. `site`:
+    the one site the presented key is bound to (None: every site); a relayed caller has none, because
+    the relaying service already held its caller to that caller's site."""
 
     name: str
     role: Role
     via: str | None = None
     via_role: Role | None = None
+    site: str | None = None
 
     @property
     def key_role(self) -> Role:
         return self.via_role if self.via_role is not None else self.role
+
+    def site_for(self, named: str | None, field: str = "site") -> str | None:
+        """The site a request acts for: what it names, or for a key bound to a site that site alone (a
+        request naming another is refused with 403 naming `field`)."""
+        if self.site is None:
+            return named
+        if named is not None and named != self.site:
+            raise ForbiddenError(
+                field, f"key {self.name!r} is bound to site {self.site!r} and may not act for {named!r}"
+            )
+        return self.site
+
+    def sees(self, site: str | None) -> bool:
+        """Whether this caller may read what belongs to `site` (a job, an adapter)."""
+        return self.site is None or site == self.site
 
 
 LOCAL_ADMIN = Caller("local", "admin")
@@ -140,6 +161,14 @@ def caller_of(request: Request) -> Caller:
     return caller if isinstance(caller, Caller) else LOCAL_ADMIN
 
 
+async def _current_caller_dependency(request: Request) -> Caller:
+    return caller_of(request)
+
+
+# A route parameter: who is calling (authenticated before the route runs).
+CurrentCaller = Annotated[Caller, Depends(_current_caller_dependency)]
+
+
 class Authenticator:
     """The app-wide dependency: who the bearer key is, on `request.state.caller`."""
 
@@ -205,7 +234,7 @@ class Authenticator:
             if len(self._cache) > 10_000:  # unknown keys must not grow it without bound
                 self._cache.clear()
             self._cache[digest] = (now + self.cache_s, principal)
-        return None if principal is None else Caller(principal.name, principal.role)
+        return None if principal is None else Caller(principal.name, principal.role, site=principal.site)
 
 
 def _relayed(header: str, service: Caller) -> Caller:

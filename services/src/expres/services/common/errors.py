@@ -15,7 +15,12 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from expres.schemas.common import ErrorResponse, FieldError
-from expres.services.common.exceptions import InvalidInputError, ServiceError, UnavailableError
+from expres.services.common.exceptions import (
+    ForbiddenError,
+    InvalidInputError,
+    ServiceError,
+    UnavailableError,
+)
 from expres.services.common.logs import current_request_id
 
 
@@ -59,7 +64,7 @@ async def _on_service_error(_: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ServiceError)
     errors = None
     headers = None
-    if isinstance(exc, InvalidInputError):
+    if isinstance(exc, InvalidInputError | ForbiddenError):
         errors = [FieldError(field=exc.field, message=exc.message, type="value_error")]
     if isinstance(exc, UnavailableError):
         headers = {"Retry-After": str(exc.retry_after_s)}

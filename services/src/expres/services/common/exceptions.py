@@ -28,6 +28,18 @@ class InvalidInputError(ServiceError):
         self.message = message
 
 
+class ForbiddenError(ServiceError):
+    """A caller whose key may call the route but not for this value (a robot bound to another site):
+    403 naming the field."""
+
+    status_code = 403
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
 class NotFoundError(ServiceError):
     """An id that does not exist: 404."""
 

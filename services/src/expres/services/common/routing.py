@@ -27,7 +27,8 @@ LIMITED_RESPONSE: dict[int | str, dict[str, Any]] = {
 FORBIDDEN_RESPONSE: dict[int | str, dict[str, Any]] = {
     403: {
         "model": ErrorResponse,
-        "description": "The key's role may not call this route; `detail` names the roles.",
+        "description": "The key's role may not call this route (`detail` names the roles), or the key is "
+        "bound to a site and the request is for another (`errors` names the field).",
     }
 }
 

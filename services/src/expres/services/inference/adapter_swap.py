@@ -145,12 +145,16 @@ class AdapterManager:
                 del self._in_use[adapter_id]
 
     # --- requests --------------------------------------------------------------------------------------
-    async def listing(self) -> AdapterList:
+    async def listing(self, site: str | None = None) -> AdapterList:
+        """The registry and what serves where; `site`: only that site's (a site-bound caller's view)."""
         adapters = await self.memory.call("list adapters", self.memory.client.list_adapters())
         sites = sorted(set(self._sites) | set(self._canaries))
+        if site is not None:
+            adapters = [a for a in adapters if a.site == site]
+            sites = [site] if site in sites else []
         return AdapterList(
             items=[self._info(a) for a in adapters],
-            active_adapter_id=self.active_id,
+            active_adapter_id=self.active_id if site in (None, DEFAULT_SITE) else None,
             sites=[
                 SiteServing(
                     site=site, active_adapter_id=self._sites.get(site), canary=self._canaries.get(site)

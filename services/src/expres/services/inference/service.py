@@ -32,7 +32,13 @@ from expres.schemas.inference import (
 )
 from expres.schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, CanaryOutcome, Job, JobCreate
 from expres.schemas.memory import ExperienceIn, RetrieveRequest, Source
-from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceError
+from expres.services.common.exceptions import (
+    ConflictError,
+    ForbiddenError,
+    InvalidInputError,
+    NotFoundError,
+    ServiceError,
+)
 from expres.services.inference.adapter_swap import AdapterManager
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.engine import ActItem, PolicyEngine
@@ -240,6 +246,15 @@ class InferenceService:
         return result, info, route
 
     # --- outcomes and demonstrations -------------------------------------------------------------------
+    def check_episode_site(self, episode_id: str, site: str) -> None:
+        """Refuses (403) an outcome for `site` of an episode that was served for another site."""
+        route = self.routes.get(episode_id)
+        if route is not None and route.choice.site != site:
+            raise ForbiddenError(
+                "episode_id",
+                f"episode {episode_id!r} was served for site {route.choice.site!r}, not {site!r}",
+            )
+
     async def outcome(self, episode_id: str, request: OutcomeRequest) -> OutcomeResponse:
         steps = self.episodes.begin_outcome(episode_id)
         try:
@@ -432,8 +447,8 @@ class InferenceService:
             await self.memory.call(f"cancel job {job_id}", self.memory.client.cancel_job(job_id))
         )
 
-    async def adaptations(self, limit: int) -> AdaptationList:
-        page = await self.memory.call("list jobs", self.memory.client.list_jobs(limit=limit))
+    async def adaptations(self, limit: int, site: str | None = None) -> AdaptationList:
+        page = await self.memory.call("list jobs", self.memory.client.list_jobs(limit=limit, site=site))
         return AdaptationList(items=[adaptation_view(job) for job in page.items])
 
     async def follow_pending_job(self) -> None:
@@ -515,6 +530,7 @@ def adaptation_view(job: Job) -> AdaptationJob:
     return AdaptationJob(
         id=job.id,
         state=job.state,
+        site=job.spec.site,
         method=job.spec.method,
         preset=job.spec.preset,
         overrides=job.spec.overrides,

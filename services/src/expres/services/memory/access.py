@@ -1,8 +1,9 @@
 """API keys and the audit trail, in the memory's database (so every replica sees the same ones).
 
 A key is `expres_` + 43 url-safe characters (256 random bits), printed once at creation; the database
-keeps its SHA-256, its first 12 characters (to tell keys apart in a listing), its name and role. A
-revoked key keeps its row, so names in the audit trail still resolve; an active name is unique.
+keeps its SHA-256, its first 12 characters (to tell keys apart in a listing), its name, role and, for a
+robot, the site it is bound to. A revoked key keeps its row, so names in the audit trail still resolve;
+an active name is unique.
 """
 
 from __future__ import annotations
@@ -15,9 +16,19 @@ from typing import Any
 
 from sqlalchemy import Engine, desc, insert, select, update
 
-from expres.schemas.auth import KEY_PREFIX, AuditEntry, AuditPage, KeyCreated, KeyInfo, Principal, Role
+from expres.schemas.auth import (
+    KEY_PREFIX,
+    AuditEntry,
+    AuditPage,
+    KeyCreated,
+    KeyInfo,
+    KeyUpdate,
+    Principal,
+    Role,
+    check_site_binding,
+)
 from expres.services.common.auth import key_hash
-from expres.services.common.exceptions import ConflictError, NotFoundError
+from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
 from expres.services.memory.db import api_keys, audit_log
 
 PREFIX_LENGTH = 12
@@ -32,6 +43,7 @@ def _info(row: Any) -> KeyInfo:
         id=row.id,
         name=row.name,
         role=row.role,
+        site=row.site,
         prefix=row.prefix,
         created_at=_when(row.created_at),
         created_by=row.created_by,
@@ -43,7 +55,8 @@ class KeyStore:
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
 
-    def create(self, name: str, role: Role, created_by: str | None) -> KeyCreated:
+    def create(self, name: str, role: Role, created_by: str | None, site: str | None = None) -> KeyCreated:
+        _check_binding(role, site)
         key = KEY_PREFIX + secrets.token_urlsafe(32)
         with self.engine.begin() as connection:
             taken = connection.execute(
@@ -57,6 +70,7 @@ class KeyStore:
                 insert(api_keys).values(
                     name=name,
                     role=role,
+                    site=site,
                     key_sha256=key_hash(key),
                     prefix=key[:PREFIX_LENGTH],
                     created_at=time.time(),
@@ -125,15 +139,29 @@ class KeyStore:
             row = connection.execute(select(api_keys).where(api_keys.c.id == row.id)).one()
         return _info(row)
 
-    def set_role(self, name: str, role: Role) -> KeyInfo:
-        """Give the active key of this name another role: effective everywhere within the cache bound."""
+    def update(self, name: str, change: KeyUpdate) -> KeyInfo:
+        """Another role and/or site for the active key of this name (a field the change leaves out stays):
+        effective everywhere within the cache bound."""
         with self.engine.begin() as connection:
             row = connection.execute(
                 select(api_keys).where(api_keys.c.name == name, api_keys.c.revoked_at.is_(None))
             ).first()
             if row is None:
                 raise NotFoundError(f"no active key is named {name!r}")
-            connection.execute(update(api_keys).where(api_keys.c.id == row.id).values(role=role))
+            given = change.model_fields_set
+            role = change.role if "role" in given and change.role is not None else row.role
+            site = change.site if "site" in given else row.site
+            if site is not None and "site" not in given and role != row.role:
+                try:
+                    check_site_binding(role, site)
+                except ValueError:
+                    raise InvalidInputError(
+                        "site",
+                        f"key {name!r} is bound to site {site!r}, which a {role} key cannot be; "
+                        "send `site: null` with the new role",
+                    ) from None
+            _check_binding(role, site)
+            connection.execute(update(api_keys).where(api_keys.c.id == row.id).values(role=role, site=site))
             row = connection.execute(select(api_keys).where(api_keys.c.id == row.id)).one()
         return _info(row)
 
@@ -141,11 +169,18 @@ class KeyStore:
         """Who an active key is; None for an unknown or revoked one."""
         with self.engine.connect() as connection:
             row = connection.execute(
-                select(api_keys.c.name, api_keys.c.role).where(
+                select(api_keys.c.name, api_keys.c.role, api_keys.c.site).where(
                     api_keys.c.key_sha256 == key_hash(key), api_keys.c.revoked_at.is_(None)
                 )
             ).first()
-        return None if row is None else Principal(name=row.name, role=row.role)
+        return None if row is None else Principal(name=row.name, role=row.role, site=row.site)
+
+
+def _check_binding(role: Role, site: str | None) -> None:
+    try:
+        check_site_binding(role, site)
+    except ValueError as exc:
+        raise InvalidInputError("site", str(exc)) from None
 
 
 class AuditLog:

@@ -119,7 +119,9 @@ jobs = Table(
     Column("started_at", Float, nullable=True),
     Column("finished_at", Float, nullable=True),
     Column("updated_at", Float, nullable=False),
+    Column("site", String(200), nullable=True),  # spec.site, a column so that a site's jobs page in SQL
     Index("ix_jobs_state_created", "state", "created_at"),
+    Index("ix_jobs_site_created", "site", "created_at"),
 )
 
 adapters = Table(
@@ -144,6 +146,7 @@ api_keys = Table(
     Column("created_at", Float, nullable=False),
     Column("created_by", String(100), nullable=True),
     Column("revoked_at", Float, nullable=True),
+    Column("site", String(200), nullable=True),  # a robot key's one site; null: every site
     Index("ix_api_keys_name", "name"),
     sqlite_autoincrement=True,
 )

@@ -142,6 +142,7 @@ class JobQueue:
                     id=job_id,
                     state="queued",
                     spec=request.spec.model_dump_json(),
+                    site=request.spec.site,
                     progress=JobProgress().model_dump_json(),
                     metrics="{}",
                     attempts=0,
@@ -157,8 +158,14 @@ class JobQueue:
             self._requeue_expired(connection, self.clock())
             return _job(self._row(connection, job_id))
 
-    def list(self, state: JobState | None = None, limit: int = 50, cursor: str | None = None) -> Page[Job]:
-        """Newest first; `cursor` is the next_cursor of the previous page."""
+    def list(
+        self,
+        state: JobState | None = None,
+        limit: int = 50,
+        cursor: str | None = None,
+        site: str | None = None,
+    ) -> Page[Job]:
+        """Newest first, of one site when `site` is given; `cursor` is the next_cursor of the previous page."""
         offset = 0
         if cursor is not None:
             position = decimal(cursor)
@@ -171,6 +178,8 @@ class JobQueue:
             count = select(func.count()).select_from(jobs)
             if state is not None:
                 query, count = query.where(jobs.c.state == state), count.where(jobs.c.state == state)
+            if site is not None:
+                query, count = query.where(jobs.c.site == site), count.where(jobs.c.site == site)
             total = connection.execute(count).scalar_one()
             rows = list(
                 connection.execute(

@@ -11,7 +11,7 @@ from fastapi import Request
 from fastapi.responses import Response
 
 from expres.schemas.inference import ActRequest, ActResponse, OpenVLAActRequest, PolicyInfo
-from expres.services.common.auth import admits
+from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.exceptions import InvalidInputError
 from expres.services.common.routing import api_router, model_response
 from expres.services.inference.api.deps import Service
@@ -26,7 +26,9 @@ router = api_router(tags=["act"])
     summary="The action chunk (H x 7) for a frame and an instruction, with the adapter that computed it.",
 )
 @admits("robot", "operator", limit="act")
-async def act(request: ActRequest, service: Service) -> Response:
+async def act(request: ActRequest, service: Service, caller: CurrentCaller) -> Response:
+    if caller.site is not None:  # a robot bound to a site acts there, whatever it names
+        request = request.model_copy(update={"site": caller.site_for(request.site)})
     return model_response(await service.act(request))
 
 
@@ -53,11 +55,12 @@ async def policy_info(service: Service) -> PolicyInfo:
     "string of it when the request was double-encoded).",
 )
 @admits("robot", "operator", limit="act")
-async def act_openvla(request: Request, service: Service) -> Response:
+async def act_openvla(request: Request, service: Service, caller: CurrentCaller) -> Response:
     payload, double_encoded = _openvla_payload(await request.body())
     limit = service.settings.max_image_pixels
     pixels = check_pixels(payload["image"], "image", limit)
-    chunk = await service.act_pixels(pixels, payload["instruction"], payload.get("site"))
+    site = caller.site_for(payload.get("site"))
+    chunk = await service.act_pixels(pixels, payload["instruction"], site)
     action = np.asarray(chunk[0], dtype=np.float32)
     encoded = json_numpy.dumps(action)
     content = json.dumps(encoded) if double_encoded else encoded

@@ -8,7 +8,8 @@ from fastapi import Query
 
 from expres.schemas.common import ErrorResponse
 from expres.schemas.inference import AdaptationJob, AdaptationList, AdaptationRequest, TriggerState
-from expres.services.common.auth import admits
+from expres.services.common.auth import CurrentCaller, admits
+from expres.services.common.exceptions import NotFoundError
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
 
@@ -33,9 +34,12 @@ async def create_adaptation(request: AdaptationRequest, service: Service) -> Ada
 @router.get("/v1/adaptations", response_model=AdaptationList, summary="Adaptation jobs, newest first.")
 @admits("robot", "operator")
 async def list_adaptations(
-    service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50
+    service: Service,
+    caller: CurrentCaller,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    site: Annotated[str | None, Query(min_length=1, max_length=200, description="Only this site's.")] = None,
 ) -> AdaptationList:
-    return await service.adaptations(limit)
+    return await service.adaptations(limit, caller.site_for(site, "query.site"))
 
 
 @router.get(
@@ -55,8 +59,11 @@ async def trigger_state(service: Service) -> TriggerState:
     responses=NOT_FOUND,
 )
 @admits("robot", "operator")
-async def get_adaptation(job_id: str, service: Service) -> AdaptationJob:
-    return await service.adaptation(job_id)
+async def get_adaptation(job_id: str, service: Service, caller: CurrentCaller) -> AdaptationJob:
+    job = await service.adaptation(job_id)
+    if not caller.sees(job.site):
+        raise NotFoundError(f"no job {job_id} for site {caller.site!r}")  # nor a hint that it exists
+    return job
 
 
 @router.delete(

@@ -3,9 +3,13 @@ and traced between two batches), a site back to the base, canaries (start, promo
 
 from __future__ import annotations
 
+from typing import Annotated
+
+from fastapi import Query
+
 from expres.schemas.inference import ActivationResponse, AdapterList, DeactivateSite, SiteServing
 from expres.schemas.jobs import CanaryStart
-from expres.services.common.auth import admits
+from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.errors import declared
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
@@ -21,8 +25,12 @@ _NO_CANARY = declared({404: "The site has no running canary."})
     "", response_model=AdapterList, summary="Adapters in the registry, with what serves at each site."
 )
 @admits("robot", "operator")
-async def list_adapters(service: Service) -> AdapterList:
-    return await service.adapters.listing()
+async def list_adapters(
+    service: Service,
+    caller: CurrentCaller,
+    site: Annotated[str | None, Query(min_length=1, max_length=200, description="Only this site's.")] = None,
+) -> AdapterList:
+    return await service.adapters.listing(caller.site_for(site, "query.site"))
 
 
 @router.post(

@@ -14,7 +14,7 @@ from expres.schemas.inference import (
     OutcomeRequest,
     OutcomeResponse,
 )
-from expres.services.common.auth import admits
+from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.routing import api_router
 from expres.services.inference.api.deps import Service
 
@@ -41,8 +41,14 @@ WRITE_ERRORS: dict[int | str, dict[str, object]] = {
 )
 @admits("robot", "operator", limit="write")
 async def report_outcome(
-    episode_id: Annotated[str, Path(pattern=EPISODE_ID_PATTERN)], request: OutcomeRequest, service: Service
+    episode_id: Annotated[str, Path(pattern=EPISODE_ID_PATTERN)],
+    request: OutcomeRequest,
+    service: Service,
+    caller: CurrentCaller,
 ) -> OutcomeResponse:
+    if caller.site is not None:  # a robot bound to a site reports its own site's episodes only
+        service.check_episode_site(episode_id, caller.site)
+        request = request.model_copy(update={"domain": caller.site_for(request.domain, "domain")})
     return await service.outcome(episode_id, request)
 
 
@@ -57,5 +63,9 @@ async def report_outcome(
     },
 )
 @admits("robot", "operator", limit="write")
-async def add_demonstration(request: DemonstrationRequest, service: Service) -> DemonstrationResponse:
+async def add_demonstration(
+    request: DemonstrationRequest, service: Service, caller: CurrentCaller
+) -> DemonstrationResponse:
+    if caller.site is not None:
+        request = request.model_copy(update={"domain": caller.site_for(request.domain, "domain")})
     return await service.demonstration(request)

@@ -29,12 +29,13 @@ router = api_router(prefix="/v1", tags=["access"])
     "/keys",
     response_model=KeyCreated,
     status_code=201,
-    summary="Create an API key with a role; the key is in this answer only (stored as its SHA-256).",
+    summary="Create an API key with a role (a robot's optionally bound to one site); the key is in this "
+    "answer only (stored as its SHA-256).",
     responses=declared({409: "An active key already has this name."}),
 )
 @admits(audit=True)
 def create_key(body: KeyCreate, keys: Keys, request: Request) -> KeyCreated:
-    return keys.create(body.name, body.role, created_by=caller_of(request).name)
+    return keys.create(body.name, body.role, created_by=caller_of(request).name, site=body.site)
 
 
 @router.get("/keys", response_model=KeyList, summary="The keys (never the keys themselves), oldest first.")
@@ -58,12 +59,13 @@ def revoke_key(name: str, keys: Keys) -> KeyInfo:
 @router.patch(
     "/keys/{name}",
     response_model=KeyInfo,
-    summary="Give the active key of this name another role (every service within EXPRES_AUTH_CACHE_S).",
+    summary="Give the active key of this name another role or site (every service within "
+    "EXPRES_AUTH_CACHE_S); a field left out stays, `site: null` unbinds.",
     responses=declared({404: "No active key has this name."}),
 )
 @admits(audit=True)
 def update_key(name: str, body: KeyUpdate, keys: Keys) -> KeyInfo:
-    return keys.set_role(name, body.role)
+    return keys.update(name, body)
 
 
 @router.post(

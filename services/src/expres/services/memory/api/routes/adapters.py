@@ -23,10 +23,10 @@ from expres.schemas.jobs import (
     SiteAdapters,
     SiteMap,
 )
-from expres.services.common.auth import admits
+from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.encoding import decode_base64
 from expres.services.common.errors import STORAGE_FULL, declared
-from expres.services.common.exceptions import InvalidInputError
+from expres.services.common.exceptions import InvalidInputError, NotFoundError
 from expres.services.common.routing import api_router
 from expres.services.memory.api.deps import Adapters
 
@@ -89,21 +89,27 @@ async def upload_adapter_multipart(
     return await run_in_threadpool(registry.create, parsed, contents)
 
 
-@router.get("", response_model=list[Adapter], summary="Every adapter, newest first.")
-@admits("robot", "service", "operator")
-def list_adapters(registry: Adapters) -> list[Adapter]:
-    return registry.list()
+SiteQuery = Annotated[str | None, Query(min_length=1, max_length=200)]
 
 
 @router.get(
-    "/active", response_model=ActiveAdapter, summary="A site's active adapter (null: the base model)."
+    "", response_model=list[Adapter], summary="Every adapter (of one site with `site`), newest first."
 )
 @admits("robot", "service", "operator")
-def active_adapter(
-    registry: Adapters,
-    site: Annotated[str, Query(min_length=1, max_length=200)] = DEFAULT_SITE,
-) -> ActiveAdapter:
-    return registry.active(site)
+def list_adapters(registry: Adapters, caller: CurrentCaller, site: SiteQuery = None) -> list[Adapter]:
+    site = caller.site_for(site, "query.site")
+    return [adapter for adapter in registry.list() if site is None or adapter.site == site]
+
+
+@router.get(
+    "/active",
+    response_model=ActiveAdapter,
+    summary=f"A site's active adapter (null: the base model); no `site`: {DEFAULT_SITE!r}, or the site "
+    "the key is bound to.",
+)
+@admits("robot", "service", "operator")
+def active_adapter(registry: Adapters, caller: CurrentCaller, site: SiteQuery = None) -> ActiveAdapter:
+    return registry.active(caller.site_for(site, "query.site") or DEFAULT_SITE)
 
 
 @router.get(
@@ -112,8 +118,9 @@ def active_adapter(
     summary="What serves at every site: its active adapter, its running canary and its last decided one.",
 )
 @admits("robot", "service", "operator")
-def site_map(registry: Adapters) -> SiteMap:
-    return registry.site_map()
+def site_map(registry: Adapters, caller: CurrentCaller) -> SiteMap:
+    sites = registry.site_map()
+    return SiteMap(sites=[entry for entry in sites.sites if caller.sees(entry.site)])
 
 
 @router.post(
@@ -165,8 +172,11 @@ def rollback_canary(site: str, registry: Adapters) -> SiteAdapters:
     responses=declared({404: "No adapter with this id."}),
 )
 @admits("robot", "service", "operator")
-def get_adapter(adapter_id: str, registry: Adapters) -> Adapter:
-    return registry.get(adapter_id)
+def get_adapter(adapter_id: str, registry: Adapters, caller: CurrentCaller) -> Adapter:
+    adapter = registry.get(adapter_id)
+    if not caller.sees(adapter.site):
+        raise NotFoundError(f"no adapter {adapter_id} for site {caller.site!r}")  # nor a hint that it exists
+    return adapter
 
 
 @router.get(

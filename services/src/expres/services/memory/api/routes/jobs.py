@@ -18,8 +18,9 @@ from expres.schemas.jobs import (
     JobCreate,
     JobState,
 )
-from expres.services.common.auth import admits
+from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.errors import declared
+from expres.services.common.exceptions import NotFoundError
 from expres.services.common.routing import api_router
 from expres.services.memory.api.deps import Jobs, Store
 from expres.services.memory.jobs import with_site
@@ -48,11 +49,16 @@ def create_job(request: JobCreate, jobs: Jobs, store: Store) -> Job:
 @admits("robot", "service", "operator")
 def list_jobs(
     jobs: Jobs,
+    caller: CurrentCaller,
     state: JobState | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: str | None = None,
+    site: Annotated[
+        str | None,
+        Query(min_length=1, max_length=200, description="Only this site's jobs (a site-bound key: its own)."),
+    ] = None,
 ) -> Page[Job]:
-    return jobs.list(state=state, limit=limit, cursor=cursor)
+    return jobs.list(state=state, limit=limit, cursor=cursor, site=caller.site_for(site, "query.site"))
 
 
 @router.post(
@@ -72,8 +78,11 @@ def claim_job(request: ClaimRequest, jobs: Jobs) -> ClaimResponse:
     responses=declared({404: "No job with this id."}),
 )
 @admits("robot", "service", "operator")
-def get_job(job_id: str, jobs: Jobs) -> Job:
-    return jobs.get(job_id)
+def get_job(job_id: str, jobs: Jobs, caller: CurrentCaller) -> Job:
+    job = jobs.get(job_id)
+    if not caller.sees(job.spec.site):
+        raise NotFoundError(f"no job {job_id} for site {caller.site!r}")  # nor a hint that it exists
+    return job
 
 
 @router.post(
