@@ -53,14 +53,17 @@ def test_keep_alive_client_refuses_a_url_without_a_port():
         KeepAliveClient("http://localhost")
 
 
-@pytest.mark.sqlite_only  # two stores side by side, each in its own SQLite file
-def test_sq8_is_timed_beside_exact_in_process_and_over_http_with_its_recall():
-    from expres.services.benchmarks.memory import bench_sq8
+@pytest.mark.sqlite_only  # stores side by side, each in its own SQLite file
+def test_the_quantised_indexes_are_timed_beside_exact_in_process_and_over_http_with_their_recall():
+    from expres.services.benchmarks.memory import bench_quantised
 
-    figures = bench_sq8(32, 1500, 5, np.random.default_rng(0))
-    assert figures["N_per_buffer"] == 1500 and 0.95 <= figures["recall_at_5"] <= 1.0
-    for name in ("in_process_exact", "in_process_sq8", "http_exact", "http_sq8"):
-        assert 0 < figures[name]["p50_ms"] <= figures[name]["p99_ms"]
+    figures = bench_quantised(32, 1500, 5, np.random.default_rng(0))
+    assert figures["N_per_buffer"] == 1500 and set(figures["kinds"]) == {"exact", "sq8", "binary"}
+    assert figures["kinds"]["exact"]["recall_at_5"] == 1.0 and figures["kinds"]["sq8"]["recall_at_5"] >= 0.95
+    assert 0.0 < figures["kinds"]["binary"]["recall_at_5"] <= 1.0  # 32 bits say little: measured, not bounded
+    for kind in figures["kinds"].values():
+        for arm in ("in_process", "http"):
+            assert 0 < kind[arm]["p50_ms"] <= kind[arm]["p99_ms"]
 
 
 def test_alternate_timing_switches_stores_by_blocks_and_times_each_warm(monkeypatch):
@@ -75,10 +78,10 @@ def test_alternate_timing_switches_stores_by_blocks_and_times_each_warm(monkeypa
         return real_percentiles(samples)
 
     monkeypatch.setattr(bench, "_percentiles", counting)
-    bench._time_alternately(lambda: calls.append("a"), lambda: calls.append("b"), repeats=6, block=3)
+    bench._time_in_rotation([lambda: calls.append("a"), lambda: calls.append("b")], repeats=6, block=3)
     # warm-up a b, then per round one untimed refill and 3 timed calls of each; 2 rounds
     assert "".join(calls) == "ab" + ("a" * 4 + "b" * 4) * 2
     assert timed == [6, 6]
     calls.clear()
-    bench._time_alternately(lambda: calls.append("a"), lambda: calls.append("b"), repeats=2)
+    bench._time_in_rotation([lambda: calls.append("a"), lambda: calls.append("b")], repeats=2)
     assert "".join(calls) == "ab" + "abab"  # block 1: strict rotation, every call timed

@@ -1,10 +1,12 @@
-"""The vector indexes on their own: compact removal, filters, and the IVF index after training."""
+"""The vector indexes on their own: compact removal, filters, the IVF index after training, and the
+quantised scans (8-bit and 1-bit codes) with their exact re-rank."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from expres.services.memory.index import ExactIndex, IvfIndex, RowFilter, RowMeta
+from expres.services.memory.index import BinaryIndex, ExactIndex, IvfIndex, RowFilter, RowMeta, Sq8Index
 
 
 def unit(rng, n, dim=8):
@@ -52,20 +54,30 @@ def clustered(rng, n, dim, noise=0.05):
     return (vectors / np.linalg.norm(vectors, axis=1, keepdims=True)).astype(np.float32)
 
 
-def test_sq8_index_finds_what_exact_search_finds_with_exact_similarities():
-    from expres.services.memory.index import Sq8Index
+def near(rng, vectors, m, noise=0.01):
+    """Queries a little off stored rows: a robot's frame near frames it has seen."""
+    picked = vectors[rng.integers(0, len(vectors), m)] + noise * rng.normal(size=(m, vectors.shape[1]))
+    return (picked / np.linalg.norm(picked, axis=1, keepdims=True)).astype(np.float32)
 
+
+SHORT_LIST_INDEXES = {"sq8": Sq8Index, "binary": BinaryIndex}
+
+
+@pytest.mark.parametrize("kind", SHORT_LIST_INDEXES)
+def test_a_short_list_index_finds_what_exact_search_finds_with_exact_similarities(kind):
     rng = np.random.default_rng(2)
-    dim, n = 64, 3000
-    vectors = clustered(rng, n, dim)
-    exact, quantised = ExactIndex(dim), Sq8Index(dim, rerank=32, train_min=500)
+    # One bit per dimension says little in 64 dimensions; the encoder's embeddings have 1024.
+    dim, n = (64 if kind == "sq8" else 512), 3000
+    vectors = clustered(rng, n, dim, noise=0.02)  # members of a cluster at cosine ~0.8, as frames are
+    # A short list of at least a cluster's size (50 here), as the binary codes need.
+    exact, quantised = ExactIndex(dim), SHORT_LIST_INDEXES[kind](dim, rerank=64, train_min=500)
     for index in (exact, quantised):
         index.add(list(range(400)), vectors[:400], metas(400))
-    assert not quantised.quantised  # too few rows to fit the quantiser: exact
+    assert not quantised.quantised  # too few rows to fit the codes: exact
     for index in (exact, quantised):
         index.add(list(range(400, n)), vectors[400:], metas(n - 400, task="u"))
     assert quantised.quantised and len(quantised) == n
-    queries = clustered(rng, 50, dim)
+    queries = near(rng, vectors, 50)
     want_s, want = exact.search(queries, 5, RowFilter())
     got_s, got = quantised.search(queries, 5, RowFilter())
     recall = np.mean([len(set(a) & set(b)) / 5 for a, b in zip(got.tolist(), want.tolist(), strict=True)])
@@ -78,13 +90,12 @@ def test_sq8_index_finds_what_exact_search_finds_with_exact_similarities():
     assert few[1][0].tolist() == exact.search(queries[:1], 5, RowFilter(task="t"))[1][0].tolist()
 
 
-def test_sq8_index_forgets_removed_rows_and_refits_as_it_grows():
-    from expres.services.memory.index import Sq8Index
-
+@pytest.mark.parametrize("kind", SHORT_LIST_INDEXES)
+def test_a_short_list_index_forgets_removed_rows_and_refits_as_it_grows(kind):
     rng = np.random.default_rng(3)
     dim = 32
     vectors = clustered(rng, 2000, dim)
-    index = Sq8Index(dim, rerank=16, train_min=300)
+    index = SHORT_LIST_INDEXES[kind](dim, rerank=16, train_min=300)
     index.add(list(range(300)), vectors[:300], metas(300))
     first = index._fitted_at
     index.add(list(range(300, 2000)), vectors[300:], metas(1700))
@@ -93,3 +104,45 @@ def test_sq8_index_forgets_removed_rows_and_refits_as_it_grows():
     found = index.search(vectors[:20], 3, RowFilter())[1]
     assert (found % 2 == 1).all() and len(index) == 1000
     assert found[1][0] == 1  # a row still present finds itself
+
+
+def test_binary_codes_follow_rows_added_after_the_fit_and_moved_by_removals():
+    rng = np.random.default_rng(4)
+    dim = 96  # not a multiple of 64: the last word is padded
+    vectors = clustered(rng, 1500, dim)
+    index = BinaryIndex(dim, rerank=8, train_min=400)
+    index.add(list(range(400)), vectors[:400], metas(400))  # fitted here
+    for start in range(400, 700, 100):  # added one batch at a time, coded on arrival, no refit
+        index.add(list(range(start, start + 100)), vectors[start : start + 100], metas(100))
+    assert index._fitted_at == 400
+    index.remove(range(0, 700, 3))
+    kept = [i for i in range(700) if i % 3]
+    for i in kept:  # every row's code is its own, wherever compaction moved it
+        row = index.rows.row_of[i]
+        assert (index._codes[row] == index._encode(vectors[[i]])[0]).all()
+    found = index.search(vectors[kept[:30]], 1, RowFilter())[1][:, 0]
+    assert found.tolist() == kept[:30]
+
+
+def test_binary_codes_of_uncentred_embeddings_still_tell_neighbours_apart():
+    # Embeddings of one encoder share a large common direction: without the centre every sign is the
+    # same and the Hamming distance says nothing.
+    rng = np.random.default_rng(5)
+    dim, n = 512, 4000
+    common = np.full(dim, 3 / np.sqrt(dim), dtype=np.float32)  # 3x a unit vector, every component alike
+
+    def shifted(x):
+        x = x + common
+        return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+    base = clustered(rng, n, dim, noise=0.02)
+    vectors, queries = shifted(base), shifted(near(rng, base, 40))
+    exact, binary = ExactIndex(dim), BinaryIndex(dim, rerank=100, train_min=1000)
+    for index in (exact, binary):
+        index.add(list(range(n)), vectors, metas(n))
+    want = exact.search(queries, 5, RowFilter())[1]
+    got = binary.search(queries, 5, RowFilter())[1]
+    assert (
+        np.mean([len(set(a) & set(b)) / 5 for a, b in zip(got.tolist(), want.tolist(), strict=True)]) >= 0.99
+    )
+    assert len(np.unique(binary._codes[:n], axis=0)) > n // 2  # the codes differ between rows

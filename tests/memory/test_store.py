@@ -241,8 +241,9 @@ def test_ivf_store_evicts_and_rebuilds(make_store, make_item):
     assert sorted(reopened.indexes["success"].rows.row_of) == ids[10:]
 
 
-def test_sq8_store_quantises_a_large_buffer_and_rebuilds_it_on_reopen(make_store, make_item):
-    store = make_store(index_kind="sq8", success_capacity=1200)
+@pytest.mark.parametrize("kind", ["sq8", "binary"])
+def test_a_quantised_store_quantises_a_large_buffer_and_rebuilds_it_on_reopen(make_store, make_item, kind):
+    store = make_store(index_kind=kind, success_capacity=1200)
     rng = np.random.default_rng(6)
     ids = store.insert([make_item(rng.normal(size=DIM).tolist()) for _ in range(1100)]).ids
     assert store.indexes["success"].quantised and store.verify() == {}
@@ -250,8 +251,8 @@ def test_sq8_store_quantises_a_large_buffer_and_rebuilds_it_on_reopen(make_store
     found = store.search("success", query, 3, RowFilter())
     assert found.ids[0][0] == ids[700] and found.similarities[0][0] == pytest.approx(1.0, abs=1e-5)
     store.close()
-    reopened = make_store(index_kind="sq8", success_capacity=1200)
-    assert reopened.indexes["success"].quantised
+    reopened = make_store(index_kind=kind, success_capacity=1200)
+    assert reopened.indexes["success"].kind == kind and reopened.indexes["success"].quantised
     assert reopened.search("success", query, 1, RowFilter()).ids[0][0] == ids[700]
 
 

@@ -1,5 +1,5 @@
-"""`expres bench memory`: insert throughput, retrieve latency (in-process, HTTP, numpy, FAISS flat) and
-the IVF index's latency and recall@5 against exact search, all on the same data in one run.
+"""`expres bench memory`: insert throughput, retrieve latency (in-process, HTTP, numpy, FAISS flat), the
+quantised indexes (sq8, binary) beside exact, and the IVF index's latency and recall@5 against exact search, all on the same data in one run.
 
 HTTP is timed with the standard library's client on a kept-alive connection (the service's own
 overhead, `expres.services.benchmarks.http`) and, in rotation with it, through httpx, the SDK's client."""
@@ -7,11 +7,12 @@ overhead, `expres.services.benchmarks.http`) and, in rotation with it, through h
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,25 +45,26 @@ def _time(call: Callable[[], Any], repeats: int) -> dict[str, float]:
     return _percentiles(samples)
 
 
-def _time_alternately(
-    first: Callable[[], Any], second: Callable[[], Any], repeats: int, block: int = 1
-) -> tuple[dict[str, float], dict[str, float]]:
-    """Both calls timed in rotation, so that other load on the machine hits them alike: `block` calls
-    of one, then `block` of the other. With `block` > 1 the first call of each block is not timed: two
+def _time_in_rotation(
+    calls: Sequence[Callable[[], Any]], repeats: int, block: int = 1
+) -> list[dict[str, float]]:
+    """The calls timed in rotation, so that other load on the machine hits them alike: `block` calls
+    of one, then `block` of the next. With `block` > 1 the first call of each block is not timed: two
     stores of 82 MB each evict each other from the cache, which a deployment (one store) never sees, so
     a block times each warm, as it serves."""
-    first(), second()  # warm-up
-    samples: tuple[list[float], list[float]] = ([], [])
+    for call in calls:  # warm-up
+        call()
+    samples: list[list[float]] = [[] for _ in calls]
     rounds = -(-repeats // block)
     for _ in range(rounds):
-        for call, into in ((first, samples[0]), (second, samples[1])):
+        for call, into in zip(calls, samples, strict=True):
             if block > 1:
                 call()  # refills the cache the other store's block emptied
             for _ in range(block):
                 started = time.perf_counter()
                 call()
                 into.append(time.perf_counter() - started)
-    return _percentiles(samples[0]), _percentiles(samples[1])
+    return [_percentiles(values) for values in samples]
 
 
 def _unit(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
@@ -185,9 +187,13 @@ def bench_retrieve(dim: int, size: int, repeats: int, rng: np.random.Generator) 
                 # Encoded once, before the clock: the figure is the service's, not the client's JSON encoder.
                 body = request.model_dump_json().encode()
                 with KeepAliveClient(str(client.base_url)) as plain:
-                    figures["http_retrieve"], figures["http_retrieve_httpx"] = _time_alternately(
-                        lambda: plain.post("/v1/retrieve", body),
-                        lambda: client.post("/v1/retrieve", content=body, headers=JSON).raise_for_status(),
+                    figures["http_retrieve"], figures["http_retrieve_httpx"] = _time_in_rotation(
+                        [
+                            lambda: plain.post("/v1/retrieve", body),
+                            lambda: client.post(
+                                "/v1/retrieve", content=body, headers=JSON
+                            ).raise_for_status(),
+                        ],
                         repeats,
                     )
         finally:
@@ -282,16 +288,20 @@ def bench_ivf(
     return figures
 
 
-SQ8_BLOCK = 10  # calls per store before the rotation switches (see _time_alternately)
+QUANTISED_BLOCK = 10  # calls per store before the rotation switches (see _time_in_rotation)
 
 
-def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
-    """The `sq8` index against `exact` on the same clustered data (both buffers, N each), side by side:
-    in-process search and HTTP retrieve timed in rotation, and recall@5 of the quantised scan with its
-    exact re-rank against exact float32 search."""
+QUANTISED_KINDS = ("sq8", "binary")
+
+
+def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
+    """The quantised indexes (`sq8`, `binary`) against `exact` on the same clustered data (both buffers,
+    N each), side by side: in-process search and HTTP retrieve timed in rotation, and recall@5 of each
+    quantised scan with its exact re-rank against exact float32 search."""
     from expres.schemas.memory import RetrieveRequest
 
     buffers: tuple[BufferName, ...] = ("success", "failure")
+    kinds = ("exact", *QUANTISED_KINDS)
     data = {buffer: _clustered(dim, size, repeats, rng) for buffer in buffers}
     with tempfile.TemporaryDirectory() as directory:
         settings = {
@@ -303,18 +313,18 @@ def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
                 sqlite_synchronous="NORMAL",
                 index_kind=kind,
             )
-            for kind in ("exact", "sq8")
+            for kind in kinds
         }
         stores = {kind: ExperienceStore.open(value) for kind, value in settings.items()}
         for store in stores.values():
             for buffer, (vectors, _) in data.items():
                 for start in range(0, size, 2000):
                     store.insert(_items(vectors[start : start + 2000], buffer == "success", start))
-        found: dict[str, list[np.ndarray]] = {"exact": [], "sq8": []}
+        found: dict[str, list[np.ndarray]] = {kind: [] for kind in kinds}
         for buffer, (_, queries) in data.items():
             for kind, store in stores.items():
                 found[kind].append(store.search(buffer, queries, K, RowFilter()).ids)
-        recall = _recall(np.concatenate(found["sq8"]), np.concatenate(found["exact"]))
+        exact_ids = np.concatenate(found["exact"])
         query = data["success"][1][:1]
 
         def searcher(store: ExperienceStore) -> Callable[[], None]:
@@ -324,8 +334,8 @@ def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
 
             return search
 
-        exact_search, sq8_search = _time_alternately(
-            searcher(stores["exact"]), searcher(stores["sq8"]), repeats, block=SQ8_BLOCK
+        in_process = _time_in_rotation(
+            [searcher(stores[kind]) for kind in kinds], repeats, block=QUANTISED_BLOCK
         )
         for store in stores.values():
             store.close()
@@ -334,26 +344,29 @@ def bench_sq8(dim: int, size: int, repeats: int, rng: np.random.Generator) -> di
         try:
             for child in children.values():
                 child.start(wait_for="/readyz", timeout_s=600)
-            with (
-                KeepAliveClient(children["exact"].url) as exact_http,
-                KeepAliveClient(children["sq8"].url) as sq8_http,
-            ):
-                http_exact, http_sq8 = _time_alternately(
-                    lambda: exact_http.post("/v1/retrieve", body),
-                    lambda: sq8_http.post("/v1/retrieve", body),
+            clients = [KeepAliveClient(children[kind].url) for kind in kinds]
+            try:
+                http = _time_in_rotation(
+                    [functools.partial(client.post, "/v1/retrieve", body) for client in clients],
                     repeats,
-                    block=SQ8_BLOCK,
+                    block=QUANTISED_BLOCK,
                 )
+            finally:
+                for client in clients:
+                    client.close()
         finally:
             for child in children.values():
                 child.stop(grace_s=30)
     return {
         "N_per_buffer": size,
-        "recall_at_5": recall,
-        "in_process_exact": exact_search,
-        "in_process_sq8": sq8_search,
-        "http_exact": http_exact,
-        "http_sq8": http_sq8,
+        "kinds": {
+            kind: {
+                "recall_at_5": _recall(np.concatenate(found[kind]), exact_ids),
+                "in_process": in_process[index],
+                "http": http[index],
+            }
+            for index, kind in enumerate(kinds)
+        },
     }
 
 
@@ -387,13 +400,18 @@ def _print_table(results: dict[str, Any]) -> None:
             f"\nfloat16 storage at N={row['N']}: exact recall@5 {row['recall_at_5']:.4f} against float32, "
             f"{row['bytes_per_embedding']} bytes per embedding (float32: twice that)"
         )
-    for row in results.get("sq8", []):
+    for row in results.get("quantised", []):
         print(
-            f"\nsq8 index against exact at N={row['N_per_buffer']} per buffer (clustered data, both buffers, "
-            f"top-{K}): recall@5 {row['recall_at_5']:.4f}; p50 in process {row['in_process_sq8']['p50_ms']:.2f} "
-            f"ms (exact {row['in_process_exact']['p50_ms']:.2f}), over HTTP {row['http_sq8']['p50_ms']:.2f} ms "
-            f"(exact {row['http_exact']['p50_ms']:.2f})"
+            f"\nquantised scans against exact at N={row['N_per_buffer']} per buffer (clustered data, both "
+            f"buffers, top-{K}; p50 / p99 ms):"
         )
+        print(f"  {'index':8} {'recall@5':>9} {'in process':>17} {'HTTP':>17}")
+        for kind, figures in row["kinds"].items():
+            local, http = figures["in_process"], figures["http"]
+            print(
+                f"  {kind:8} {figures['recall_at_5']:>9.4f} {local['p50_ms']:>8.3f}/{local['p99_ms']:<8.3f} "
+                f"{http['p50_ms']:>8.3f}/{http['p99_ms']:<8.3f}"
+            )
     for ivf in results["ivf"]:
         print(
             f"\nIVF-Flat at N={ivf['N']} (nlist {ivf['nlist']}, built in {ivf['build_s']:.0f} s; exact top-5 "
@@ -427,7 +445,9 @@ def run_benchmark(args: argparse.Namespace) -> int:
     results["insert"] = bench_insert(args.dim, args.inserts, rng)
     results["retrieve"] = [bench_retrieve(args.dim, size, args.queries, rng) for size in sizes]
     results["float16"] = [bench_float16(args.dim, size, args.queries, rng) for size in sizes if size >= 1000]
-    results["sq8"] = [bench_sq8(args.dim, size, args.queries, rng) for size in sizes if size >= 1000]
+    results["quantised"] = [
+        bench_quantised(args.dim, size, args.queries, rng) for size in sizes if size >= 1000
+    ]
     results["ivf"] = [bench_ivf(args.dim, size, args.queries, rng, args.ivf_nlist) for size in approx]
     if args.json:
         print(json.dumps(results, indent=2))

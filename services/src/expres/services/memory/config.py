@@ -73,13 +73,17 @@ class MemorySettings(ServiceSettings):
         default="FULL",
         description="SQLite `synchronous`; FULL makes every acknowledged write survive power loss.",
     )
-    index_kind: Literal["exact", "ivf", "sq8"] = Field(
+    index_kind: Literal["exact", "ivf", "sq8", "binary"] = Field(
         default="exact",
         description="`exact`: brute-force inner product; `ivf`: FAISS IVF-Flat for large buffers; `sq8`: "
-        "an 8-bit scalar-quantised scan for a short list, re-ranked exactly (a quarter of the bytes read).",
+        "an 8-bit scalar-quantised scan for a short list, re-ranked exactly (a quarter of the bytes read); "
+        "`binary`: the same with 1-bit codes of the centred embeddings (1/32 of the bytes).",
     )
     sq8_rerank: int = Field(
         default=64, ge=1, le=10_000, description="`sq8`: candidates per query re-ranked in float32."
+    )
+    binary_rerank: int = Field(
+        default=256, ge=1, le=10_000, description="`binary`: candidates per query re-ranked in float32."
     )
     ivf_nlist: int = Field(
         default=1024, ge=1, description="IVF cells (trained once a buffer holds 40 per cell)."

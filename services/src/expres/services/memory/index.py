@@ -1,4 +1,5 @@
-"""In-memory vector indexes over one buffer: exact brute-force inner product, or FAISS IVF-Flat.
+"""In-memory vector indexes over one buffer: exact brute-force inner product, FAISS IVF-Flat, or a
+quantised scan (8-bit or 1-bit codes) whose short list is re-ranked exactly.
 
 Why not `faiss.IndexFlatIP` for exact search: measured on this 2-core machine, a single query over
 10^5 x 1024 took 38 ms in IndexFlatIP against 16 ms for one BLAS matrix-vector product (FAISS scans
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -240,7 +242,11 @@ class ExactIndex:
 
     def remove(self, ids: Iterable[int]) -> None:
         for destination, source in self.rows.remove(ids):
-            self._vectors[destination] = self._vectors[source]
+            self._move(destination, source)
+
+    def _move(self, destination: int, source: int) -> None:
+        """Row `source` now lives at `destination` (compacting removal): whatever is kept per row follows."""
+        self._vectors[destination] = self._vectors[source]
 
     def vectors_of(self, ids: Sequence[int]) -> np.ndarray:
         return self._vectors[[self.rows.row_of[int(i)] for i in ids]]
@@ -351,37 +357,74 @@ class IvfIndex(ExactIndex):
         return similarities, ids
 
 
-class Sq8Index(ExactIndex):
-    """An 8-bit scalar-quantised scan (FAISS `IndexScalarQuantizer`, a quarter of the bytes of float32)
-    for a short list of `rerank` candidates, re-ranked by exact float32 inner products: exact search
-    is bound by reading every vector, so reading a quarter of the bytes is what makes it faster, and the
-    re-rank gives back the exact similarities and order of whatever the short list holds.
+class _ShortListIndex(ExactIndex):
+    """A cheap approximate scan for a short list of `rerank` candidates per query, re-ranked by exact
+    float32 inner products: exact search is bound by reading every vector, so reading fewer bytes is what
+    makes it faster, and the re-rank gives back the exact similarities and order of whatever the short
+    list holds.
 
-    The float32 rows stay (re-rank, `vectors_of`, retraining). The quantiser's per-dimension ranges are
-    fitted to the rows present once there are `train_min`, and refitted whenever the buffer has doubled
-    since, so a buffer whose embeddings drift (a new site) is not stuck with the first ranges. Below
-    `train_min` rows, and for filters that keep few rows, the search is exact.
+    The float32 rows stay (re-rank, `vectors_of`, refitting). What the scan needs from the data (sq8's
+    per-dimension ranges, the binary codes' centre) is fitted to the rows present once there are
+    `train_min`, and refitted whenever the buffer has doubled since, so a buffer whose embeddings drift
+    (a new site) is not stuck with the first fit. Below `train_min` rows, and for filters that keep few
+    rows (where gathering them exactly is as cheap), the search is exact.
     """
-
-    kind = "sq8"
 
     def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
         super().__init__(dim)
         self.rerank = rerank
         self.train_min = train_min
-        self._sq: object | None = None
         self._fitted_at = 0  # rows present at the last fit
 
     @property
     def quantised(self) -> bool:
-        return self._sq is not None
+        return self._fitted_at > 0
 
     def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
         super().add(ids, vectors, metas)
         if self.rows.n >= max(self.train_min, 2 * self._fitted_at):
             self._fit()
-        elif self._sq is not None:
-            self._sq.add_with_ids(np.ascontiguousarray(vectors), np.asarray(ids, dtype=np.int64))  # type: ignore[attr-defined]
+            self._fitted_at = self.rows.n
+        elif self.quantised:
+            self._add_codes(ids, vectors)
+
+    def _fit(self) -> None:
+        raise NotImplementedError
+
+    def _add_codes(self, ids: Sequence[int], vectors: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _short_lists(self, queries: np.ndarray, short: int, mask: np.ndarray | None) -> list[np.ndarray]:
+        """Per query, the ids of (up to) `short` candidates passing `mask`."""
+        raise NotImplementedError
+
+    def search(self, queries: np.ndarray, k: int, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
+        n = self.rows.n
+        mask = self.rows.mask(row_filter)
+        candidates = n if mask is None else int(mask.sum())
+        k = min(k, candidates)
+        if not self.quantised or k <= 0 or candidates <= max(4 * self.rerank, n // 4):
+            return super().search(queries, k, row_filter)
+        short = min(max(self.rerank, k), candidates)
+        similarities = np.full((len(queries), k), -np.inf, dtype=np.float32)
+        ids = np.full((len(queries), k), -1, dtype=np.int64)
+        for query, found in enumerate(self._short_lists(queries, short, mask)):
+            exact = self._vectors[[self.rows.row_of[int(i)] for i in found]] @ queries[query]
+            best = _top_k(exact[None, :], min(k, len(found)))[0]
+            similarities[query, : len(best)] = exact[best]
+            ids[query, : len(best)] = found[best]
+        return similarities, ids
+
+
+class Sq8Index(_ShortListIndex):
+    """The short list from an 8-bit scalar-quantised scan (FAISS `IndexScalarQuantizer`): a quarter of
+    the bytes of float32."""
+
+    kind = "sq8"
+
+    def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
+        super().__init__(dim, rerank, train_min)
+        self._sq: Any = None  # a faiss.IndexIDMap2 once fitted (FAISS ships no type stubs)
 
     def _fit(self) -> None:
         import faiss
@@ -395,7 +438,9 @@ class Sq8Index(ExactIndex):
         mapped.add_with_ids(vectors, self.rows.ids[: self.rows.n].copy())
         self._quantiser = quantiser  # the map does not own it: keep it alive beside the map
         self._sq = mapped
-        self._fitted_at = self.rows.n
+
+    def _add_codes(self, ids: Sequence[int], vectors: np.ndarray) -> None:
+        self._sq.add_with_ids(np.ascontiguousarray(vectors), np.asarray(ids, dtype=np.int64))
 
     def remove(self, ids: Iterable[int]) -> None:
         present = [int(i) for i in ids if int(i) in self.rows.row_of]
@@ -403,40 +448,84 @@ class Sq8Index(ExactIndex):
         if self._sq is not None and present:
             import faiss
 
-            self._sq.remove_ids(faiss.IDSelectorBatch(np.asarray(present, dtype=np.int64)))  # type: ignore[attr-defined]
+            self._sq.remove_ids(faiss.IDSelectorBatch(np.asarray(present, dtype=np.int64)))
 
-    def search(self, queries: np.ndarray, k: int, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
-        n = self.rows.n
-        mask = self.rows.mask(row_filter)
-        candidates = n if mask is None else int(mask.sum())
-        k = min(k, candidates)
-        if self._sq is None or k <= 0 or candidates <= max(4 * self.rerank, n // 4):
-            return super().search(queries, k, row_filter)
+    def _short_lists(self, queries: np.ndarray, short: int, mask: np.ndarray | None) -> list[np.ndarray]:
         import faiss
 
-        short = min(max(self.rerank, k), candidates)
         params = faiss.SearchParameters()
         # Held in a local as well: SWIG does not keep the selector alive through `params` alone.
-        selector = None if mask is None else faiss.IDSelectorBatch(self.rows.ids[:n][mask])
+        selector = None if mask is None else faiss.IDSelectorBatch(self.rows.ids[: self.rows.n][mask])
         if selector is not None:
             params.sel = selector
-        _, listed = self._sq.search(np.ascontiguousarray(queries), short, params=params)  # type: ignore[attr-defined]
-        similarities = np.full((len(queries), k), -np.inf, dtype=np.float32)
-        ids = np.full((len(queries), k), -1, dtype=np.int64)
-        for query, row in enumerate(listed):
-            found = row[row >= 0]
-            exact = self._vectors[[self.rows.row_of[int(i)] for i in found]] @ queries[query]
-            best = _top_k(exact[None, :], min(k, len(found)))[0]
-            similarities[query, : len(best)] = exact[best]
-            ids[query, : len(best)] = found[best]
-        return similarities, ids
+        _, listed = self._sq.search(np.ascontiguousarray(queries), short, params=params)
+        return [row[row >= 0] for row in listed]
 
 
-def make_index(kind: str, dim: int, nlist: int, nprobe: int, rerank: int = 64) -> ExactIndex:
+class BinaryIndex(_ShortListIndex):
+    """The short list from 1-bit codes: the sign of each dimension of (vector - the buffer's mean),
+    compared by Hamming distance (XOR and popcount over 64-bit words). A 1024-d embedding is 128 bytes,
+    1/32 of its float32 row, so the scan reads almost nothing; the centre matters because the
+    embeddings of one encoder share a large common direction, and signs of uncentred components are
+    nearly constant. Clustered data needs a short list of at least a cluster's size (`expres bench
+    memory` prints the recall it measured)."""
+
+    kind = "binary"
+
+    def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
+        super().__init__(dim, rerank, train_min)
+        self._words = -(-dim // 64)
+        self._centre = np.zeros(dim, dtype=np.float32)
+        self._codes = np.empty((0, self._words), dtype=np.uint64)
+
+    def _encode(self, vectors: np.ndarray) -> np.ndarray:
+        bits = np.packbits(vectors > self._centre, axis=1)  # rows x dim/8 bytes, big-endian bits
+        padded = np.zeros((len(vectors), self._words * 8), dtype=np.uint8)
+        padded[:, : bits.shape[1]] = bits
+        return padded.view(np.uint64)
+
+    def _fit(self) -> None:
+        n = self.rows.n
+        self._centre = self._vectors[:n].mean(axis=0)
+        self._codes = np.empty((len(self._vectors), self._words), dtype=np.uint64)
+        self._codes[:n] = self._encode(self._vectors[:n])
+
+    def _add_codes(self, ids: Sequence[int], vectors: np.ndarray) -> None:
+        if len(self._codes) < len(self._vectors):
+            grown = np.empty((len(self._vectors), self._words), dtype=np.uint64)
+            kept = self.rows.n - len(ids)
+            grown[:kept] = self._codes[:kept]
+            self._codes = grown
+        positions = [self.rows.row_of[int(i)] for i in ids]
+        self._codes[positions] = self._encode(np.asarray(vectors, dtype=np.float32))
+
+    def _move(self, destination: int, source: int) -> None:
+        super()._move(destination, source)
+        if self.quantised:
+            self._codes[destination] = self._codes[source]
+
+    def _short_lists(self, queries: np.ndarray, short: int, mask: np.ndarray | None) -> list[np.ndarray]:
+        n = self.rows.n
+        codes = self._codes[:n]
+        lists = []
+        for code in self._encode(queries):
+            distances = np.bitwise_count(codes ^ code).sum(axis=1, dtype=np.int32)
+            if mask is not None:
+                distances[~mask] = self.dim + 1  # beyond any real distance: never short-listed
+            rows = np.argpartition(distances, short - 1)[:short]
+            lists.append(self.rows.ids[rows])
+        return lists
+
+
+def make_index(
+    kind: str, dim: int, nlist: int, nprobe: int, rerank: int = 64, binary_rerank: int = 256
+) -> ExactIndex:
     if kind == "exact":
         return ExactIndex(dim)
     if kind == "ivf":
         return IvfIndex(dim, nlist, nprobe)
     if kind == "sq8":
         return Sq8Index(dim, rerank)
-    raise ValueError(f"index_kind: expected 'exact', 'ivf' or 'sq8', got {kind!r}")
+    if kind == "binary":
+        return BinaryIndex(dim, binary_rerank)
+    raise ValueError(f"index_kind: expected 'exact', 'ivf', 'sq8' or 'binary', got {kind!r}")

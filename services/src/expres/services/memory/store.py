@@ -143,7 +143,12 @@ class ExperienceStore:
         }
         self.indexes: dict[BufferName, ExactIndex] = {
             buffer: make_index(
-                settings.index_kind, self.dim, settings.ivf_nlist, settings.ivf_nprobe, settings.sq8_rerank
+                settings.index_kind,
+                self.dim,
+                settings.ivf_nlist,
+                settings.ivf_nprobe,
+                settings.sq8_rerank,
+                settings.binary_rerank,
             )
             for buffer in BUFFERS
         }
