@@ -108,7 +108,7 @@ def test_a_short_list_index_forgets_removed_rows_and_refits_as_it_grows(kind):
 
 def test_binary_codes_follow_rows_added_after_the_fit_and_moved_by_removals():
     rng = np.random.default_rng(4)
-    dim = 96  # not a multiple of 64: the last word is padded
+    dim = 100  # not a multiple of 8: the last byte is padded
     vectors = clustered(rng, 1500, dim)
     index = BinaryIndex(dim, rerank=8, train_min=400)
     index.add(list(range(400)), vectors[:400], metas(400))  # fitted here
@@ -122,6 +122,9 @@ def test_binary_codes_follow_rows_added_after_the_fit_and_moved_by_removals():
         assert (index._codes[row] == index._encode(vectors[[i]])[0]).all()
     found = index.search(vectors[kept[:30]], 1, RowFilter())[1][:, 0]
     assert found.tolist() == kept[:30]
+    # Rows added after a removal are scanned too (the scan's copy is rebuilt, then appended to).
+    index.add(list(range(700, 800)), vectors[700:800], metas(100))
+    assert index.search(vectors[750:760], 1, RowFilter())[1][:, 0].tolist() == list(range(750, 760))
 
 
 def test_binary_codes_of_uncentred_embeddings_still_tell_neighbours_apart():

@@ -395,7 +395,7 @@ class _ShortListIndex(ExactIndex):
         raise NotImplementedError
 
     def _short_lists(self, queries: np.ndarray, short: int, mask: np.ndarray | None) -> list[np.ndarray]:
-        """Per query, the ids of (up to) `short` candidates passing `mask`."""
+        """Per query, the row positions of (up to) `short` candidates passing `mask`."""
         raise NotImplementedError
 
     def search(self, queries: np.ndarray, k: int, row_filter: RowFilter) -> tuple[np.ndarray, np.ndarray]:
@@ -408,11 +408,11 @@ class _ShortListIndex(ExactIndex):
         short = min(max(self.rerank, k), candidates)
         similarities = np.full((len(queries), k), -np.inf, dtype=np.float32)
         ids = np.full((len(queries), k), -1, dtype=np.int64)
-        for query, found in enumerate(self._short_lists(queries, short, mask)):
-            exact = self._vectors[[self.rows.row_of[int(i)] for i in found]] @ queries[query]
-            best = _top_k(exact[None, :], min(k, len(found)))[0]
+        for query, rows in enumerate(self._short_lists(queries, short, mask)):
+            exact = self._vectors[rows] @ queries[query]
+            best = _top_k(exact[None, :], min(k, len(rows)))[0]
             similarities[query, : len(best)] = exact[best]
-            ids[query, : len(best)] = found[best]
+            ids[query, : len(best)] = self.rows.ids[rows[best]]
         return similarities, ids
 
 
@@ -459,62 +459,80 @@ class Sq8Index(_ShortListIndex):
         if selector is not None:
             params.sel = selector
         _, listed = self._sq.search(np.ascontiguousarray(queries), short, params=params)
-        return [row[row >= 0] for row in listed]
+        row_of = self.rows.row_of
+        return [np.asarray([row_of[int(i)] for i in row if i >= 0], dtype=np.int64) for row in listed]
 
 
 class BinaryIndex(_ShortListIndex):
     """The short list from 1-bit codes: the sign of each dimension of (vector - the buffer's mean),
-    compared by Hamming distance (XOR and popcount over 64-bit words). A 1024-d embedding is 128 bytes,
-    1/32 of its float32 row, so the scan reads almost nothing; the centre matters because the
+    compared by Hamming distance (FAISS's popcount scan, `IndexBinaryFlat`). A 1024-d embedding is 128
+    bytes, 1/32 of its float32 row, so the scan reads almost nothing; the centre matters because the
     embeddings of one encoder share a large common direction, and signs of uncentred components are
     nearly constant. Clustered data needs a short list of at least a cluster's size (`expres bench
-    memory` prints the recall it measured)."""
+    memory` prints the recall it measured).
+
+    The codes are a compact array aligned with the rows (the truth, moved with them on removal); the
+    FAISS index is a copy for the scan, appended to as rows arrive and rebuilt from the array after a
+    removal or a refit, at the next search."""
 
     kind = "binary"
 
     def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
         super().__init__(dim, rerank, train_min)
-        self._words = -(-dim // 64)
+        self._bytes = -(-dim // 8)
         self._centre = np.zeros(dim, dtype=np.float32)
-        self._codes = np.empty((0, self._words), dtype=np.uint64)
+        self._codes = np.empty((0, self._bytes), dtype=np.uint8)
+        self._flat: Any = None  # faiss.IndexBinaryFlat over codes[:n]; None: rebuild before the next scan
 
     def _encode(self, vectors: np.ndarray) -> np.ndarray:
-        bits = np.packbits(vectors > self._centre, axis=1)  # rows x dim/8 bytes, big-endian bits
-        padded = np.zeros((len(vectors), self._words * 8), dtype=np.uint8)
-        padded[:, : bits.shape[1]] = bits
-        return padded.view(np.uint64)
+        bits = np.packbits(vectors > self._centre, axis=1)  # rows x ceil(dim / 8) bytes
+        return np.ascontiguousarray(bits, dtype=np.uint8)
 
     def _fit(self) -> None:
         n = self.rows.n
         self._centre = self._vectors[:n].mean(axis=0)
-        self._codes = np.empty((len(self._vectors), self._words), dtype=np.uint64)
+        self._codes = np.empty((len(self._vectors), self._bytes), dtype=np.uint8)
         self._codes[:n] = self._encode(self._vectors[:n])
+        self._flat = None
 
     def _add_codes(self, ids: Sequence[int], vectors: np.ndarray) -> None:
         if len(self._codes) < len(self._vectors):
-            grown = np.empty((len(self._vectors), self._words), dtype=np.uint64)
+            grown = np.empty((len(self._vectors), self._bytes), dtype=np.uint8)
             kept = self.rows.n - len(ids)
             grown[:kept] = self._codes[:kept]
             self._codes = grown
-        positions = [self.rows.row_of[int(i)] for i in ids]
-        self._codes[positions] = self._encode(np.asarray(vectors, dtype=np.float32))
+        positions = [self.rows.row_of[int(i)] for i in ids]  # appended: the last rows, in order
+        codes = self._encode(np.asarray(vectors, dtype=np.float32))
+        self._codes[positions] = codes
+        if self._flat is not None:
+            self._flat.add(codes)
 
     def _move(self, destination: int, source: int) -> None:
         super()._move(destination, source)
         if self.quantised:
             self._codes[destination] = self._codes[source]
+            self._flat = None
+
+    def _scan(self) -> Any:
+        if self._flat is None:
+            import faiss
+
+            flat = faiss.IndexBinaryFlat(8 * self._bytes)
+            flat.add(np.ascontiguousarray(self._codes[: self.rows.n]))
+            self._flat = flat
+        return self._flat
 
     def _short_lists(self, queries: np.ndarray, short: int, mask: np.ndarray | None) -> list[np.ndarray]:
-        n = self.rows.n
-        codes = self._codes[:n]
-        lists = []
-        for code in self._encode(queries):
-            distances = np.bitwise_count(codes ^ code).sum(axis=1, dtype=np.int32)
-            if mask is not None:
-                distances[~mask] = self.dim + 1  # beyond any real distance: never short-listed
-            rows = np.argpartition(distances, short - 1)[:short]
-            lists.append(self.rows.ids[rows])
-        return lists
+        import faiss
+
+        flat = self._scan()
+        params = None
+        if mask is not None:
+            # Held in a local as well: SWIG does not keep the selector alive through `params` alone.
+            selector = faiss.IDSelectorBitmap(np.packbits(mask, bitorder="little"))  # type: ignore[call-arg,arg-type]
+            params = faiss.SearchParameters(sel=selector)  # type: ignore[call-arg]
+        _, rows = flat.search(self._encode(queries), short, params=params)
+        return [row[row >= 0] for row in rows]
 
 
 def make_index(
