@@ -105,7 +105,9 @@ def _bench_sim(args: argparse.Namespace) -> int:
 
 def register(tree: CommandTree) -> None:
     bench = tree.bench(
-        "memory", "insert throughput, retrieve latency (in-process, HTTP, numpy), IVF recall", _bench_memory
+        "memory",
+        "insert throughput, retrieve latency (in-process, HTTP, numpy), quantised and IVF recall",
+        _bench_memory,
     )
     bench.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     bench.add_argument(
@@ -127,6 +129,14 @@ def register(tree: CommandTree) -> None:
         "--inserts", type=int, default=2048, help="experiences inserted for the throughput figure"
     )
     bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument(
+        "--real-episodes",
+        type=int,
+        default=0,
+        help="also measure the quantised indexes' recall@5 on real frames: this many noisy expert episodes "
+        "per task in target and in source, embedded by the shipped encoder (32: ~10^4 frames, minutes); "
+        "0 skips",
+    )
 
     bench = tree.bench(
         "fleet",

@@ -370,6 +370,68 @@ def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator)
     }
 
 
+REAL_NOISE = 0.3  # of each action bound: attempts that vary as a robot's do, not one replayed path
+REAL_FRAME_EVERY = 2  # frames of an episode, one in this many (the robot queries every few steps)
+REAL_HELD_OUT = 0.1  # share of episodes whose frames are the queries, never indexed
+
+
+def real_frame_embeddings(episodes_per_task: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit embeddings of real frames (noisy expert episodes of every task in `target` and `source`,
+    seeds 50,000 + i, no layout a report uses), by the shipped checkpoint's frozen encoder; returns
+    (embeddings, episode index of each row)."""
+    from expres.clients.sim.rollout import make_env, run_expert_episode
+    from expres.clients.sim.tasks import task_names
+    from expres.services.policy.embedded import load_policy
+
+    policy = load_policy(None)
+    rows, episodes = [], []
+    for domain in ("target", "source"):
+        for task in task_names():
+            env = make_env(task=task, domain=domain)
+            try:
+                for seed in range(episodes_per_task):
+                    episode = run_expert_episode(task, domain, 50_000 + seed, noise=REAL_NOISE, env=env)
+                    embedded = policy.embed(episode["images"][::REAL_FRAME_EVERY])
+                    rows.append(embedded)
+                    episodes += [len(rows) - 1] * len(embedded)
+            finally:
+                env.close()
+    embeddings = np.concatenate(rows).astype(np.float32)
+    return embeddings / np.linalg.norm(embeddings, axis=1, keepdims=True), np.asarray(episodes)
+
+
+def bench_real_recall(episodes_per_task: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
+    """recall@5 of each quantised index against exact search on real frame embeddings: the frames of
+    a held-out tenth of the episodes query an index of the others' (a robot's frame against what its
+    site stored), one buffer."""
+    from expres.services.memory.index import make_index
+
+    embeddings, episodes = real_frame_embeddings(episodes_per_task)
+    held_out = rng.choice(
+        episodes.max() + 1, size=max(1, int(REAL_HELD_OUT * (episodes.max() + 1))), replace=False
+    )
+    is_query = np.isin(episodes, held_out)
+    data = embeddings[~is_query]
+    queries = embeddings[is_query][
+        rng.choice(int(is_query.sum()), min(repeats, int(is_query.sum())), replace=False)
+    ]
+    metas = [RowMeta("task", "site", "policy", f"e{e}", 0) for e in episodes[~is_query]]
+    found: dict[str, np.ndarray] = {}
+    similarity = 0.0
+    for kind in ("exact", *QUANTISED_KINDS):
+        index = make_index(kind, data.shape[1], nlist=1, nprobe=1)
+        index.add(list(range(len(data))), data, metas)
+        similarities, found[kind] = index.search(queries, K, RowFilter())
+        if kind == "exact":
+            similarity = float(similarities.mean())
+    return {
+        "frames_indexed": len(data),
+        "queries": len(queries),
+        "exact_top5_mean_similarity": similarity,
+        "recall_at_5": {kind: _recall(found[kind], found["exact"]) for kind in QUANTISED_KINDS},
+    }
+
+
 def _print_table(results: dict[str, Any]) -> None:
     insert = results["insert"]
     print(f"insert: {insert['experiences_per_s']:.0f} experiences/s (batches of 64, synchronous=FULL)")
@@ -412,6 +474,14 @@ def _print_table(results: dict[str, Any]) -> None:
                 f"  {kind:8} {figures['recall_at_5']:>9.4f} {local['p50_ms']:>8.3f}/{local['p99_ms']:<8.3f} "
                 f"{http['p50_ms']:>8.3f}/{http['p99_ms']:<8.3f}"
             )
+    real = results.get("real_recall")
+    if real is not None:
+        recalls = ", ".join(f"{kind} {value:.4f}" for kind, value in real["recall_at_5"].items())
+        print(
+            f"\nreal frames: {real['queries']} queries of held-out episodes against {real['frames_indexed']} "
+            f"indexed frames (exact top-5 mean similarity {real['exact_top5_mean_similarity']:.3f}): "
+            f"recall@5 {recalls}"
+        )
     for ivf in results["ivf"]:
         print(
             f"\nIVF-Flat at N={ivf['N']} (nlist {ivf['nlist']}, built in {ivf['build_s']:.0f} s; exact top-5 "
@@ -449,6 +519,8 @@ def run_benchmark(args: argparse.Namespace) -> int:
         bench_quantised(args.dim, size, args.queries, rng) for size in sizes if size >= 1000
     ]
     results["ivf"] = [bench_ivf(args.dim, size, args.queries, rng, args.ivf_nlist) for size in approx]
+    if args.real_episodes:
+        results["real_recall"] = bench_real_recall(args.real_episodes, args.queries, rng)
     if args.json:
         print(json.dumps(results, indent=2))
     else:
