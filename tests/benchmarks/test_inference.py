@@ -31,6 +31,14 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
         assert 0 < run[arm]["p50_ms"] <= run[arm]["p99_ms"], arm
     many = run["http_3_clients"]
     assert many["errors"] == 0 and many["requests_per_s"] > 0 and 1 <= many["mean_batch_size"] <= 3
+    parts = run["http_1_client"]
+    assert (
+        parts["forward_p50_ms"] > 0 and parts["in_service_p50_ms"] > 0 and parts["outside_service_p50_ms"] > 0
+    )
+    # The parts are medians of per-request differences: together about the round trip, never far above.
+    assert (
+        sum(parts[f"{p}_p50_ms"] for p in ("forward", "in_service", "outside_service")) < 2 * parts["p50_ms"]
+    )
     ratio = run["http_1_client"]["p50_ms"] / run["in_process"]["p50_ms"]
     assert run["http_over_in_process_p50"] == pytest.approx(ratio)
     gain = many["requests_per_s"] / run["http_1_client_httpx"]["requests_per_s"]

@@ -92,6 +92,7 @@ def one_client(
     (the server just warm from the previous request, or the in-process model just evicted by it).
     Returns (in-process, httpx, http.client) figures."""
     samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
+    answers: list[bytes] = []  # the http.client arm's replies, read after the clock for their timings
     with httpx.Client(base_url=url, timeout=60) as client, KeepAliveClient(url) as plain:
 
         def local(frame: np.ndarray, _: bytes) -> None:
@@ -102,7 +103,7 @@ def one_client(
             client.post("/v1/act", content=body, headers=JSON).raise_for_status()
 
         def through_stdlib(_: np.ndarray, body: bytes) -> None:
-            plain.post("/v1/act", body)
+            answers.append(plain.post("/v1/act", body))
 
         arms = {"local": local, "httpx": through_httpx, "stdlib": through_stdlib}
         orders = list(itertools.permutations(arms))
@@ -116,7 +117,24 @@ def one_client(
     figures = {name: _percentiles(values) for name, values in samples.items()}
     for name in ("httpx", "stdlib"):
         figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])
+    figures["stdlib"].update(_where_the_time_goes(samples["stdlib"], answers[-len(samples["stdlib"]) :]))
     return figures["local"], figures["httpx"], figures["stdlib"]
+
+
+def _where_the_time_goes(round_trips_s: list[float], answers: list[bytes]) -> dict[str, float]:
+    """Medians, per request, of the parts of a round trip the reply's `timing` separates: the forward
+    pass (`infer_ms`), the service's own work around it (`total_ms` - `infer_ms`: decoding, the hand-over
+    to the batcher and back, the reply), and everything outside the service's handler (round trip -
+    `total_ms`: the client, the loopback, uvicorn, routing, auth, body parsing and validation, the
+    response's bytes)."""
+    timings = [json.loads(answer)["timing"] for answer in answers]
+    return {
+        "forward_p50_ms": float(np.median([t["infer_ms"] for t in timings])),
+        "in_service_p50_ms": float(np.median([t["total_ms"] - t["infer_ms"] for t in timings])),
+        "outside_service_p50_ms": float(
+            np.median([rt * 1000 - t["total_ms"] for rt, t in zip(round_trips_s, timings, strict=True)])
+        ),
+    }
 
 
 def many_clients(
@@ -431,6 +449,11 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
     print(
         f"{f'HTTP, {clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
         f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})"
+    )
+    print(
+        f"of a 1-client HTTP request (p50 per part): forward {stdlib_one['forward_p50_ms']:.2f} ms, in the "
+        f"service around it {stdlib_one['in_service_p50_ms']:.2f} ms, outside the service's handler "
+        f"{stdlib_one['outside_service_p50_ms']:.2f} ms"
     )
     print(
         f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} "
