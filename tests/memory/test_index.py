@@ -122,6 +122,10 @@ def test_binary_codes_follow_rows_added_after_the_fit_and_moved_by_removals():
         assert (index._codes[row] == index._encode(vectors[[i]])[0]).all()
     found = index.search(vectors[kept[:30]], 1, RowFilter())[1][:, 0]
     assert found.tolist() == kept[:30]
+    # Removing only the last rows moves nothing, and the scan must forget them all the same.
+    last = max(kept)
+    index.remove([last])
+    assert last not in index.search(vectors[[last]], 5, RowFilter())[1][0].tolist()
     # Rows added after a removal are scanned too (the scan's copy is rebuilt, then appended to).
     index.add(list(range(700, 800)), vectors[700:800], metas(100))
     assert index.search(vectors[750:760], 1, RowFilter())[1][:, 0].tolist() == list(range(750, 760))

@@ -473,7 +473,8 @@ class BinaryIndex(_ShortListIndex):
 
     The codes are a compact array aligned with the rows (the truth, moved with them on removal); the
     FAISS index is a copy for the scan, appended to as rows arrive and rebuilt from the array after a
-    removal or a refit, at the next search."""
+    removal or a refit. Both happen in the writing calls (the store's write lock), so a search, which
+    may run on several threads at once under the read lock, changes nothing."""
 
     kind = "binary"
 
@@ -482,7 +483,7 @@ class BinaryIndex(_ShortListIndex):
         self._bytes = -(-dim // 8)
         self._centre = np.zeros(dim, dtype=np.float32)
         self._codes = np.empty((0, self._bytes), dtype=np.uint8)
-        self._flat: Any = None  # faiss.IndexBinaryFlat over codes[:n]; None: rebuild before the next scan
+        self._flat: Any = None  # faiss.IndexBinaryFlat over codes[:n], once fitted
 
     def _encode(self, vectors: np.ndarray) -> np.ndarray:
         bits = np.packbits(vectors > self._centre, axis=1)  # rows x ceil(dim / 8) bytes
@@ -493,7 +494,7 @@ class BinaryIndex(_ShortListIndex):
         self._centre = self._vectors[:n].mean(axis=0)
         self._codes = np.empty((len(self._vectors), self._bytes), dtype=np.uint8)
         self._codes[:n] = self._encode(self._vectors[:n])
-        self._flat = None
+        self._rebuild_scan()
 
     def _add_codes(self, ids: Sequence[int], vectors: np.ndarray) -> None:
         if len(self._codes) < len(self._vectors):
@@ -504,28 +505,31 @@ class BinaryIndex(_ShortListIndex):
         positions = [self.rows.row_of[int(i)] for i in ids]  # appended: the last rows, in order
         codes = self._encode(np.asarray(vectors, dtype=np.float32))
         self._codes[positions] = codes
-        if self._flat is not None:
-            self._flat.add(codes)
+        self._flat.add(codes)
 
     def _move(self, destination: int, source: int) -> None:
         super()._move(destination, source)
         if self.quantised:
             self._codes[destination] = self._codes[source]
-            self._flat = None
 
-    def _scan(self) -> Any:
-        if self._flat is None:
-            import faiss
+    def remove(self, ids: Iterable[int]) -> None:
+        before = self.rows.n
+        super().remove(ids)
+        if self.quantised and self.rows.n != before:
+            # Rows moved, or only the last ones left: either way the copy no longer matches the rows.
+            self._rebuild_scan()
 
-            flat = faiss.IndexBinaryFlat(8 * self._bytes)
-            flat.add(np.ascontiguousarray(self._codes[: self.rows.n]))
-            self._flat = flat
-        return self._flat
+    def _rebuild_scan(self) -> None:
+        import faiss
+
+        flat = faiss.IndexBinaryFlat(8 * self._bytes)
+        flat.add(np.ascontiguousarray(self._codes[: self.rows.n]))
+        self._flat = flat
 
     def _short_lists(self, queries: np.ndarray, short: int, mask: np.ndarray | None) -> list[np.ndarray]:
         import faiss
 
-        flat = self._scan()
+        flat = self._flat
         params = None
         if mask is not None:
             # Held in a local as well: SWIG does not keep the selector alive through `params` alone.
