@@ -75,16 +75,23 @@ def test_a_bound_robot_acts_reports_and_demonstrates_for_its_site_only(stack: di
     assert stored.status_code == 201, stored.text
     assert {e.domain for e in admin.list_experiences(episode_id="ep-k1").items} == {KITCHEN}
 
-    # Another robot's episode at another site is not this robot's to report.
+    # Another robot's episode is not this robot's to join or to report: joining is a 409 (its step would
+    # land in the other site's episode), and its outcome is answered as an unknown episode's would be.
     assert _act(inference, free_robot, episode_id="ep-l1", step_index=0, site=LAB).status_code == 200
-    detail = _refused(
-        inference.post("/v1/episodes/ep-l1/outcome", headers=bearer(arm), json=outcome), "episode_id"
-    )
-    assert "served for site 'lab'" in detail
+    joined = _act(inference, arm, episode_id="ep-l1", step_index=1)
+    assert joined.status_code == 409 and "in use by another robot" in joined.json()["detail"]
+    hidden = inference.post("/v1/episodes/ep-l1/outcome", headers=bearer(arm), json=outcome)
+    unknown = inference.post("/v1/episodes/ep-nobody/outcome", headers=bearer(arm), json=outcome)
+    assert hidden.status_code == unknown.status_code == 404
+    assert hidden.json()["detail"] == unknown.json()["detail"].replace("ep-nobody", "ep-l1")
+    # A kitchen episode with the same kind of id, started by the bound robot, is its own.
+    assert _act(inference, arm, episode_id="ep-k2", step_index=0).status_code == 200
+    assert _act(inference, free_robot, episode_id="ep-k2", step_index=1, site=KITCHEN).status_code == 409
     answer = inference.post(
         "/v1/episodes/ep-l1/outcome", headers=bearer(free_robot), json={**outcome, "domain": LAB}
     )
-    assert answer.status_code == 201, answer.text
+    assert answer.status_code == 201, answer.text  # nothing of the refused calls touched it
+    assert {e.domain for e in admin.list_experiences(episode_id="ep-l1").items} == {LAB}
 
     demonstration = {
         "instruction": INSTRUCTION,
@@ -157,12 +164,18 @@ def test_a_bound_robot_reads_only_its_sites_jobs_and_adapters(stack: dict[str, A
     )
     _refused(memory.get("/v1/jobs", headers=arm, params={"site": LAB}), "query.site")
     assert memory.get(f"/v1/jobs/{made[KITCHEN]['job']}", headers=arm).status_code == 200
-    assert memory.get(f"/v1/jobs/{made[LAB]['job']}", headers=arm).status_code == 404
+    hidden, unknown = (memory.get(f"/v1/jobs/{i}", headers=arm) for i in (made[LAB]["job"], "0badc0de"))
+    assert hidden.status_code == unknown.status_code == 404
+    assert hidden.json()["detail"] == unknown.json()["detail"].replace("0badc0de", made[LAB]["job"])
     assert memory.get(f"/v1/jobs/{made[LAB]['job']}", headers=free_robot).status_code == 200
 
     assert {a["site"] for a in memory.get("/v1/adapters", headers=arm).json()} == {KITCHEN}
     assert {a["site"] for a in memory.get("/v1/adapters", headers=free_robot).json()} >= {KITCHEN, LAB}
-    assert memory.get(f"/v1/adapters/{made[LAB]['adapter']}", headers=arm).status_code == 404
+    hidden, unknown = (
+        memory.get(f"/v1/adapters/{i}", headers=arm) for i in (made[LAB]["adapter"], "0badc0de")
+    )
+    assert hidden.status_code == unknown.status_code == 404
+    assert hidden.json()["detail"] == unknown.json()["detail"].replace("0badc0de", made[LAB]["adapter"])
     assert memory.get(f"/v1/adapters/{made[KITCHEN]['adapter']}", headers=arm).status_code == 200
     active = memory.get("/v1/adapters/active", headers=arm).json()
     assert (active["site"], active["adapter"]["id"]) == (KITCHEN, made[KITCHEN]["adapter"])
@@ -182,7 +195,11 @@ def test_a_bound_robot_reads_only_its_sites_jobs_and_adapters(stack: dict[str, A
         LAB,
     }
     _refused(inference.get("/v1/adaptations", headers=arm, params={"site": LAB}), "query.site")
-    assert inference.get(f"/v1/adaptations/{made[LAB]['job']}", headers=arm).status_code == 404
+    hidden, unknown = (
+        inference.get(f"/v1/adaptations/{i}", headers=arm) for i in (made[LAB]["job"], "0badc0de")
+    )
+    assert hidden.status_code == unknown.status_code == 404
+    assert hidden.json()["detail"] == unknown.json()["detail"].replace("0badc0de", made[LAB]["job"])
     assert inference.get(f"/v1/adaptations/{made[KITCHEN]['job']}", headers=arm).json()["site"] == KITCHEN
     listing = inference.get("/v1/adapters", headers=arm).json()
     assert {a["site"] for a in listing["items"]} == {KITCHEN}

@@ -180,10 +180,23 @@ def test_upgrading_to_site_bound_keys_gives_jobs_their_site_and_keeps_every_row(
     with engine.connect() as connection:
         sites = dict(connection.execute(text("SELECT id, site FROM jobs")).all())
         keys = connection.execute(text("SELECT name, role, site FROM api_keys")).all()
-    assert sites == {"j1": "kitchen", "j2": "lab", "j3": None}
+    assert sites == {"j1": "kitchen", "j2": "lab", "j3": "deployment"}  # where the trainer took j3
     assert [tuple(row) for row in keys] == [("arm-1", "robot", None)]
-    with engine.begin() as connection:
+    with engine.begin() as connection:  # a robot bound to a site, which 0004 cannot express
+        connection.execute(
+            text(
+                "INSERT INTO api_keys (name, role, key_sha256, prefix, created_at, site) "
+                "VALUES ('arm-2', 'robot', :digest, 'expres_def', 2.0, 'lab')"
+            ),
+            {"digest": "e" * 64},
+        )
         command.downgrade(_config(connection), "0004")
     with engine.connect() as connection:
         assert connection.execute(text("SELECT count(*) FROM jobs")).scalar() == 3
-        assert connection.execute(text("SELECT name FROM api_keys")).scalar() == "arm-1"
+        revoked = dict(connection.execute(text("SELECT name, revoked_at FROM api_keys")).all())
+    # The bound key is revoked rather than left to act for every site; the unbound one is untouched.
+    assert revoked["arm-1"] is None and revoked["arm-2"] is not None
+    if engine.dialect.name == "sqlite":  # dropping a column copied the table: ids must stay never reused
+        with engine.connect() as connection:
+            ddl = connection.execute(text("SELECT sql FROM sqlite_master WHERE name = 'api_keys'")).scalar()
+        assert "AUTOINCREMENT" in ddl

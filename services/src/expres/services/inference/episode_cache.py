@@ -40,6 +40,7 @@ class Episode:
     steps: dict[int, CachedStep] = field(default_factory=dict)
     last_seen: float = 0.0
     nbytes: int = 0
+    owner: str | None = None  # the site of the site-bound key that started it; None: any caller's
 
 
 class EpisodeCache:
@@ -67,8 +68,10 @@ class EpisodeCache:
     def __len__(self) -> int:
         return len(self._episodes)
 
-    def add(self, episode_id: str, step: CachedStep) -> None:
-        """Keep a step's embedding; a repeated step index replaces the earlier one (a retried query)."""
+    def add(self, episode_id: str, step: CachedStep, owner: str | None = None) -> None:
+        """Keep a step's embedding; a repeated step index replaces the earlier one (a retried query).
+        `owner`: the site of a site-bound caller; an episode started by one owner takes no step of
+        another (409), so robots of two sites cannot write into one episode."""
         with self._lock:
             if episode_id in self._finished:
                 raise ConflictError(
@@ -76,7 +79,12 @@ class EpisodeCache:
                 )
             now = self._clock()
             self._expire(now)
-            episode = self._episodes.pop(episode_id, None) or Episode(episode_id)
+            current = self._episodes.get(episode_id)
+            if current is not None and current.owner != owner:
+                raise ConflictError(
+                    f"episode id {episode_id!r} is in use by another robot; use one of your own"
+                )
+            episode = self._episodes.pop(episode_id, None) or Episode(episode_id, owner=owner)
             previous = episode.steps.get(step.step_index)
             if previous is not None:
                 episode.nbytes -= previous.nbytes
@@ -96,14 +104,22 @@ class EpisodeCache:
                     f"episode {episode_id!r} already reported its outcome; use a new episode id"
                 )
 
-    def begin_outcome(self, episode_id: str) -> list[CachedStep]:
-        """The episode's steps in order, reserved for one outcome writer (409 for a second one)."""
+    def owned_elsewhere(self, episode_id: str, owner: str) -> bool:
+        """Whether a running episode of this id was started by another owner (or by an unbound caller)."""
+        with self._lock:
+            episode = self._episodes.get(episode_id)
+            return episode is not None and episode.owner != owner
+
+    def begin_outcome(self, episode_id: str, owner: str | None = None) -> list[CachedStep]:
+        """The episode's steps in order, reserved for one outcome writer (409 for a second one).
+        With `owner` (a site-bound caller's site), an episode another owner started is as unknown (404,
+        the same answer: nothing says it exists)."""
         with self._lock:
             self._expire(self._clock())
             if episode_id in self._finished or episode_id in self._in_progress:
                 raise ConflictError(f"episode {episode_id!r} already reported its outcome")
             episode = self._episodes.get(episode_id)
-            if episode is None:
+            if episode is None or (owner is not None and episode.owner != owner):
                 raise NotFoundError(
                     f"unknown episode {episode_id!r}: no /v1/act call named it, or it expired "
                     f"(idle for more than {self.ttl_s:g} s, or evicted by the cache's memory bound)"

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.inference import (
     ActRequest,
     ActResponse,
@@ -91,7 +92,9 @@ class InferenceService:
         self._adapt_lock = asyncio.Lock()
 
     # --- acting ----------------------------------------------------------------------------------------
-    async def act(self, request: ActRequest) -> ActResponse:
+    async def act(self, request: ActRequest, bound_site: str | None = None) -> ActResponse:
+        """`bound_site`: the site of a site-bound caller (the request's `site` is already it); such a
+        caller cannot join an episode another robot started (409)."""
         started = time.perf_counter()
         instruction = _instruction(request.instruction, "instruction")
         state = self._state(request.state, "state")
@@ -99,6 +102,12 @@ class InferenceService:
         if episode_id is not None and request.record:
             self.episodes.check_open(episode_id)
         route = None if episode_id is None else self.routes.get(episode_id)
+        if bound_site is not None and episode_id is not None:
+            elsewhere = route is not None and route.choice.site != bound_site
+            if elsewhere or self.episodes.owned_elsewhere(episode_id, bound_site):
+                raise ConflictError(
+                    f"episode id {episode_id!r} is in use by another robot; use one of your own"
+                )
         if route is not None and request.site is not None and route.choice.site != request.site:
             route = None  # the robot says it moved: choose again
         steering: Steering | None = None
@@ -125,7 +134,9 @@ class InferenceService:
             self.routes.put(episode_id, route)
             if request.record and request.step_index is not None:
                 self.episodes.add(
-                    episode_id, CachedStep(request.step_index, result.embedding, instruction, state)
+                    episode_id,
+                    CachedStep(request.step_index, result.embedding, instruction, state),
+                    owner=bound_site,
                 )
         finished = time.perf_counter()
         return ActResponse(
@@ -246,17 +257,19 @@ class InferenceService:
         return result, info, route
 
     # --- outcomes and demonstrations -------------------------------------------------------------------
-    def check_episode_site(self, episode_id: str, site: str) -> None:
-        """Refuses (403) an outcome for `site` of an episode that was served for another site."""
-        route = self.routes.get(episode_id)
-        if route is not None and route.choice.site != site:
-            raise ForbiddenError(
-                "episode_id",
-                f"episode {episode_id!r} was served for site {route.choice.site!r}, not {site!r}",
-            )
-
-    async def outcome(self, episode_id: str, request: OutcomeRequest) -> OutcomeResponse:
-        steps = self.episodes.begin_outcome(episode_id)
+    async def outcome(
+        self, episode_id: str, request: OutcomeRequest, bound_site: str | None = None
+    ) -> OutcomeResponse:
+        """`bound_site`: the site of a site-bound caller, whose outcome is for an episode it started
+        (another robot's is as unknown, 404) and is stored under that site."""
+        if bound_site is not None:
+            if request.domain not in (None, bound_site):
+                raise ForbiddenError(
+                    "domain",
+                    f"the key is bound to site {bound_site!r} and may not report for {request.domain!r}",
+                )
+            request = request.model_copy(update={"domain": bound_site})
+        steps = self.episodes.begin_outcome(episode_id, owner=bound_site)
         try:
             actions = np.asarray(request.executed_actions, dtype=np.float32)
             stored = [step for step in steps if step.step_index < len(actions)]
@@ -530,7 +543,7 @@ def adaptation_view(job: Job) -> AdaptationJob:
     return AdaptationJob(
         id=job.id,
         state=job.state,
-        site=job.spec.site,
+        site=job.spec.site or DEFAULT_SITE,  # where the trainer takes a job that names none
         method=job.spec.method,
         preset=job.spec.preset,
         overrides=job.spec.overrides,

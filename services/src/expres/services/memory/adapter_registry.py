@@ -153,6 +153,11 @@ def _fsync_directory(path: Path) -> None:
 ORPHAN_AGE_S = 600.0
 
 
+def unknown_adapter(adapter_id: str) -> NotFoundError:
+    """The 404 of an adapter id that names nothing, also what a caller is told of one it may not see."""
+    return NotFoundError(f"adapter {adapter_id!r} not found")
+
+
 class AdapterRegistry:
     def __init__(self, engine: Engine, root: Path, clock: Any = time.time) -> None:
         self.engine = engine
@@ -214,7 +219,7 @@ class AdapterRegistry:
     def _row(self, connection: Connection, adapter_id: str) -> Any:
         row = connection.execute(select(adapters).where(adapters.c.id == adapter_id)).one_or_none()
         if row is None:
-            raise NotFoundError(f"adapter {adapter_id!r} not found")
+            raise unknown_adapter(adapter_id)
         return row
 
     def _site_of(self, connection: Connection, adapter_id: str) -> str:

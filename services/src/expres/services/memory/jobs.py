@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy import Connection, Engine, func, insert, select, update
 
 from expres.schemas.common import SQLITE_INT_MAX, Page
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import (
     FINISHED_JOB_STATES,
     AdaptationSpec,
@@ -110,7 +111,7 @@ class JobQueue:
         query = select(jobs).where(jobs.c.id == job_id)
         row = connection.execute(query.with_for_update() if for_update else query).one_or_none()
         if row is None:
-            raise NotFoundError(f"job {job_id!r} not found")
+            raise unknown_job(job_id)
         return row
 
     def _held_row(self, connection: Connection, job_id: str, worker_id: str) -> Any:
@@ -142,7 +143,7 @@ class JobQueue:
                     id=job_id,
                     state="queued",
                     spec=request.spec.model_dump_json(),
-                    site=request.spec.site,
+                    site=request.spec.site or DEFAULT_SITE,  # where the trainer takes a job without one
                     progress=JobProgress().model_dump_json(),
                     metrics="{}",
                     attempts=0,
@@ -306,6 +307,11 @@ class JobQueue:
                     .values(state="cancelled", lease_expires_at=None, finished_at=now, updated_at=now)
                 )
             return _job(self._row(connection, job_id))
+
+
+def unknown_job(job_id: str) -> NotFoundError:
+    """The 404 of a job id that names nothing, also what a caller is told of a job it may not see."""
+    return NotFoundError(f"job {job_id!r} not found")
 
 
 def with_site(request: JobCreate, store: ExperienceStore) -> JobCreate:

@@ -62,7 +62,8 @@ async def trigger_state(service: Service) -> TriggerState:
 async def get_adaptation(job_id: str, service: Service, caller: CurrentCaller) -> AdaptationJob:
     job = await service.adaptation(job_id)
     if not caller.sees(job.site):
-        raise NotFoundError(f"no job {job_id} for site {caller.site!r}")  # nor a hint that it exists
+        # Worded as the memory answers an id that names nothing (forwarded for a real miss): no hint.
+        raise NotFoundError(f"job {job_id!r} not found")
     return job
 
 

@@ -46,10 +46,7 @@ async def report_outcome(
     service: Service,
     caller: CurrentCaller,
 ) -> OutcomeResponse:
-    if caller.site is not None:  # a robot bound to a site reports its own site's episodes only
-        service.check_episode_site(episode_id, caller.site)
-        request = request.model_copy(update={"domain": caller.site_for(request.domain, "domain")})
-    return await service.outcome(episode_id, request)
+    return await service.outcome(episode_id, request, bound_site=caller.site)
 
 
 @router.post(

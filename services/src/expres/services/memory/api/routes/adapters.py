@@ -26,8 +26,9 @@ from expres.schemas.jobs import (
 from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.encoding import decode_base64
 from expres.services.common.errors import STORAGE_FULL, declared
-from expres.services.common.exceptions import InvalidInputError, NotFoundError
+from expres.services.common.exceptions import InvalidInputError
 from expres.services.common.routing import api_router
+from expres.services.memory.adapter_registry import unknown_adapter
 from expres.services.memory.api.deps import Adapters
 
 router = api_router(prefix="/v1/adapters", tags=["adapters"])
@@ -175,7 +176,7 @@ def rollback_canary(site: str, registry: Adapters) -> SiteAdapters:
 def get_adapter(adapter_id: str, registry: Adapters, caller: CurrentCaller) -> Adapter:
     adapter = registry.get(adapter_id)
     if not caller.sees(adapter.site):
-        raise NotFoundError(f"no adapter {adapter_id} for site {caller.site!r}")  # nor a hint that it exists
+        raise unknown_adapter(adapter_id)  # the answer to an id that names nothing: no hint that it exists
     return adapter
 
 

@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import Query
 
 from expres.schemas.common import Page
+from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import (
     ClaimRequest,
     ClaimResponse,
@@ -20,10 +21,9 @@ from expres.schemas.jobs import (
 )
 from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.errors import declared
-from expres.services.common.exceptions import NotFoundError
 from expres.services.common.routing import api_router
 from expres.services.memory.api.deps import Jobs, Store
-from expres.services.memory.jobs import with_site
+from expres.services.memory.jobs import unknown_job, with_site
 
 router = api_router(prefix="/v1/jobs", tags=["jobs"])
 
@@ -80,8 +80,8 @@ def claim_job(request: ClaimRequest, jobs: Jobs) -> ClaimResponse:
 @admits("robot", "service", "operator")
 def get_job(job_id: str, jobs: Jobs, caller: CurrentCaller) -> Job:
     job = jobs.get(job_id)
-    if not caller.sees(job.spec.site):
-        raise NotFoundError(f"no job {job_id} for site {caller.site!r}")  # nor a hint that it exists
+    if not caller.sees(job.spec.site or DEFAULT_SITE):
+        raise unknown_job(job_id)  # the answer to an id that names nothing: no hint that it exists
     return job
 
 
