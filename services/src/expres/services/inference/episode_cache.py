@@ -43,6 +43,11 @@ class Episode:
     owner: str | None = None  # the site of the site-bound key that started it; None: any caller's
 
 
+def episode_in_use(episode_id: str) -> ConflictError:
+    """A site-bound robot naming an episode another robot started (its steps would mix into it)."""
+    return ConflictError(f"episode id {episode_id!r} is in use by another robot; use one of your own")
+
+
 class EpisodeCache:
     def __init__(
         self,
@@ -81,9 +86,7 @@ class EpisodeCache:
             self._expire(now)
             current = self._episodes.get(episode_id)
             if current is not None and current.owner != owner:
-                raise ConflictError(
-                    f"episode id {episode_id!r} is in use by another robot; use one of your own"
-                )
+                raise episode_in_use(episode_id)
             episode = self._episodes.pop(episode_id, None) or Episode(episode_id, owner=owner)
             previous = episode.steps.get(step.step_index)
             if previous is not None:

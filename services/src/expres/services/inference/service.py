@@ -35,7 +35,6 @@ from expres.schemas.jobs import FINISHED_JOB_STATES, AdaptationSpec, CanaryOutco
 from expres.schemas.memory import ExperienceIn, RetrieveRequest, Source
 from expres.services.common.exceptions import (
     ConflictError,
-    ForbiddenError,
     InvalidInputError,
     NotFoundError,
     ServiceError,
@@ -43,7 +42,7 @@ from expres.services.common.exceptions import (
 from expres.services.inference.adapter_swap import AdapterManager
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.engine import ActItem, PolicyEngine
-from expres.services.inference.episode_cache import CachedStep, EpisodeCache
+from expres.services.inference.episode_cache import CachedStep, EpisodeCache, episode_in_use
 from expres.services.inference.images import decode_image, resize
 from expres.services.inference.labels import chunk_label
 from expres.services.inference.memory_link import MemoryLink
@@ -105,9 +104,7 @@ class InferenceService:
         if bound_site is not None and episode_id is not None:
             elsewhere = route is not None and route.choice.site != bound_site
             if elsewhere or self.episodes.owned_elsewhere(episode_id, bound_site):
-                raise ConflictError(
-                    f"episode id {episode_id!r} is in use by another robot; use one of your own"
-                )
+                raise episode_in_use(episode_id)
         if route is not None and request.site is not None and route.choice.site != request.site:
             route = None  # the robot says it moved: choose again
         steering: Steering | None = None
@@ -260,15 +257,8 @@ class InferenceService:
     async def outcome(
         self, episode_id: str, request: OutcomeRequest, bound_site: str | None = None
     ) -> OutcomeResponse:
-        """`bound_site`: the site of a site-bound caller, whose outcome is for an episode it started
-        (another robot's is as unknown, 404) and is stored under that site."""
-        if bound_site is not None:
-            if request.domain not in (None, bound_site):
-                raise ForbiddenError(
-                    "domain",
-                    f"the key is bound to site {bound_site!r} and may not report for {request.domain!r}",
-                )
-            request = request.model_copy(update={"domain": bound_site})
+        """`bound_site`: the site of a site-bound caller (the route has put it in `domain`), whose
+        outcome is for an episode it started (another robot's is as unknown, 404)."""
         steps = self.episodes.begin_outcome(episode_id, owner=bound_site)
         try:
             actions = np.asarray(request.executed_actions, dtype=np.float32)

@@ -18,6 +18,7 @@ from sqlalchemy import Engine, desc, insert, select, update
 
 from expres.schemas.auth import (
     KEY_PREFIX,
+    SITE_BOUND_ROLES,
     AuditEntry,
     AuditPage,
     KeyCreated,
@@ -151,15 +152,12 @@ class KeyStore:
             given = change.model_fields_set
             role = change.role if "role" in given and change.role is not None else row.role
             site = change.site if "site" in given else row.site
-            if site is not None and "site" not in given and role != row.role:
-                try:
-                    check_site_binding(role, site)
-                except ValueError:
-                    raise InvalidInputError(
-                        "site",
-                        f"key {name!r} is bound to site {site!r}, which a {role} key cannot be; "
-                        "send `site: null` with the new role",
-                    ) from None
+            if site is not None and "site" not in given and role not in SITE_BOUND_ROLES:
+                raise InvalidInputError(
+                    "site",
+                    f"key {name!r} is bound to site {site!r}, which a {role} key cannot be; "
+                    "send `site: null` with the new role",
+                )
             _check_binding(role, site)
             connection.execute(update(api_keys).where(api_keys.c.id == row.id).values(role=role, site=site))
             row = connection.execute(select(api_keys).where(api_keys.c.id == row.id)).one()

@@ -502,9 +502,8 @@ class BinaryIndex(_ShortListIndex):
             kept = self.rows.n - len(ids)
             grown[:kept] = self._codes[:kept]
             self._codes = grown
-        positions = [self.rows.row_of[int(i)] for i in ids]  # appended: the last rows, in order
         codes = self._encode(np.asarray(vectors, dtype=np.float32))
-        self._codes[positions] = codes
+        self._codes[self.rows.n - len(ids) : self.rows.n] = codes  # appended rows are the last ones
         self._flat.add(codes)
 
     def _move(self, destination: int, source: int) -> None:

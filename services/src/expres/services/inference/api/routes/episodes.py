@@ -46,6 +46,8 @@ async def report_outcome(
     service: Service,
     caller: CurrentCaller,
 ) -> OutcomeResponse:
+    if caller.site is not None:  # stored under the key's site, whatever the robot leaves out
+        request = request.model_copy(update={"domain": caller.site_for(request.domain, "domain")})
     return await service.outcome(episode_id, request, bound_site=caller.site)
 
 
