@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -161,6 +164,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
         record_frames: bool = False,
         site: str | None = None,
         steer: bool | None = None,
+        max_steps: int | None = None,
     ) -> EpisodeRecord:
         calls["rollouts"].append(
             {
@@ -172,6 +176,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
                 "steer": steer,
                 "adapter": inference.active,
                 "episode_id": episode_id,
+                "max_steps": max_steps,
             }
         )
         record = EpisodeRecord(
@@ -196,7 +201,18 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
             record.report = SimpleNamespace(adaptation_job_id=None, experience_ids=[1, 2, 3])
         return record
 
+    def fake_takeover(
+        client: Any, pool: Any, task: str, domain: str, env_seed: int, episode_id: str, every: int
+    ) -> DemoResult:
+        """The operator completes every takeover but of `knock_over_can`."""
+        calls.setdefault("takeovers", []).append((task, env_seed, episode_id))
+        if task == "knock_over_can":
+            return DemoResult(episode_id, task, domain, env_seed, False, 50, 0)
+        memory.episodes[episode_id] = 4
+        return DemoResult(episode_id, task, domain, env_seed, True, 12, 4)
+
     monkeypatch.setattr(experiment_module, "post_demonstration", fake_demo)
+    monkeypatch.setattr(experiment_module, "post_takeover", fake_takeover)
     monkeypatch.setattr(experiment_module, "rollout", fake_rollout)
     monkeypatch.setattr(experiment_module, "buffer_contents", lambda memory: [])
     monkeypatch.setattr(
@@ -593,3 +609,109 @@ def test_online_loop_adapts_only_when_the_trigger_fires(tmp_path: Path, fakes: d
     experiment.run()
     assert fakes["inference"].jobs == []
     assert all(r["adapter"] is None for r in fakes["calls"]["rollouts"] if r["store"])
+
+
+def test_the_operator_takes_over_failed_attempts_and_the_loop_trains_on_what_it_completed(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    from expres.clients.runner.report import online_table, protocol_section
+    from expres.clients.runner.results import build_results
+
+    inference, memory, calls = fakes["inference"], fakes["memory"], fakes["calls"]
+    counts = EpisodeCounts(1, 2, 3, 1, 1, 1, 1)
+    experiment = _experiment(
+        tmp_path,
+        fakes,
+        counts=counts,
+        methods=("full",),
+        online_cycles=1,
+        online_anchors="site",
+        online_promotion="gate",
+        takeover_after=40,
+    )
+    experiment.run()
+    stored = [r for r in calls["rollouts"] if r["store"]]
+    unstored = [r for r in calls["rollouts"] if not r["store"]]
+    # the operator watches the site's attempts only: evaluations run the robot's full budget
+    assert {r["max_steps"] for r in stored} == {40} and {r["max_steps"] for r in unstored} == {None}
+    failed = [r for r in stored if r["env_seed"] % 2]
+    assert failed, "the fake's layouts must give some failures"
+    # one takeover per failed attempt, right after it, on its layout, under an episode id of its own
+    assert [(t[0], t[1]) for t in calls["takeovers"]] == [(r["task"], r["env_seed"]) for r in failed]
+    assert all(".takeover." in t[2] for t in calls["takeovers"])
+    takeovers = dict(experiment.ledger.items("s0/online/full/c0/takeover/"))
+    attempts = dict(experiment.ledger.items("s0/online/full/c0/attempt/"))
+    assert {k.replace("/takeover/", "/attempt/") for k in takeovers} == {
+        k for k, a in attempts.items() if a["taken_over"]
+    }
+    assert all(not attempts[k.replace("/takeover/", "/attempt/")]["success"] for k in takeovers)
+    # the job after round 0 trains on the completed takeovers (never the failed ones) with the rest
+    job = inference.jobs[0]
+    completed = [t["episode_id"] for t in takeovers.values() if t["success"]]
+    lost = [t["episode_id"] for t in takeovers.values() if not t["success"]]
+    assert completed and lost
+    assert set(completed) <= set(job["episode_ids"]) and not set(lost) & set(job["episode_ids"])
+    # every takeover was deleted with the loop's other episodes
+    assert not [e for e in memory.episodes if ".takeover." in e]
+    results = build_results(experiment.ledger, experiment.config, "t", "expres experiment --online", [])
+    assert len(results["takeovers"]) == len(failed) and not results["online_attempts"][0].get("lost")
+    table = "\n".join(online_table(results))
+    rounds = sorted({t["cycle"] for t in results["takeovers"]})
+    assert "Operator takeovers, completed/taken over" in table
+    for cycle in rounds:
+        mine = [t for t in results["takeovers"] if t["cycle"] == cycle]
+        assert f"round {cycle}: {sum(t['success'] for t in mine)}/{len(mine)}" in table
+    setup = "\n".join(protocol_section(results))
+    assert "not finished within 40 control steps" in setup
+    done = sum(t["success"] for t in results["takeovers"])
+    assert f"{done} of {len(failed)} takeovers completed" in setup
+
+
+def test_the_single_shot_adapts_on_the_completed_takeovers_of_the_base_robots_attempts(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    counts = EpisodeCounts(1, 2, 3, 1, 1, 1, 1)
+    experiment = _experiment(tmp_path, fakes, counts=counts, methods=("full",), takeover_after=30)
+    experiment.run()
+    job = fakes["inference"].jobs[0]
+    completed = [t["episode_id"] for _, t in experiment.ledger.items("s0/takeover/") if t["success"]]
+    assert completed and set(completed) <= set(job["episode_ids"])
+    # the retrieval probes are no attempts at the site: nobody takes them over
+    probes = [r for r in fakes["calls"]["rollouts"] if r["domain"] != "target" and r["store"]]
+    assert probes and {r["max_steps"] for r in probes} == {None}
+
+
+def test_without_an_operator_nothing_is_taken_over_and_the_fingerprint_is_as_before(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    experiment = _experiment(tmp_path, fakes, methods=("full",))
+    experiment.run()
+    assert "takeovers" not in fakes["calls"]
+    assert {r["max_steps"] for r in fakes["calls"]["rollouts"]} == {None}
+    # a resumed run of a ledger written before operators existed still matches its fingerprint
+    config = experiment.config
+    before = config.to_dict()
+    for name in ("adaptation_timeout_s", "videos", "keep_rollouts", "takeover_after"):
+        before.pop(name)
+    digest = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:16]
+    assert config.fingerprint() == digest
+    assert config.fingerprint() != dataclasses.replace(config, takeover_after=40).fingerprint()
+
+
+def test_a_takeover_cut_off_by_a_crash_is_deleted_and_recorded_as_not_done(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    experiment = _experiment(tmp_path, fakes, methods=("full",), takeover_after=30)
+    key = "s0/attempt/stack_bowls/0"
+    experiment.ledger.finish(key, {"episode_id": "a", "success": False, "taken_over": True})
+    stale = experiment.episode_id("s0/takeover/stack_bowls/0")
+    experiment.ledger.start("s0/takeover/stack_bowls/0", episode_id=stale, attempt=0)
+    fakes["memory"].episodes[stale] = 2  # half-posted before the crash
+    experiment._stored_rollout(key, 0, "stack_bowls", "target", 3_000_001, operator=True)
+    assert stale in fakes["memory"].deleted and stale not in fakes["memory"].episodes
+    assert experiment.ledger.get("s0/takeover/stack_bowls/0") == {
+        "episode_id": stale,
+        "success": False,
+        "lost": True,
+    }
+    assert "takeovers" not in fakes["calls"]  # the state it would drive on from is gone

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from expres.clients.sim import run_expert_episode, task_names
+from expres.clients.sim import expert_takeover, run_expert_episode, task_names
 from expres.clients.sim.rollout import make_env, run_episode
 
 TASKS = ["place_mug_in_bowl", "stack_bowls", "push_bowl_to_glass", "knock_over_can", "move_can_next_to_can"]
@@ -67,6 +67,35 @@ def test_expert_label_is_valid_when_another_policy_drove():
         if terminated or truncated:
             break
     assert info["success"]
+    env.close()
+
+
+def test_an_operator_takeover_records_the_expert_from_where_the_robot_stopped():
+    """The corrective demonstration starts at the state the other driver left: its first frame is
+    that state's, its steps are counted from there, and the env's step budget still applies."""
+    env = make_env(task="stack_bowls", image_size=32)
+    rng = np.random.default_rng(1)
+    obs, info = env.reset(seed=3)
+    for _ in range(30):
+        obs, _, terminated, _, info = env.step(
+            rng.uniform(-1, 1, 7).astype(np.float32) * np.array([0.05] * 3 + [0.1] * 3 + [1])
+        )
+        assert not terminated
+    again, again_info = env.observe()  # no step taken
+    np.testing.assert_array_equal(again["image"], obs["image"])
+    assert again_info["step"] == info["step"] == 30
+    demo = expert_takeover(env)
+    assert demo["success"] and env.world.step == 30 + len(demo["actions"]) < env.t_max
+    np.testing.assert_array_equal(demo["images"][0], obs["image"])
+    np.testing.assert_array_equal(demo["states"][0], obs["state"])
+    np.testing.assert_array_equal(demo["actions"][0], info["expert_action"])
+    assert len(demo["images"]) == len(demo["states"]) == len(demo["actions"])
+    # with too few steps left the operator cannot finish: a failed takeover, truncated at t_max
+    obs, info = env.reset(seed=3)
+    for _ in range(env.t_max - 2):
+        obs, _, _, _, info = env.step(np.zeros(7, np.float32))
+    short = expert_takeover(env)
+    assert not short["success"] and len(short["actions"]) == 2
     env.close()
 
 

@@ -121,6 +121,15 @@ def register(tree: Any) -> None:
         help="what an online adaptation trains on: the last round's episodes (cycle, the paper's, default) "
         "or every episode of the site so far (site)",
     )
+    parser.add_argument(
+        "--takeover-after",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="an operator takes over every stored attempt at the site that has not succeeded within "
+        "STEPS control steps (a failure of the robot); the scripted expert drives on from there and a "
+        "completed takeover is stored as a demonstration (default: no operator)",
+    )
     scale.add_argument(
         "--demo-frame-every",
         type=int,
@@ -262,6 +271,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["steering_mode"] = args.steering_mode
     if args.demo_frame_every is not None:
         changes["demo_frame_every"] = args.demo_frame_every
+    if args.takeover_after is not None:
+        changes["takeover_after"] = args.takeover_after
     if args.variant:
         changes["variants"] = _variants(args.variant)
     config = preset("quick" if args.quick else "full", **changes)

@@ -173,6 +173,11 @@ class ExperimentConfig:
     # `overrides`, trained on the same data and evaluated on the same layouts: `METHOD@NAME` ->
     # {setting: value}, e.g. {"full@d3": {"demo_weight": 3}} (a validation comparison in one run).
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # An operator watching the site's stored attempts (never evaluations): an attempt not finished
+    # within this many control steps is ended there, a failure of the robot, and the scripted expert
+    # takes over from that state; a completed takeover is posted as a demonstration (HG-DAgger's
+    # intervention: a corrective label where the robot went wrong). None: no operator.
+    takeover_after: Annotated[int, Field(ge=1, le=99)] | None = None
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -257,6 +262,8 @@ class ExperimentConfig:
         data.pop("adaptation_timeout_s")
         data.pop("videos")
         data.pop("keep_rollouts")
+        if data["takeover_after"] is None:  # runs from before operators existed keep their fingerprint
+            data.pop("takeover_after")
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -38,7 +38,13 @@ from expres.clients.runner.config import (
 from expres.clients.runner.ledger import ExperimentError, Ledger, json_number, json_scalars
 from expres.clients.runner.online import OnlineLoop
 from expres.clients.runner.retrieval_quality import buffer_contents, measure
-from expres.clients.runner.rollouts import DEMO_RETRIES, EnvPool, post_demonstration, rollout
+from expres.clients.runner.rollouts import (
+    DEMO_RETRIES,
+    EnvPool,
+    post_demonstration,
+    post_takeover,
+    rollout,
+)
 from expres.clients.runner.seeds import SeedPlan, demo_assignment
 from expres.clients.runtime import EpisodeRecord
 
@@ -152,7 +158,7 @@ class Experiment:
     def _cleanup_prefix(self, prefix: str) -> None:
         key = prefix + "cleanup"
         if key not in self.ledger:
-            self.ledger.finish(key, {"deleted": self._delete_stored(prefix, ("demo", "attempt"))})
+            self.ledger.finish(key, {"deleted": self._delete_stored(prefix, ("demo", "attempt", "takeover"))})
 
     # --- step 1 / 3: evaluation ------------------------------------------------------------------------
     def evaluate(self, seed: int, model: str, adapter_id: str | None) -> None:
@@ -334,14 +340,14 @@ class Experiment:
                 ids.append(data["episode_id"])
         for episode in range(self.config.counts.attempts_per_task):
             for task_index, task in enumerate(self.config.tasks):
+                key = f"s{seed}/attempt/{task}/{episode}"
                 data = self._stored_rollout(
-                    f"s{seed}/attempt/{task}/{episode}",
-                    seed,
-                    task,
-                    TARGET_DOMAIN,
-                    plan.attempt(task_index, episode),
+                    key, seed, task, TARGET_DOMAIN, plan.attempt(task_index, episode), operator=True
                 )
                 ids.append(data["episode_id"])
+                taken_over = self.ledger.get(takeover_key(key))
+                if taken_over is not None and taken_over.get("success"):
+                    ids.append(taken_over["episode_id"])
         return ids
 
     def _demo(self, key: str, task: str, domain: str, env_seed: int) -> dict[str, Any]:
@@ -368,11 +374,16 @@ class Experiment:
         domain: str,
         env_seed: int,
         extra: dict[str, Any] | None = None,
+        operator: bool = False,
     ) -> dict[str, Any]:
+        """A robot's episode at the site, its outcome reported. `operator`: the site's attempts, which
+        the run's operator (`takeover_after`) watches and takes over."""
         done = self.ledger.get(key)
         if done is not None:
             self.progress(f"skip {key}")
+            self._drop_lost_takeover(key)
             return done
+        takeover_after = self.config.takeover_after if operator else None
         episode_id = self._begin(key)
         record = rollout(
             self.inference,
@@ -385,6 +396,7 @@ class Experiment:
             store=True,
             site=TARGET_DOMAIN if self.config.routing == "global" else None,
             steer=False,  # the site's data is the same whichever arms are steered
+            max_steps=takeover_after,
         )
         answer = record.report
         if answer is not None and answer.adaptation_job_id is not None:
@@ -394,7 +406,7 @@ class Experiment:
                 f"{key}: cancelled automatic adaptation {answer.adaptation_job_id} (trigger is on)"
             )
         self.progress(f"attempt {domain} {task}: {'success' if record.success else 'failure'}")
-        return self.ledger.finish(
+        finished = self.ledger.finish(
             key,
             {
                 "seed": seed,
@@ -406,9 +418,52 @@ class Experiment:
                 "steps": record.steps,
                 "experiences": len(answer.experience_ids) if answer is not None else 0,
                 "served_adapter_id": record.adapter_ids[0] if record.adapter_ids else None,
+                "taken_over": takeover_after is not None and not record.success,
                 **(extra or {}),
             },
         )
+        if finished["taken_over"]:
+            self._takeover(takeover_key(key), seed, task, domain, env_seed, episode_id, extra)
+        return finished
+
+    def _takeover(
+        self,
+        key: str,
+        seed: int,
+        task: str,
+        domain: str,
+        env_seed: int,
+        attempt_episode_id: str,
+        extra: dict[str, Any] | None,
+    ) -> None:
+        """The operator drives on from where the robot's attempt stopped (the env still stands there);
+        a completed takeover is stored as a demonstration of its own."""
+        episode_id = self._begin(key)
+        result = post_takeover(
+            self.inference, self.pool, task, domain, env_seed, episode_id, self.config.demo_frame_every
+        )
+        self.progress(f"takeover {domain} {task}: {'success' if result.success else 'failure'}")
+        self.ledger.finish(
+            key,
+            {
+                **result.to_dict(),
+                "seed": seed,
+                "attempt_episode_id": attempt_episode_id,
+                "after_steps": self.config.takeover_after,
+                **{k: v for k, v in (extra or {}).items() if k in ("cycle", "online")},
+            },
+        )
+
+    def _drop_lost_takeover(self, attempt_key: str) -> None:
+        """A run stopped between an attempt and its takeover: the state the operator would drive on from
+        is gone, so whatever the takeover stored is deleted and it is recorded as not done."""
+        key = takeover_key(attempt_key)
+        interrupted = self.ledger.interrupted(key)
+        if interrupted is None:
+            return
+        self.memory.delete_episode(interrupted["episode_id"])
+        self.notes.append(f"{key}: the run stopped during the operator's takeover; dropped")
+        self.ledger.finish(key, {"episode_id": interrupted["episode_id"], "success": False, "lost": True})
 
     def _begin(self, key: str) -> str:
         """A fresh episode id for a unit with side effects; what an interrupted try stored is deleted."""
@@ -524,7 +579,7 @@ class Experiment:
         if key in self.ledger:
             self.progress(f"skip {key}")
             return
-        deleted = self._delete_stored(f"s{seed}/", ("demo", "attempt", "probe"))
+        deleted = self._delete_stored(f"s{seed}/", ("demo", "attempt", "takeover", "probe"))
         self.ledger.finish(key, {"deleted": deleted, "memory_total_after": self.memory.stats().total})
         self.progress(f"seed {seed} cleaned up")
 
@@ -554,6 +609,11 @@ class Experiment:
 
     def _timed(self, name: str) -> _Timer:
         return _Timer(self.timings, name)
+
+
+def takeover_key(attempt_key: str) -> str:
+    """The unit of the operator's takeover of an attempt: `.../attempt/T/E` -> `.../takeover/T/E`."""
+    return attempt_key.replace("/attempt/", "/takeover/")
 
 
 class _Timer:

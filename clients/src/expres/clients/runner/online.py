@@ -120,6 +120,7 @@ class OnlineLoop:
                     TARGET_DOMAIN,
                     plan.attempt(task_index, cycle * per_task + episode),
                     extra={**extra, "adapter_id": serving},
+                    operator=True,
                 )
         if candidate is None or canary_key in self.run.ledger:
             return
@@ -137,6 +138,7 @@ class OnlineLoop:
                     TARGET_DOMAIN,
                     plan.attempt(task_index, CANARY_ATTEMPT_BASE + cycle * CANARY_EXTRA_ATTEMPTS + more),
                     extra={**extra, "adapter_id": None, "canary_extra": True},
+                    operator=True,
                 )
                 if not self._canary_running():
                     break
@@ -230,12 +232,12 @@ class OnlineLoop:
         self.run.progress(f"online {model} cycle {cycle}: " + ("adapted" if trigger.fires else "no trigger"))
 
     def _site_episodes(self, prefix: str) -> list[str]:
-        """Every episode the loop has stored at the site so far: the demonstrations the expert completed
-        and every attempt of every round (failures included: THCL's negatives)."""
+        """Every episode the loop has stored at the site so far: the demonstrations and takeovers the
+        expert completed and every attempt of every round (failures included: THCL's negatives)."""
         return [
             data["episode_id"]
             for unit, data in self.run.ledger.items(f"{prefix}/")
-            if ("/attempt/" in unit or ("/demo/" in unit and data.get("success")))
+            if "/attempt/" in unit or (("/demo/" in unit or "/takeover/" in unit) and data.get("success"))
         ]
 
     def _serving(self, prefix: str, cycle: int) -> str | None:

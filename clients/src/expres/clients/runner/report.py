@@ -234,6 +234,14 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
                 else ""
             )
         )
+    if config.get("takeover_after"):
+        takeovers = results.get("takeovers", [])
+        lines.append(
+            f"- Operator: a stored attempt at the site not finished within {config['takeover_after']} "
+            "control steps is ended there (a failure of the robot) and the scripted expert drives on "
+            "from that state; a completed takeover is stored as a demonstration "
+            f"({sum(bool(t.get('success')) for t in takeovers)} of {len(takeovers)} takeovers completed)."
+        )
     preset = config.get("adaptation_preset", "paper (before presets existed)")
     plan = config.get("seed_plan", "evaluation")
     lines.append(
@@ -307,6 +315,14 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
             f"- {label(method)}: trigger fired {fired} of {len(mine)} times; gate passed {passed} of {fired}"
             + (f"; canaries: {decided}." if canaries else ".")
         )
+        takeovers = [t for t in results.get("takeovers", []) if t.get("online", "").endswith(f"/{method}")]
+        if takeovers:
+            per_round = ", ".join(
+                f"round {cycle}: {sum(bool(t.get('success')) for t in taken)}/{len(taken)}"
+                for cycle in sorted({t["cycle"] for t in takeovers})
+                for taken in [[t for t in takeovers if t["cycle"] == cycle]]
+            )
+            lines.append(f"  Operator takeovers, completed/taken over (all seeds): {per_round}.")
     return [*lines, ""]
 
 

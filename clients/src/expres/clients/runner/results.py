@@ -61,10 +61,13 @@ def build_results(
     rollouts, adaptations, retrieval, memory, demos, attempts, invocations = [], [], [], [], [], [], []
     online_attempts, online_adaptations, online_evaluations, online_canaries = [], [], [], []
     online_steered: list[dict[str, Any]] = []
+    takeovers: list[dict[str, Any]] = []  # the operator's, of the single shot's and the loop's attempts
     videos: list[str] = []
     for key, data in ledger.items():
         kind = key.split("/")[1] if "/" in key else key
-        if kind == "online":
+        if "/takeover/" in key:
+            takeovers.append(data)
+        elif kind == "online":
             if "/attempt/" in key:
                 online_attempts.append(data)
             elif "/eval/" in key:
@@ -114,6 +117,7 @@ def build_results(
         "online_evaluations": online_evaluations,
         "online_steered_evaluations": online_steered,
         "online_canaries": online_canaries,
+        "takeovers": takeovers,
         "videos": videos,
         "notes": list(dict.fromkeys(recorded_notes + notes)),
     }

@@ -72,9 +72,35 @@ def post_demonstration(
         demo = run_expert_episode(task, domain, seed, image_size=pool.image_size, env=env)
         if demo["success"]:
             break
-    steps = len(demo["actions"])
     if not demo["success"]:
-        return DemoResult(episode_id, task, domain, seed, False, steps, 0)
+        return DemoResult(episode_id, task, domain, seed, False, len(demo["actions"]), 0)
+    return _post(client, demo, task, domain, seed, episode_id, frame_every)
+
+
+def post_takeover(
+    client: Any, pool: EnvPool, task: str, domain: str, env_seed: int, episode_id: str, frame_every: int
+) -> DemoResult:
+    """An operator takes over the episode the robot left unfinished in `pool`'s env (the scripted
+    expert drives on from that state) and, when it succeeds, posts what it did from there as a
+    demonstration: a corrective label for exactly the state where the robot was going wrong."""
+    from expres.clients.sim import expert_takeover
+
+    demo = expert_takeover(pool.get(task, domain))
+    if not demo["success"]:
+        return DemoResult(episode_id, task, domain, env_seed, False, len(demo["actions"]), 0)
+    return _post(client, demo, task, domain, env_seed, episode_id, frame_every)
+
+
+def _post(
+    client: Any,
+    demo: dict[str, Any],
+    task: str,
+    domain: str,
+    env_seed: int,
+    episode_id: str,
+    frame_every: int,
+) -> DemoResult:
+    steps = len(demo["actions"])
     indices = list(subsample_steps(steps, frame_every))
     answer = client.post_demonstration(
         instruction=demo["instruction"],
@@ -86,7 +112,7 @@ def post_demonstration(
         states=np.asarray(demo["states"], dtype=np.float32)[indices],
         episode_id=episode_id,
     )
-    return DemoResult(episode_id, task, domain, seed, True, steps, len(answer.experience_ids))
+    return DemoResult(episode_id, task, domain, env_seed, True, steps, len(answer.experience_ids))
 
 
 def rollout(
@@ -101,11 +127,15 @@ def rollout(
     record_frames: bool = False,
     site: str | None = None,
     steer: bool | None = None,
+    max_steps: int | None = None,
 ) -> EpisodeRecord:
     """One policy episode through the inference service; `store` reports its outcome (memory write).
     `site` names the robot's site on every query; None: the service routes the episode. `steer` asks
-    every query for steering by stored successes or against it (None: the service's setting)."""
-    runtime = RobotRuntime(client_act(client), replan_every=replan_every, site=site, steer=steer)
+    every query for steering by stored successes or against it (None: the service's setting).
+    `max_steps` ends the robot's episode there, unfinished (a failure), with the env left as it stands."""
+    runtime = RobotRuntime(
+        client_act(client), replan_every=replan_every, site=site, steer=steer, max_steps=max_steps
+    )
     return runtime.run_episode(
         pool.get(task, domain),
         episode_id,

@@ -5,6 +5,7 @@ Public API (imported lazily, so `import expres.clients.sim` stays cheap for the 
     make_env(task, domain, image_size=224, seed=None, wrist_camera=False, render_quality="fast")
     task_names(), domain_names(), load_domain(name | path | DomainSpec)
     run_expert_episode(task, domain, seed, image_size=224, noise=0.0)
+    expert_takeover(env)   (the expert drives an episode on from where another driver left it)
     STATE_LAYOUT, STATE_DIM, ACTION_LOW, ACTION_HIGH, ENV_ID, DomainSpec, FrankaTabletopEnv
 """
 
@@ -25,6 +26,7 @@ _EXPORTS = {
     "make_env": "expres.clients.sim.rollout",
     "run_expert_episode": "expres.clients.sim.rollout",
     "run_episode": "expres.clients.sim.rollout",
+    "expert_takeover": "expres.clients.sim.rollout",
     "write_video": "expres.clients.sim.rollout",
     "task_names": "expres.clients.sim.tasks",
     "get_task": "expres.clients.sim.tasks",

@@ -217,6 +217,11 @@ class FrankaTabletopEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise RuntimeError("call reset() first")
         return self._world
 
+    def observe(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The observation and info of the current state, without stepping: where another driver (an
+        operator taking over) picks up the episode that `step` left."""
+        return self._observe(self.world)
+
     def expert_action(self) -> np.ndarray:
         """The scripted expert's clean action for the current state."""
         return np.clip(self.task.expert(self.world), ACTION_LOW, ACTION_HIGH).astype(np.float32)

@@ -65,6 +65,20 @@ def run_episode(
         raise ValueError(f"noise must be >= 0, got {noise}")
     rng = np.random.default_rng(seed + NOISE_SEED_OFFSET)
     obs, info = env.reset(seed=seed)
+    return continue_episode(env, obs, info, policy, noise, record, rng)
+
+
+def continue_episode(
+    env: FrankaTabletopEnv,
+    obs: dict[str, np.ndarray],
+    info: dict[str, Any],
+    policy: Policy = expert_policy,
+    noise: float = 0.0,
+    record: bool = True,
+    rng: np.random.Generator | None = None,
+) -> Episode:
+    """Drives the episode on from `obs` (the env's state now: `env.observe()` after another driver
+    stopped) until success or t_max, recording from here."""
     episode = Episode()
     while True:
         command = np.asarray(policy(obs, info), dtype=np.float32)
@@ -74,6 +88,8 @@ def run_episode(
             episode.actions.append(info["expert_action"])
             episode.object_positions.append(info["object_positions"])
         if noise > 0:
+            if rng is None:
+                raise ValueError("noise needs an rng")
             command = command.copy()
             command[:6] += rng.normal(0.0, noise, size=6).astype(np.float32) * ACTION_HIGH[:6]
         episode.executed.append(command)
@@ -84,6 +100,29 @@ def run_episode(
             if record:
                 episode.images.append(obs["image"])
             return episode
+
+
+def episode_arrays(env: FrankaTabletopEnv, episode: Episode) -> dict[str, Any]:
+    """A recorded episode as arrays: images (T,H,W,3) uint8, states (T,D), actions (T,7) clean expert
+    labels, object_positions (T,n,3), plus instruction, task, domain, success and the final image."""
+    return {
+        "images": np.stack(episode.images[:-1]),
+        "states": np.stack(episode.states).astype(np.float32),
+        "actions": np.stack(episode.actions).astype(np.float32),
+        "object_positions": np.stack(episode.object_positions).astype(np.float32),
+        "instruction": env.task.instruction,
+        "task": env.task.name,
+        "domain": env.domain.name,
+        "success": episode.success,
+        "final_image": episode.images[-1],
+    }
+
+
+def expert_takeover(env: FrankaTabletopEnv) -> dict[str, Any]:
+    """The scripted expert takes the episode over where the env stands (an operator's intervention)
+    and drives it to success or t_max: the corrective demonstration from that state, as arrays."""
+    obs, info = env.observe()
+    return episode_arrays(env, continue_episode(env, obs, info))
 
 
 def run_expert_episode(
@@ -103,17 +142,7 @@ def run_expert_episode(
     finally:
         if owned:
             env.close()
-    return {
-        "images": np.stack(episode.images[:-1]),
-        "states": np.stack(episode.states).astype(np.float32),
-        "actions": np.stack(episode.actions).astype(np.float32),
-        "object_positions": np.stack(episode.object_positions).astype(np.float32),
-        "instruction": env.task.instruction,
-        "task": env.task.name,
-        "domain": env.domain.name,
-        "success": episode.success,
-        "final_image": episode.images[-1],
-    }
+    return episode_arrays(env, episode)
 
 
 def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) -> Path:
