@@ -132,8 +132,13 @@ class FakeMemory:
         )
 
     def delete_episode(self, episode_id: str) -> Any:
+        """As the memory answers: an episode with nothing stored is a 404."""
+        from expres.clients.sdk import NotFound
+
         self.deleted.append(episode_id)
-        return SimpleNamespace(deleted=self.episodes.pop(episode_id, 0))
+        if episode_id not in self.episodes:
+            raise NotFound(status_code=404, detail=f"episode {episode_id!r} has no experiences")
+        return SimpleNamespace(deleted=self.episodes.pop(episode_id))
 
     def site_map(self) -> Any:
         return self.inference.site_map()

@@ -461,7 +461,7 @@ class Experiment:
         interrupted = self.ledger.interrupted(key)
         if interrupted is None:
             return
-        self.memory.delete_episode(interrupted["episode_id"])
+        self._forget(interrupted["episode_id"])
         self.notes.append(f"{key}: the run stopped during the operator's takeover; dropped")
         self.ledger.finish(key, {"episode_id": interrupted["episode_id"], "success": False, "lost": True})
 
@@ -470,7 +470,7 @@ class Experiment:
         interrupted = self.ledger.interrupted(key)
         attempt = 0
         if interrupted is not None:
-            self.memory.delete_episode(interrupted["episode_id"])
+            self._forget(interrupted["episode_id"])
             attempt = int(interrupted.get("attempt", 0)) + 1
         episode_id = self.episode_id(key) + (f"-r{attempt}" if attempt else "")
         self.ledger.start(key, episode_id=episode_id, attempt=attempt)
@@ -588,8 +588,18 @@ class Experiment:
         deleted = 0
         for unit, data in self.ledger.items(prefix):
             if any(f"/{kind}/" in unit for kind in kinds):
-                deleted += self.memory.delete_episode(data["episode_id"]).deleted
+                deleted += self._forget(data["episode_id"])
         return deleted
+
+    def _forget(self, episode_id: str) -> int:
+        """Deletes what the memory holds of an episode; one that stored nothing (a takeover the
+        operator did not complete, a unit cut off before its first write) is no error."""
+        from expres.clients.sdk import NotFound
+
+        try:
+            return int(self.memory.delete_episode(episode_id).deleted)
+        except NotFound:
+            return 0
 
     def _memory_facts(self) -> dict[str, Any]:
         stats = self.memory.stats()
