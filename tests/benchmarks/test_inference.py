@@ -35,6 +35,8 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     assert (
         parts["forward_p50_ms"] > 0 and parts["in_service_p50_ms"] > 0 and parts["outside_service_p50_ms"] > 0
     )
+    # a request that asks for nothing costs less than one that runs the model
+    assert 0 < parts["floor_p50_ms"] < parts["p50_ms"]
     # The parts are medians of per-request differences: together about the round trip, never far above.
     assert (
         sum(parts[f"{p}_p50_ms"] for p in ("forward", "in_service", "outside_service")) < 2 * parts["p50_ms"]
@@ -46,7 +48,7 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     summary = figures["summary"]
     assert summary["http_over_in_process_p50"]["median"] == pytest.approx(ratio)
     assert summary["throughput_gain"]["runs_meeting_target"] == float(gain >= 2.0)
-    targets = {"http_over_in_process_p50": "<= 1.3", "throughput_gain": ">= 2.0"}
+    targets = {"http_over_in_process_p50": "<= 1.2", "throughput_gain": ">= 2.0"}
     if encoding is not None:  # --sites 0: no mixed-adapter or routing arm
         assert figures["targets"] == targets and "mixed_over_one_adapter" not in run
         return
@@ -70,12 +72,12 @@ def test_repeated_runs_are_summarised_by_median_range_and_runs_meeting_each_targ
 
     runs = [
         {"http_over_in_process_p50": r, "throughput_gain": g}
-        for r, g in ((1.2, 2.5), (1.4, 1.9), (1.25, 2.1))
+        for r, g in ((1.2, 2.5), (1.4, 1.9), (1.15, 2.1))
     ]
     summary = summarise(runs)
     assert summary["http_over_in_process_p50"] == {
-        "median": 1.25,
-        "min": 1.2,
+        "median": 1.2,
+        "min": 1.15,
         "max": 1.4,
         "runs_meeting_target": 2.0,
     }

@@ -170,6 +170,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
         site: str | None = None,
         steer: bool | None = None,
         max_steps: int | None = None,
+        intervene: Any = None,
     ) -> EpisodeRecord:
         calls["rollouts"].append(
             {
@@ -182,6 +183,7 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
                 "adapter": inference.active,
                 "episode_id": episode_id,
                 "max_steps": max_steps,
+                "intervene": intervene,
             }
         )
         record = EpisodeRecord(
@@ -197,6 +199,12 @@ def fakes(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
             adapter_ids=[inference.active] * 3,
             routes=[(site or "target", "explicit" if site else "routed")] * 3,
         )
+        # an operator who watches fails only what it takes over: here, every failure, 4 steps in
+        record.intervened = intervene is not None and not record.success
+        if record.intervened:
+            record.steps = 4
+        elif max_steps is not None and not record.success:  # cut at the operator's step budget
+            record.steps = max_steps
         if record_frames:  # the runtime's record: T + 1 frames and states, the final one included
             record.frames = [np.full((16, 16, 3), env_seed % 256, np.uint8) for _ in range(11)]
             record.states = [np.full(18, step, np.float32) for step in range(11)]
@@ -696,7 +704,7 @@ def test_without_an_operator_nothing_is_taken_over_and_the_fingerprint_is_as_bef
     # a resumed run of a ledger written before operators existed still matches its fingerprint
     config = experiment.config
     before = config.to_dict()
-    for name in ("adaptation_timeout_s", "videos", "keep_rollouts", "takeover_after"):
+    for name in ("adaptation_timeout_s", "videos", "keep_rollouts", "takeover_after", "takeover_drift"):
         before.pop(name)
     digest = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:16]
     assert config.fingerprint() == digest
@@ -720,3 +728,46 @@ def test_a_takeover_cut_off_by_a_crash_is_deleted_and_recorded_as_not_done(
         "lost": True,
     }
     assert "takeovers" not in fakes["calls"]  # the state it would drive on from is gone
+
+
+def test_a_drift_watching_operator_takes_over_where_it_intervened(
+    tmp_path: Path, fakes: dict[str, Any]
+) -> None:
+    from expres.clients.runner.rollouts import DriftWatch
+
+    counts = EpisodeCounts(1, 2, 3, 1, 1, 1, 1)
+    experiment = _experiment(tmp_path, fakes, counts=counts, methods=("full",), takeover_drift=3)
+    experiment.run()
+    stored = [r for r in fakes["calls"]["rollouts"] if r["store"] and r["domain"] == "target"]
+    watches = [r["intervene"] for r in stored]
+    assert all(isinstance(w, DriftWatch) and w.patience == 3 for w in watches)
+    assert len({id(w) for w in watches}) == len(watches)  # a fresh watch per episode
+    assert {r["max_steps"] for r in stored} == {None}  # no step budget was asked for
+    unwatched = [r for r in fakes["calls"]["rollouts"] if not r["store"] or r["domain"] != "target"]
+    assert unwatched and all(r["intervene"] is None for r in unwatched)
+    attempts = dict(experiment.ledger.items("s0/attempt/"))
+    taken = {k for k, a in attempts.items() if a["taken_over"]}
+    assert taken and taken == {k for k, a in attempts.items() if a["intervened"]}
+    assert {k.replace("/attempt/", "/takeover/") for k in taken} == set(
+        dict(experiment.ledger.items("s0/takeover/"))
+    )
+
+
+def test_the_drift_watch_takes_over_after_its_patience_of_steps_against_the_expert() -> None:
+    from expres.clients.runner.rollouts import DriftWatch
+
+    def info(dx: float, grip: float = -1.0) -> dict[str, Any]:
+        return {"expert_action": np.array([dx, 0, 0, 0, 0, 0, grip], np.float32)}
+
+    def act(dx: float, grip: float = -1.0) -> np.ndarray:
+        return np.array([dx, 0, 0, 0, 0, 0, grip], np.float32)
+
+    watch = DriftWatch(patience=3)
+    assert [watch(act(-0.02), info(0.03)) for _ in range(2)] == [False, False]
+    assert not watch(act(0.01), info(0.03))  # one step the right way starts the count again
+    assert [watch(act(-0.02), info(0.03)) for _ in range(3)] == [False, False, True]
+    gripper = DriftWatch(patience=2)
+    assert [gripper(act(0.03, grip=1.0), info(0.03, grip=-1.0)) for _ in range(2)] == [False, True]
+    # an expert at rest at a waypoint gives no direction to move against
+    still = DriftWatch(patience=1)
+    assert not still(act(-0.02), info(0.001))

@@ -154,6 +154,31 @@ def test_max_steps_cuts_the_episode() -> None:
     assert record.steps == 3
 
 
+def test_an_operator_who_intervenes_ends_the_episode_after_the_action_it_judged() -> None:
+    """The operator sees each executed action with the info of the state it was chosen in; taking over
+    ends the robot's episode there, a failure, and every query's chunk start is an executed step."""
+    seen: list[tuple[float, float]] = []
+
+    def operator(action: np.ndarray, info: dict[str, Any]) -> bool:
+        seen.append((float(action[0]), float(info["expert_action"][0])))
+        return len(seen) == 6
+
+    reports: list[Outcome] = []
+    policy = ChunkPolicy(horizon=8)
+    record = RobotRuntime(policy, replan_every=4, intervene=operator).run_episode(
+        CounterEnv(success_at=9), "ep", report=reports.append
+    )
+    assert record.intervened and not record.success and record.steps == 6
+    assert seen == [(a, pytest.approx(0.01 * t)) for t, a in enumerate([0, 1, 2, 3, 400, 401])]
+    assert record.query_steps == [0, 4] and all(q.step_index < record.steps for q in policy.queries)
+    assert reports[0].success is False and len(reports[0].executed_actions) == 6
+    # an episode that ends by itself is never judged at its last step, nor counted as taken over
+    finished = RobotRuntime(ChunkPolicy(), intervene=lambda a, i: False).run_episode(
+        CounterEnv(success_at=3), "b"
+    )
+    assert finished.success and not finished.intervened
+
+
 def test_adapter_ids_are_recorded_per_query() -> None:
     record = RobotRuntime(ChunkPolicy(adapter_id="ad-1"), replan_every=4).run_episode(
         CounterEnv(t_max=8), "ep"

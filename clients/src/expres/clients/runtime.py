@@ -109,6 +109,7 @@ class EpisodeRecord:
     act_latency_ms: list[float] = field(default_factory=list)
     wall_time_s: float = 0.0
     report: Any = None  # what the report callable returned (e.g. the service's OutcomeResponse)
+    intervened: bool = False  # the runtime's `intervene` ended it (an operator took over)
 
     @property
     def steered_queries(self) -> int:
@@ -187,6 +188,11 @@ def receding_horizon(
     return act
 
 
+# An operator watching the robot: (the action just executed, the env's info of the state it was chosen
+# in) -> take over now.
+Intervene = Callable[[np.ndarray, dict[str, Any]], bool]
+
+
 class RobotRuntime:
     """Runs episodes: query, execute `replan_every` actions of the chunk (`SERVER`, the default: as many
     as the answer's `execute_steps` says), re-query, report the outcome.
@@ -203,6 +209,7 @@ class RobotRuntime:
         max_steps: int | None = None,
         site: str | None = None,
         steer: bool | None = None,
+        intervene: Intervene | None = None,
     ) -> None:
         ChunkExecutor(replan_every)  # validates replan_every
         if max_steps is not None and max_steps < 1:
@@ -213,6 +220,9 @@ class RobotRuntime:
         self.max_steps = max_steps
         self.site = site  # sent with every query; None: the service routes each episode
         self.steer = steer  # sent with every query; None: the service's steering setting
+        # Asked after each executed action that did not end the episode: True ends the robot's episode
+        # there, unfinished (a failure: an operator took over).
+        self.intervene = intervene
 
     def run_episode(
         self,
@@ -258,9 +268,16 @@ class RobotRuntime:
             action = executor.next_action()
             if record_expert:
                 expert.append(np.asarray(info["expert_action"], dtype=np.float32).reshape(ACTION_DIM))
+            acted_in = info
             obs, _, terminated, truncated, info = env.step(action)
             executed.append(action)
-            if terminated or truncated or (self.max_steps is not None and len(executed) >= self.max_steps):
+            # The operator judges the action in the state it was chosen in; taking over after the step
+            # leaves no query unanswered by executed actions.
+            record.intervened = bool(
+                not terminated and self.intervene is not None and self.intervene(action, acted_in)
+            )
+            stop = record.intervened or (self.max_steps is not None and len(executed) >= self.max_steps)
+            if terminated or truncated or stop:
                 if frames is not None:
                     frames.append(_image_of(obs))
                     _keep_state(states, obs)

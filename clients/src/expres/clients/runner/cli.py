@@ -130,6 +130,14 @@ def register(tree: Any) -> None:
         "STEPS control steps (a failure of the robot); the scripted expert drives on from there and a "
         "completed takeover is stored as a demonstration (default: no operator)",
     )
+    parser.add_argument(
+        "--takeover-drift",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="the operator also takes over as soon as the robot has, STEPS steps in a row, moved against "
+        "the expert's direction or held the gripper the other way (default: only --takeover-after)",
+    )
     scale.add_argument(
         "--demo-frame-every",
         type=int,
@@ -273,6 +281,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["demo_frame_every"] = args.demo_frame_every
     if args.takeover_after is not None:
         changes["takeover_after"] = args.takeover_after
+    if args.takeover_drift is not None:
+        changes["takeover_drift"] = args.takeover_drift
     if args.variant:
         changes["variants"] = _variants(args.variant)
     config = preset("quick" if args.quick else "full", **changes)

@@ -178,6 +178,9 @@ class ExperimentConfig:
     # takes over from that state; a completed takeover is posted as a demonstration (HG-DAgger's
     # intervention: a corrective label where the robot went wrong). None: no operator.
     takeover_after: Annotated[int, Field(ge=1, le=99)] | None = None
+    # The operator also takes over as soon as the robot has, this many steps in a row, moved against the
+    # expert's direction or held the gripper the other way (`DriftWatch`). None: only `takeover_after`.
+    takeover_drift: Annotated[int, Field(ge=1, le=99)] | None = None
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tasks) - set(TASKS))
@@ -215,6 +218,11 @@ class ExperimentConfig:
             )
         if self.online_cycles and self.counts.attempts_per_task < 1:
             raise ValueError("the online loop needs attempts_per_task >= 1")
+
+    @property
+    def operator(self) -> bool:
+        """Whether an operator watches the site's stored attempts."""
+        return self.takeover_after is not None or self.takeover_drift is not None
 
     @property
     def models(self) -> tuple[str, ...]:
@@ -262,8 +270,9 @@ class ExperimentConfig:
         data.pop("adaptation_timeout_s")
         data.pop("videos")
         data.pop("keep_rollouts")
-        if data["takeover_after"] is None:  # runs from before operators existed keep their fingerprint
-            data.pop("takeover_after")
+        for name in ("takeover_after", "takeover_drift"):
+            if data[name] is None:  # runs from before operators existed keep their fingerprint
+                data.pop(name)
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -40,6 +40,7 @@ from expres.clients.runner.online import OnlineLoop
 from expres.clients.runner.retrieval_quality import buffer_contents, measure
 from expres.clients.runner.rollouts import (
     DEMO_RETRIES,
+    DriftWatch,
     EnvPool,
     post_demonstration,
     post_takeover,
@@ -383,7 +384,9 @@ class Experiment:
             self.progress(f"skip {key}")
             self._drop_lost_takeover(key)
             return done
-        takeover_after = self.config.takeover_after if operator else None
+        watched = operator and self.config.operator
+        takeover_after = self.config.takeover_after if watched else None
+        drift = self.config.takeover_drift if watched else None
         episode_id = self._begin(key)
         record = rollout(
             self.inference,
@@ -397,6 +400,7 @@ class Experiment:
             site=TARGET_DOMAIN if self.config.routing == "global" else None,
             steer=False,  # the site's data is the same whichever arms are steered
             max_steps=takeover_after,
+            intervene=None if drift is None else DriftWatch(drift),
         )
         answer = record.report
         if answer is not None and answer.adaptation_job_id is not None:
@@ -418,7 +422,10 @@ class Experiment:
                 "steps": record.steps,
                 "experiences": len(answer.experience_ids) if answer is not None else 0,
                 "served_adapter_id": record.adapter_ids[0] if record.adapter_ids else None,
-                "taken_over": takeover_after is not None and not record.success,
+                "taken_over": watched
+                and not record.success
+                and (record.intervened or record.steps == takeover_after),
+                "intervened": record.intervened,
                 **(extra or {}),
             },
         )
@@ -449,7 +456,8 @@ class Experiment:
                 **result.to_dict(),
                 "seed": seed,
                 "attempt_episode_id": attempt_episode_id,
-                "after_steps": self.config.takeover_after,
+                "takeover_after": self.config.takeover_after,
+                "takeover_drift": self.config.takeover_drift,
                 **{k: v for k, v in (extra or {}).items() if k in ("cycle", "online")},
             },
         )

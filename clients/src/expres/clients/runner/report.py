@@ -234,12 +234,19 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
                 else ""
             )
         )
-    if config.get("takeover_after"):
+    if config.get("takeover_after") or config.get("takeover_drift"):
         takeovers = results.get("takeovers", [])
+        when = []
+        if config.get("takeover_after"):
+            when.append(f"is not finished within {config['takeover_after']} control steps")
+        if config.get("takeover_drift"):
+            when.append(
+                f"has moved against the expert's direction or gripper {config['takeover_drift']} steps in a row"
+            )
         lines.append(
-            f"- Operator: a stored attempt at the site not finished within {config['takeover_after']} "
-            "control steps is ended there (a failure of the robot) and the scripted expert drives on "
-            "from that state; a completed takeover is stored as a demonstration "
+            f"- Operator: a stored attempt at the site is ended (a failure of the robot) once the robot "
+            f"{' or '.join(when)}, and the scripted expert drives on from that state; a completed "
+            "takeover is stored as a demonstration "
             f"({sum(bool(t.get('success')) for t in takeovers)} of {len(takeovers)} takeovers completed)."
         )
     preset = config.get("adaptation_preset", "paper (before presets existed)")

@@ -11,6 +11,7 @@ import numpy as np
 
 from expres.clients.runtime import (
     EpisodeRecord,
+    Intervene,
     ReplanEvery,
     RobotRuntime,
     client_act,
@@ -18,6 +19,9 @@ from expres.clients.runtime import (
     subsample_steps,
 )
 
+# The simulated operator's sense of "moving against": the expert's own step must be at least this long
+# (metres) for its direction to mean anything (it slows to a stop at each waypoint).
+DRIFT_MIN_MOVE = 0.005
 DEMO_RETRIES = 3  # expert seeds tried (i, i + 100, i + 200) before a demonstration is given up
 RETRY_STRIDE = 100
 
@@ -41,6 +45,25 @@ class EnvPool:
         for env in self._envs.values():
             env.close()
         self._envs.clear()
+
+
+@dataclass
+class DriftWatch:
+    """The run's simulated operator (`takeover_drift`): takes over once the robot has, `patience` steps
+    in a row, moved against the direction the expert would move in, or held the gripper the other way
+    (HG-DAgger's gate: the expert intervenes where the novice goes wrong, not after it has failed).
+    One per episode."""
+
+    patience: int
+    streak: int = 0
+
+    def __call__(self, action: np.ndarray, info: dict[str, Any]) -> bool:
+        expert = np.asarray(info["expert_action"], dtype=np.float32)
+        towards = expert[:3]
+        against = float(np.linalg.norm(towards)) >= DRIFT_MIN_MOVE and float(action[:3] @ towards) < 0
+        gripper = np.sign(action[6]) * np.sign(expert[6]) < 0
+        self.streak = self.streak + 1 if against or gripper else 0
+        return self.streak >= self.patience
 
 
 @dataclass
@@ -128,13 +151,20 @@ def rollout(
     site: str | None = None,
     steer: bool | None = None,
     max_steps: int | None = None,
+    intervene: Intervene | None = None,
 ) -> EpisodeRecord:
     """One policy episode through the inference service; `store` reports its outcome (memory write).
     `site` names the robot's site on every query; None: the service routes the episode. `steer` asks
     every query for steering by stored successes or against it (None: the service's setting).
-    `max_steps` ends the robot's episode there, unfinished (a failure), with the env left as it stands."""
+    `max_steps` ends the robot's episode there, unfinished (a failure), with the env left as it stands;
+    so does `intervene` (an operator) when it says so."""
     runtime = RobotRuntime(
-        client_act(client), replan_every=replan_every, site=site, steer=steer, max_steps=max_steps
+        client_act(client),
+        replan_every=replan_every,
+        site=site,
+        steer=steer,
+        max_steps=max_steps,
+        intervene=intervene,
     )
     return runtime.run_episode(
         pool.get(task, domain),

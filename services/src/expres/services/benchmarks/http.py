@@ -22,6 +22,14 @@ class KeepAliveClient:
     def post(self, path: str, body: bytes) -> bytes:
         """POSTs a JSON body and returns the response body; a non-2xx answer raises RuntimeError."""
         self._connection.request("POST", path, body=body, headers=JSON)
+        return self._answer(path)
+
+    def get(self, path: str) -> bytes:
+        """GETs `path` and returns the response body; a non-2xx answer raises RuntimeError."""
+        self._connection.request("GET", path)
+        return self._answer(path)
+
+    def _answer(self, path: str) -> bytes:
         answer = self._connection.getresponse()
         content = answer.read()
         if not 200 <= answer.status < 300:

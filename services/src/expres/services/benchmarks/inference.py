@@ -9,7 +9,9 @@ successes of the command, the prior over the bins) against the same query unstee
 
 The 1-client HTTP latency is measured twice, through httpx (what the SDK sends with) and through the
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
-target's ratio), the first adds what the client library costs.
+target's ratio), the first adds what the client library costs. A third arm on the same connection,
+`GET /v1/policy` (authenticated, no body, no model), is the floor: what any request to this server
+costs, whatever it asks.
 
 The memory and inference services run as child processes; request bodies are encoded before the
 clock starts, so the figures are the service's, not the benchmark client's PNG encoder.
@@ -86,12 +88,13 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 def one_client(
     policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int
 ) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
-    """In-process forward pass, an httpx client and an `http.client` connection, request by request in
-    rotation, so that all three see the same machine (other load on a shared 2-core box hits them alike).
-    The order of the three turns through all six permutations: no arm always runs right after another
+    """In-process forward pass, an httpx client, an `http.client` connection and the floor on it, request
+    by request in rotation, so that all see the same machine (other load on a shared 2-core box hits them
+    alike). The order of the arms turns through all their permutations: no arm always runs right after another
     (the server just warm from the previous request, or the in-process model just evicted by it).
-    Returns (in-process, httpx, http.client) figures."""
-    samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": []}
+    Returns (in-process, httpx, http.client) figures; the last holds the floor's, `GET /v1/policy` on the
+    same connection, as `floor_p50_ms`."""
+    samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": [], "floor": []}
     answers: list[bytes] = []  # the http.client arm's replies, read after the clock for their timings
     with httpx.Client(base_url=url, timeout=60) as client, KeepAliveClient(url) as plain:
 
@@ -105,7 +108,10 @@ def one_client(
         def through_stdlib(_: np.ndarray, body: bytes) -> None:
             answers.append(plain.post("/v1/act", body))
 
-        arms = {"local": local, "httpx": through_httpx, "stdlib": through_stdlib}
+        def floor(_: np.ndarray, __: bytes) -> None:
+            plain.get("/v1/policy")
+
+        arms = {"local": local, "httpx": through_httpx, "stdlib": through_stdlib, "floor": floor}
         orders = list(itertools.permutations(arms))
         for index in range(requests + 10):
             frame, body = frames[index % len(frames)], bodies[index % len(bodies)]
@@ -118,6 +124,7 @@ def one_client(
     for name in ("httpx", "stdlib"):
         figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])
     figures["stdlib"].update(_where_the_time_goes(samples["stdlib"], answers[-len(samples["stdlib"]) :]))
+    figures["stdlib"]["floor_p50_ms"] = figures["floor"]["p50_ms"]
     return figures["local"], figures["httpx"], figures["stdlib"]
 
 
@@ -184,7 +191,7 @@ def many_clients(
 
 
 TARGETS = {
-    "http_over_in_process_p50": ("<=", 1.3),
+    "http_over_in_process_p50": ("<=", 1.2),
     "throughput_gain": (">=", 2.0),
     "mixed_over_one_adapter": (">=", 0.8),
     "routing_added_p50_ms": ("<=", 1.0),
@@ -453,7 +460,8 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
     print(
         f"of a 1-client HTTP request (p50 per part): forward {stdlib_one['forward_p50_ms']:.2f} ms, in the "
         f"service around it {stdlib_one['in_service_p50_ms']:.2f} ms, outside the service's handler "
-        f"{stdlib_one['outside_service_p50_ms']:.2f} ms"
+        f"{stdlib_one['outside_service_p50_ms']:.2f} ms; the floor of any request (GET /v1/policy, same "
+        f"connection) {stdlib_one['floor_p50_ms']:.2f} ms"
     )
     print(
         f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} "
