@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from expres.clients.runner.config import TARGET_DOMAIN, TASKS
-from expres.clients.runner.rollouts import DRIFT_MIN_MOVE
+from expres.clients.runner.rollouts import against_expert
 from expres.clients.runner.seeds import SeedPlan
 from expres.clients.runtime import RobotRuntime, client_act
 from expres.clients.sdk import ExpresClient
@@ -34,8 +34,7 @@ def longest_runs(executed: np.ndarray, expert: np.ndarray) -> tuple[int, int]:
     """(moving against the expert, moving or gripping against it): the longest runs, in steps."""
     best_move = best_any = move = either = 0
     for action, label in zip(executed, expert, strict=True):
-        against = float(np.linalg.norm(label[:3])) >= DRIFT_MIN_MOVE and float(action[:3] @ label[:3]) < 0
-        gripper = np.sign(action[6]) * np.sign(label[6]) < 0
+        against, gripper = against_expert(action, label)
         move = move + 1 if against else 0
         either = either + 1 if against or gripper else 0
         best_move, best_any = max(best_move, move), max(best_any, either)

@@ -177,6 +177,8 @@ def test_an_operator_who_intervenes_ends_the_episode_after_the_action_it_judged(
         CounterEnv(success_at=3), "b"
     )
     assert finished.success and not finished.intervened
+    truncated = RobotRuntime(ChunkPolicy(), intervene=lambda a, i: True).run_episode(CounterEnv(t_max=1), "c")
+    assert truncated.steps == 1 and not truncated.intervened
 
 
 def test_adapter_ids_are_recorded_per_query() -> None:

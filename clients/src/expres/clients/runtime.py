@@ -274,7 +274,9 @@ class RobotRuntime:
             # The operator judges the action in the state it was chosen in; taking over after the step
             # leaves no query unanswered by executed actions.
             record.intervened = bool(
-                not terminated and self.intervene is not None and self.intervene(action, acted_in)
+                not (terminated or truncated)
+                and self.intervene is not None
+                and self.intervene(action, acted_in)
             )
             stop = record.intervened or (self.max_steps is not None and len(executed) >= self.max_steps)
             if terminated or truncated or stop:

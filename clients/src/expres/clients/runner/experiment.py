@@ -377,8 +377,8 @@ class Experiment:
         extra: dict[str, Any] | None = None,
         operator: bool = False,
     ) -> dict[str, Any]:
-        """A robot's episode at the site, its outcome reported. `operator`: the site's attempts, which
-        the run's operator (`takeover_after`) watches and takes over."""
+        """A robot's episode at the site, its outcome reported. `operator`: one of the site's attempts,
+        which the run's operator (`takeover_after`, `takeover_drift`) watches and takes over."""
         done = self.ledger.get(key)
         if done is not None:
             self.progress(f"skip {key}")
@@ -456,8 +456,6 @@ class Experiment:
                 **result.to_dict(),
                 "seed": seed,
                 "attempt_episode_id": attempt_episode_id,
-                "takeover_after": self.config.takeover_after,
-                "takeover_drift": self.config.takeover_drift,
                 **{k: v for k, v in (extra or {}).items() if k in ("cycle", "online")},
             },
         )

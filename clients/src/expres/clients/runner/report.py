@@ -324,10 +324,11 @@ def online_table(results: Mapping[str, Any]) -> list[str]:
         )
         takeovers = [t for t in results.get("takeovers", []) if t.get("online", "").endswith(f"/{method}")]
         if takeovers:
+            completed: dict[int, list[bool]] = {}
+            for takeover in takeovers:
+                completed.setdefault(takeover["cycle"], []).append(bool(takeover.get("success")))
             per_round = ", ".join(
-                f"round {cycle}: {sum(bool(t.get('success')) for t in taken)}/{len(taken)}"
-                for cycle in sorted({t["cycle"] for t in takeovers})
-                for taken in [[t for t in takeovers if t["cycle"] == cycle]]
+                f"round {cycle}: {sum(done)}/{len(done)}" for cycle, done in sorted(completed.items())
             )
             lines.append(f"  Operator takeovers, completed/taken over (all seeds): {per_round}.")
     return [*lines, ""]

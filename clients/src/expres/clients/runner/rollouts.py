@@ -58,12 +58,16 @@ class DriftWatch:
     streak: int = 0
 
     def __call__(self, action: np.ndarray, info: dict[str, Any]) -> bool:
-        expert = np.asarray(info["expert_action"], dtype=np.float32)
-        towards = expert[:3]
-        against = float(np.linalg.norm(towards)) >= DRIFT_MIN_MOVE and float(action[:3] @ towards) < 0
-        gripper = np.sign(action[6]) * np.sign(expert[6]) < 0
-        self.streak = self.streak + 1 if against or gripper else 0
+        moving, gripper = against_expert(action, np.asarray(info["expert_action"], dtype=np.float32))
+        self.streak = self.streak + 1 if moving or gripper else 0
         return self.streak >= self.patience
+
+
+def against_expert(action: np.ndarray, expert: np.ndarray) -> tuple[bool, bool]:
+    """(the action moves against the expert's direction, its gripper command is the other way)."""
+    towards = expert[:3]
+    moving = float(np.linalg.norm(towards)) >= DRIFT_MIN_MOVE and float(action[:3] @ towards) < 0
+    return moving, bool(np.sign(action[6]) * np.sign(expert[6]) < 0)
 
 
 @dataclass

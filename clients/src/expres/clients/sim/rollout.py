@@ -79,6 +79,8 @@ def continue_episode(
 ) -> Episode:
     """Drives the episode on from `obs` (the env's state now: `env.observe()` after another driver
     stopped) until success or t_max, recording from here."""
+    if noise > 0 and rng is None:
+        raise ValueError("noise needs an rng")
     episode = Episode()
     while True:
         command = np.asarray(policy(obs, info), dtype=np.float32)
@@ -87,9 +89,7 @@ def continue_episode(
             episode.states.append(obs["state"])
             episode.actions.append(info["expert_action"])
             episode.object_positions.append(info["object_positions"])
-        if noise > 0:
-            if rng is None:
-                raise ValueError("noise needs an rng")
+        if noise > 0 and rng is not None:
             command = command.copy()
             command[:6] += rng.normal(0.0, noise, size=6).astype(np.float32) * ACTION_HIGH[:6]
         episode.executed.append(command)
