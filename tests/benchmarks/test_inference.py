@@ -27,10 +27,19 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
 
     assert figures["image"] == f"48x48 {encoding or 'raw'}" and figures["batch_workers"] == 2
     (run,) = figures["runs"]
-    for arm in ("in_process", "http_1_client", "http_1_client_httpx"):
+    for arm in ("in_process", "http_1_client", "http_1_client_httpx", "stream_1_client"):
         assert 0 < run[arm]["p50_ms"] <= run[arm]["p99_ms"], arm
-    many = run["http_3_clients"]
-    assert many["errors"] == 0 and many["requests_per_s"] > 0 and 1 <= many["mean_batch_size"] <= 3
+    many, streams = run["http_3_clients"], run["stream_3_clients"]
+    for window in (many, streams):
+        assert window["errors"] == 0 and window["requests_per_s"] > 0 and 1 <= window["mean_batch_size"] <= 3
+    # the stream's queries ran the model: their replies carry the forward pass's time
+    assert run["stream_1_client"]["forward_p50_ms"] > 0 and run["stream_1_client"]["outside_service_p50_ms"] > 0
+    assert run["stream_over_in_process_p50"] == pytest.approx(
+        run["stream_1_client"]["p50_ms"] / run["in_process"]["p50_ms"]
+    )
+    assert run["stream_throughput_gain"] == pytest.approx(
+        streams["requests_per_s"] / run["stream_1_client"]["requests_per_s"]
+    )
     parts = run["http_1_client"]
     assert (
         parts["forward_p50_ms"] > 0 and parts["in_service_p50_ms"] > 0 and parts["outside_service_p50_ms"] > 0
@@ -48,7 +57,12 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     summary = figures["summary"]
     assert summary["http_over_in_process_p50"]["median"] == pytest.approx(ratio)
     assert summary["throughput_gain"]["runs_meeting_target"] == float(gain >= 2.0)
-    targets = {"http_over_in_process_p50": "<= 1.2", "throughput_gain": ">= 2.0"}
+    targets = {
+        "http_over_in_process_p50": "<= 1.2",
+        "stream_over_in_process_p50": "<= 1.2",
+        "throughput_gain": ">= 2.0",
+        "stream_throughput_gain": ">= 2.0",
+    }
     if encoding is not None:  # --sites 0: no mixed-adapter or routing arm
         assert figures["targets"] == targets and "mixed_over_one_adapter" not in run
         return

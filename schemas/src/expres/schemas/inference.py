@@ -52,14 +52,9 @@ def _check_finite(values: list[float] | None, what: str) -> list[float] | None:
     return values
 
 
-class ImageIn(StrictModel):
-    """An RGB frame: base64 of a PNG or JPEG file, or base64 of raw uint8 pixels with their shape.
+class ImageSpec(StrictModel):
+    """How a frame's bytes are read: a PNG or JPEG file, or raw uint8 pixels with their shape."""
 
-    Any size is accepted within the pixel limit and resized to the service's input size; frames whose
-    declared or decoded size exceeds the limit (decompression bombs) are refused with 422.
-    """
-
-    data: str = Field(min_length=1, description="Base64 (standard alphabet, padding optional) of the bytes.")
     format: ImageFormat = Field(
         "auto",
         description="`png` or `jpeg` (a file), `raw` (H*W*3 uint8 bytes, row-major RGB, needs `shape`), "
@@ -70,7 +65,7 @@ class ImageIn(StrictModel):
     )
 
     @model_validator(mode="after")
-    def _raw_needs_shape(self) -> ImageIn:
+    def _raw_needs_shape(self) -> ImageSpec:
         if self.format == "raw":
             if self.shape is None:
                 raise ValueError("shape: a raw image needs its shape [H, W, 3]")
@@ -80,16 +75,26 @@ class ImageIn(StrictModel):
         return self
 
 
+class ImageIn(ImageSpec):
+    """An RGB frame: base64 of a PNG or JPEG file, or base64 of raw uint8 pixels with their shape.
+
+    Any size is accepted within the pixel limit and resized to the service's input size; frames whose
+    declared or decoded size exceeds the limit (decompression bombs) are refused with 422.
+    """
+
+    data: str = Field(min_length=1, description="Base64 (standard alphabet, padding optional) of the bytes.")
+
+
 # A bare string is a base64 PNG/JPEG file (`format: auto`), the common case for simple clients; an empty
 # one is refused here, naming the field (decoding it later raised a validation error of its own: a 500).
 ImageField = Annotated[str, Field(min_length=1)] | ImageIn
 
 
-class ActRequest(StrictModel):
-    """One query of the policy: the current camera frame and the command."""
+class ActQuery(StrictModel):
+    """What a query of the policy says besides its frame (the frame travels as `ActRequest.image` in a
+    JSON body, or as bytes after an `ActStreamHeader`)."""
 
     instruction: str = Field(min_length=1, max_length=4096, description="The natural-language command.")
-    image: ImageField = Field(description="The camera frame: a base64 PNG/JPEG string or an `ImageIn`.")
     state: list[float] | None = Field(
         None,
         max_length=256,
@@ -134,10 +139,25 @@ class ActRequest(StrictModel):
         return _check_finite(state, "state value")
 
     @model_validator(mode="after")
-    def _step_with_episode(self) -> ActRequest:
+    def _step_with_episode(self) -> ActQuery:
         if self.episode_id is not None and self.step_index is None and self.record:
             raise ValueError("step_index: required when episode_id is given (or record: false)")
         return self
+
+
+class ActRequest(ActQuery):
+    """One query of the policy: the current camera frame and the command."""
+
+    image: ImageField = Field(description="The camera frame: a base64 PNG/JPEG string or an `ImageIn`.")
+
+
+class ActStreamHeader(ActQuery):
+    """The header of a binary `/v1/act/stream` message: the query, and how the frame bytes after it
+    are read (`expres.schemas.act_stream`)."""
+
+    image: ImageSpec = Field(
+        default_factory=ImageSpec, description="The format of the frame bytes after the header."
+    )
 
 
 RouteKind = Literal["explicit", "routed", "fallback"]

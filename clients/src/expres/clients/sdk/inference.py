@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from typing_extensions import Unpack
@@ -32,6 +32,9 @@ from expres.schemas.inference import (
 )
 from expres.schemas.jobs import FINISHED_JOB_STATES, CanaryRule
 
+if TYPE_CHECKING:  # websockets is imported when a stream is opened, not with the SDK
+    from expres.clients.sdk.act_stream import ActStream, AsyncActStream, StreamFormat
+
 INFERENCE_URL = defaults.INFERENCE_URL
 DEFAULT_POLL_S = 1.0
 
@@ -39,6 +42,26 @@ DEFAULT_POLL_S = 1.0
 def _waited_too_long(job_id: str, timeout_s: float, job: AdaptationJob) -> WaitTimeout:
     progress = f"{job.progress.step}/{job.progress.total}" if job.progress.total else "unknown progress"
     return WaitTimeout(f"adaptation {job_id} still {job.state} ({progress}) after {timeout_s:g} s", last=job)
+
+
+def _stream_options(
+    client: SyncClientBase | AsyncClientBase,
+    wire_format: StreamFormat,
+    reconnects: int,
+    max_message_bytes: int | None,
+) -> dict[str, Any]:
+    """A client's connection settings, for the act stream it opens."""
+    options = client._options
+    return {
+        "api_key": options.api_key,
+        "open_timeout_s": options.timeout.connect,
+        "timeout_s": options.timeout.read,
+        "headers": options.headers,
+        "verify": client._verify,
+        "wire_format": wire_format,
+        "reconnects": reconnects,
+        "max_message_bytes": max_message_bytes,
+    }
 
 
 class ExpresClient(SyncClientBase):
@@ -82,6 +105,17 @@ class ExpresClient(SyncClientBase):
             wire_format=self.wire_format,
         )
         return self._send(call)
+
+    def act_stream(
+        self, *, wire_format: StreamFormat = "raw", reconnects: int = 1, max_message_bytes: int | None = None
+    ) -> ActStream:
+        """A websocket that carries `act` queries without an HTTP request each (`expres.clients.sdk.act_stream`),
+        opened with this client's URL, key, headers, timeouts and TLS settings. `wire_format`: numpy
+        frames as raw pixels or PNG files; `reconnects`: how often a broken connection is opened again
+        for one query; `max_message_bytes`: the largest reply accepted (None: any)."""
+        from expres.clients.sdk.act_stream import ActStream
+
+        return ActStream(self.base_url, **_stream_options(self, wire_format, reconnects, max_message_bytes))
 
     def act_openvla(
         self, image: np.ndarray, instruction: str, unnorm_key: str | None = None, double_encode: bool = False
@@ -200,6 +234,17 @@ class AsyncExpresClient(AsyncClientBase):
             wire_format=self.wire_format,
         )
         return await self._send(call)
+
+    async def act_stream(
+        self, *, wire_format: StreamFormat = "raw", reconnects: int = 1, max_message_bytes: int | None = None
+    ) -> AsyncActStream:
+        """`ExpresClient.act_stream`, open; close it with `aclose()` or use it in `async with`."""
+        from expres.clients.sdk.act_stream import AsyncActStream
+
+        stream = AsyncActStream(
+            self.base_url, **_stream_options(self, wire_format, reconnects, max_message_bytes)
+        )
+        return await stream.open()
 
     async def act_openvla(
         self, image: np.ndarray, instruction: str, unnorm_key: str | None = None, double_encode: bool = False

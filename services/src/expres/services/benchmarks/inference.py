@@ -11,7 +11,9 @@ The 1-client HTTP latency is measured twice, through httpx (what the SDK sends w
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
 target's ratio), the first adds what the client library costs. A third arm on the same connection,
 `GET /v1/policy` (authenticated, no body, no model), is the floor: what any request to this server
-costs, whatever it asks.
+costs, whatever it asks. A fourth sends the same queries over the act stream (`WS /v1/act/stream`, one
+websocket, the frame as bytes): what the act overhead is without a request per query. Its 8-client
+rate against its 1-client rate is the stream's batching gain.
 
 The memory and inference services run as child processes; request bodies are encoded before the
 clock starts, so the figures are the service's, not the benchmark client's PNG encoder.
@@ -86,17 +88,27 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 
 
 def one_client(
-    policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], requests: int
-) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+    policy: Policy,
+    url: str,
+    frames: list[np.ndarray],
+    bodies: list[bytes],
+    messages: list[bytes],
+    requests: int,
+) -> tuple[dict[str, float], dict[str, float], dict[str, float], dict[str, float]]:
     """In-process forward pass, an httpx client, an `http.client` connection and the floor on it, request
     by request in rotation, so that all see the same machine (other load on a shared 2-core box hits them
     alike). The order of the arms turns through all their permutations: no arm always runs right after another
     (the server just warm from the previous request, or the in-process model just evicted by it).
-    Returns (in-process, httpx, http.client) figures; the last holds the floor's, `GET /v1/policy` on the
-    same connection, as `floor_p50_ms`."""
-    samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": [], "floor": []}
+    Returns (in-process, httpx, http.client, stream) figures; the http.client ones hold the floor's,
+    `GET /v1/policy` on the same connection, as `floor_p50_ms`."""
+    samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": [], "floor": [], "stream": []}
     answers: list[bytes] = []  # the http.client arm's replies, read after the clock for their timings
-    with httpx.Client(base_url=url, timeout=60) as client, KeepAliveClient(url) as plain:
+    replies: list[str | bytes] = []  # the stream's, likewise
+    with (
+        httpx.Client(base_url=url, timeout=60) as client,
+        KeepAliveClient(url) as plain,
+        _open_stream(url) as stream,
+    ):
 
         def local(frame: np.ndarray, _: bytes) -> None:
             pixels = resize(frame, SERVING_SIZE)[None]
@@ -111,30 +123,61 @@ def one_client(
         def floor(_: np.ndarray, __: bytes) -> None:
             plain.get("/v1/policy")
 
-        arms = {"local": local, "httpx": through_httpx, "stdlib": through_stdlib, "floor": floor}
+        def through_stream(_: np.ndarray, message: bytes) -> None:
+            stream.send(message)
+            replies.append(stream.recv())
+
+        arms = {
+            "local": local,
+            "httpx": through_httpx,
+            "stdlib": through_stdlib,
+            "floor": floor,
+            "stream": through_stream,
+        }
         orders = list(itertools.permutations(arms))
         for index in range(requests + 10):
-            frame, body = frames[index % len(frames)], bodies[index % len(bodies)]
+            frame = frames[index % len(frames)]
             for name in orders[index % len(orders)]:
+                payload = messages[index % len(messages)] if name == "stream" else bodies[index % len(bodies)]
                 started = time.perf_counter()
-                arms[name](frame, body)
+                arms[name](frame, payload)
                 if index >= 10:  # warm-up excluded
                     samples[name].append(time.perf_counter() - started)
     figures = {name: _percentiles(values) for name, values in samples.items()}
-    for name in ("httpx", "stdlib"):
+    for name in ("httpx", "stdlib", "stream"):
         figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])
     figures["stdlib"].update(_where_the_time_goes(samples["stdlib"], answers[-len(samples["stdlib"]) :]))
     figures["stdlib"]["floor_p50_ms"] = figures["floor"]["p50_ms"]
-    return figures["local"], figures["httpx"], figures["stdlib"]
+    stream_timings = [json.loads(reply)["response"] for reply in replies[-len(samples["stream"]) :]]
+    figures["stream"].update(_where_the_time_goes(samples["stream"], stream_timings))
+    return figures["local"], figures["httpx"], figures["stdlib"], figures["stream"]
 
 
-def _where_the_time_goes(round_trips_s: list[float], answers: list[bytes]) -> dict[str, float]:
+def _open_stream(url: str) -> Any:
+    """A raw websocket to the act stream (no SDK around it, as `KeepAliveClient` is for HTTP)."""
+    from websockets.sync.client import connect
+
+    from expres.clients.sdk.act_stream import stream_url
+
+    return connect(stream_url(url), compression=None, max_size=None, open_timeout=60)
+
+
+def _messages(frames: list[np.ndarray], encoding: str) -> list[bytes]:
+    """The stream's messages of the same queries as `_body`'s: raw pixels or the same PNG file."""
+    from expres.clients.sdk.act_stream import encode_query
+
+    if encoding == "raw":
+        return [encode_query(INSTRUCTION, frame) for frame in frames]
+    return [encode_query(INSTRUCTION, encode_png(frame)) for frame in frames]
+
+
+def _where_the_time_goes(round_trips_s: list[float], answers: list[Any]) -> dict[str, float]:
     """Medians, per request, of the parts of a round trip the reply's `timing` separates: the forward
     pass (`infer_ms`), the service's own work around it (`total_ms` - `infer_ms`: decoding, the hand-over
     to the batcher and back, the reply), and everything outside the service's handler (round trip -
     `total_ms`: the client, the loopback, uvicorn, routing, auth, body parsing and validation, the
     response's bytes)."""
-    timings = [json.loads(answer)["timing"] for answer in answers]
+    timings = [(json.loads(a) if isinstance(a, bytes) else a)["timing"] for a in answers]
     return {
         "forward_p50_ms": float(np.median([t["infer_ms"] for t in timings])),
         "in_service_p50_ms": float(np.median([t["total_ms"] - t["infer_ms"] for t in timings])),
@@ -190,9 +233,51 @@ def many_clients(
     }
 
 
+def many_streams(url: str, messages: list[bytes], clients: int, seconds: float) -> dict[str, float]:
+    """`clients` threads, each on its own act stream, sending for `seconds`."""
+    done: list[int] = []
+    batch_sizes: list[int] = []
+    errors: list[str] = []
+    start_gate = threading.Barrier(clients + 1)
+    stop_at = [0.0]
+
+    def run(offset: int) -> None:
+        count = 0
+        with _open_stream(url) as stream:
+            start_gate.wait()
+            index = offset
+            while time.perf_counter() < stop_at[0]:
+                stream.send(messages[index % len(messages)])
+                reply = json.loads(stream.recv())
+                if reply["status"] != 200:
+                    errors.append(str(reply.get("error"))[:200])
+                else:
+                    batch_sizes.append(reply["response"]["batch_size"])
+                    count += 1
+                index += 1
+        done.append(count)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    stop_at[0] = time.perf_counter() + seconds
+    started = time.perf_counter()
+    start_gate.wait()
+    for thread in threads:
+        thread.join()
+    elapsed = time.perf_counter() - started
+    return {
+        "requests_per_s": sum(done) / elapsed,
+        "mean_batch_size": statistics.fmean(batch_sizes) if batch_sizes else 0.0,
+        "errors": float(len(errors)),
+    }
+
+
 TARGETS = {
     "http_over_in_process_p50": ("<=", 1.2),
+    "stream_over_in_process_p50": ("<=", 1.2),
     "throughput_gain": (">=", 2.0),
+    "stream_throughput_gain": (">=", 2.0),
     "mixed_over_one_adapter": (">=", 0.8),
     "routing_added_p50_ms": ("<=", 1.0),
 }
@@ -205,19 +290,30 @@ def _target(name: str) -> str:
 
 
 def measure(
-    policy: Policy, url: str, frames: list[np.ndarray], bodies: list[bytes], args: argparse.Namespace
+    policy: Policy,
+    url: str,
+    frames: list[np.ndarray],
+    bodies: list[bytes],
+    messages: list[bytes],
+    args: argparse.Namespace,
 ) -> dict[str, Any]:
-    """One run: the 1-client rotation, then the concurrent clients' window (no adapter serves yet)."""
-    local, http_one, stdlib_one = one_client(policy, url, frames, bodies, args.requests)
+    """One run: the 1-client rotation, then the concurrent clients' windows, HTTP then the stream (no
+    adapter serves yet)."""
+    local, http_one, stdlib_one, stream_one = one_client(policy, url, frames, bodies, messages, args.requests)
     http_many = many_clients(url, bodies, args.clients, args.seconds)
+    stream_many = many_streams(url, messages, args.clients, args.seconds)
     return {
         "in_process": local,
         "http_1_client": stdlib_one,
         "http_1_client_httpx": http_one,
+        "stream_1_client": stream_one,
         f"http_{args.clients}_clients": http_many,
+        f"stream_{args.clients}_clients": stream_many,
         "http_over_in_process_p50": stdlib_one["p50_ms"] / local["p50_ms"],
         "httpx_over_in_process_p50": http_one["p50_ms"] / local["p50_ms"],
+        "stream_over_in_process_p50": stream_one["p50_ms"] / local["p50_ms"],
         "throughput_gain": http_many["requests_per_s"] / http_one["requests_per_s"],
+        "stream_throughput_gain": stream_many["requests_per_s"] / stream_one["requests_per_s"],
     }
 
 
@@ -392,6 +488,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         raise SystemExit("--runs: expected at least 1")
     frames = _frames(args.image_size)
     bodies = [_body(frame, args.encoding) for frame in frames]
+    messages = _messages(frames, args.encoding)
     import torch
 
     torch.set_num_threads(args.threads)  # the in-process baseline runs as the service does
@@ -409,7 +506,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
-        runs = [measure(policy, inference.url, frames, bodies, args) for _ in range(args.runs)]
+        runs = [measure(policy, inference.url, frames, bodies, messages, args) for _ in range(args.runs)]
         if args.sites:
             # Once every site serves its adapter (and requests naming no site are routed), in their own runs.
             prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root), frames)
@@ -446,17 +543,26 @@ def run_benchmark(args: argparse.Namespace) -> int:
 
 def _print_run(run: dict[str, Any], clients: int) -> None:
     local, stdlib_one, http_one = run["in_process"], run["http_1_client"], run["http_1_client_httpx"]
-    http_many = run[f"http_{clients}_clients"]
+    stream_one = run["stream_1_client"]
+    http_many, stream_many = run[f"http_{clients}_clients"], run[f"stream_{clients}_clients"]
     print(f"{'':24s}{'p50 ms':>10s}{'p99 ms':>10s}{'req/s':>10s}")
     print(
         f"{'in-process forward':24s}{local['p50_ms']:10.2f}{local['p99_ms']:10.2f}{1000 / local['mean_ms']:10.1f}"
     )
-    for label, row in (("HTTP, 1 client", stdlib_one), ("  same, through httpx", http_one)):
+    for label, row in (
+        ("HTTP, 1 client", stdlib_one),
+        ("  same, through httpx", http_one),
+        ("act stream, 1 client", stream_one),
+    ):
         print(f"{label:24s}{row['p50_ms']:10.2f}{row['p99_ms']:10.2f}{row['requests_per_s']:10.1f}")
-    print(
-        f"{f'HTTP, {clients} clients':24s}{'':10s}{'':10s}{http_many['requests_per_s']:10.1f}"
-        f"   (mean batch {http_many['mean_batch_size']:.2f}, errors {int(http_many['errors'])})"
-    )
+    for label, many in (
+        (f"HTTP, {clients} clients", http_many),
+        (f"act stream, {clients} clients", stream_many),
+    ):
+        print(
+            f"{label:24s}{'':10s}{'':10s}{many['requests_per_s']:10.1f}"
+            f"   (mean batch {many['mean_batch_size']:.2f}, errors {int(many['errors'])})"
+        )
     print(
         f"of a 1-client HTTP request (p50 per part): forward {stdlib_one['forward_p50_ms']:.2f} ms, in the "
         f"service around it {stdlib_one['in_service_p50_ms']:.2f} ms, outside the service's handler "
@@ -464,12 +570,18 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
         f"connection) {stdlib_one['floor_p50_ms']:.2f} ms"
     )
     print(
-        f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} "
-        f"(target {_target('http_over_in_process_p50')}; "
-        f"through httpx {run['httpx_over_in_process_p50']:.2f})"
+        f"of an act-stream query: forward {stream_one['forward_p50_ms']:.2f} ms, in the service around it "
+        f"{stream_one['in_service_p50_ms']:.2f} ms, outside it {stream_one['outside_service_p50_ms']:.2f} ms"
     )
     print(
-        f"{clients}-client / 1-client rate = {run['throughput_gain']:.2f} (target {_target('throughput_gain')})"
+        f"HTTP p50 / in-process p50 = {run['http_over_in_process_p50']:.2f} "
+        f"(target {_target('http_over_in_process_p50')}; "
+        f"through httpx {run['httpx_over_in_process_p50']:.2f}); act stream p50 / in-process p50 = "
+        f"{run['stream_over_in_process_p50']:.2f} (target {_target('stream_over_in_process_p50')})"
+    )
+    print(
+        f"{clients}-client / 1-client rate = {run['throughput_gain']:.2f} over HTTP, "
+        f"{run['stream_throughput_gain']:.2f} over the act stream (target {_target('throughput_gain')})"
     )
     if "mixed_over_one_adapter" in run:
         one = next(v for k, v in run.items() if k.endswith("_one_adapter"))

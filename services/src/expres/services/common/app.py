@@ -74,6 +74,7 @@ def create_service_app(
     )
     metrics = HttpMetrics.create(service)
     app.state.settings = settings
+    app.state.service_name = service
     app.state.metrics = metrics
     app.state.authenticator = authenticator
     app.state.limiter = RateLimiter(parse_limits(settings.rate_limits)) if settings.rate_limits else None

@@ -29,6 +29,7 @@ from typing import Annotated, Any, Protocol
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
+from starlette.requests import HTTPConnection
 
 from expres.schemas.auth import ON_BEHALF_OF_HEADER, ROLES, Principal, Role
 from expres.services.common.exceptions import ForbiddenError
@@ -107,14 +108,17 @@ class RouteAccess:
             raise ValueError(f"unknown roles {unknown}; roles are {list(ROLES)}")
 
     async def check(self, request: Request) -> None:
-        caller = caller_of(request)
+        self.admit(caller_of(request), getattr(request.app.state, "limiter", None))
+
+    def admit(self, caller: Caller, limiter: RateLimiter | None) -> None:
+        """403 unless the caller's key has one of the roles; 429 when its rate budget is spent (no limiter:
+        the roles alone, as at a stream's handshake)."""
         if caller.key_role not in self.roles:
             needed = " or ".join(r for r in ROLES if r in self.roles)
             key = caller.via or caller.name
             raise HTTPException(
                 403, f"this route needs the role {needed}; key {key!r} has the role {caller.key_role!r}"
             )
-        limiter: RateLimiter | None = getattr(request.app.state, "limiter", None)
         if self.limit is None or limiter is None or caller.via is not None:
             return
         wait = limiter.take(caller.name, caller.role, self.limit)
@@ -192,25 +196,37 @@ class Authenticator:
     async def __call__(self, request: Request, credentials: BearerCredentials) -> None:
         if isinstance(getattr(request.state, "caller", None), Caller):
             return  # the route authenticated it before reading the body (authenticate_early)
-        if not self.enforced or request.url.path in self.public_paths:
-            request.state.caller = LOCAL_ADMIN
-            return
-        if credentials is None:
+        token = None if credentials is None else credentials.credentials
+        request.state.caller = await self.caller(request, token)
+
+    async def caller(self, connection: HTTPConnection, token: str | None) -> Caller:
+        """Who presents `token` on this request or websocket handshake (401 when no one), set as the
+        caller that the memory calls made meanwhile relay."""
+        if not self.enforced or connection.url.path in self.public_paths:
+            return LOCAL_ADMIN
+        if token is None:
             raise HTTPException(
                 401,
                 "missing bearer token: send `Authorization: Bearer <key>`",
                 headers={"WWW-Authenticate": "Bearer"},
             )
-        caller = await self._caller(credentials.credentials)
+        caller = await self._caller(token)
         if caller is None:
             raise HTTPException(
                 401, "invalid or revoked bearer token", headers={"WWW-Authenticate": "Bearer"}
             )
-        relayed = request.headers.get(ON_BEHALF_OF_HEADER)
+        relayed = connection.headers.get(ON_BEHALF_OF_HEADER)
         if relayed and caller.role == "service":
             caller = _relayed(relayed, caller)
-        request.state.caller = caller
         _current_caller.set(caller)
+        return caller
+
+    async def connection_caller(self, connection: HTTPConnection) -> Caller:
+        """`caller` from the connection's own `Authorization: Bearer` header (a websocket handshake,
+        which FastAPI's dependencies do not see)."""
+        scheme, _, token = connection.headers.get("authorization", "").partition(" ")
+        bearer = token.strip() if scheme.lower() == "bearer" else ""
+        return await self.caller(connection, bearer or None)
 
     async def authenticate_early(self, request: Request) -> None:
         """What the app-wide dependency does, from the raw header: a route calls it before its body is

@@ -12,6 +12,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from expres.schemas.common import ErrorResponse, FieldError
@@ -32,7 +33,7 @@ def field_path(location: Sequence[Any]) -> str:
     return ".".join(parts) if parts else "body"
 
 
-def _validation_errors(errors: Sequence[dict[str, Any]]) -> list[FieldError]:
+def _validation_errors(errors: Sequence[Any]) -> list[FieldError]:
     return [
         FieldError(
             field=field_path(error.get("loc", ())),
@@ -53,34 +54,39 @@ def error_response(
     return JSONResponse(body.model_dump(exclude_none=True), status_code=status_code, headers=headers)
 
 
-async def _on_request_validation(_: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, RequestValidationError)
-    errors = _validation_errors(exc.errors())
-    detail = "; ".join(f"{error.field}: {error.message}" for error in errors) or "invalid request"
-    return error_response(422, detail, errors)
+Answer = tuple[int, str, list[FieldError] | None, dict[str, str] | None]
 
 
-async def _on_service_error(_: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, ServiceError)
-    errors = None
-    headers = None
-    if isinstance(exc, InvalidInputError | ForbiddenError):
-        errors = [FieldError(field=exc.field, message=exc.message, type="value_error")]
-    if isinstance(exc, UnavailableError):
-        headers = {"Retry-After": str(exc.retry_after_s)}
-    return error_response(exc.status_code, exc.detail, errors, headers)
+def answer_of(exc: Exception) -> Answer | None:
+    """(status, detail, field errors, headers) of an expected error; None for any other exception (a
+    bug, answered 500). The HTTP handlers below and the act stream answer with it alike."""
+    if isinstance(exc, RequestValidationError | ValidationError):
+        errors = _validation_errors(exc.errors())
+        detail = "; ".join(f"{error.field}: {error.message}" for error in errors) or "invalid request"
+        return 422, detail, errors, None
+    if isinstance(exc, ServiceError):
+        field_errors = None
+        headers = None
+        if isinstance(exc, InvalidInputError | ForbiddenError):
+            field_errors = [FieldError(field=exc.field, message=exc.message, type="value_error")]
+        if isinstance(exc, UnavailableError):
+            headers = {"Retry-After": str(exc.retry_after_s)}
+        return exc.status_code, exc.detail, field_errors, headers
+    if isinstance(exc, StarletteHTTPException):
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        return exc.status_code, detail, None, dict(exc.headers or {}) or None
+    return None
 
 
-async def _on_http_exception(_: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, StarletteHTTPException)
-    detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
-    return error_response(exc.status_code, detail, headers=dict(exc.headers or {}) or None)
+async def _on_expected_error(_: Request, exc: Exception) -> JSONResponse:
+    answer = answer_of(exc)
+    assert answer is not None  # installed for the exception types `answer_of` knows
+    return error_response(*answer)
 
 
 def install_error_handlers(app: FastAPI) -> None:
-    app.add_exception_handler(RequestValidationError, _on_request_validation)
-    app.add_exception_handler(ServiceError, _on_service_error)
-    app.add_exception_handler(StarletteHTTPException, _on_http_exception)
+    for kind in (RequestValidationError, ServiceError, StarletteHTTPException):
+        app.add_exception_handler(kind, _on_expected_error)
     # Unexpected exceptions are answered by `RequestContextMiddleware`, which still knows the request id.
 
 

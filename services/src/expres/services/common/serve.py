@@ -60,6 +60,9 @@ def run_service(
         log_config=None,
         log_level=settings.log_level.lower(),
         timeout_graceful_shutdown=10,
+        # A websocket message (an act stream's frame) has the request body's limit; beyond it the
+        # connection closes with 1009, the protocol's "message too big".
+        ws_max_size=settings.max_request_bytes,
         ssl_certfile=certfile,
         ssl_keyfile=keyfile,
     )

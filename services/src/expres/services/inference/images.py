@@ -1,4 +1,5 @@
-"""Camera frames from request bodies: base64 PNG/JPEG/raw -> uint8 (S, S, 3), with every bad input a 422.
+"""Camera frames from request bodies: base64 PNG/JPEG/raw -> uint8 (S, S, 3), with every bad input a 422;
+and from stream messages, where the same bytes come without base64 (`FrameBytes`).
 
 The pixel count is checked against the limit from the header (PNG/JPEG) or the declared shape (raw)
 before anything is decompressed, so a small file that inflates to gigabytes never gets the chance.
@@ -7,11 +8,12 @@ before anything is decompressed, so a small file that inflates to gigabytes neve
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from expres.schemas.inference import ImageField, ImageIn
+from expres.schemas.inference import ImageField, ImageIn, ImageSpec
 from expres.services.common.encoding import decode_base64
 from expres.services.common.exceptions import InvalidInputError
 
@@ -19,10 +21,26 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SIGNATURE = b"\xff\xd8\xff"
 
 
-def decode_image(image: ImageField, field: str, max_pixels: int, size: int) -> np.ndarray:
+@dataclass(frozen=True)
+class FrameBytes:
+    """A frame's bytes as they came, with how to read them (a `/v1/act/stream` binary message)."""
+
+    payload: bytes | memoryview
+    spec: ImageSpec
+
+    @property
+    def size(self) -> int:
+        return len(self.payload)
+
+
+def decode_image(image: ImageField | FrameBytes, field: str, max_pixels: int, size: int) -> np.ndarray:
     """The frame as uint8 (size, size, 3): decoded, converted to RGB, resized when it has another size."""
-    spec = image if isinstance(image, ImageIn) else ImageIn.model_validate({"data": image})
-    payload = decode_base64(spec.data, field, pad=True)
+    payload: bytes | memoryview
+    if isinstance(image, FrameBytes):
+        spec, payload = image.spec, image.payload
+    else:
+        spec = image if isinstance(image, ImageIn) else ImageIn.model_validate({"data": image})
+        payload = decode_base64(spec.data, field, pad=True)
     if spec.format == "raw":
         assert spec.shape is not None  # ImageIn's validator guarantees it
         pixels = _raw(payload, spec.shape, field, max_pixels)
@@ -59,7 +77,7 @@ def check_pixels(pixels: np.ndarray, field: str, max_pixels: int) -> np.ndarray:
     return pixels
 
 
-def _raw(payload: bytes, shape: list[int], field: str, max_pixels: int) -> np.ndarray:
+def _raw(payload: bytes | memoryview, shape: list[int], field: str, max_pixels: int) -> np.ndarray:
     height, width, _ = shape
     _check_size(height, width, field, max_pixels)
     expected = height * width * 3
@@ -70,7 +88,8 @@ def _raw(payload: bytes, shape: list[int], field: str, max_pixels: int) -> np.nd
     return np.frombuffer(payload, dtype=np.uint8).reshape(height, width, 3)
 
 
-def _file(payload: bytes, declared: str, field: str, max_pixels: int) -> np.ndarray:
+def _file(payload: bytes | memoryview, declared: str, field: str, max_pixels: int) -> np.ndarray:
+    payload = bytes(payload)  # a file is small; PIL and the signature check want bytes
     kind = (
         "png" if payload.startswith(PNG_SIGNATURE) else "jpeg" if payload.startswith(JPEG_SIGNATURE) else None
     )

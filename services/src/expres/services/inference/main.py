@@ -21,7 +21,7 @@ from expres.services.common.exceptions import ServiceError
 from expres.services.common.key_directory import Introspect, memory_key_resolver
 from expres.services.common.logs import current_request_id
 from expres.services.inference.adapter_swap import AdapterManager
-from expres.services.inference.api.routes import act, adaptations, adapters, episodes
+from expres.services.inference.api.routes import act, act_stream, adaptations, adapters, episodes
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.engine import PolicyEngine
 from expres.services.inference.episode_cache import EpisodeCache
@@ -242,7 +242,7 @@ def create_app(
         service=SERVICE,
         version=VERSION,
         settings=settings,
-        routers=[act.router, episodes.router, adaptations.router, adapters.router],
+        routers=[act.router, act_stream.router, episodes.router, adaptations.router, adapters.router],
         lifespan=lifespan,
         readiness=_readiness,
         description=DESCRIPTION,

@@ -17,7 +17,7 @@ from starlette.concurrency import run_in_threadpool
 
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.inference import (
-    ActRequest,
+    ActQuery,
     ActResponse,
     AdaptationJob,
     AdaptationList,
@@ -43,7 +43,7 @@ from expres.services.inference.adapter_swap import AdapterManager
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.engine import ActItem, PolicyEngine
 from expres.services.inference.episode_cache import CachedStep, EpisodeCache, episode_in_use
-from expres.services.inference.images import decode_image, resize
+from expres.services.inference.images import FrameBytes, decode_image, resize
 from expres.services.inference.labels import chunk_label
 from expres.services.inference.memory_link import MemoryLink
 from expres.services.inference.routing import (
@@ -91,8 +91,11 @@ class InferenceService:
         self._adapt_lock = asyncio.Lock()
 
     # --- acting ----------------------------------------------------------------------------------------
-    async def act(self, request: ActRequest, bound_site: str | None = None) -> ActResponse:
-        """`bound_site`: the site of a site-bound caller (the request's `site` is already it); such a
+    async def act(
+        self, request: ActQuery, image: ImageField | FrameBytes, bound_site: str | None = None
+    ) -> ActResponse:
+        """`image`: the query's frame (an `ActRequest`'s `image`, or a stream message's bytes).
+        `bound_site`: the site of a site-bound caller (the request's `site` is already it); such a
         caller cannot join an episode another robot started (409)."""
         started = time.perf_counter()
         instruction = _instruction(request.instruction, "instruction")
@@ -111,11 +114,11 @@ class InferenceService:
         if route is not None and self.steerer.mode(request.steer, route.choice.site) == "off":
             # The common case: the batcher expects this request while its frame decodes.
             with self.engine.expect() as ticket:
-                pixels = await self._decode(request.image, "image")
+                pixels = await self._decode(image, "image")
                 decoded = routed = steered = time.perf_counter()
                 result, info, route = await self._act_routed(pixels, instruction, state, route, None, ticket)
         else:
-            pixels = await self._decode(request.image, "image")
+            pixels = await self._decode(image, "image")
             decoded = time.perf_counter()
             embedding = None
             if route is None:
@@ -469,10 +472,14 @@ class InferenceService:
             await run_in_threadpool(self.trigger.job_finished, job_id)
 
     # --- helpers ---------------------------------------------------------------------------------------
-    async def _decode(self, image: ImageField, field: str) -> np.ndarray:
+    async def _decode(self, image: ImageField | FrameBytes, field: str) -> np.ndarray:
         settings = self.settings
-        encoded = image if isinstance(image, str) else image.data
-        if len(encoded) <= INLINE_DECODE_CHARS:
+        length = (
+            image.size
+            if isinstance(image, FrameBytes)
+            else len(image if isinstance(image, str) else image.data)
+        )
+        if length <= INLINE_DECODE_CHARS:
             # A camera frame decodes in about a millisecond: cheaper here than a hop to a worker thread.
             return decode_image(image, field, settings.max_image_pixels, settings.image_size)
         return await run_in_threadpool(

@@ -29,7 +29,7 @@ router = api_router(tags=["act"])
 async def act(request: ActRequest, service: Service, caller: CurrentCaller) -> Response:
     if caller.site is not None:  # a robot bound to a site acts there, whatever it names
         request = request.model_copy(update={"site": caller.site_for(request.site)})
-    return model_response(await service.act(request, bound_site=caller.site))
+    return model_response(await service.act(request, request.image, bound_site=caller.site))
 
 
 @router.get(
