@@ -33,7 +33,9 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     for window in (many, streams):
         assert window["errors"] == 0 and window["requests_per_s"] > 0 and 1 <= window["mean_batch_size"] <= 3
     # the stream's queries ran the model: their replies carry the forward pass's time
-    assert run["stream_1_client"]["forward_p50_ms"] > 0 and run["stream_1_client"]["outside_service_p50_ms"] > 0
+    assert (
+        run["stream_1_client"]["forward_p50_ms"] > 0 and run["stream_1_client"]["outside_service_p50_ms"] > 0
+    )
     assert run["stream_over_in_process_p50"] == pytest.approx(
         run["stream_1_client"]["p50_ms"] / run["in_process"]["p50_ms"]
     )

@@ -26,6 +26,8 @@ url = sys.argv[1]
 with ExpresClient(url, api_key="robot-key") as robot:
     frame = np.zeros((64, 64, 3), np.uint8)
     chunk = robot.act(sys.argv[2], frame, episode_id="robot-ep", step_index=0)
+    with robot.act_stream() as stream:  # the same query over the websocket, frames as raw bytes
+        streamed = stream.act(sys.argv[2], frame, episode_id="robot-ep", step_index=0)
     outcome = robot.report_outcome("robot-ep", success=True, executed_actions=np.zeros((4, 7)), task="cube")
     try:  # an outcome is reported once
         robot.report_outcome("robot-ep", success=True, executed_actions=np.zeros((4, 7)), task="cube")
@@ -33,7 +35,7 @@ with ExpresClient(url, api_key="robot-key") as robot:
     except Conflict as exc:
         refused = exc.status_code
 print(json.dumps({"shape": np.asarray(chunk.actions).shape, "stored": len(outcome.experience_ids),
-                  "refused": refused}))
+                  "refused": refused, "streamed_same": streamed.actions == chunk.actions}))
 """
 
 
@@ -95,3 +97,4 @@ def test_the_client_install_drives_a_running_service(inference_url: str) -> None
     assert answer.returncode == 0, answer.stderr
     result = json.loads(answer.stdout)
     assert result["shape"][1] == 7 and result["stored"] >= 1 and result["refused"] == 409
+    assert result["streamed_same"]

@@ -4,6 +4,9 @@
     runtime = RobotRuntime(client_act(client))  # re-query as the server's `execute_steps` says
     record = runtime.run_episode(env, episode_id="ep-1", seed=7, report=client_report(client))
 
+`client_act(client.act_stream())` sends the same queries over the act stream (one websocket, frames as
+bytes) instead of one `POST /v1/act` each.
+
 At control step t the runtime holds a chunk of H actions computed from the frame observed at step q
 (the last query). It executes actions q, q+1, ... and asks for a new chunk once `replan_every` of them
 (or the whole chunk, if shorter) have run, or the episode has ended. By default (`SERVER`) that is the
@@ -344,7 +347,8 @@ class OutcomeClient(Protocol):
 
 
 def client_act(client: ActClient) -> ActFn:
-    """An `ActFn` that asks the inference service (`POST /v1/act`) through an `ExpresClient`."""
+    """An `ActFn` that asks the inference service through an `ExpresClient` (`POST /v1/act`) or one of
+    its act streams (`WS /v1/act/stream`)."""
 
     def act(query: ActQuery) -> ActionChunk:
         started = time.perf_counter()

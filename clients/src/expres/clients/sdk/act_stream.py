@@ -217,11 +217,14 @@ class ActStream:
 
     def _open(self) -> ClientConnection:
         try:
-            return connect(self.url, **self._options.connect_arguments())
+            connection = connect(self.url, **self._options.connect_arguments())
         except InvalidStatus as exc:
             raise _refused(exc, self.url) from exc
         except (OSError, *_TIMEOUTS, WebSocketException) as exc:
             raise _broken(exc, self.url, 1) from exc
+        # The stream owns the connection's lifetime (`close`), as a `with connect(...)` block would:
+        # entering it says so to every websockets version.
+        return connection.__enter__()
 
     def act(self, instruction: str, image: Frame, **query: Any) -> ActResponse:
         """`ExpresClient.act`'s arguments (`state`, `episode_id`, `step_index`, `record`, `site`, `steer`)."""

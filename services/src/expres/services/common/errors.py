@@ -36,7 +36,8 @@ def field_path(location: Sequence[Any]) -> str:
 def _validation_errors(errors: Sequence[Any]) -> list[FieldError]:
     return [
         FieldError(
-            field=field_path(error.get("loc", ())),
+            # An unreadable body has no field to name but itself (FastAPI locates it at a character).
+            field="body" if error.get("type") == "json_invalid" else field_path(error.get("loc", ())),
             message=str(error.get("msg", "invalid value")).removeprefix("Value error, "),
             type=str(error.get("type", "value_error")),
         )

@@ -231,6 +231,10 @@ class ExactIndex:
     def __len__(self) -> int:
         return self.rows.n
 
+    def scan_rows(self) -> float:
+        """What one query's search costs, in float32 rows read (the unit of an exact scan)."""
+        return float(self.rows.n)
+
     def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
         positions = self.rows.add(ids, metas)
         needed = self.rows.n
@@ -294,6 +298,11 @@ class IvfIndex(ExactIndex):
     @property
     def trained(self) -> bool:
         return self._ivf is not None
+
+    def scan_rows(self) -> float:
+        if self._ivf is None:
+            return super().scan_rows()
+        return self.rows.n * self.nprobe / self.nlist + self.nlist  # the probed cells and the centroids
 
     def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
         if self._ivf is None:
@@ -376,9 +385,18 @@ class _ShortListIndex(ExactIndex):
         self.train_min = train_min
         self._fitted_at = 0  # rows present at the last fit
 
+    # A search's time against an exact scan of the same rows, short list and re-rank included: per kind,
+    # from `expres bench memory` at 10^4 rows per buffer (docs/benchmarks.md, the quantised rows).
+    scan_share = 1.0
+
     @property
     def quantised(self) -> bool:
         return self._fitted_at > 0
+
+    def scan_rows(self) -> float:
+        if not self.quantised:
+            return super().scan_rows()
+        return self.rows.n * self.scan_share
 
     def add(self, ids: Sequence[int], vectors: np.ndarray, metas: Sequence[RowMeta]) -> None:
         super().add(ids, vectors, metas)
@@ -419,6 +437,8 @@ class _ShortListIndex(ExactIndex):
 class Sq8Index(_ShortListIndex):
     """The short list from an 8-bit scalar-quantised scan (FAISS `IndexScalarQuantizer`): a quarter of
     the bytes of float32."""
+
+    scan_share = 2.1  # FAISS decodes each code: slower than numpy's float32 product (6.21 / 2.90 ms)
 
     kind = "sq8"
 
@@ -477,6 +497,7 @@ class BinaryIndex(_ShortListIndex):
     may run on several threads at once under the read lock, changes nothing."""
 
     kind = "binary"
+    scan_share = 0.32  # 128-byte codes, then the short list's float32 re-rank (0.92 / 2.90 ms)
 
     def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
         super().__init__(dim, rerank, train_min)

@@ -83,6 +83,17 @@ def row_filter(
     )
 
 
+# A retrieval whose search reads at most this many float32 rows (about a millisecond on a 2-core CPU) and
+# no database over the network runs on the event loop: cheaper than the hop to a worker thread and back.
+INLINE_SCAN_ROWS = 8192
+
+
+def runs_inline(store: ExperienceStore, request: RetrieveRequest) -> bool:
+    if request.include_records and store.replicated:
+        return False  # the records come from PostgreSQL: a network read
+    return len(request.queries) * store.scan_rows(request.buffers) <= INLINE_SCAN_ROWS
+
+
 def retrieve(store: ExperienceStore, request: RetrieveRequest) -> RetrieveResponse:
     queries = store.query_vectors(request.queries, request.encoder_id, "queries.{index}")
     filters = row_filter(request.filters)

@@ -641,6 +641,11 @@ class ExperienceStore:
             cycles = _cycles_of(index, ids)
         return SearchResult(k=k_used, size=size, ids=ids, similarities=similarities, cycles=cycles)
 
+    def scan_rows(self, buffers: Sequence[BufferName]) -> float:
+        """What one query's search of these buffers costs, in float32 rows read (`ExactIndex.scan_rows`)."""
+        with self._index_lock.reading():
+            return sum(self.indexes[buffer].scan_rows() for buffer in set(buffers))
+
     def summaries(self, buffer: BufferName, ids: Sequence[int]) -> dict[int, RowSummary]:
         """Task, domain, episode and step of indexed experiences, from memory (no database read)."""
         found: dict[int, RowSummary] = {}

@@ -13,7 +13,7 @@ from fastapi.responses import Response
 from expres.schemas.inference import ActRequest, ActResponse, OpenVLAActRequest, PolicyInfo
 from expres.services.common.auth import CurrentCaller, admits
 from expres.services.common.exceptions import InvalidInputError
-from expres.services.common.routing import api_router, model_response
+from expres.services.common.routing import api_router, direct, model_response
 from expres.services.inference.api.deps import Service
 from expres.services.inference.images import check_pixels
 
@@ -26,6 +26,7 @@ router = api_router(tags=["act"])
     summary="The action chunk (H x 7) for a frame and an instruction, with the adapter that computed it.",
 )
 @admits("robot", "operator", limit="act")
+@direct
 async def act(request: ActRequest, service: Service, caller: CurrentCaller) -> Response:
     if caller.site is not None:  # a robot bound to a site acts there, whatever it names
         request = request.model_copy(update={"site": caller.site_for(request.site)})

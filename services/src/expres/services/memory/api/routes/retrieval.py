@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
 
 from expres.schemas.memory import BatchRequest, BatchResponse, RetrieveRequest, RetrieveResponse
 from expres.services.common.auth import admits
 from expres.services.common.errors import declared
-from expres.services.common.routing import api_router, model_response
+from expres.services.common.routing import api_router, direct, model_response
 from expres.services.memory.api.deps import Store
-from expres.services.memory.retrieval import build_batches, retrieve
+from expres.services.memory.retrieval import build_batches, retrieve, runs_inline
 
 router = api_router(prefix="/v1", tags=["retrieval"])
 
@@ -20,8 +21,11 @@ router = api_router(prefix="/v1", tags=["retrieval"])
     summary="Top-k similar experiences per buffer for each query, with weights and sampling probabilities.",
 )
 @admits("service", "operator")
-def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
-    return model_response(retrieve(store, request))
+@direct
+async def retrieve_experiences(request: RetrieveRequest, store: Store) -> Response:
+    if runs_inline(store, request):
+        return model_response(retrieve(store, request))
+    return model_response(await run_in_threadpool(retrieve, store, request))
 
 
 @router.post(
