@@ -108,7 +108,10 @@ def test_invalid_json_is_a_422_naming_the_body(client: TestClient) -> None:
 
 def test_a_plain_def_endpoint_runs_off_the_event_loop(client: TestClient) -> None:
     threads.clear()
-    assert client.post("/direct-sync", content=b'{"name": "a", "values": [1, 2]}', headers=JSON).status_code == 200
+    assert (
+        client.post("/direct-sync", content=b'{"name": "a", "values": [1, 2]}', headers=JSON).status_code
+        == 200
+    )
     assert threads and threads[0] != threading.main_thread().name
 
 

@@ -111,14 +111,18 @@ def read_reply(text: str | bytes, url: str) -> ActResponse:
     if reply.status == 200 and reply.response is not None:
         return reply.response
     error = reply.error or ErrorResponse(detail=f"status {reply.status} with no error body")
-    raise error_class(reply.status)(
-        status_code=reply.status,
-        detail=error.detail,
-        errors=error.errors or (),
-        request_id=error.request_id,
+    raise _api_error(reply.status, error, url, reply.retry_after_s)
+
+
+def _api_error(status: int, body: ErrorResponse, url: str, retry_after_s: float | None) -> APIError:
+    return error_class(status)(
+        status_code=status,
+        detail=body.detail,
+        errors=body.errors or (),
+        request_id=body.request_id,
         method=METHOD,
         url=url,
-        retry_after_s=reply.retry_after_s,
+        retry_after_s=retry_after_s,
     )
 
 
@@ -131,15 +135,7 @@ def _refused(exc: InvalidStatus, url: str) -> APIError:
         text = (response.body or b"").decode("utf-8", "replace").strip()
         body = ErrorResponse(detail=text[:500] or response.reason_phrase or "handshake refused")
     retry = response.headers.get("Retry-After")
-    return error_class(response.status_code)(
-        status_code=response.status_code,
-        detail=body.detail,
-        errors=body.errors or (),
-        request_id=body.request_id,
-        method=METHOD,
-        url=url,
-        retry_after_s=float(retry) if retry and retry.isdigit() else None,
-    )
+    return _api_error(response.status_code, body, url, float(retry) if retry and retry.isdigit() else None)
 
 
 def _broken(exc: BaseException, url: str, attempts: int) -> ExpresError:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import itertools
 import json
 import operator
@@ -30,7 +31,7 @@ import statistics
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -191,50 +192,47 @@ def many_clients(
     url: str, bodies: list[bytes], clients: int, seconds: float, per_client: list[list[bytes]] | None = None
 ) -> dict[str, float]:
     """`clients` threads posting for `seconds`; `per_client[i]`, when given, are client i's bodies."""
-    done: list[int] = []
-    batch_sizes: list[int] = []
-    errors: list[str] = []
-    start_gate = threading.Barrier(clients + 1)
-    stop_at = [0.0]
 
-    def run(offset: int) -> None:
-        count = 0
+    def posting(offset: int) -> Iterator[Callable[[int], tuple[int | None, str]]]:
         mine = bodies if per_client is None else per_client[offset]
         with httpx.Client(base_url=url, timeout=60) as client:
-            start_gate.wait()
-            index = offset
-            while time.perf_counter() < stop_at[0]:
-                answer = client.post(
-                    "/v1/act",
-                    content=mine[index % len(mine)],
-                    headers=JSON,
-                )
-                if answer.status_code != 200:
-                    errors.append(answer.text[:200])
-                else:
-                    batch_sizes.append(answer.json()["batch_size"])
-                    count += 1
-                index += 1
-        done.append(count)
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
-    for thread in threads:
-        thread.start()
-    stop_at[0] = time.perf_counter() + seconds
-    started = time.perf_counter()
-    start_gate.wait()
-    for thread in threads:
-        thread.join()
-    elapsed = time.perf_counter() - started
-    return {
-        "requests_per_s": sum(done) / elapsed,
-        "mean_batch_size": statistics.fmean(batch_sizes) if batch_sizes else 0.0,
-        "errors": float(len(errors)),
-    }
+            def post(index: int) -> tuple[int | None, str]:
+                answer = client.post("/v1/act", content=mine[index % len(mine)], headers=JSON)
+                if answer.status_code != 200:
+                    return None, answer.text[:200]
+                return answer.json()["batch_size"], ""
+
+            yield post
+
+    return _concurrently(posting, clients, seconds)
 
 
 def many_streams(url: str, messages: list[bytes], clients: int, seconds: float) -> dict[str, float]:
     """`clients` threads, each on its own act stream, sending for `seconds`."""
+
+    def streaming(_: int) -> Iterator[Callable[[int], tuple[int | None, str]]]:
+        with _open_stream(url) as stream:
+
+            def send(index: int) -> tuple[int | None, str]:
+                stream.send(messages[index % len(messages)])
+                reply = json.loads(stream.recv())
+                if reply["status"] != 200:
+                    return None, str(reply.get("error"))[:200]
+                return reply["response"]["batch_size"], ""
+
+            yield send
+
+    return _concurrently(streaming, clients, seconds)
+
+
+def _concurrently(
+    open_client: Callable[[int], Iterator[Callable[[int], tuple[int | None, str]]]],
+    clients: int,
+    seconds: float,
+) -> dict[str, float]:
+    """`clients` threads, each with its own connection (`open_client(i)` yields its query function:
+    index -> (batch size, "") or (None, the error)), querying from one start for `seconds`."""
     done: list[int] = []
     batch_sizes: list[int] = []
     errors: list[str] = []
@@ -243,16 +241,15 @@ def many_streams(url: str, messages: list[bytes], clients: int, seconds: float) 
 
     def run(offset: int) -> None:
         count = 0
-        with _open_stream(url) as stream:
+        with contextlib.contextmanager(open_client)(offset) as query:
             start_gate.wait()
             index = offset
             while time.perf_counter() < stop_at[0]:
-                stream.send(messages[index % len(messages)])
-                reply = json.loads(stream.recv())
-                if reply["status"] != 200:
-                    errors.append(str(reply.get("error"))[:200])
+                batch_size, error = query(index)
+                if batch_size is None:
+                    errors.append(error)
                 else:
-                    batch_sizes.append(reply["response"]["batch_size"])
+                    batch_sizes.append(batch_size)
                     count += 1
                 index += 1
         done.append(count)
