@@ -5,6 +5,7 @@ the handshake is authenticated as a route is."""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -15,11 +16,11 @@ from starlette.testclient import WebSocketDenialResponse
 from expres.clients.sdk.act_stream import encode_query
 from expres.schemas.act_stream import ACT_STREAM_PATH, pack_query
 from expres.services.inference.images import encode_png
-from tests.inference.conftest import AppFactory
 from tests.support.keyed_stack import bearer, keyed_stack
 from tests.support.policy import INSTRUCTION, actions, png_b64, random_frame
 
 KEY = "stream-test-key-000000000000000000"
+AppFactory = Callable[..., TestClient]  # the `make_inference` fixture
 
 
 def _reply(ws: Any, message: bytes | str) -> dict[str, Any]:

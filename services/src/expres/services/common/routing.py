@@ -5,8 +5,9 @@ validation of a `/v1/act` body costs several times what `pydantic_core.from_json
 
 The hot routes (`@direct`: a robot's act, a steered query's retrieval) skip FastAPI's dependency solving
 altogether: their endpoint takes one JSON body model and dependencies that read the request alone, so
-the route calls those and validates the body itself, with the same statuses and error bodies. That
-saves about 0.2 ms a request on the 2-core machine, a tenth of a retrieval.
+the route calls those and validates the body itself, with the same statuses and error bodies, and
+skips a fixed cost per request that matters at a robot's query rate (measured: docs/benchmarks.md,
+"The act stream").
 """
 
 from __future__ import annotations
