@@ -26,14 +26,15 @@ class Item(BaseModel):
 
 
 async def get_shelf(request: Request) -> str:
+    threads.append(threading.current_thread().name)  # the event loop's thread
     if request.headers.get("x-shelf") == "down":
         raise UnavailableError("the shelf is still loading")
     return request.headers.get("x-shelf", "main")
 
 
+threads: list[str] = []
 Shelf = Annotated[str, Depends(get_shelf)]
 router = api_router()
-threads: list[str] = []
 
 
 def _answer(item: Item, shelf: str, caller: Any) -> Response:
@@ -127,6 +128,9 @@ def test_an_endpoint_that_does_not_fit_is_refused_when_the_route_is_built() -> N
     async def two_bodies(item: Item, other: Item) -> Response:
         return Response()
 
+    async def fits(item: Item) -> Response:
+        return Response()
+
     for endpoint, words in (
         (needs_a_query, "parameter 'limit'"),
         (returns_a_model, "must return a Response"),
@@ -134,3 +138,5 @@ def test_an_endpoint_that_does_not_fit_is_refused_when_the_route_is_built() -> N
     ):
         with pytest.raises(TypeError, match=words):
             bad.post("/x")(admits("robot")(direct(endpoint)))
+    with pytest.raises(TypeError, match="would not run"):  # the route's own dependencies
+        bad.post("/y", dependencies=[Depends(get_shelf)])(admits("robot")(direct(fits)))

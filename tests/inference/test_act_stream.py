@@ -12,9 +12,11 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from starlette.testclient import WebSocketDenialResponse
+from starlette.websockets import WebSocketDisconnect
 
 from expres.clients.sdk.act_stream import encode_query
 from expres.schemas.act_stream import ACT_STREAM_PATH, pack_query
+from expres.schemas.auth import KeyUpdate
 from expres.services.inference.images import encode_png
 from tests.support.keyed_stack import bearer, keyed_stack
 from tests.support.policy import INSTRUCTION, actions, png_b64, random_frame
@@ -149,3 +151,20 @@ def test_roles_and_site_bound_keys_hold_on_the_stream(tmp_path: Path) -> None:
             assert served["response"]["route"] == {**served["response"]["route"], "site": "kitchen"}
             detail = _refused(_reply(ws, encode_query(INSTRUCTION, random_frame(1), site="lab")), 403, "site")
             assert "bound to site 'kitchen'" in detail
+
+
+def test_an_open_stream_sees_its_key_revoked_or_rebound(tmp_path: Path) -> None:
+    with keyed_stack(tmp_path) as stack:
+        inference: TestClient = stack["clients"]["inference"]
+        admin = stack["admin"]
+        arm = admin.create_key("arm-2", "robot").key
+        with inference.websocket_connect(ACT_STREAM_PATH, headers=bearer(arm)) as ws:
+            lab = encode_query(INSTRUCTION, random_frame(1), site="lab")
+            assert _reply(ws, lab)["response"]["route"]["site"] == "lab"
+            admin.update_key("arm-2", KeyUpdate(site="kitchen"))  # bound while the stream is open
+            assert "bound to site 'kitchen'" in _refused(_reply(ws, lab), 403, "site")
+            admin.revoke_key("arm-2")
+            assert "invalid or revoked" in _refused(_reply(ws, lab), 401)
+            with pytest.raises(WebSocketDisconnect) as closed:
+                ws.receive_text()
+            assert closed.value.code == 1008

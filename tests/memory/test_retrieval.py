@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -694,3 +696,30 @@ def test_the_instruction_filter_keeps_one_command_and_survives_a_reopen(make_sto
     unknown = request.model_copy(update={"filters": RetrievalFilters(instruction="open the door")})
     (none,) = retrieve(make_store(success_capacity=50, failure_capacity=50), unknown).results
     assert none.success.size == 0 and none.success.hits == []
+
+
+def test_a_retrieval_runs_inline_only_when_cheap_and_nothing_would_make_it_wait(make_store, make_item):
+    from expres.services.memory.retrieval import INLINE_SCAN_ROWS, runs_inline
+
+    store = make_store(success_capacity=50, failure_capacity=50)
+    _fill(store, make_item)
+    one = RetrieveRequest(queries=[basis(0)], encoder_id=ENCODER)
+    assert store.scan_rows(["success", "failure"]) == 40 and runs_inline(store, one)
+    assert not runs_inline(store, one.model_copy(update={"include_records": True}))  # a database read
+    many = RetrieveRequest(queries=[basis(0)] * (INLINE_SCAN_ROWS // 40 + 1), encoder_id=ENCODER)
+    assert not runs_inline(store, many)  # the scan would hold the event loop
+    holding, release = threading.Event(), threading.Event()
+
+    def write() -> None:
+        with store._index_lock.writing():
+            holding.set()
+            release.wait(10)
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    try:
+        assert holding.wait(10) and store.writing and not runs_inline(store, one)
+    finally:
+        release.set()
+        writer.join()
+    assert not store.writing and runs_inline(store, one)

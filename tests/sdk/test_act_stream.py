@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -162,3 +163,35 @@ def test_a_reply_becomes_the_chunk_or_the_error_its_status_names() -> None:
     assert refused.value.retry_after_s == 2.0 and refused.value.request_id == "r1"
     with pytest.raises(TransportError, match="not a stream reply"):
         read_reply("<html>", "ws://x/v1/act/stream")
+
+
+def test_a_cancelled_async_query_leaves_no_reply_for_the_next(url: str) -> None:
+    first, second = random_frame(5), random_frame(6)
+    with ExpresClient(url, api_key=KEY) as robot:
+        expected = robot.act(INSTRUCTION, second, site="kitchen").actions
+
+    async def run() -> list[list[float]]:
+        async with AsyncExpresClient(url, api_key=KEY) as robot:
+            stream = await robot.act_stream()
+            try:
+                connection = stream._connection
+                assert connection is not None
+                receive = connection.recv
+
+                async def cancelled_once() -> Any:
+                    connection.recv = receive  # type: ignore[method-assign]
+                    raise asyncio.CancelledError  # the caller's deadline, after the query went out
+
+                connection.recv = cancelled_once  # type: ignore[method-assign]
+                with pytest.raises(asyncio.CancelledError):
+                    await stream.act(INSTRUCTION, first, site="kitchen")
+                # Two tasks at once take turns on the new connection; each gets its own frame's chunk.
+                answers = await asyncio.gather(
+                    stream.act(INSTRUCTION, second, site="kitchen"),
+                    stream.act(INSTRUCTION, second, site="kitchen"),
+                )
+                return [row for answer in answers for row in answer.actions]
+            finally:
+                await stream.aclose()
+
+    assert asyncio.run(run()) == expected + expected

@@ -141,7 +141,14 @@ def _refused(exc: InvalidStatus, url: str) -> APIError:
 def _broken(exc: BaseException, url: str, attempts: int) -> ExpresError:
     """A broken connection's error: `PayloadTooLarge` when the service closed it for a message over its
     size limit, else `TransportError` (`RequestTimeout` when a timeout ran out)."""
-    if isinstance(exc, ConnectionClosed) and exc.rcvd is not None and exc.rcvd.code == MESSAGE_TOO_BIG:
+    # Only the service's own close: 1009 echoed back after this client refused a reply too large for
+    # `max_message_bytes` is no refusal of the query.
+    if (
+        isinstance(exc, ConnectionClosed)
+        and exc.rcvd is not None
+        and exc.rcvd.code == MESSAGE_TOO_BIG
+        and exc.rcvd_then_sent is not False
+    ):
         reason = exc.rcvd.reason or "message too big"
         return PayloadTooLarge(
             status_code=413, detail=f"the service closed the stream: {reason}", method=METHOD, url=url
@@ -244,6 +251,9 @@ class ActStream:
                 if isinstance(failure, APIError) or attempts > self._options.reconnects:
                     raise failure from exc
                 continue
+            except BaseException:
+                self._drop()  # interrupted between a query and its reply: the same
+                raise
             return read_reply(text, self.url)
 
     def _drop(self) -> None:
@@ -270,6 +280,7 @@ class AsyncActStream:
     def __init__(self, base_url: str, **options: Any) -> None:
         self._options = _StreamOptions(base_url, **options)
         self._connection: AsyncConnection | None = None
+        self._turn = asyncio.Lock()  # one query and its reply at a time, whichever task asks
 
     @property
     def url(self) -> str:
@@ -289,7 +300,13 @@ class AsyncActStream:
             raise _broken(exc, self.url, 1) from exc
 
     async def act(self, instruction: str, image: Frame, **query: Any) -> ActResponse:
+        """Tasks sharing the stream take turns; a task cancelled while its reply is due leaves no reply
+        behind for the next one (its connection is dropped)."""
         message = encode_query(instruction, image, wire_format=self._options.wire_format, **query)
+        async with self._turn:
+            return await self._act(message)
+
+    async def _act(self, message: bytes) -> ActResponse:
         attempts = 0
         while True:
             attempts += 1
@@ -309,7 +326,16 @@ class AsyncActStream:
                 if isinstance(failure, APIError) or attempts > self._options.reconnects:
                     raise failure from exc
                 continue
+            except BaseException:  # cancelled between the query and its reply
+                self._abandon()
+                raise
             return read_reply(text, self.url)
+
+    def _abandon(self) -> None:
+        """Drop the connection without waiting (a cancelled task must not await its closing handshake)."""
+        if self._connection is not None:
+            self._connection.transport.abort()
+            self._connection = None
 
     async def _drop(self) -> None:
         if self._connection is not None:

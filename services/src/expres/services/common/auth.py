@@ -221,13 +221,6 @@ class Authenticator:
         _current_caller.set(caller)
         return caller
 
-    async def connection_caller(self, connection: HTTPConnection) -> Caller:
-        """`caller` from the connection's own `Authorization: Bearer` header (a websocket handshake,
-        which FastAPI's dependencies do not see)."""
-        scheme, _, token = connection.headers.get("authorization", "").partition(" ")
-        bearer = token.strip() if scheme.lower() == "bearer" else ""
-        return await self.caller(connection, bearer or None)
-
     async def authenticate_early(self, request: Request) -> None:
         """What the app-wide dependency does, from the raw header: a route calls it before its body is
         read, so that a refused or rate-limited call never costs its upload."""
@@ -251,6 +244,13 @@ class Authenticator:
                 self._cache.clear()
             self._cache[digest] = (now + self.cache_s, principal)
         return None if principal is None else Caller(principal.name, principal.role, site=principal.site)
+
+
+def bearer_token(connection: HTTPConnection) -> str | None:
+    """The key of an `Authorization: Bearer <key>` header (a websocket handshake's, which FastAPI's
+    dependencies do not see); None without one."""
+    scheme, _, token = connection.headers.get("authorization", "").partition(" ")
+    return (token.strip() if scheme.lower() == "bearer" else "") or None
 
 
 def _relayed(header: str, service: Caller) -> Caller:

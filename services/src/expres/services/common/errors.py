@@ -12,7 +12,6 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from expres.schemas.common import ErrorResponse, FieldError
@@ -61,7 +60,7 @@ Answer = tuple[int, str, list[FieldError] | None, dict[str, str] | None]
 def answer_of(exc: Exception) -> Answer | None:
     """(status, detail, field errors, headers) of an expected error; None for any other exception (a
     bug, answered 500). The HTTP handlers below and the act stream answer with it alike."""
-    if isinstance(exc, RequestValidationError | ValidationError):
+    if isinstance(exc, RequestValidationError):
         errors = _validation_errors(exc.errors())
         detail = "; ".join(f"{error.field}: {error.message}" for error in errors) or "invalid request"
         return 422, detail, errors, None

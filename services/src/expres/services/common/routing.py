@@ -5,7 +5,8 @@ validation of a `/v1/act` body costs several times what `pydantic_core.from_json
 
 The hot routes (`@direct`: a robot's act, a steered query's retrieval) skip FastAPI's dependency solving
 altogether: their endpoint takes one JSON body model and dependencies that read the request alone, so
-the route calls those and validates the body itself, with the same statuses and error bodies, and
+the route calls those and validates the body itself, with the same statuses and error bodies (no
+`dependency_overrides` apply to them), and
 skips a fixed cost per request that matters at a robot's query rate (measured: docs/benchmarks.md,
 "The act stream").
 """
@@ -25,9 +26,10 @@ from fastapi.params import Depends
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException
 
 from expres.schemas.common import ErrorResponse
-from expres.services.common.auth import route_access
+from expres.services.common.auth import Authenticator, route_access
 
 LIMITED_RESPONSE: dict[int | str, dict[str, Any]] = {
     429: {
@@ -70,6 +72,11 @@ class JiterRoute(APIRoute):
         self.access = access
         self.plan = _direct_plan(path, endpoint) if getattr(endpoint, DIRECT_ATTRIBUTE, False) else None
         super().__init__(path, endpoint, **kwargs)
+        # A direct route runs no dependency of the route's or the router's, nor `dependency_overrides`;
+        # the app-wide authenticator's work is done by `parse_with_jiter` below.
+        extra = [d for d in self.dependencies if not isinstance(d.dependency, Authenticator)]
+        if self.plan is not None and extra:
+            raise TypeError(f"direct route {path}: route or router dependencies {extra} would not run")
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler() if self.plan is None else self.plan.handler
@@ -106,7 +113,12 @@ class _DirectPlan:
     async def handler(self, request: Request) -> Response:
         # In FastAPI's order: the body is read and parsed (invalid JSON is answered first), then the
         # dependencies run (a 503 while loading wins over an invalid body), then the body is validated.
-        content = await request.body()
+        try:
+            content = await request.body()
+        except HTTPException:
+            raise
+        except Exception as exc:  # the client went away mid-body, ...: FastAPI's answer to it
+            raise HTTPException(400, "There was an error parsing the body") from exc
         parsed = _parsed(request, content)
         values = {name: await dependency(request) for name, dependency in self.dependencies}
         values[self.body_name] = _validated(self.body_model, content, parsed)

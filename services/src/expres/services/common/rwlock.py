@@ -20,6 +20,11 @@ class ReadWriteLock:
         self._writer = False
         self._writers_waiting = 0
 
+    @property
+    def writer_active_or_waiting(self) -> bool:
+        """Read without the lock: a hint for a caller that must not wait (the event loop), not a promise."""
+        return self._writer or self._writers_waiting > 0
+
     @contextmanager
     def reading(self) -> Iterator[None]:
         with self._condition:

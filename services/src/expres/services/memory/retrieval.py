@@ -83,14 +83,17 @@ def row_filter(
     )
 
 
-# A retrieval whose search reads at most this many float32 rows (about a millisecond on a 2-core CPU) and
-# no database over the network runs on the event loop: cheaper than the hop to a worker thread and back.
+# A retrieval whose search reads at most this many float32 rows (about a millisecond on a 2-core CPU)
+# runs on the event loop: cheaper than the hop to a worker thread and back.
 INLINE_SCAN_ROWS = 8192
 
 
 def runs_inline(store: ExperienceStore, request: RetrieveRequest) -> bool:
-    if request.include_records and store.replicated:
-        return False  # the records come from PostgreSQL: a network read
+    """Whether the retrieval is cheap and will not wait: no records (a database read), no write holding
+    or waiting for the index (a refit can take seconds), and a small scan. A write that starts in the
+    instant between this check and the search is still waited for, once, for that write's time."""
+    if request.include_records or store.writing:
+        return False
     return len(request.queries) * store.scan_rows(request.buffers) <= INLINE_SCAN_ROWS
 
 

@@ -642,9 +642,14 @@ class ExperienceStore:
         return SearchResult(k=k_used, size=size, ids=ids, similarities=similarities, cycles=cycles)
 
     def scan_rows(self, buffers: Sequence[BufferName]) -> float:
-        """What one query's search of these buffers costs, in float32 rows read (`ExactIndex.scan_rows`)."""
-        with self._index_lock.reading():
-            return sum(self.indexes[buffer].scan_rows() for buffer in set(buffers))
+        """What one query's search of these buffers costs, in float32 rows read (`ExactIndex.scan_rows`).
+        Read without the index lock: an estimate for choosing where to search, never waited for."""
+        return sum(self.indexes[buffer].scan_rows() for buffer in set(buffers))
+
+    @property
+    def writing(self) -> bool:
+        """Whether a write holds or waits for the index (a search now would wait for it)."""
+        return self._index_lock.writer_active_or_waiting
 
     def summaries(self, buffer: BufferName, ids: Sequence[int]) -> dict[int, RowSummary]:
         """Task, domain, episode and step of indexed experiences, from memory (no database read)."""

@@ -1,7 +1,9 @@
 """`WS /v1/act/stream`: `/v1/act` over one websocket (the message format: `expres.schemas.act_stream`).
 
 FastAPI's dependencies do not run for a plain websocket route, so the handshake authenticates with the
-app's authenticator itself, and each message draws on the key's `act` budget as `POST /v1/act` does.
+app's authenticator itself. Every message looks the key up again (the authenticator's cache makes that
+cheap), so a revoked key's stream is answered 401 and closed, and a new role or site binding applies at
+once; each message draws on the key's `act` budget as `POST /v1/act` does.
 The HTTP middlewares pass websockets through: each message gets its own request id, its own metrics
 sample (method `WS`) and, when refused, its own log line, here.
 """
@@ -15,6 +17,7 @@ import uuid
 from typing import Any
 
 from fastapi import APIRouter
+from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException
 from starlette.responses import JSONResponse
@@ -23,7 +26,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 from expres.schemas.act_stream import ACT_STREAM_PATH, MalformedMessage, unpack_query
 from expres.schemas.common import ErrorResponse
 from expres.schemas.inference import ActQuery, ActRequest, ActStreamHeader, ImageField
-from expres.services.common.auth import LOCAL_ADMIN, Authenticator, Caller, RouteAccess
+from expres.services.common.auth import LOCAL_ADMIN, Authenticator, Caller, RouteAccess, bearer_token
 from expres.services.common.errors import Answer, answer_of
 from expres.services.common.exceptions import InvalidInputError, UnavailableError
 from expres.services.common.logs import current_request_id, reset_request_id, set_request_id
@@ -41,8 +44,10 @@ INTERNAL_ERROR: Answer = (500, "internal server error", None, None)
 
 async def act_stream(websocket: WebSocket) -> None:
     app = websocket.app
+    key = _Key(websocket)
     try:
-        caller = await _handshake(websocket)
+        caller = await key.caller()
+        ACCESS.admit(caller, None)  # the roles; the rate budget is drawn per message
         service = _service(websocket)
     except Exception as exc:
         answer = answer_of(exc)
@@ -65,8 +70,9 @@ async def act_stream(websocket: WebSocket) -> None:
                 break
             started = time.perf_counter()
             token = set_request_id(uuid.uuid4().hex)
+            status = 500  # until a reply says otherwise (a cancelled query is counted as one)
             try:
-                status, reply = await _reply(message, service, caller, limiter, max_bytes)
+                status, reply, still_valid = await _reply(message, service, key, limiter, max_bytes)
                 await websocket.send_text(reply)
             finally:
                 elapsed = time.perf_counter() - started
@@ -74,6 +80,9 @@ async def act_stream(websocket: WebSocket) -> None:
                 metrics.latency.labels(service_name, "WS", ACT_STREAM_PATH).observe(elapsed)
                 reset_request_id(token)
             answered += 1
+            if not still_valid:  # the key was revoked while the stream was open: the 401 said so
+                await websocket.close(code=1008, reason="the key is no longer valid")
+                break
     except WebSocketDisconnect:
         pass
     finally:
@@ -88,14 +97,22 @@ async def act_stream(websocket: WebSocket) -> None:
         )
 
 
+class _Key:
+    """The key presented at the handshake, looked up again for every query: a revocation, a new role or
+    a new site binding reaches an open stream as it reaches HTTP requests (within `auth_cache_s`)."""
+
+    def __init__(self, websocket: WebSocket) -> None:
+        self.websocket = websocket
+        self.authenticator: Authenticator | None = getattr(websocket.app.state, "authenticator", None)
+        self.token = bearer_token(websocket)
+
+    async def caller(self) -> Caller:
+        if self.authenticator is None:
+            return LOCAL_ADMIN
+        return await self.authenticator.caller(self.websocket, self.token)
+
+
 router.add_websocket_route(ACT_STREAM_PATH, act_stream)
-
-
-async def _handshake(websocket: WebSocket) -> Caller:
-    authenticator: Authenticator | None = getattr(websocket.app.state, "authenticator", None)
-    caller = LOCAL_ADMIN if authenticator is None else await authenticator.connection_caller(websocket)
-    ACCESS.admit(caller, None)  # the roles; the rate budget is drawn per message
-    return caller
 
 
 def _service(websocket: WebSocket) -> InferenceService:
@@ -120,9 +137,17 @@ async def _deny(websocket: WebSocket, answer: Answer) -> None:
 
 
 async def _reply(
-    message: Any, service: InferenceService, caller: Caller, limiter: Any, max_bytes: int
-) -> tuple[int, str]:
-    """(status, the reply's JSON) of one message; never raises for any input."""
+    message: Any, service: InferenceService, key: _Key, limiter: Any, max_bytes: int
+) -> tuple[int, str, bool]:
+    """(status, the reply's JSON, whether the key still holds) of one message; never raises for any
+    input."""
+    try:
+        caller = await key.caller()
+    except Exception as exc:
+        answer = answer_of(exc)
+        if answer is None or answer[0] != 401:
+            raise
+        return 401, _error_reply(answer), False
     try:
         ACCESS.admit(caller, limiter)  # before the message is parsed, as a route does before the body
         query, image = _query(message, max_bytes)
@@ -138,8 +163,8 @@ async def _reply(
         access_logger.info(
             "stream message refused", extra={"path": ACT_STREAM_PATH, "status": status, "detail": answer[1]}
         )
-        return status, _error_reply(answer)
-    return 200, '{"status":200,"response":' + response.model_dump_json() + "}"
+        return status, _error_reply(answer), True
+    return 200, '{"status":200,"response":' + response.model_dump_json() + "}", True
 
 
 def _error_reply(answer: Answer) -> str:
@@ -155,7 +180,7 @@ def _error_reply(answer: Answer) -> str:
 def _query(message: Any, max_bytes: int) -> tuple[ActQuery, ImageField | FrameBytes]:
     payload = message.get("bytes")
     text = message.get("text")
-    size = len(payload) if payload is not None else len(text or "")
+    size = len(payload) if payload is not None else len((text or "").encode())
     if size > max_bytes:
         raise HTTPException(413, f"message of {size} bytes is over the limit of {max_bytes} bytes")
     if payload is not None:
@@ -177,4 +202,5 @@ def _parse(model: type[ActStreamHeader] | type[ActRequest], data: bytes | memory
     except ValidationError as exc:
         if any(error["type"] == "json_invalid" for error in exc.errors()):
             raise InvalidInputError(what, "not a JSON object") from exc
-        raise
+        # The client's fault, answered 422 as a route's body is (a ValidationError elsewhere is a bug).
+        raise RequestValidationError(exc.errors(include_url=False, include_input=False)) from exc
