@@ -109,6 +109,7 @@ class _DirectPlan:
     body_name: str
     body_model: type[BaseModel]
     dependencies: tuple[tuple[str, Callable[[Request], Any]], ...]
+    is_async: bool
 
     async def handler(self, request: Request) -> Response:
         # In FastAPI's order: the body is read and parsed (invalid JSON is answered first), then the
@@ -122,7 +123,7 @@ class _DirectPlan:
         parsed = _parsed(request, content)
         values = {name: await dependency(request) for name, dependency in self.dependencies}
         values[self.body_name] = _validated(self.body_model, content, parsed)
-        if inspect.iscoroutinefunction(self.endpoint):
+        if self.is_async:
             answer = await self.endpoint(**values)
         else:
             answer = await run_in_threadpool(self.endpoint, **values)
@@ -152,7 +153,7 @@ def _direct_plan(path: str, endpoint: Callable[..., Any]) -> _DirectPlan:
             )
     if body is None:
         raise TypeError(f"direct route {path}: the endpoint takes no JSON body model")
-    return _DirectPlan(endpoint, body[0], body[1], tuple(dependencies))
+    return _DirectPlan(endpoint, body[0], body[1], tuple(dependencies), inspect.iscoroutinefunction(endpoint))
 
 
 def _reads_the_request_alone(dependency: Any) -> bool:

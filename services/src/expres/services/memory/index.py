@@ -438,7 +438,7 @@ class Sq8Index(_ShortListIndex):
     """The short list from an 8-bit scalar-quantised scan (FAISS `IndexScalarQuantizer`): a quarter of
     the bytes of float32."""
 
-    scan_share = 2.1  # FAISS decodes each code: slower than numpy's float32 product (6.21 / 2.90 ms)
+    scan_share = 2.1  # FAISS decodes each code: slower than numpy's float32 product
 
     kind = "sq8"
 
@@ -497,7 +497,7 @@ class BinaryIndex(_ShortListIndex):
     may run on several threads at once under the read lock, changes nothing."""
 
     kind = "binary"
-    scan_share = 0.32  # 128-byte codes, then the short list's float32 re-rank (0.92 / 2.90 ms)
+    scan_share = 0.32  # 128-byte codes, then the short list's float32 re-rank
 
     def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
         super().__init__(dim, rerank, train_min)

@@ -83,8 +83,8 @@ def row_filter(
     )
 
 
-# A retrieval whose search reads at most this many float32 rows (about a millisecond on a 2-core CPU)
-# runs on the event loop: cheaper than the hop to a worker thread and back.
+# A retrieval whose search reads at most this many float32 rows runs on the event loop: a scan this short
+# costs less than the hop to a worker thread and back, and holds the loop no longer than a frame decode.
 INLINE_SCAN_ROWS = 8192
 
 

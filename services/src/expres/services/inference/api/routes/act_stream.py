@@ -20,17 +20,17 @@ from fastapi import APIRouter
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException
-from starlette.responses import JSONResponse
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from expres.schemas.act_stream import ACT_STREAM_PATH, MalformedMessage, unpack_query
 from expres.schemas.common import ErrorResponse
 from expres.schemas.inference import ActQuery, ActRequest, ActStreamHeader, ImageField
 from expres.services.common.auth import LOCAL_ADMIN, Authenticator, Caller, RouteAccess, bearer_token
-from expres.services.common.errors import Answer, answer_of
-from expres.services.common.exceptions import InvalidInputError, UnavailableError
+from expres.services.common.errors import Answer, answer_of, error_response
+from expres.services.common.exceptions import InvalidInputError
 from expres.services.common.logs import current_request_id, reset_request_id, set_request_id
 from expres.services.common.metrics import HttpMetrics
+from expres.services.inference.api.deps import loaded_service
 from expres.services.inference.images import FrameBytes
 from expres.services.inference.service import InferenceService
 
@@ -48,7 +48,7 @@ async def act_stream(websocket: WebSocket) -> None:
     try:
         caller = await key.caller()
         ACCESS.admit(caller, None)  # the roles; the rate budget is drawn per message
-        service = _service(websocket)
+        service = loaded_service(websocket)
     except Exception as exc:
         answer = answer_of(exc)
         if answer is None:
@@ -115,25 +115,17 @@ class _Key:
 router.add_websocket_route(ACT_STREAM_PATH, act_stream)
 
 
-def _service(websocket: WebSocket) -> InferenceService:
-    service = getattr(websocket.app.state, "service", None)
-    if service is None:
-        raise UnavailableError("the inference service is still loading its policy")
-    assert isinstance(service, InferenceService)
-    return service
-
-
 async def _deny(websocket: WebSocket, answer: Answer) -> None:
     """The handshake refused with the HTTP status and error body a route would answer; a server
     without the denial-response extension gets a policy-violation close instead."""
-    status, detail, errors, headers = answer
-    body = ErrorResponse(detail=detail, errors=errors, request_id=uuid.uuid4().hex)
-    response = JSONResponse(body.model_dump(exclude_none=True), status_code=status, headers=headers)
+    token = set_request_id(uuid.uuid4().hex)
     try:
-        await websocket.send_denial_response(response)
+        await websocket.send_denial_response(error_response(*answer))
     except RuntimeError:
-        await websocket.close(code=1008, reason=f"{status}: {detail}"[:120])
-    access_logger.info("stream refused", extra={"path": ACT_STREAM_PATH, "status": status})
+        await websocket.close(code=1008, reason=f"{answer[0]}: {answer[1]}"[:120])
+    finally:
+        reset_request_id(token)
+    access_logger.info("stream refused", extra={"path": ACT_STREAM_PATH, "status": answer[0]})
 
 
 async def _reply(
@@ -145,9 +137,9 @@ async def _reply(
         caller = await key.caller()
     except Exception as exc:
         answer = answer_of(exc)
-        if answer is None or answer[0] != 401:
+        if answer is None:
             raise
-        return 401, _error_reply(answer), False
+        return answer[0], _error_reply(answer), answer[0] != 401  # only a refused key ends the stream
     try:
         ACCESS.admit(caller, limiter)  # before the message is parsed, as a route does before the body
         query, image = _query(message, max_bytes)
