@@ -46,8 +46,9 @@ def test_bench_inference_times_every_arm_and_reports_the_targets(
     assert (
         parts["forward_p50_ms"] > 0 and parts["in_service_p50_ms"] > 0 and parts["outside_service_p50_ms"] > 0
     )
-    # a request that asks for nothing costs less than one that runs the model
-    assert 0 < parts["floor_p50_ms"] < parts["p50_ms"]
+    # a request that asks for nothing costs less than one that runs the model; the server stack alone
+    # (a no-op app under the same uvicorn) was timed beside them
+    assert 0 < parts["floor_p50_ms"] < parts["p50_ms"] and parts["noop_floor_p50_ms"] > 0
     # The parts are medians of per-request differences: together about the round trip, never far above.
     assert (
         sum(parts[f"{p}_p50_ms"] for p in ("forward", "in_service", "outside_service")) < 2 * parts["p50_ms"]

@@ -64,6 +64,19 @@ def test_the_quantised_indexes_are_timed_beside_exact_in_process_and_over_http_w
     for kind in figures["kinds"].values():
         for arm in ("in_process", "http"):
             assert 0 < kind[arm]["p50_ms"] <= kind[arm]["p99_ms"]
+    noop, healthz = figures["http_floor"]["noop_app"], figures["http_floor"]["service_healthz"]
+    assert 0 < noop["p50_ms"] <= noop["p99_ms"] and 0 < healthz["p50_ms"] <= healthz["p99_ms"]
+
+
+@pytest.mark.sqlite_only  # no store at all: one backend is enough
+def test_the_noop_server_answers_any_request_at_once_and_stops():
+    from expres.clients.supervisor import http_status
+    from expres.services.benchmarks.http import KeepAliveClient, NoopServer
+
+    with NoopServer() as server, KeepAliveClient(server.url) as client:
+        assert client.get("/any/path") == b"{}" and client.post("/v1/retrieve", b'{"queries": []}') == b"{}"
+        url = server.url
+    assert http_status(url + "/", timeout=0.5) is None  # stopped with the block
 
 
 def test_alternate_timing_switches_stores_by_blocks_and_times_each_warm(monkeypatch):

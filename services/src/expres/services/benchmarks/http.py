@@ -1,15 +1,81 @@
-"""The benchmarks' lean HTTP client: the standard library's `http.client` on one kept-alive connection.
+"""The benchmarks' lean HTTP client (the standard library's `http.client` on one kept-alive connection),
+and the HTTP stack's floor (a no-op app under the services' own server).
 
 A server's overhead is what a request costs beyond the work it asks for. Measured through httpx (the
 SDK's client) it would include the client-side Python of every request, time the server never sees, so the benchmarks time the server through this client and report httpx beside it.
+
+Part of that overhead is the server stack itself, whatever the app does: uvicorn (uvloop, httptools)
+reading the request and writing the response. `NoopServer` runs an ASGI app that answers `{}` at once
+under the same uvicorn, so a benchmark can print that floor beside a service's own requests: what is
+left between the two is the framework's and the service's.
 """
 
 from __future__ import annotations
 
 import http.client
+import subprocess
+import sys
+import time
 from urllib.parse import urlsplit
 
+from starlette.types import Receive, Scope, Send
+
+from expres.clients.supervisor import LOOPBACK, free_port, http_status
+
 JSON = {"content-type": "application/json"}
+_EMPTY_OBJECT = b"{}"
+
+
+async def noop_app(scope: Scope, receive: Receive, send: Send) -> None:
+    """Answers every HTTP request 200 `{}` without reading its body."""
+    if scope["type"] != "http":
+        return
+    headers = [(b"content-type", b"application/json"), (b"content-length", b"2")]
+    await send({"type": "http.response.start", "status": 200, "headers": headers})
+    await send({"type": "http.response.body", "body": _EMPTY_OBJECT})
+
+
+class NoopServer:
+    """`noop_app` under uvicorn as a child process on a free loopback port, with the services' server
+    settings (uvicorn's defaults: uvloop and httptools when installed; no access log)."""
+
+    def __init__(self, start_timeout_s: float = 60.0) -> None:
+        self.port = free_port(LOOPBACK)
+        self.url = f"http://{LOOPBACK}:{self.port}"
+        self._start_timeout_s = start_timeout_s
+        self._process: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> NoopServer:
+        command = [sys.executable, "-m", "uvicorn", f"{__name__}:noop_app", "--host", LOOPBACK]
+        command += [
+            "--port",
+            str(self.port),
+            "--lifespan",
+            "off",
+            "--no-access-log",
+            "--log-level",
+            "warning",
+        ]
+        self._process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + self._start_timeout_s
+        while http_status(self.url + "/", timeout=1.0) != 200:
+            if self._process.poll() is not None or time.monotonic() > deadline:
+                self._process.kill()
+                _, errors = self._process.communicate()
+                self._process = None
+                raise RuntimeError(f"the no-op server did not start on {self.url}: {errors.decode()[-2000:]}")
+            time.sleep(0.1)
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        if self._process is not None:
+            self._process.terminate()
+            try:
+                self._process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
+            self._process = None
 
 
 class KeepAliveClient:

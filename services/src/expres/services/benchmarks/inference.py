@@ -11,7 +11,8 @@ The 1-client HTTP latency is measured twice, through httpx (what the SDK sends w
 standard library's `http.client` on a kept-alive connection: the second is the server's overhead (the
 target's ratio), the first adds what the client library costs. A third arm on the same connection,
 `GET /v1/policy` (authenticated, no body, no model), is the floor: what any request to this server
-costs, whatever it asks. A fourth sends the same queries over the act stream (`WS /v1/act/stream`, one
+costs, whatever it asks; beside it, a no-op app under the same uvicorn (`NoopServer`) is the server
+stack's own floor, before FastAPI or the service does anything. A fourth sends the same queries over the act stream (`WS /v1/act/stream`, one
 websocket, the frame as bytes): what the act overhead is without a request per query. Its 8-client
 rate against its 1-client rate is the stream's batching gain.
 
@@ -27,6 +28,7 @@ import contextlib
 import itertools
 import json
 import operator
+import random
 import statistics
 import tempfile
 import threading
@@ -39,7 +41,7 @@ import httpx
 import numpy as np
 
 from expres.clients.supervisor import LocalStack
-from expres.services.benchmarks.http import JSON, KeepAliveClient
+from expres.services.benchmarks.http import JSON, KeepAliveClient, NoopServer
 from expres.services.inference.config import InferenceSettings
 from expres.services.inference.images import encode_png, resize
 from expres.services.policy.protocol import AdaptablePolicy, Policy
@@ -95,19 +97,29 @@ def one_client(
     bodies: list[bytes],
     messages: list[bytes],
     requests: int,
+    noop_url: str,
 ) -> tuple[dict[str, float], dict[str, float], dict[str, float], dict[str, float]]:
     """In-process forward pass, an httpx client, an `http.client` connection and the floor on it, request
     by request in rotation, so that all see the same machine (other load on a shared 2-core box hits them
-    alike). The order of the arms turns through all their permutations: no arm always runs right after another
+    alike). Each request runs the arms in another of their permutations: no arm always runs right after another
     (the server just warm from the previous request, or the in-process model just evicted by it).
     Returns (in-process, httpx, http.client, stream) figures; the http.client ones hold the floor's,
-    `GET /v1/policy` on the same connection, as `floor_p50_ms`."""
-    samples: dict[str, list[float]] = {"local": [], "httpx": [], "stdlib": [], "floor": [], "stream": []}
+    `GET /v1/policy` on the same connection, as `floor_p50_ms`, and the no-op app's at `noop_url` as
+    `noop_floor_p50_ms`."""
+    samples: dict[str, list[float]] = {
+        "local": [],
+        "httpx": [],
+        "stdlib": [],
+        "floor": [],
+        "noop": [],
+        "stream": [],
+    }
     answers: list[bytes] = []  # the http.client arm's replies, read after the clock for their timings
     replies: list[str | bytes] = []  # the stream's, likewise
     with (
         httpx.Client(base_url=url, timeout=60) as client,
         KeepAliveClient(url) as plain,
+        KeepAliveClient(noop_url) as noop,
         _open_stream(url) as stream,
     ):
 
@@ -124,6 +136,9 @@ def one_client(
         def floor(_: np.ndarray, __: bytes) -> None:
             plain.get("/v1/policy")
 
+        def noop_floor(_: np.ndarray, __: bytes) -> None:
+            noop.get("/")
+
         def through_stream(_: np.ndarray, message: bytes) -> None:
             stream.send(message)
             replies.append(stream.recv())
@@ -133,9 +148,13 @@ def one_client(
             "httpx": through_httpx,
             "stdlib": through_stdlib,
             "floor": floor,
+            "noop": noop_floor,
             "stream": through_stream,
         }
+        # Shuffled once (seeded): any number of requests then draws its orders evenly, where the
+        # permutations in itertools' order would start most of a short run with the same arms.
         orders = list(itertools.permutations(arms))
+        random.Random(0).shuffle(orders)
         for index in range(requests + 10):
             frame = frames[index % len(frames)]
             for name in orders[index % len(orders)]:
@@ -149,6 +168,7 @@ def one_client(
         figures[name]["requests_per_s"] = len(samples[name]) / sum(samples[name])
     figures["stdlib"].update(_where_the_time_goes(samples["stdlib"], answers[-len(samples["stdlib"]) :]))
     figures["stdlib"]["floor_p50_ms"] = figures["floor"]["p50_ms"]
+    figures["stdlib"]["noop_floor_p50_ms"] = figures["noop"]["p50_ms"]
     stream_timings = [json.loads(reply)["response"] for reply in replies[-len(samples["stream"]) :]]
     figures["stream"].update(_where_the_time_goes(samples["stream"], stream_timings))
     return figures["local"], figures["httpx"], figures["stdlib"], figures["stream"]
@@ -293,10 +313,13 @@ def measure(
     bodies: list[bytes],
     messages: list[bytes],
     args: argparse.Namespace,
+    noop_url: str,
 ) -> dict[str, Any]:
     """One run: the 1-client rotation, then the concurrent clients' windows, HTTP then the stream (no
     adapter serves yet)."""
-    local, http_one, stdlib_one, stream_one = one_client(policy, url, frames, bodies, messages, args.requests)
+    local, http_one, stdlib_one, stream_one = one_client(
+        policy, url, frames, bodies, messages, args.requests, noop_url
+    )
     http_many = many_clients(url, bodies, args.clients, args.seconds)
     stream_many = many_streams(url, messages, args.clients, args.seconds)
     return {
@@ -500,10 +523,13 @@ def run_benchmark(args: argparse.Namespace) -> int:
     with (
         tempfile.TemporaryDirectory(prefix="expres-bench-inference-") as root,
         LocalStack(Path(root), env) as stack,
+        NoopServer() as noop,
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")
-        runs = [measure(policy, inference.url, frames, bodies, messages, args) for _ in range(args.runs)]
+        runs = [
+            measure(policy, inference.url, frames, bodies, messages, args, noop.url) for _ in range(args.runs)
+        ]
         if args.sites:
             # Once every site serves its adapter (and requests naming no site are routed), in their own runs.
             prepare_sites(policy, stack.memory.url, inference.url, args.sites, Path(root), frames)
@@ -564,7 +590,8 @@ def _print_run(run: dict[str, Any], clients: int) -> None:
         f"of a 1-client HTTP request (p50 per part): forward {stdlib_one['forward_p50_ms']:.2f} ms, in the "
         f"service around it {stdlib_one['in_service_p50_ms']:.2f} ms, outside the service's handler "
         f"{stdlib_one['outside_service_p50_ms']:.2f} ms; the floor of any request (GET /v1/policy, same "
-        f"connection) {stdlib_one['floor_p50_ms']:.2f} ms"
+        f"connection) {stdlib_one['floor_p50_ms']:.2f} ms, of a no-op app under the same uvicorn "
+        f"{stdlib_one['noop_floor_p50_ms']:.2f} ms"
     )
     print(
         f"of an act-stream query: forward {stream_one['forward_p50_ms']:.2f} ms, in the service around it "

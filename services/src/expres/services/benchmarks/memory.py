@@ -20,7 +20,7 @@ import numpy as np
 
 from expres.clients.supervisor import ServiceProcess
 from expres.schemas.memory import BufferName, ExperienceIn
-from expres.services.benchmarks.http import JSON, KeepAliveClient
+from expres.services.benchmarks.http import JSON, KeepAliveClient, NoopServer
 from expres.services.memory.config import MemorySettings
 from expres.services.memory.index import IvfIndex, RowFilter, RowMeta
 from expres.services.memory.store import ExperienceStore
@@ -297,7 +297,9 @@ QUANTISED_KINDS = ("sq8", "binary")
 def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
     """The quantised indexes (`sq8`, `binary`) against `exact` on the same clustered data (both buffers,
     N each), side by side: in-process search and HTTP retrieve timed in rotation, and recall@5 of each
-    quantised scan with its exact re-rank against exact float32 search."""
+    quantised scan with its exact re-rank against exact float32 search. The HTTP rotation also times
+    the floor under those requests (`http_floor`): a no-op app under the same uvicorn, and the service's
+    `GET /healthz`."""
     from expres.schemas.memory import RetrieveRequest
 
     buffers: tuple[BufferName, ...] = ("success", "failure")
@@ -344,16 +346,20 @@ def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator)
         try:
             for child in children.values():
                 child.start(wait_for="/readyz", timeout_s=600)
-            clients = [KeepAliveClient(children[kind].url) for kind in kinds]
-            try:
-                http = _time_in_rotation(
-                    [functools.partial(client.post, "/v1/retrieve", body) for client in clients],
-                    repeats,
-                    block=QUANTISED_BLOCK,
-                )
-            finally:
-                for client in clients:
-                    client.close()
+            with NoopServer() as noop, KeepAliveClient(noop.url) as floor:
+                clients = [KeepAliveClient(children[kind].url) for kind in kinds]
+                try:
+                    # The HTTP stack's floor in the same rotation: the no-op app under the same server,
+                    # and the service's cheapest route (on the last store's connection).
+                    *http, noop_floor, service_floor = _time_in_rotation(
+                        [functools.partial(client.post, "/v1/retrieve", body) for client in clients]
+                        + [functools.partial(floor.get, "/"), functools.partial(clients[-1].get, "/healthz")],
+                        repeats,
+                        block=QUANTISED_BLOCK,
+                    )
+                finally:
+                    for client in clients:
+                        client.close()
         finally:
             for child in children.values():
                 child.stop(grace_s=30)
@@ -367,6 +373,7 @@ def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator)
             }
             for index, kind in enumerate(kinds)
         },
+        "http_floor": {"noop_app": noop_floor, "service_healthz": service_floor},
     }
 
 
@@ -474,6 +481,12 @@ def _print_table(results: dict[str, Any]) -> None:
                 f"  {kind:8} {figures['recall_at_5']:>9.4f} {local['p50_ms']:>8.3f}/{local['p99_ms']:<8.3f} "
                 f"{http['p50_ms']:>8.3f}/{http['p99_ms']:<8.3f}"
             )
+        noop, healthz = row["http_floor"]["noop_app"], row["http_floor"]["service_healthz"]
+        print(
+            f"  the HTTP floor in the same rotation: a no-op app under the same uvicorn "
+            f"{noop['p50_ms']:.3f}/{noop['p99_ms']:.3f}, the service's GET /healthz "
+            f"{healthz['p50_ms']:.3f}/{healthz['p99_ms']:.3f}"
+        )
     real = results.get("real_recall")
     if real is not None:
         recalls = ", ".join(f"{kind} {value:.4f}" for kind, value in real["recall_at_5"].items())
