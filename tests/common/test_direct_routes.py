@@ -75,6 +75,10 @@ CASES: list[tuple[bytes, dict[str, str]]] = [
     (b'{"name": "a", "values": [1, 2]}', JSON),
     (b'{"name": "a", "values": [1, 2]}', {**KEY, "content-type": "application/vnd.expres+json"}),
     (b'{"name": "a", "values": [1, 2], "name": "b"}', JSON),  # duplicate key: the last wins
+    # accepted in lax mode, read from the JSON in one pass as from the parsed value
+    (b'{"name": "a\\u00e9", "values": ["1.5", 2], "other": {"x": [null]}}', JSON),
+    (b'{"name": "a", "values": [1e400, -Infinity, 0.5]}', JSON),
+    (b'{"name": "a", "values": [1, 2]} ', {**KEY, "content-type": "application/json; charset=utf-8"}),
     (b'{"name": "", "values": [1]}', JSON),  # two fields wrong
     (b'{"values": [1, "x"]}', JSON),
     (b"[1, 2]", JSON),
@@ -101,10 +105,11 @@ def test_a_direct_route_answers_what_fastapi_answers(
 
 
 def test_invalid_json_is_a_422_naming_the_body(client: TestClient) -> None:
-    answer = client.post("/direct", content=b'{"name": "a", "values": [1, 2', headers=JSON)
-    assert answer.status_code == 422
-    (error,) = answer.json()["errors"]
-    assert error["type"] == "json_invalid" and error["field"] == "body"
+    for content in (b'{"name": "a", "values": [1, 2', b'{"name": "a", "values": [1, 2]} trailing'):
+        answer = client.post("/direct", content=content, headers=JSON)
+        assert answer.status_code == 422
+        (error,) = answer.json()["errors"]
+        assert error["type"] == "json_invalid" and error["field"] == "body"
 
 
 def test_a_plain_def_endpoint_runs_off_the_event_loop(client: TestClient) -> None:
