@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from expres.services.benchmarks.memory import QUANTISED_KINDS, bench_real_recall
+from expres.services.benchmarks.memory import BINARY_RERANK_SIZES, QUANTISED_KINDS, bench_real_recall
 
 
 def test_real_frame_recall_is_measured_on_held_out_episodes():
@@ -14,3 +14,4 @@ def test_real_frame_recall_is_measured_on_held_out_episodes():
     assert 0.5 < figures["exact_top5_mean_similarity"] <= 1.0
     # Below the codes' training size every index searches exactly: equal to exact, by construction.
     assert figures["recall_at_5"] == {kind: 1.0 for kind in QUANTISED_KINDS}
+    assert figures["binary_recall_at_5_by_rerank"] == {size: 1.0 for size in BINARY_RERANK_SIZES}

@@ -380,6 +380,7 @@ def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator)
 REAL_NOISE = 0.3  # of each action bound: attempts that vary as a robot's do, not one replayed path
 REAL_FRAME_EVERY = 2  # frames of an episode, one in this many (the robot queries every few steps)
 REAL_HELD_OUT = 0.1  # share of episodes whose frames are the queries, never indexed
+BINARY_RERANK_SIZES = (32, 64, 128, 256)  # `binary` short lists whose real-frame recall is printed
 
 
 def real_frame_embeddings(episodes_per_task: int) -> tuple[np.ndarray, np.ndarray]:
@@ -410,8 +411,8 @@ def real_frame_embeddings(episodes_per_task: int) -> tuple[np.ndarray, np.ndarra
 def bench_real_recall(episodes_per_task: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
     """recall@5 of each quantised index against exact search on real frame embeddings: the frames of
     a held-out tenth of the episodes query an index of the others' (a robot's frame against what its
-    site stored), one buffer."""
-    from expres.services.memory.index import make_index
+    site stored), one buffer; and of `binary` at each short-list size of `BINARY_RERANK_SIZES`."""
+    from expres.services.memory.index import BinaryIndex, make_index
 
     embeddings, episodes = real_frame_embeddings(episodes_per_task)
     held_out = rng.choice(
@@ -431,11 +432,17 @@ def bench_real_recall(episodes_per_task: int, repeats: int, rng: np.random.Gener
         similarities, found[kind] = index.search(queries, K, RowFilter())
         if kind == "exact":
             similarity = float(similarities.mean())
+    by_rerank = {}
+    for size in BINARY_RERANK_SIZES:
+        index = BinaryIndex(data.shape[1], size)
+        index.add(list(range(len(data))), data, metas)
+        by_rerank[size] = _recall(index.search(queries, K, RowFilter())[1], found["exact"])
     return {
         "frames_indexed": len(data),
         "queries": len(queries),
         "exact_top5_mean_similarity": similarity,
         "recall_at_5": {kind: _recall(found[kind], found["exact"]) for kind in QUANTISED_KINDS},
+        "binary_recall_at_5_by_rerank": by_rerank,
     }
 
 
@@ -490,10 +497,13 @@ def _print_table(results: dict[str, Any]) -> None:
     real = results.get("real_recall")
     if real is not None:
         recalls = ", ".join(f"{kind} {value:.4f}" for kind, value in real["recall_at_5"].items())
+        by_rerank = ", ".join(
+            f"{size} {value:.4f}" for size, value in real["binary_recall_at_5_by_rerank"].items()
+        )
         print(
             f"\nreal frames: {real['queries']} queries of held-out episodes against {real['frames_indexed']} "
             f"indexed frames (exact top-5 mean similarity {real['exact_top5_mean_similarity']:.3f}): "
-            f"recall@5 {recalls}"
+            f"recall@5 {recalls}; binary by short list (EXPRES_BINARY_RERANK) {by_rerank}"
         )
     for ivf in results["ivf"]:
         print(

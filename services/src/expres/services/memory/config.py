@@ -10,6 +10,7 @@ from pydantic import Field, SecretStr, field_validator
 from expres.schemas import defaults
 from expres.schemas.memory import DEFAULT_EMBEDDING_DIM
 from expres.services.common.settings import ServiceSettings
+from expres.services.memory.index import BINARY_RERANK, SQ8_RERANK
 
 MEMORY_PORT = defaults.MEMORY_PORT
 DB_FILE_NAME = "memory.sqlite3"  # in memory_dir, when database_url is unset
@@ -80,10 +81,14 @@ class MemorySettings(ServiceSettings):
         "`binary`: the same with 1-bit codes of the centred embeddings (1/32 of the bytes).",
     )
     sq8_rerank: int = Field(
-        default=64, ge=1, le=10_000, description="`sq8`: candidates per query re-ranked in float32."
+        default=SQ8_RERANK, ge=1, le=10_000, description="`sq8`: candidates per query re-ranked in float32."
     )
     binary_rerank: int = Field(
-        default=256, ge=1, le=10_000, description="`binary`: candidates per query re-ranked in float32."
+        default=BINARY_RERANK,
+        ge=1,
+        le=10_000,
+        description="`binary`: candidates per query re-ranked in float32 (raise it for buffers of 10^5 "
+        "and more, whose near neighbours are denser).",
     )
     ivf_nlist: int = Field(
         default=1024, ge=1, description="IVF cells (trained once a buffer holds 40 per cell)."

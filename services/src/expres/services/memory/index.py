@@ -559,8 +559,21 @@ class BinaryIndex(_ShortListIndex):
         return [row[row >= 0] for row in rows]
 
 
+# The short lists' default sizes. `binary`: recall@5 against exact was 0.998-1.000 at 128 on real frames
+# (three held-out splits of ~1,000 queries against ~9,500 stored) and 1.000 on the bench's clustered data
+# (clusters of 100) at 10^4 and 10^5, where 64 fell to 0.995-0.999 and 0.89; re-ranking 256 read 1 MB
+# more per buffer and query for at most 0.15 points (docs/benchmarks.md, the quantised indexes).
+SQ8_RERANK = 64
+BINARY_RERANK = 128
+
+
 def make_index(
-    kind: str, dim: int, nlist: int, nprobe: int, rerank: int = 64, binary_rerank: int = 256
+    kind: str,
+    dim: int,
+    nlist: int,
+    nprobe: int,
+    rerank: int = SQ8_RERANK,
+    binary_rerank: int = BINARY_RERANK,
 ) -> ExactIndex:
     if kind == "exact":
         return ExactIndex(dim)
