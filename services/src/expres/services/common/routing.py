@@ -6,11 +6,9 @@ validation of a `/v1/act` body costs several times what `pydantic_core.from_json
 The hot routes (`@direct`: a robot's act, a steered query's retrieval) skip FastAPI's dependency solving
 altogether: their endpoint takes one JSON body model and dependencies that read the request alone, so
 the route calls those and validates the body itself, with the same statuses and error bodies (no
-`dependency_overrides` apply to them), and skips a fixed cost per request that matters at a robot's
-query rate (measured: docs/benchmarks.md, "The act stream"). A direct route also reads a JSON body
-straight into its model (`model_validate_json`), without the parsed document's Python objects in
-between (1024 floats of a query are 1024 Python floats otherwise); a body it refuses is validated
-again the way FastAPI does, so the errors are the same.
+`dependency_overrides` apply to them), and
+skips a fixed cost per request that matters at a robot's query rate (measured: docs/benchmarks.md,
+"The act stream").
 """
 
 from __future__ import annotations
@@ -116,23 +114,15 @@ class _DirectPlan:
     async def handler(self, request: Request) -> Response:
         # In FastAPI's order: the body is read and parsed (invalid JSON is answered first), then the
         # dependencies run (a 503 while loading wins over an invalid body), then the body is validated.
-        # A JSON body is parsed and validated in one pass (pydantic-core reads the JSON into the model,
-        # with no Python objects of the whole document in between); so that invalid JSON is still
-        # answered before a dependency's error, the body is parsed on its own only when one fails.
         try:
             content = await request.body()
         except HTTPException:
             raise
         except Exception as exc:  # the client went away mid-body, ...: FastAPI's answer to it
             raise HTTPException(400, "There was an error parsing the body") from exc
-        is_json = _is_json(request)
-        try:
-            values = {name: await dependency(request) for name, dependency in self.dependencies}
-        except Exception:
-            if is_json and content:
-                _parsed(content)  # an invalid body's 422 first, as FastAPI answers
-            raise
-        values[self.body_name] = _validated(self.body_model, content, is_json)
+        parsed = _parsed(request, content)
+        values = {name: await dependency(request) for name, dependency in self.dependencies}
+        values[self.body_name] = _validated(self.body_model, content, parsed)
         if self.is_async:
             answer = await self.endpoint(**values)
         else:
@@ -174,15 +164,17 @@ def _reads_the_request_alone(dependency: Any) -> bool:
     return len(parameters) == 1 and hints.get(parameters[0].name) is Request
 
 
-def _is_json(request: Request) -> bool:
-    """Whether FastAPI reads the body as JSON: only under a JSON content type (else as bytes)."""
+_NOT_JSON = object()  # a body whose content type is not JSON: FastAPI validates its bytes, no object
+
+
+def _parsed(request: Request, content: bytes) -> Any:
+    """The body's JSON value, as FastAPI reads it: only under a JSON content type."""
+    if not content:
+        return None
     kind = request.headers.get("content-type", "").partition(";")[0].strip().lower()
     main, _, subtype = kind.partition("/")
-    return main == "application" and (subtype == "json" or subtype.endswith("+json"))
-
-
-def _parsed(content: bytes) -> Any:
-    """The JSON value of a body; invalid JSON is FastAPI's 422 `json_invalid`, located at the body."""
+    if main != "application" or not (subtype == "json" or subtype.endswith("+json")):
+        return _NOT_JSON
     try:
         return pydantic_core.from_json(content)
     except ValueError as exc:
@@ -195,20 +187,12 @@ def _parsed(content: bytes) -> Any:
         raise RequestValidationError([error]) from exc
 
 
-def _validated(model: type[BaseModel], content: bytes, is_json: bool) -> BaseModel:
-    """The body validated as FastAPI validates it: empty is `missing`, a body that is not JSON is
-    validated as bytes (no object), and every error's location starts with `body`."""
+def _validated(model: type[BaseModel], content: bytes, parsed: Any) -> BaseModel:
+    """The body validated as FastAPI validates it: empty is `missing`, bytes are no object, and every
+    error's location starts with `body`."""
     if not content:
         raise RequestValidationError([{"type": "missing", "loc": ("body",), "msg": "Field required"}])
-    if is_json:
-        try:
-            return model.model_validate_json(content)
-        except ValidationError:
-            # Refused: validated again as FastAPI does (the parsed value in Python mode), so that the
-            # errors, their types and locations, are FastAPI's to the letter.
-            value = _parsed(content)
-    else:
-        value = content
+    value = content if parsed is _NOT_JSON else parsed
     try:
         return model.model_validate(value, from_attributes=True)  # as FastAPI validates a body
     except ValidationError as exc:
