@@ -497,7 +497,7 @@ class BinaryIndex(_ShortListIndex):
     may run on several threads at once under the read lock, changes nothing."""
 
     kind = "binary"
-    scan_share = 0.32  # 128-byte codes, then the short list's float32 re-rank
+    scan_share = 0.17  # 128-byte codes, then the default short list's float32 re-rank
 
     def __init__(self, dim: int, rerank: int, train_min: int = 1024) -> None:
         super().__init__(dim, rerank, train_min)
@@ -559,10 +559,10 @@ class BinaryIndex(_ShortListIndex):
         return [row[row >= 0] for row in rows]
 
 
-# The short lists' default sizes. `binary`: recall@5 against exact was 0.998-1.000 at 128 on real frames
-# (three held-out splits of ~1,000 queries against ~9,500 stored) and 1.000 on the bench's clustered data
-# (clusters of 100) at 10^4 and 10^5, where 64 fell to 0.995-0.999 and 0.89; re-ranking 256 read 1 MB
-# more per buffer and query for at most 0.15 points (docs/benchmarks.md, the quantised indexes).
+# The short lists' default sizes. `binary` at 128: recall@5 against exact 0.998 on real frames (973
+# queries of held-out episodes against 9,494 stored; 0.993 at 64, 0.9998 at 256) and 1.000 / 0.9995 on
+# the bench's clustered data at 10^4 / 10^5 (clusters of 100); 256 reads 1 MB more per buffer and query
+# (docs/benchmarks.md, the quantised indexes).
 SQ8_RERANK = 64
 BINARY_RERANK = 128
 
