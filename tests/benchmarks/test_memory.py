@@ -79,6 +79,22 @@ def test_the_noop_server_answers_any_request_at_once_and_stops():
     assert http_status(url + "/", timeout=0.5) is None  # stopped with the block
 
 
+@pytest.mark.sqlite_only  # no store at all: one backend is enough
+def test_a_noop_server_that_cannot_start_says_why():
+    import socket
+
+    from expres.services.benchmarks.http import NoopServer
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        server = NoopServer(start_timeout_s=20)
+        server.port = taken.getsockname()[1]
+        server.url = f"http://127.0.0.1:{server.port}"
+        with pytest.raises(RuntimeError, match="address already in use"):
+            server.__enter__()
+
+
 def test_alternate_timing_switches_stores_by_blocks_and_times_each_warm(monkeypatch):
     from expres.services.benchmarks import memory as bench
 

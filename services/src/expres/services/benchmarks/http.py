@@ -15,7 +15,9 @@ from __future__ import annotations
 import http.client
 import subprocess
 import sys
+import tempfile
 import time
+from typing import IO
 from urllib.parse import urlsplit
 
 from starlette.types import Receive, Scope, Send
@@ -44,30 +46,27 @@ class NoopServer:
         self.url = f"http://{LOOPBACK}:{self.port}"
         self._start_timeout_s = start_timeout_s
         self._process: subprocess.Popen[bytes] | None = None
+        self._log: IO[bytes] | None = None
 
     def __enter__(self) -> NoopServer:
         command = [sys.executable, "-m", "uvicorn", f"{__name__}:noop_app", "--host", LOOPBACK]
-        command += [
-            "--port",
-            str(self.port),
-            "--lifespan",
-            "off",
-            "--no-access-log",
-            "--log-level",
-            "warning",
-        ]
-        self._process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        command += ["--port", str(self.port), "--lifespan", "off", "--no-access-log"]
+        command += ["--log-level", "warning"]
+        # Its output goes to a file, not a pipe: a pipe nobody reads would stall the server once full.
+        self._log = tempfile.TemporaryFile()
+        self._process = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + self._start_timeout_s
         while http_status(self.url + "/", timeout=1.0) != 200:
             if self._process.poll() is not None or time.monotonic() > deadline:
-                self._process.kill()
-                _, errors = self._process.communicate()
-                self._process = None
-                raise RuntimeError(f"the no-op server did not start on {self.url}: {errors.decode()[-2000:]}")
+                self._stop()
+                self._log.seek(0)
+                output = self._log.read().decode("utf-8", "replace")[-2000:]
+                self.__exit__()
+                raise RuntimeError(f"the no-op server did not start on {self.url}: {output}")
             time.sleep(0.1)
         return self
 
-    def __exit__(self, *_: object) -> None:
+    def _stop(self) -> None:
         if self._process is not None:
             self._process.terminate()
             try:
@@ -76,6 +75,12 @@ class NoopServer:
                 self._process.kill()
                 self._process.wait()
             self._process = None
+
+    def __exit__(self, *_: object) -> None:
+        self._stop()
+        if self._log is not None:
+            self._log.close()
+            self._log = None
 
 
 class KeepAliveClient:
