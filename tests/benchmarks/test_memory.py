@@ -69,18 +69,18 @@ def test_the_quantised_indexes_are_timed_beside_exact_in_process_and_over_http_w
 
 
 @pytest.mark.sqlite_only  # no store at all: one backend is enough
-def test_the_noop_server_answers_any_request_at_once_and_stops():
+def test_the_noop_server_answers_any_request_at_once_and_stops(tmp_path):
     from expres.clients.supervisor import http_status
     from expres.services.benchmarks.http import KeepAliveClient, NoopServer
 
-    with NoopServer() as server, KeepAliveClient(server.url) as client:
+    with NoopServer(log_path=tmp_path / "noop.log") as server, KeepAliveClient(server.url) as client:
         assert client.get("/any/path") == b"{}" and client.post("/v1/retrieve", b'{"queries": []}') == b"{}"
         url = server.url
     assert http_status(url + "/", timeout=0.5) is None  # stopped with the block
 
 
 @pytest.mark.sqlite_only  # no store at all: one backend is enough
-def test_a_noop_server_that_cannot_start_says_why():
+def test_a_noop_server_that_cannot_start_says_why(tmp_path):
     import socket
 
     from expres.services.benchmarks.http import NoopServer
@@ -88,9 +88,7 @@ def test_a_noop_server_that_cannot_start_says_why():
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
-        server = NoopServer(start_timeout_s=20)
-        server.port = taken.getsockname()[1]
-        server.url = f"http://127.0.0.1:{server.port}"
+        server = NoopServer(port=taken.getsockname()[1], log_path=tmp_path / "noop.log")
         with pytest.raises(RuntimeError, match="address already in use"):
             server.__enter__()
 

@@ -75,7 +75,7 @@ CASES: list[tuple[bytes, dict[str, str]]] = [
     (b'{"name": "a", "values": [1, 2]}', JSON),
     (b'{"name": "a", "values": [1, 2]}', {**KEY, "content-type": "application/vnd.expres+json"}),
     (b'{"name": "a", "values": [1, 2], "name": "b"}', JSON),  # duplicate key: the last wins
-    # accepted in lax mode, read from the JSON in one pass as from the parsed value
+    # accepted in lax mode (a numeric string, infinities, an unknown field), as FastAPI accepts them
     (b'{"name": "a\\u00e9", "values": ["1.5", 2], "other": {"x": [null]}}', JSON),
     (b'{"name": "a", "values": [1e400, -Infinity, 0.5]}', JSON),
     (b'{"name": "a", "values": [1, 2]} ', {**KEY, "content-type": "application/json; charset=utf-8"}),

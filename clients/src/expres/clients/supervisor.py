@@ -104,10 +104,14 @@ class ServiceProcess:
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
 
+    def command(self) -> list[str]:
+        """What the child runs: `expres serve NAME` on this host and port."""
+        command = [sys.executable, "-m", "expres.clients.cli", "serve", self.name]
+        return command + ["--host", self.host, "--port", str(self.port)]
+
     def spawn(self) -> ServiceProcess:
         """Starts the child and returns at once; `wait_healthy` or `start` waits for it."""
-        command = [sys.executable, "-m", "expres.clients.cli", "serve", self.name]
-        command += ["--host", self.host, "--port", str(self.port)]
+        command = self.command()
         env = {**os.environ, **self.env}
         if self.log_path is None:
             self.process = subprocess.Popen(

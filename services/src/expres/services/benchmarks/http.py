@@ -13,16 +13,13 @@ left between the two is the framework's and the service's.
 from __future__ import annotations
 
 import http.client
-import subprocess
 import sys
-import tempfile
-import time
-from typing import IO
+from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 from starlette.types import Receive, Scope, Send
 
-from expres.clients.supervisor import LOOPBACK, free_port, http_status
+from expres.clients.supervisor import ServiceProcess
 
 JSON = {"content-type": "application/json"}
 _EMPTY_OBJECT = b"{}"
@@ -37,50 +34,32 @@ async def noop_app(scope: Scope, receive: Receive, send: Send) -> None:
     await send({"type": "http.response.body", "body": _EMPTY_OBJECT})
 
 
-class NoopServer:
-    """`noop_app` under uvicorn as a child process on a free loopback port, with the services' server
-    settings (uvicorn's defaults: uvloop and httptools when installed; no access log)."""
+@dataclass
+class NoopServer(ServiceProcess):
+    """`noop_app` under uvicorn as a child process (a `ServiceProcess`: free loopback port, log file,
+    start and stop), with the services' server settings: uvicorn's defaults (uvloop and httptools when
+    installed), no access log. A `with` block starts it and stops it."""
 
-    def __init__(self, start_timeout_s: float = 60.0) -> None:
-        self.port = free_port(LOOPBACK)
-        self.url = f"http://{LOOPBACK}:{self.port}"
-        self._start_timeout_s = start_timeout_s
-        self._process: subprocess.Popen[bytes] | None = None
-        self._log: IO[bytes] | None = None
+    name: str = "noop"
+
+    def command(self) -> list[str]:
+        command = [sys.executable, "-m", "uvicorn", f"{__name__}:noop_app", "--host", self.host]
+        return command + [
+            "--port",
+            str(self.port),
+            "--lifespan",
+            "off",
+            "--no-access-log",
+            "--log-level",
+            "warning",
+        ]
 
     def __enter__(self) -> NoopServer:
-        command = [sys.executable, "-m", "uvicorn", f"{__name__}:noop_app", "--host", LOOPBACK]
-        command += ["--port", str(self.port), "--lifespan", "off", "--no-access-log"]
-        command += ["--log-level", "warning"]
-        # Its output goes to a file, not a pipe: a pipe nobody reads would stall the server once full.
-        self._log = tempfile.TemporaryFile()
-        self._process = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + self._start_timeout_s
-        while http_status(self.url + "/", timeout=1.0) != 200:
-            if self._process.poll() is not None or time.monotonic() > deadline:
-                self._stop()
-                self._log.seek(0)
-                output = self._log.read().decode("utf-8", "replace")[-2000:]
-                self.__exit__()
-                raise RuntimeError(f"the no-op server did not start on {self.url}: {output}")
-            time.sleep(0.1)
+        self.start(wait_for="/", timeout_s=60)
         return self
 
-    def _stop(self) -> None:
-        if self._process is not None:
-            self._process.terminate()
-            try:
-                self._process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self._process.kill()
-                self._process.wait()
-            self._process = None
-
     def __exit__(self, *_: object) -> None:
-        self._stop()
-        if self._log is not None:
-            self._log.close()
-            self._log = None
+        self.stop()
 
 
 class KeepAliveClient:

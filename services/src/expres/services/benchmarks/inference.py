@@ -523,7 +523,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     with (
         tempfile.TemporaryDirectory(prefix="expres-bench-inference-") as root,
         LocalStack(Path(root), env) as stack,
-        NoopServer() as noop,
+        NoopServer(log_path=Path(root) / "logs" / "noop.log") as noop,
     ):
         stack.memory.start(wait_for="/readyz")
         inference = stack.service("inference").start(wait_for="/readyz")

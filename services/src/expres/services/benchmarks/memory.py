@@ -346,7 +346,10 @@ def bench_quantised(dim: int, size: int, repeats: int, rng: np.random.Generator)
         try:
             for child in children.values():
                 child.start(wait_for="/readyz", timeout_s=600)
-            with NoopServer() as noop, KeepAliveClient(noop.url) as floor:
+            with (
+                NoopServer(log_path=Path(directory) / "noop.log") as noop,
+                KeepAliveClient(noop.url) as floor,
+            ):
                 clients = [KeepAliveClient(children[kind].url) for kind in kinds]
                 try:
                     # The HTTP stack's floor in the same rotation: the no-op app under the same server,

@@ -559,10 +559,10 @@ class BinaryIndex(_ShortListIndex):
         return [row[row >= 0] for row in rows]
 
 
-# The short lists' default sizes. `binary` at 128: recall@5 against exact 0.998 on real frames (973
-# queries of held-out episodes against 9,494 stored; 0.993 at 64, 0.9998 at 256) and 1.000 / 0.9995 on
-# the bench's clustered data at 10^4 / 10^5 (clusters of 100); 256 reads 0.5 MB more per buffer and query
-# (docs/benchmarks.md, the quantised indexes).
+# The short lists' default sizes: the smallest whose recall@5 against exact search stays above 0.99 with
+# a margin on real frames and on the bench's clustered data (each candidate more is one float32 row read
+# in the re-rank). `expres bench memory --real-episodes` prints binary's recall by short list; the
+# figures are in docs/benchmarks.md, the quantised indexes.
 SQ8_RERANK = 64
 BINARY_RERANK = 128
 
