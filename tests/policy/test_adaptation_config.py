@@ -38,6 +38,11 @@ _INVALID = [
         for value in (-0.01, 100.5)
     ],
     *[({"demo_weight": value}, _message("demo_weight", "in (0, 100]", value)) for value in (0.0, 100.5)],
+    *[
+        ({name: value}, _message(name, f"in [0, {limit}]", value))
+        for name, limit in (("embedding_noise", 2), ("state_noise", 10), ("label_sigma", 64))
+        for value in (-0.01, limit + 0.5)
+    ],
     ({"target_modules": ()}, r"^target_modules must name at least one module \(e\.g\. q_proj, v_proj\)$"),
     ({"margin": -0.5}, r"^THCL margin \(alpha\) must be >= 0, got -0.5$"),
     ({"temperature": 0.0}, r"^THCL temperature \(tau\) must be > 0, got 0.0$"),
@@ -64,6 +69,11 @@ def test_config_rejects_each_first_invalid_value_naming_the_setting(settings: di
         *[{"replay_weight": value} for value in (None, 0.0, 0.5, 100.0)],
         *[{"replay_distill": value} for value in (0.0, 0.5, 100.0)],
         *[{"demo_weight": value} for value in (1e-9, 1.0, 100.0)],
+        *[
+            {name: value}
+            for name, limit in (("embedding_noise", 2.0), ("state_noise", 10.0), ("label_sigma", 64.0))
+            for value in (0.0, limit)
+        ],
         {"target_modules": ("q_proj",)},
         {"margin": 0.0, "temperature": 1e-6},
     ],

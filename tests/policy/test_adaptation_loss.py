@@ -257,3 +257,77 @@ def test_demo_weight_counts_an_experts_rows_and_batches_above_the_robots(tiny_po
     group = [TrainingBatch(anchor=expert), TrainingBatch(anchor=robot)]
     assert _losses(tiny_policy, group, weighted) == pytest.approx([l_expert * 1.5, l_robot * 0.5], rel=1e-5)
     assert _losses(tiny_policy, group, plain) == pytest.approx([l_expert, l_robot], rel=1e-5)
+
+
+def test_label_sigma_clones_against_a_gaussian_over_the_neighbouring_bins() -> None:
+    """label_sigma s: L_BC is the cross-entropy against exp(-(b - a*)^2 / 2 s^2), normalised over the
+    bins; so mass one bin from the expert's costs less than mass far from it, which one-bin L_BC cannot
+    tell apart."""
+    n_bins = 16
+    target = torch.tensor([[[5]]])  # (B, H, A)
+    near = torch.full((1, 1, 1, n_bins), -10.0)
+    near[..., 6] = 10.0
+    far = torch.full((1, 1, 1, n_bins), -10.0)
+    far[..., 12] = 10.0
+    assert float(bc_loss(near, target)) == pytest.approx(float(bc_loss(far, target)))
+    assert float(bc_loss(near, target, label_sigma=2.0)) < float(bc_loss(far, target, label_sigma=2.0)) - 3
+    logits = torch.randn(2, 3, 4, n_bins, generator=torch.Generator().manual_seed(3))
+    targets = torch.randint(0, n_bins, (2, 3, 4), generator=torch.Generator().manual_seed(4))
+    bins = torch.arange(n_bins, dtype=torch.float32)
+    soft = torch.exp(-0.5 * ((bins - targets[..., None].float()) / 1.5) ** 2)
+    soft = soft / soft.sum(-1, keepdim=True)
+    expected = -(soft * torch.log_softmax(logits, -1)).sum(-1).mean((1, 2))
+    assert torch.allclose(bc_loss(logits, targets, "none", label_sigma=1.5), expected, atol=1e-6)
+    # A sigma far below one bin is the one-bin loss.
+    assert torch.allclose(
+        bc_loss(logits, targets, "none", label_sigma=0.05), bc_loss(logits, targets, "none")
+    )
+
+
+def test_input_noise_perturbs_the_training_forward_by_the_configured_amounts(
+    tiny_policy: EmbeddedPolicy,
+) -> None:
+    """embedding_noise: each embedding moves by about that norm and stays unit length; state_noise: each
+    state dimension by that many standard deviations of the job's states; the same seed, the same draw."""
+    batches = random_batches(tiny_policy, 6, seed=5)
+    assert adaptation.InputNoise.for_job(batches, AdaptationConfig()) is None
+    config = AdaptationConfig(embedding_noise=0.2, state_noise=0.5)
+    records = [r for b in batches for r in (b.anchor, *b.successes, *b.failures)]
+    embeddings = np.stack([r.embedding for r in records])
+    states = np.stack([r.state for r in records])
+    noise = adaptation.InputNoise.for_job(batches, config)
+    assert noise is not None
+    noisy = noise.embeddings(embeddings)
+    np.testing.assert_allclose(np.linalg.norm(noisy, axis=1), 1.0, rtol=1e-5)
+    moved = np.linalg.norm(noisy - embeddings, axis=1)
+    assert 0.1 < moved.mean() < 0.3
+    shifts = noise.states(states) - states
+    np.testing.assert_allclose(shifts.std(0) / states.std(0), 0.5, rtol=0.5)
+    again = adaptation.InputNoise.for_job(batches, config)
+    assert again is not None
+    np.testing.assert_array_equal(again.embeddings(embeddings), noisy)
+    only_embeddings = adaptation.InputNoise.for_job(batches, AdaptationConfig(embedding_noise=0.2))
+    assert only_embeddings is not None
+    np.testing.assert_array_equal(only_embeddings.states(states), states)
+
+
+def test_the_noise_reaches_training_batches_and_never_the_gates_score(
+    tiny_policy: EmbeddedPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    batches = random_batches(tiny_policy, 2, seed=9)
+    seen: list[np.ndarray] = []
+    real_forward = tiny_policy.trunk_forward
+
+    def forward(trunk: Any, embeddings: np.ndarray, *args: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        seen.append(np.array(embeddings))
+        return real_forward(trunk, embeddings, *args)
+
+    monkeypatch.setattr(tiny_policy, "trunk_forward", forward)
+    config = AdaptationConfig(steps=1, grad_accumulation=2, embedding_noise=0.3, bf16_autocast=False)
+    result = adapt(tiny_policy, batches, config, output_dir=tmp_path / "adapter")
+    stored = {r.embedding.tobytes() for b in batches for r in (b.anchor, *b.successes, *b.failures)}
+    (trained,) = seen
+    assert not any(row.tobytes() in stored for row in trained)
+    seen.clear()
+    adaptation.score_bc(tiny_policy, [batches[0].anchor], result.adapter_dir)
+    assert seen[0][0].tobytes() == batches[0].anchor.embedding.tobytes()

@@ -85,6 +85,17 @@ class AdaptationConfig:
     # optimiser step. The robot's successes of a 30-50% policy are partly luck; cloning them as the
     # expert's equals pulls the policy away from the expert. 1 = the paper's (every success alike).
     demo_weight: float = 1.0
+    # Regularisers of cloning for an adapter fitted to a dozen demonstrations (0 = off, the paper's):
+    # closed loop shows the adapter frames and states near, never equal to, the ones it trained on.
+    # `embedding_noise`: Gaussian noise of about this norm added to every training embedding, which is
+    # then put back on the unit sphere (neighbouring frames of one episode lie ~0.1-0.3 apart).
+    # `state_noise`: Gaussian noise on the proprio states, in units of each dimension's standard
+    # deviation over the job's records. `label_sigma`: L_BC against a Gaussian over the neighbouring
+    # bins (sigma in bins) instead of the one bin, so that a bin next to the expert's costs less than
+    # a far one (the bins are ordered; cross-entropy on one bin ignores that).
+    embedding_noise: float = 0.0
+    state_noise: float = 0.0
+    label_sigma: float = 0.0
     lora_rank: int = 32
     lora_alpha: int = 16  # OpenVLA's fine-tuning recipe: alpha = min(rank, 16)
     lora_dropout: float = 0.0
@@ -116,6 +127,9 @@ class AdaptationConfig:
             raise ValueError(f"replay_distill must be in [0, 100], got {self.replay_distill!r}")
         if not 0 < self.demo_weight <= 100:
             raise ValueError(f"demo_weight must be in (0, 100], got {self.demo_weight!r}")
+        for name, limit in (("embedding_noise", 2.0), ("state_noise", 10.0), ("label_sigma", 64.0)):
+            if not 0 <= getattr(self, name) <= limit:
+                raise ValueError(f"{name} must be in [0, {limit:g}], got {getattr(self, name)!r}")
         if not self.target_modules:
             raise ValueError("target_modules must name at least one module (e.g. q_proj, v_proj)")
         THCLConfig(self.margin, self.threshold, self.temperature)  # validates alpha and tau
@@ -189,6 +203,7 @@ def adapt(
     total_steps = config.optimizer_steps(len(batches))
     thcl_config = THCLConfig(config.margin, config.threshold, config.temperature, config.thcl_normalize)
     groups = _step_groups(len(batches), config, total_steps)
+    noise = InputNoise.for_job(batches, config)
     log: dict[str, list[Any]] = {
         "loss": [],
         "bc": [],
@@ -201,7 +216,7 @@ def adapt(
     for step, group in enumerate(groups):
         if should_stop is not None and should_stop():
             raise AdaptationCancelled(f"adaptation stopped after {step} of {total_steps} optimiser steps")
-        losses = _group_losses(policy, model, [batches[i] for i in group], config, thcl_config, log)
+        losses = _group_losses(policy, model, [batches[i] for i in group], config, thcl_config, log, noise)
         loss = torch.stack(losses).sum() / config.grad_accumulation
         if loss.requires_grad:  # batches of failures alone (no BC row, no THCL) teach nothing
             loss.backward()
@@ -386,8 +401,10 @@ def _group_losses(
     config: AdaptationConfig,
     thcl_config: THCLConfig,
     log: dict[str, list[Any]],
+    noise: InputNoise | None = None,
 ) -> list[torch.Tensor]:
-    """One loss per batch of the group (L_BC over its successes + lambda * L_THCL), from one forward."""
+    """One loss per batch of the group (L_BC over its successes + lambda * L_THCL), from one forward
+    (of inputs perturbed by `noise`, when given)."""
     retrieved = config.uses_retrieved_records
     layouts = []  # per batch: (first row, successes, failures, replayed) as used
     records: list[TrainingRecord] = []
@@ -401,13 +418,16 @@ def _group_losses(
     device_type = policy.device.type
     bf16 = config.bf16_autocast if config.bf16_autocast is not None else device_type == "cuda"
     with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
-        logits, h = _forward_records(policy, model, records)
+        logits, h = _forward_records(policy, model, records, noise)
     h = h.float()
     success_rows = [i for i, r in enumerate(records) if r.success]  # failures never enter cloning
     per_row = torch.zeros(len(records), device=h.device)
     if success_rows:
         per_row[success_rows] = bc_loss(
-            logits[success_rows], _targets(policy, [records[i] for i in success_rows]), reduction="none"
+            logits[success_rows],
+            _targets(policy, [records[i] for i in success_rows]),
+            reduction="none",
+            label_sigma=config.label_sigma,
         )
     row_weight = torch.tensor(
         [config.demo_weight if r.demonstration else 1.0 for r in records], device=h.device
@@ -482,8 +502,46 @@ def _weighted_mean(values: torch.Tensor, weights: torch.Tensor, rows: list[int])
     return (values[rows] * weights[rows]).sum() / weights[rows].sum()
 
 
+@dataclass
+class InputNoise:
+    """The training inputs' perturbation (`embedding_noise`, `state_noise`), drawn from the job's seed."""
+
+    rng: np.random.Generator
+    embedding_norm: float
+    state_scale: np.ndarray | None  # per-dimension standard deviation of the noise; None: states untouched
+
+    @classmethod
+    def for_job(cls, batches: Sequence[TrainingBatch], config: AdaptationConfig) -> InputNoise | None:
+        if config.embedding_noise <= 0 and config.state_noise <= 0:
+            return None
+        scale = None
+        if config.state_noise > 0:
+            states = [
+                r.state
+                for b in batches
+                for r in (b.anchor, *b.successes, *b.failures, *b.replayed)
+                if r.state is not None
+            ]
+            if len(states) >= 2:
+                scale = config.state_noise * np.std(np.stack(states), axis=0).astype(np.float32)
+        return cls(np.random.default_rng([config.seed, 0x6E6F6973]), config.embedding_noise, scale)
+
+    def embeddings(self, embeddings: np.ndarray) -> np.ndarray:
+        if self.embedding_norm <= 0:
+            return embeddings
+        dim = embeddings.shape[-1]
+        # Per-dimension sigma / sqrt(D): the noise vector's norm is about `embedding_norm` in any D.
+        noisy = embeddings + self.rng.normal(0.0, self.embedding_norm / math.sqrt(dim), embeddings.shape)
+        return (noisy / np.linalg.norm(noisy, axis=-1, keepdims=True)).astype(np.float32)
+
+    def states(self, states: np.ndarray) -> np.ndarray:
+        if self.state_scale is None:
+            return states
+        return (states + self.rng.normal(0.0, 1.0, states.shape) * self.state_scale).astype(np.float32)
+
+
 def _forward_records(
-    policy: AdaptablePolicy, trunk: Any, records: Sequence[TrainingRecord]
+    policy: AdaptablePolicy, trunk: Any, records: Sequence[TrainingRecord], noise: InputNoise | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     embeddings = np.stack([r.embedding for r in records])
     present = np.array([r.state is not None for r in records])
@@ -492,6 +550,9 @@ def _forward_records(
         states = np.stack(
             [r.state if r.state is not None else np.zeros(policy.state_dim, np.float32) for r in records]
         )
+    if noise is not None:
+        embeddings = noise.embeddings(embeddings)
+        states = None if states is None else noise.states(states)
     return policy.trunk_forward(trunk, embeddings, [r.instruction for r in records], states, present)
 
 

@@ -124,12 +124,24 @@ class ActionTrunk(nn.Module):
         return torch.where(state_present[:, None], projected, missing)
 
 
-def bc_loss(logits: torch.Tensor, target_bins: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+def bc_loss(
+    logits: torch.Tensor, target_bins: torch.Tensor, reduction: str = "mean", label_sigma: float = 0.0
+) -> torch.Tensor:
     """L_BC = -log p(a* | o, c): cross-entropy over bins, averaged over steps and dimensions.
 
     logits (B, H, A, bins), target_bins (B, H, A) int64. reduction "none" gives one value per sample.
+    label_sigma > 0: the cross-entropy against a Gaussian over the bins centred on a* (sigma in bins,
+    normalised over the bins there are) instead of a* alone.
     """
-    per_entry = F.cross_entropy(logits.flatten(0, 2).float(), target_bins.flatten(), reduction="none")
+    flat = logits.flatten(0, 2).float()  # (B*H*A, bins)
+    targets = target_bins.flatten()
+    if label_sigma > 0:
+        bins = torch.arange(flat.shape[-1], device=flat.device, dtype=torch.float32)
+        soft = torch.exp(-0.5 * ((bins[None, :] - targets[:, None].float()) / label_sigma) ** 2)
+        soft = soft / soft.sum(-1, keepdim=True)
+        per_entry = -(soft * F.log_softmax(flat, -1)).sum(-1)
+    else:
+        per_entry = F.cross_entropy(flat, targets, reduction="none")
     per_sample = per_entry.view(target_bins.shape[0], -1).mean(1)
     if reduction == "none":
         return per_sample
