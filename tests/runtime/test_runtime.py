@@ -7,7 +7,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from expres.clients.runtime import ActionChunk, ActQuery, Outcome, RobotRuntime, client_act, client_report
+from expres.clients.runtime import (
+    ENSEMBLE,
+    ENSEMBLE_DECAY,
+    ActionChunk,
+    ActQuery,
+    Outcome,
+    RobotRuntime,
+    client_act,
+    client_report,
+)
 
 
 class CounterEnv:
@@ -105,6 +114,22 @@ def test_open_loop_executes_whole_chunk() -> None:
     env, policy = CounterEnv(t_max=12), ChunkPolicy(horizon=5)
     record = RobotRuntime(policy, replan_every=None).run_episode(env, "ep")
     assert record.query_steps == [0, 5, 10]
+
+
+def test_ensemble_queries_every_step_and_executes_the_weighted_mean_of_the_chunks_predictions() -> None:
+    """Step t's action: the mean of what every chunk loaded at steps t-H+1..t predicted for t, weighted
+    exp(-m i) with i = 0 the oldest (ACT's temporal ensembling)."""
+    env, policy = CounterEnv(t_max=6), ChunkPolicy(horizon=3)
+    record = RobotRuntime(policy, replan_every=ENSEMBLE).run_episode(env, "ep")
+    assert record.query_steps == [0, 1, 2, 3, 4, 5]
+    # A chunk queried at step q predicts q * 100 + (t - q) for step t (ChunkPolicy's first column).
+    for t, action in enumerate(record.executed_actions[:, 0]):
+        predictions = [q * 100 + (t - q) for q in range(max(0, t - 2), t + 1)]
+        weights = np.exp(-ENSEMBLE_DECAY * np.arange(len(predictions)))
+        assert action == pytest.approx(np.dot(weights, predictions) / weights.sum(), rel=1e-6)
+    # Step 4 averages the chunks of steps 2, 3 and 4; the older ones weigh more.
+    assert 300 < record.executed_actions[4, 0] < 301
+    assert record.executed_actions[4, 0] < np.mean([202, 301, 400])
 
 
 def test_success_stops_mid_chunk_and_reports_executed_actions() -> None:

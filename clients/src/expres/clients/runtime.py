@@ -32,7 +32,11 @@ from expres.schemas.defaults import EXECUTE_STEPS
 
 ACTION_DIM = 7
 SERVER: Literal["server"] = "server"  # replan as each answer's `execute_steps` says
-ReplanEvery = int | Literal["server"] | None
+# Query at every step and execute the weighted mean of every chunk's prediction for that step (ACT's
+# temporal ensembling: weights exp(-m * i), i = 0 the oldest prediction, m = ENSEMBLE_DECAY).
+ENSEMBLE: Literal["ensemble"] = "ensemble"
+ENSEMBLE_DECAY = 0.01  # ACT's m: close to an even mean of the (at most H) predictions of a step
+ReplanEvery = int | Literal["server", "ensemble"] | None
 
 
 @dataclass(frozen=True)
@@ -141,21 +145,31 @@ class ChunkExecutor:
     `due()` is true before the first chunk and once `replan_every` of the current chunk's actions (or
     all of them, if the chunk is shorter or `replan_every` is None) have run; `load` takes a new chunk
     and `next_action` hands out its actions in order. `SERVER` replans as each chunk's `execute_steps`
-    (given to `load`) says, the default horizon (`EXECUTE_STEPS`) where it says nothing.
+    (given to `load`) says, the default horizon (`EXECUTE_STEPS`) where it says nothing. `ENSEMBLE` is
+    due at every step and hands out, for each step, the weighted mean of what every chunk loaded so far
+    predicted for it (temporal ensembling: consecutive chunks that disagree are averaged, not switched
+    between).
     """
 
     def __init__(self, replan_every: ReplanEvery = SERVER) -> None:
         valid_int = isinstance(replan_every, int) and not isinstance(replan_every, bool) and replan_every >= 1
-        if replan_every not in (None, SERVER) and not valid_int:
+        if replan_every not in (None, SERVER, ENSEMBLE) and not valid_int:
             raise ValueError(
-                f"replan_every must be an integer >= 1, {SERVER!r} or None, got {replan_every!r}"
+                f"replan_every must be an integer >= 1, {SERVER!r}, {ENSEMBLE!r} or None, "
+                f"got {replan_every!r}"
             )
         self.replan_every = replan_every
         self._chunk = np.zeros((0, ACTION_DIM), np.float32)
         self._cursor = 0
         self._budget: int | None = None
+        self._step = 0  # actions handed out so far (the ensemble's clock)
+        self._predictions: list[
+            tuple[int, np.ndarray]
+        ] = []  # (step of its first action, chunk), oldest first
 
     def due(self) -> bool:
+        if self.replan_every == ENSEMBLE:
+            return True
         length = int(self._chunk.shape[0])
         budget = length if self._budget is None else min(self._budget, length)
         return self._cursor >= budget
@@ -163,7 +177,12 @@ class ChunkExecutor:
     def load(self, chunk: np.ndarray, execute_steps: int | None = None) -> None:
         self._chunk = chunk
         self._cursor = 0
-        if self.replan_every == SERVER:
+        if self.replan_every == ENSEMBLE:
+            self._predictions = [
+                (start, c) for start, c in self._predictions if self._step - start < c.shape[0]
+            ]
+            self._predictions.append((self._step, chunk))
+        elif self.replan_every == SERVER:
             self._budget = (
                 execute_steps if execute_steps is not None and execute_steps >= 1 else EXECUTE_STEPS
             )
@@ -171,9 +190,19 @@ class ChunkExecutor:
             self._budget = self.replan_every
 
     def next_action(self) -> np.ndarray:
-        action = self._chunk[self._cursor]
+        action = self._ensembled() if self.replan_every == ENSEMBLE else self._chunk[self._cursor]
         self._cursor += 1
+        self._step += 1
         return action
+
+    def _ensembled(self) -> np.ndarray:
+        covering = [
+            c[self._step - start] for start, c in self._predictions if self._step - start < c.shape[0]
+        ]
+        if not covering:
+            raise RuntimeError("no loaded chunk predicts this step: load one first")
+        weights = np.exp(-ENSEMBLE_DECAY * np.arange(len(covering)))  # oldest first, as ACT
+        return (np.tensordot(weights / weights.sum(), np.stack(covering), axes=1)).astype(np.float32)
 
 
 def receding_horizon(

@@ -161,7 +161,8 @@ def register(tree: Any) -> None:
         default=None,
         metavar="R",
         help="receding horizon: re-query every R steps (default: as each answer's execute_steps says, "
-        "the checkpoint's horizon)",
+        "the checkpoint's horizon); 'ensemble': a query at every step, each step's action the mean of "
+        "what every chunk predicted for it (ACT's temporal ensembling)",
     )
     parser.add_argument(
         "--run-id", default=None, help="reports/<run-id>/; an existing run with this id is resumed"

@@ -90,8 +90,9 @@ SWEEP_VALUES: dict[str, tuple[float, ...]] = {"beta": (0.5, 0.75, 1.0, 1.25, 1.5
 SWEEP_OVERRIDE: dict[str, str] = {"beta": "threshold", "k": "k"}
 
 
-# Receding horizon of the run's robots: every R actions, or "server", as each answer's `execute_steps` says.
-RunReplanEvery = Annotated[int, Field(ge=1)] | Literal["server"]
+# Receding horizon of the run's robots: every R actions, "server" (as each answer's `execute_steps`
+# says), or "ensemble" (a query at every step, the chunks' predictions for it averaged).
+RunReplanEvery = Annotated[int, Field(ge=1)] | Literal["server", "ensemble"]
 
 
 # The configs are pydantic dataclasses: types, ranges and choices are checked from the annotations;

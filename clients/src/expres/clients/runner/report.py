@@ -341,6 +341,10 @@ def _arms(canary: Mapping[str, Any]) -> str:
 
 
 def _horizon(replan_every: Any) -> str:
+    if replan_every == "ensemble":
+        return (
+            "a query at every step, each step's action the weighted mean of every chunk's prediction for it"
+        )
     if replan_every == "server":
         return "re-query after as many steps as each answer's `execute_steps` says (the checkpoint's)"
     return f"re-query every {replan_every} steps"
