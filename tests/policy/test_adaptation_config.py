@@ -43,6 +43,10 @@ _INVALID = [
         for name, limit in (("embedding_noise", 2), ("state_noise", 10), ("label_sigma", 64))
         for value in (-0.01, limit + 0.5)
     ],
+    *[
+        ({"late_step_weight": value}, _message("late_step_weight", "in [0, 1]", value))
+        for value in (-0.01, 1.01)
+    ],
     ({"target_modules": ()}, r"^target_modules must name at least one module \(e\.g\. q_proj, v_proj\)$"),
     ({"margin": -0.5}, r"^THCL margin \(alpha\) must be >= 0, got -0.5$"),
     ({"temperature": 0.0}, r"^THCL temperature \(tau\) must be > 0, got 0.0$"),
@@ -74,6 +78,7 @@ def test_config_rejects_each_first_invalid_value_naming_the_setting(settings: di
             for name, limit in (("embedding_noise", 2.0), ("state_noise", 10.0), ("label_sigma", 64.0))
             for value in (0.0, limit)
         ],
+        *[{"late_step_weight": value} for value in (0.0, 1.0)],
         {"target_modules": ("q_proj",)},
         {"margin": 0.0, "temperature": 1e-6},
     ],

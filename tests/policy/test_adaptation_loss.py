@@ -331,3 +331,35 @@ def test_the_noise_reaches_training_batches_and_never_the_gates_score(
     seen.clear()
     adaptation.score_bc(tiny_policy, [batches[0].anchor], result.adapter_dir)
     assert seen[0][0].tobytes() == batches[0].anchor.embedding.tobytes()
+
+
+def test_late_step_weight_weighs_the_chunk_past_the_executed_steps(
+    tiny_policy: EmbeddedPolicy, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """late_step_weight w: L_BC is the mean over the chunk's steps weighted 1 up to the policy's
+    execute_steps and w after; w = 0 clones the executed steps alone."""
+    logits = torch.randn(3, 4, 2, 8, generator=torch.Generator().manual_seed(5))
+    targets = torch.randint(0, 8, (3, 4, 2), generator=torch.Generator().manual_seed(6))
+    per_step = torch.stack([bc_loss(logits[:, [h]], targets[:, [h]], "none") for h in range(4)], 1)
+    weights = torch.tensor([1.0, 1.0, 0.25, 0.25])
+    expected = (per_step * weights).sum(1) / weights.sum()
+    assert torch.allclose(bc_loss(logits, targets, "none", step_weights=weights), expected, atol=1e-6)
+    assert torch.allclose(
+        bc_loss(logits, targets, "none", step_weights=torch.ones(4)), bc_loss(logits, targets, "none")
+    )
+
+    rng = np.random.default_rng(8)
+    batch = TrainingBatch(anchor=random_record(tiny_policy, rng, True))
+    plain = AdaptationConfig(method="naive", steps=1, grad_accumulation=1, bf16_autocast=False)
+    executed_only = dataclasses.replace(plain, late_step_weight=0.0)
+    model = adaptation._fresh_lora_trunk(tiny_policy, plain)
+    with torch.no_grad():
+        step_logits, _ = adaptation._forward_records(tiny_policy, model, [batch.anchor])
+    target_bins = adaptation._targets(tiny_policy, [batch.anchor])
+    executed = tiny_policy.chunk_size // 2
+    monkeypatch.setattr(tiny_policy, "execute_steps", executed)
+    first = float(bc_loss(step_logits[:, :executed], target_bins[:, :executed]))
+    (loss,) = _losses(tiny_policy, [batch], executed_only)
+    assert loss == pytest.approx(first, rel=1e-5)
+    (everything,) = _losses(tiny_policy, [batch], plain)
+    assert everything == pytest.approx(float(bc_loss(step_logits, target_bins)), rel=1e-5)

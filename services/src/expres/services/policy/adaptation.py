@@ -96,6 +96,9 @@ class AdaptationConfig:
     embedding_noise: float = 0.0
     state_noise: float = 0.0
     label_sigma: float = 0.0
+    # Weight in L_BC of the chunk's actions past the policy's `execute_steps` (the receding horizon
+    # executes the first few and asks again, so the later ones are never run); 1 = every step alike.
+    late_step_weight: float = 1.0
     lora_rank: int = 32
     lora_alpha: int = 16  # OpenVLA's fine-tuning recipe: alpha = min(rank, 16)
     lora_dropout: float = 0.0
@@ -127,6 +130,8 @@ class AdaptationConfig:
             raise ValueError(f"replay_distill must be in [0, 100], got {self.replay_distill!r}")
         if not 0 < self.demo_weight <= 100:
             raise ValueError(f"demo_weight must be in (0, 100], got {self.demo_weight!r}")
+        if not 0 <= self.late_step_weight <= 1:
+            raise ValueError(f"late_step_weight must be in [0, 1], got {self.late_step_weight!r}")
         for name, limit in (("embedding_noise", 2.0), ("state_noise", 10.0), ("label_sigma", 64.0)):
             if not 0 <= getattr(self, name) <= limit:
                 raise ValueError(f"{name} must be in [0, {limit:g}], got {getattr(self, name)!r}")
@@ -428,6 +433,7 @@ def _group_losses(
             _targets(policy, [records[i] for i in success_rows]),
             reduction="none",
             label_sigma=config.label_sigma,
+            step_weights=_step_weights(policy, config),
         )
     row_weight = torch.tensor(
         [config.demo_weight if r.demonstration else 1.0 for r in records], device=h.device
@@ -500,6 +506,15 @@ def _weighted_mean(values: torch.Tensor, weights: torch.Tensor, rows: list[int])
     if not rows:
         return torch.zeros((), device=values.device)
     return (values[rows] * weights[rows]).sum() / weights[rows].sum()
+
+
+def _step_weights(policy: AdaptablePolicy, config: AdaptationConfig) -> torch.Tensor | None:
+    """L_BC's weight per chunk position: 1 for the executed ones, `late_step_weight` after (None: all 1)."""
+    if config.late_step_weight == 1.0:
+        return None
+    weights = torch.ones(policy.chunk_size, device=policy.device)
+    weights[max(1, policy.execute_steps) :] = config.late_step_weight
+    return weights
 
 
 @dataclass

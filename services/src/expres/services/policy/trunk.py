@@ -125,13 +125,18 @@ class ActionTrunk(nn.Module):
 
 
 def bc_loss(
-    logits: torch.Tensor, target_bins: torch.Tensor, reduction: str = "mean", label_sigma: float = 0.0
+    logits: torch.Tensor,
+    target_bins: torch.Tensor,
+    reduction: str = "mean",
+    label_sigma: float = 0.0,
+    step_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """L_BC = -log p(a* | o, c): cross-entropy over bins, averaged over steps and dimensions.
 
     logits (B, H, A, bins), target_bins (B, H, A) int64. reduction "none" gives one value per sample.
     label_sigma > 0: the cross-entropy against a Gaussian over the bins centred on a* (sigma in bins,
-    normalised over the bins there are) instead of a* alone.
+    normalised over the bins there are) instead of a* alone. step_weights (H,): a weighted mean over
+    the chunk's steps instead of an even one.
     """
     flat = logits.flatten(0, 2).float()  # (B*H*A, bins)
     targets = target_bins.flatten()
@@ -142,7 +147,11 @@ def bc_loss(
         per_entry = -(soft * F.log_softmax(flat, -1)).sum(-1)
     else:
         per_entry = F.cross_entropy(flat, targets, reduction="none")
-    per_sample = per_entry.view(target_bins.shape[0], -1).mean(1)
+    if step_weights is None:
+        per_sample = per_entry.view(target_bins.shape[0], -1).mean(1)
+    else:
+        per_step = per_entry.view(target_bins.shape[:2] + (-1,)).mean(2)  # (B, H)
+        per_sample = (per_step * step_weights).sum(1) / step_weights.sum()
     if reduction == "none":
         return per_sample
     if reduction != "mean":
