@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
-from tests.support.policy import INSTRUCTION, png_b64, random_frame
+from tests.support.policy import INSTRUCTION, adapter_metadata, png_b64, random_frame, write_lora_adapter
 
 FRAME = random_frame(5)
 
@@ -102,6 +102,21 @@ def test_on_steers_its_sites_and_auto_steers_where_the_robot_is_failing(make_inf
         report(auto, f"m{i}", True, "lab")  # a site the robot masters
     assert act(auto, site="lab")["steering"] is None
     assert act(auto, site="lab", steer=True)["steering"] is not None  # the request's word wins
+
+
+def test_auto_leaves_a_site_alone_once_its_adapter_serves_it(make_inference, registry, policy, tmp_path):
+    plain = act(make_inference())
+    remember_success(registry, policy, FRAME, far_chunk(policy, plain["actions"]), episodes=2)
+    auto = make_inference(steering="auto", steering_window=4, steering_threshold=0.8)
+    for i in range(4):
+        report(auto, f"k{i}", False, "kitchen")
+    assert act(auto)["steering"]["weight"] == 3.0  # the base serves a failing site: steered
+    directory = write_lora_adapter(policy, tmp_path / "adapter-kitchen", seed=3)
+    adapter_id = registry.upload_adapter(directory, {**adapter_metadata(policy), "site": "kitchen"}).id
+    assert auto.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
+    adapted = act(auto)
+    assert adapted["adapter_id"] == adapter_id and adapted["steering"] is None
+    assert act(auto, steer=True)["steering"]["weight"] == 3.0  # the request's word still wins
 
 
 def test_steering_without_the_memory_answers_unsteered(make_inference, policy):

@@ -111,7 +111,10 @@ class InferenceService:
         if route is not None and request.site is not None and route.choice.site != request.site:
             route = None  # the robot says it moved: choose again
         steering: Steering | None = None
-        if route is not None and self.steerer.mode(request.steer, route.choice.site) == "off":
+        if (
+            route is not None
+            and self.steerer.mode(request.steer, route.choice.site, route.adapter_id is not None) == "off"
+        ):
             # The common case: the batcher expects this request while its frame decodes.
             with self.engine.expect() as ticket:
                 pixels = await self._decode(image, "image")
@@ -183,7 +186,7 @@ class InferenceService:
     ) -> tuple[np.ndarray | None, Steering | None]:
         """The neighbours that steer this query (None: not steered) and the frame's embedding, which
         steering needs first and the forward pass then reuses."""
-        mode = self.steerer.mode(requested, route.choice.site)
+        mode = self.steerer.mode(requested, route.choice.site, route.adapter_id is not None)
         if mode == "off":
             return embedding, None
         if route.choice.site is None:  # no site known (fallback): no site's successes to steer with

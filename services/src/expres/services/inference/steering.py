@@ -65,17 +65,19 @@ class Steerer:
         settings = self.settings
         return count >= settings.steering_window and successes < settings.steering_threshold * count
 
-    def mode(self, requested: bool | None, site: str | None) -> str:
-        """`on` or `off` for a query of `site` (None: served by fallback) that asked `requested`:
-        the request's word first, then the service's mode, its sites and, under `auto`, the site's
-        recent outcomes."""
+    def mode(self, requested: bool | None, site: str | None, adapted: bool = False) -> str:
+        """`on` or `off` for a query of `site` (None: served by fallback) that asked `requested` and is
+        served by the site's adapter (`adapted`) or the base: the request's word first, then the
+        service's mode and its sites. `auto` steers only what the base serves, at a site whose recent
+        outcomes are failing: steering lifts the base, and an adapter fitted to the site's
+        demonstrations lost success to it on both seed plans (docs/adaptation.md)."""
         if requested is not None:
             return "on" if requested else "off"
         configured = self.settings.steering
         sites = self.settings.steering_sites
         if configured == "off" or (sites and site not in sites):
             return "off"
-        if configured == "auto" and not self.failing(site):
+        if configured == "auto" and (adapted or not self.failing(site)):
             return "off"
         return "on"
 
