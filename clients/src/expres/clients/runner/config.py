@@ -168,7 +168,7 @@ class ExperimentConfig:
     # The inference service's steering settings for the run (EXPRES_STEERING_<NAME>), recorded with it.
     steering: dict[str, float] = field(default_factory=dict)
     # How the steered arms ask: `on`, every query steered (`steer: true`); `auto`, as the service's
-    # `auto` mode decides from the site's reported outcomes (`steer` left unset).
+    # `auto` mode decides from the site's reported outcomes and what serves it (`steer` left unset).
     steering_mode: SteeringMode = "on"
     # More adapted models beside the methods, each a method with overrides of its own on top of
     # `overrides`, trained on the same data and evaluated on the same layouts: `METHOD@NAME` ->

@@ -196,8 +196,8 @@ def protocol_section(results: Mapping[str, Any]) -> list[str]:
         lines.append(
             f"- Steering: {', '.join(label(m) for m in config['steer'])} evaluated once more with "
             + (
-                "steering as the service's `auto` mode decides (a site whose last reported outcomes "
-                "succeeded below its threshold is steered)"
+                "steering as the service's `auto` mode decides (a site the base serves and whose last "
+                "reported outcomes succeeded below its threshold is steered; one its adapter serves is not)"
                 if config.get("steering_mode") == "auto"
                 else "every query steered"
             )

@@ -92,9 +92,9 @@ class InferenceSettings(MemoryCallerSettings):
     steering: Literal["off", "on", "auto"] = Field(
         "auto",
         description="Steer each chunk with the site's nearest stored successes of the same command: `on` "
-        "at every site, `auto` at sites whose last `steering_window` reported outcomes succeeded less "
-        "often than `steering_threshold` (a site the policy already masters is left alone), `off` never. "
-        "A request's `steer` overrides it.",
+        "at every site, `auto` where the base serves a site whose last `steering_window` reported outcomes "
+        "succeeded less often than `steering_threshold` (a site the policy already masters, and one its "
+        "own adapter serves, are left alone), `off` never. A request's `steer` overrides it.",
     )
     steering_window: int = Field(
         10, ge=1, le=10_000, description="`auto`: outcomes per site it decides by (a full window)."
