@@ -116,6 +116,9 @@ def test_auto_leaves_a_site_alone_once_its_adapter_serves_it(make_inference, reg
     assert auto.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
     adapted = act(auto)
     assert adapted["adapter_id"] == adapter_id and adapted["steering"] is None
+    for _ in range(2):  # an episode's first query routes it, the next ones reuse its route
+        in_episode = act(auto, episode_id="adapted-ep", step_index=0, record=False)
+        assert in_episode["adapter_id"] == adapter_id and in_episode["steering"] is None
     assert act(auto, steer=True)["steering"]["weight"] == 3.0  # the request's word still wins
 
 

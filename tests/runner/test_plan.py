@@ -233,7 +233,10 @@ def test_the_cli_reads_variants_and_their_settings() -> None:
     }
 
 
-@pytest.mark.parametrize(("flag", "expected"), [([], "server"), (["--replan-every", "3"], 3)])
+@pytest.mark.parametrize(
+    ("flag", "expected"),
+    [([], "server"), (["--replan-every", "3"], 3), (["--replan-every", "ensemble"], "ensemble")],
+)
 def test_the_runtime_replans_as_the_server_says_unless_told(flag: list[str], expected: object) -> None:
     from expres.clients.cli import build_parser
     from expres.clients.runner.cli import config_from_args
@@ -247,3 +250,12 @@ def test_a_variant_is_labelled_as_its_method_and_name() -> None:
 
     assert label("full@d3") == "ExpReS (full) @d3"
     assert label("full@d3+steer") == "ExpReS (full) @d3 + steering"
+
+
+@pytest.mark.parametrize("value", ["client", "0"])
+def test_an_unknown_horizon_is_refused_naming_replan_every(value: str) -> None:
+    from expres.clients.cli import build_parser
+    from expres.clients.runner.cli import config_from_args
+
+    with pytest.raises(ValueError, match="replan_every"):
+        config_from_args(build_parser().parse_args(["experiment", "--quick", "--replan-every", value]))
