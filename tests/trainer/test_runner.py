@@ -174,6 +174,18 @@ def test_demo_anchors_add_the_sites_demonstrations_to_a_later_cycles_job(
     assert outcome.result["gate"]["sets"].get("earlier", {}).get("records", 0) == (0 if demo_anchors else 3)
 
 
+@pytest.mark.parametrize(("robot_success_anchors", "anchors"), [(True, 12), (False, 6)])
+def test_without_robot_success_anchors_only_demonstrations_anchor_the_job(
+    memory, policy, reporter, tmp_path, robot_success_anchors, anchors
+):
+    store_episodes(memory, policy, successes=2, failures=0, seed=1, source="demonstration")
+    store_episodes(memory, policy, successes=2, failures=1, seed=2, source="policy")
+    job = queued(memory, failure_anchors=False, robot_success_anchors=robot_success_anchors)
+    run_job(policy, memory, job, reporter, tmp_path)
+    # 4 success episodes of 3 steps, or the 2 demonstrations alone.
+    assert reporter.values["anchors"] == anchors
+
+
 class GateSpy:
     """`gate.evaluate` as the runner calls it, with its arguments recorded by name."""
 

@@ -38,6 +38,10 @@ class TrainerKnobs:
     # successes are, and failures serve as THCL's retrieved negatives (a failure anchor adds nothing but
     # the successes retrieved for it to L_BC, most of the batches when the robot mostly fails).
     failure_anchors: bool = True
+    # The robot's own successes are anchors beside the demonstrations; False: only demonstrations (an
+    # expert's, an operator's takeovers) are, and the robot's episodes serve retrieval and the gate. A
+    # 30-50% policy's successes are partly luck, and cloning them pulls the adapter from the expert.
+    robot_success_anchors: bool = True
     # The site's demonstrations are anchors of every job, whichever episodes it was asked to train on:
     # a later cycle's adapter, trained on the robot's own successes alone, drifts from the expert.
     demo_anchors: bool = False

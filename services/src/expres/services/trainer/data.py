@@ -54,7 +54,11 @@ def collect(memory: MemoryClient, spec: AdaptationSpec, config: JobConfig, cycle
         seed,
     )
     anchors = [
-        e for e in selected if e.episode_id not in held_episodes and (e.success or knobs.failure_anchors)
+        e
+        for e in selected
+        if e.episode_id not in held_episodes
+        and (e.success or knobs.failure_anchors)
+        and (knobs.robot_success_anchors or not e.success or e.source == "demonstration")
     ]
     held_out = [e for e in selected if e.episode_id in held_episodes]
     if knobs.demo_anchors:
