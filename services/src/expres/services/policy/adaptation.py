@@ -88,7 +88,7 @@ class AdaptationConfig:
     # Regularisers of cloning for an adapter fitted to a dozen demonstrations (0 = off, the paper's):
     # closed loop shows the adapter frames and states near, never equal to, the ones it trained on.
     # `embedding_noise`: Gaussian noise of about this norm added to every training embedding, which is
-    # then put back on the unit sphere (neighbouring frames of one episode lie ~0.1-0.3 apart).
+    # then put back on the unit sphere, on the scale of the distance between an episode's neighbouring frames.
     # `state_noise`: Gaussian noise on the proprio states, in units of each dimension's standard
     # deviation over the job's records. `label_sigma`: L_BC against a Gaussian over the neighbouring
     # bins (sigma in bins) instead of the one bin, so that a bin next to the expert's costs less than
