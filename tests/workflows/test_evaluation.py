@@ -22,3 +22,14 @@ def test_summary_has_the_sim_rollout_shape():
     assert (row["successes"], row["episodes"], row["mean_steps"]) == (1, 2, 60.0)
     assert summary["overall"]["success_rate"] == 0.5
     assert "1/2" in format_summary(summary)
+
+
+def test_run_jobs_answers_each_job_in_order_as_evaluate_does():
+    from expres.services.workflows.evaluation import EvalJob, evaluate, run_jobs
+
+    jobs = [EvalJob("knock_over_can", "target", 100_001), EvalJob("knock_over_can", "target", 100_000)]
+    results = run_jobs(jobs, EvalSpec(None, None, None), workers=1)
+    assert [r["seed"] for r in results] == [100_001, 100_000]
+    summary = evaluate(["knock_over_can"], "target", 2, seed=100_000, workers=1)
+    expected = summary["results"]["knock_over_can"]["successes"]
+    assert sum(r["success"] for r in results) == expected

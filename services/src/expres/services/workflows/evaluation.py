@@ -118,6 +118,17 @@ def evaluate(
     )
     jobs = [EvalJob(task, domain, seed + i) for task in tasks for i in range(episodes)]
     started = time.perf_counter()
+    results = run_jobs(jobs, spec, workers, progress)
+    return summarise(results, tasks, domain, seed, spec, time.perf_counter() - started)
+
+
+def run_jobs(
+    jobs: Sequence[EvalJob],
+    spec: EvalSpec,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run each job's episode with `spec`'s policy (in `workers` processes); one result per job, in order."""
     results: list[dict[str, Any]] = []
     if workers <= 1:
         _worker_init(spec)
@@ -125,14 +136,14 @@ def evaluate(
             results.append(_run_eval_job(job))
             if progress:
                 progress(len(results), len(jobs))
-    else:
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(min(workers, len(jobs)), initializer=_worker_init, initargs=(spec,)) as pool:
-            for result in pool.imap(_run_eval_job, jobs):
-                results.append(result)
-                if progress:
-                    progress(len(results), len(jobs))
-    return summarise(results, tasks, domain, seed, spec, time.perf_counter() - started)
+        return results
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(min(workers, len(jobs)), initializer=_worker_init, initargs=(spec,)) as pool:
+        for result in pool.imap(_run_eval_job, jobs):
+            results.append(result)
+            if progress:
+                progress(len(results), len(jobs))
+    return results
 
 
 def summarise(
