@@ -27,12 +27,11 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from expres.clients.runner.config import TASKS
+from expres.clients.runner.config import TASKS, Split, domain_of
 from expres.clients.runner.seeds import SeedPlan, demo_assignment
 from expres.services.policy.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from expres.services.policy.encoder import to_unit_float
@@ -116,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plan", choices=("validation", "evaluation"), default="validation")
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--demos", type=int, default=12)
-    parser.add_argument("--eval-in", type=int, default=15, help="evaluation episodes per task and seed")
+    parser.add_argument("--eval-in", type=int, default=15, help="target episodes per task and seed")
+    parser.add_argument("--eval-ood", type=int, default=0, help="paired OOD episodes per task and seed")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--batch", type=int, default=8)
@@ -134,7 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = load_checkpoint(None)
     architecture = checkpoint.config
     tasks = list(TASKS)
-    results: dict[str, dict[int, list[bool]]] = {name: {} for name in ["base", *variants]}
+    splits: list[tuple[Split, int]] = [("in_distribution", args.eval_in), ("ood", args.eval_ood)]
+    splits = [(split, n) for split, n in splits if n > 0]
+    names = ["base", *variants]
+    # results[split][model][seed]: each evaluation episode's success, in the seed plan's layout order
+    results: dict[str, dict[str, dict[int, list[bool]]]] = {s: {m: {} for m in names} for s, _ in splits}
     timings: dict[str, list[float]] = {name: [] for name in variants}
     for seed in range(args.seeds):
         plan = SeedPlan(seed, args.plan)
@@ -149,11 +153,14 @@ def main(argv: list[str] | None = None) -> int:
         if failed:
             print(f"seed {seed}: the expert failed demonstrations {failed}; they are kept", file=sys.stderr)
         data = prepare(dataset, architecture, action_space=checkpoint.action_space)
-        jobs = [
-            EvalJob(task, "target", plan.evaluation("in_distribution", t, episode))
-            for t, task in enumerate(tasks)
-            for episode in range(args.eval_in)
-        ]
+        jobs = {
+            split: [
+                EvalJob(task, domain_of(task, split), plan.evaluation(split, t, episode))
+                for t, task in enumerate(tasks)
+                for episode in range(n)
+            ]
+            for split, n in splits
+        }
         runs: list[tuple[str, EvalSpec]] = [("base", EvalSpec(None, None, None))]
         for variant in variants:
             started = time.perf_counter()
@@ -171,30 +178,41 @@ def main(argv: list[str] | None = None) -> int:
             )
             runs.append((variant, EvalSpec(str(directory), None, None)))
         for name, spec in runs:
-            outcome = run_jobs(jobs, spec, args.workers)
-            results[name][seed] = [bool(r["success"]) for r in outcome]
-            print(f"seed {seed} {name:18s} {sum(results[name][seed])}/{len(jobs)}", flush=True)
+            for split, _ in splits:
+                outcome = run_jobs(jobs[split], spec, args.workers)
+                results[split][name][seed] = [bool(r["success"]) for r in outcome]
+                print(
+                    f"seed {seed} {split:15s} {name:18s} {sum(results[split][name][seed])}/{len(outcome)}",
+                    flush=True,
+                )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(
         json.dumps({"argv": sys.argv[1:], "results": results, "train_s": timings}, indent=1) + "\n"
     )
-    print(f"\n{args.plan} plan, {args.seeds} seeds x {len(tasks)} tasks x {args.eval_in} target episodes")
-    print(f"{'variant':18s} {'per seed':>14s} {'total':>9s} {'- base':>14s} {'- lora':>14s} {'train s':>8s}")
-    for name in ["base", *variants]:
-        every = [s for seed in range(args.seeds) for s in results[name][seed]]
-        base = [s for seed in range(args.seeds) for s in results["base"][seed]]
-        row = f"{name:18s} {'/'.join(str(sum(results[name][s])) for s in range(args.seeds)):>14s}"
-        row += f" {sum(every):>4d}/{len(every):<4d}"
-        row += " {:+6.1f} ± {:4.1f}".format(*_paired(every, base)) if name != "base" else " " * 15
-        if "lora" in results and name not in ("base", "lora"):
-            lora = [s for seed in range(args.seeds) for s in results["lora"][seed]]
-            row += " {:+6.1f} ± {:4.1f}".format(*_paired(every, lora))
-        else:
-            row += " " * 15
-        if name in timings:
-            row += f" {np.mean(timings[name]):8.1f}"
-        print(row)
+    for split, n in splits:
+        print(f"\n{args.plan} plan, {split}: {args.seeds} seeds x {len(tasks)} tasks x {n} episodes")
+        print(
+            f"{'variant':18s} {'per seed':>14s} {'total':>9s} {'- base':>14s} {'- lora':>14s} {'train s':>8s}"
+        )
+        for name in names:
+            print(_row(results[split], name, args.seeds, timings.get(name)))
     return 0
+
+
+def _row(results: dict[str, dict[int, list[bool]]], name: str, seeds: int, timing: list[float] | None) -> str:
+    def every(model: str) -> list[bool]:
+        return [s for seed in range(seeds) for s in results[model][seed]]
+
+    row = f"{name:18s} {'/'.join(str(sum(results[name][s])) for s in range(seeds)):>14s}"
+    row += f" {sum(every(name)):>4d}/{len(every(name)):<4d}"
+    row += " {:+6.1f} ± {:4.1f}".format(*_paired(every(name), every("base"))) if name != "base" else " " * 15
+    if "lora" in results and name not in ("base", "lora"):
+        row += " {:+6.1f} ± {:4.1f}".format(*_paired(every(name), every("lora")))
+    else:
+        row += " " * 15
+    if timing:
+        row += f" {np.mean(timing):8.1f}"
+    return row
 
 
 if __name__ == "__main__":
