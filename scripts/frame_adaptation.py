@@ -3,14 +3,14 @@
 The service adapts a LoRA on the trunk from stored embeddings of the frozen encoder, so whatever the
 encoder's features lost under the site's shift stays lost. This research workflow measures how much
 that costs, outside the services: from the same 12 expert demonstrations of `target` (the experiment's
-own, from its seed plan), each variant below trains from the shipped checkpoint with the same optimiser,
-schedule and budget, is saved as a checkpoint, and is evaluated in process on the seed plan's
-in-distribution layouts (the ones `expres experiment --seed-plan P` evaluates), beside the base:
+own, from its seed plan), each variant below is one `adapt` job of the policy core on those
+demonstrations alone (method `naive`, the checkpoint's tuned settings: one anchor per batch, 8 per
+optimiser step, 300 steps), and is evaluated in process (`expres eval --adapter`'s path) on the seed
+plan's layouts (the ones `expres experiment --seed-plan P` evaluates), beside the base:
 
-    lora              LoRA on the trunk, clean frames (the service's naive job, demonstrations only)
-    lora+aug          the same on augmented frames (the pre-training's augmentations)
-    encoder+lora+aug  the encoder fine-tuned as well (at --encoder-lr), augmented frames
-    encoder+lora      the encoder fine-tuned as well, clean frames
+    lora            LoRA on the trunk from the frozen encoder's embeddings (the service's job)
+    encoder         the same, the encoder learning too (`EncoderTraining`, --encoder-lr), augmented frames
+    encoder-noaug   the encoder learning too, the frames as recorded
 
     python scripts/frame_adaptation.py --plan validation --seeds 2 --eval-in 15 --out runs/frame-adapt
 
@@ -21,7 +21,7 @@ difference from the base and from `lora`, with the standard error over the paire
 from __future__ import annotations
 
 import argparse
-import copy
+import dataclasses
 import json
 import math
 import sys
@@ -33,75 +33,50 @@ import torch
 
 from expres.clients.runner.config import TASKS, Split, domain_of
 from expres.clients.runner.seeds import SeedPlan, demo_assignment
-from expres.services.policy.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from expres.services.policy.encoder import to_unit_float
-from expres.services.policy.trunk import bc_loss
+from expres.services.policy.adaptation import AdaptationConfig, EncoderTraining, adapt
+from expres.services.policy.embedded import EmbeddedPolicy, load_policy
+from expres.services.policy.records import TrainingBatch, TrainingRecord
 from expres.services.workflows.evaluation import EvalJob, EvalSpec, run_jobs
-from expres.services.workflows.pretrain.augment import AugmentConfig, augment
-from expres.services.workflows.pretrain.data import EpisodeJob, collect
-from expres.services.workflows.pretrain.train import PreparedData, prepare
+from expres.services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
 
-VARIANTS: dict[str, dict[str, bool]] = {
-    "lora": {"encoder": False, "augment": False},
-    "lora+aug": {"encoder": False, "augment": True},
-    "encoder+lora+aug": {"encoder": True, "augment": True},
-    "encoder+lora": {"encoder": True, "augment": False},
-}
+VARIANTS = ("lora", "encoder", "encoder-noaug")
 
 
-def train_variant(
-    checkpoint: Checkpoint, data: PreparedData, variant: str, args: argparse.Namespace, seed: int
-) -> torch.nn.Module:
-    """A copy of the checkpoint's model after `args.steps` optimiser steps of L_BC on the demonstrations."""
-    from peft import LoraConfig, get_peft_model
-
-    settings = VARIANTS[variant]
-    model = copy.deepcopy(checkpoint.model).requires_grad_(False)
-    defaults = checkpoint.adaptation_defaults
-    lora = LoraConfig(
-        r=args.lora_rank,
-        lora_alpha=16,
-        target_modules=list(defaults.get("target_modules", ("q_proj", "v_proj"))),
-        init_lora_weights="gaussian",
-    )
-    torch.manual_seed(seed)
-    trunk = get_peft_model(model.trunk, lora)
-    groups = [{"params": [p for p in trunk.parameters() if p.requires_grad], "lr": args.lr}]
-    if settings["encoder"]:
-        model.encoder.requires_grad_(True)
-        groups.append({"params": list(model.encoder.parameters()), "lr": args.encoder_lr})
-    peaks = [group["lr"] for group in groups]
-    optimizer = torch.optim.AdamW(groups, weight_decay=1e-4)
-    parameters = [p for group in groups for p in group["params"]]
-    rng = np.random.default_rng(seed)
-    generator = torch.Generator().manual_seed(seed)
-    augmentation = AugmentConfig()
-    n = len(data.dataset)
-    for step in range(args.steps):
-        scale = _schedule(step, args.steps, warmup=20)
-        for group, peak in zip(optimizer.param_groups, peaks, strict=True):
-            group["lr"] = peak * scale
-        index = rng.integers(0, n, size=args.batch)
-        pixels = to_unit_float(torch.from_numpy(data.dataset.frames[index]))
-        if settings["augment"]:
-            pixels = augment(pixels, augmentation, generator)
-        with torch.set_grad_enabled(settings["encoder"]):
-            embeddings = model.encoder(pixels)
-        task = torch.from_numpy(data.dataset.task_index[index])
-        logits, _ = trunk(embeddings, data.instruction_vectors[task], data.states[index], None)
-        loss = bc_loss(logits, data.target_bins[index])
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(parameters, 1.0, norm_type=math.inf)
-        optimizer.step()
-    model.trunk = trunk.merge_and_unload()
-    return model.requires_grad_(False).eval()
+def demonstration_batches(policy: EmbeddedPolicy, dataset: FrameDataset) -> list[TrainingBatch]:
+    """One batch per demonstration frame (anchor only, as `naive` trains), each carrying its frame."""
+    frames = np.ascontiguousarray(dataset.frames.transpose(0, 2, 3, 1))  # (N, S, S, 3), like a camera's
+    embeddings = np.concatenate([policy.embed(frames[i : i + 256]) for i in range(0, len(frames), 256)])
+    return [
+        TrainingBatch(
+            TrainingRecord(
+                embedding=embeddings[i],
+                instruction=dataset.instructions[int(dataset.task_index[i])],
+                action_chunk=dataset.chunks[i],
+                success=True,
+                state=dataset.states[i],
+                demonstration=True,
+                frame=frames[i],
+            )
+        )
+        for i in range(len(frames))
+    ]
 
 
-def _schedule(step: int, total: int, warmup: int) -> float:
-    if step < warmup:
-        return (step + 1) / (warmup + 1)
-    return 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(total - warmup, 1)))
+def job_config(policy: EmbeddedPolicy, steps: int | None, seed: int) -> AdaptationConfig:
+    """`naive` with the checkpoint's tuned adaptation settings (those that are the core's)."""
+    fields = {f.name for f in dataclasses.fields(AdaptationConfig)}
+    tuned = {k: v for k, v in policy.adaptation_defaults.items() if k in fields}
+    if steps is not None:
+        tuned["steps"] = steps
+    return AdaptationConfig(method="naive", seed=seed).with_overrides(tuned)
+
+
+def encoder_training(variant: str, learning_rate: float) -> EncoderTraining | None:
+    if variant == "lora":
+        return None
+    if variant == "encoder":
+        return EncoderTraining(learning_rate)
+    return EncoderTraining(learning_rate, augmentation=None)
 
 
 def _paired(a: list[bool], b: list[bool]) -> tuple[float, float]:
@@ -118,11 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-in", type=int, default=15, help="target episodes per task and seed")
     parser.add_argument("--eval-ood", type=int, default=0, help="paired OOD episodes per task and seed")
     parser.add_argument("--variants", default=",".join(VARIANTS))
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the checkpoint's)")
     parser.add_argument("--encoder-lr", type=float, default=1e-4)
-    parser.add_argument("--lora-rank", type=int, default=32)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -131,8 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"--variants: unknown {unknown}; choose from {sorted(VARIANTS)}")
     torch.set_num_threads(1)
-    checkpoint = load_checkpoint(None)
-    architecture = checkpoint.config
+    policy = load_policy(None)
+    architecture = policy.checkpoint.config
     tasks = list(TASKS)
     splits: list[tuple[Split, int]] = [("in_distribution", args.eval_in), ("ood", args.eval_ood)]
     splits = [(split, n) for split, n in splits if n > 0]
@@ -152,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         failed = [e["seed"] for e in dataset.episodes if not e["success"]]
         if failed:
             print(f"seed {seed}: the expert failed demonstrations {failed}; they are kept", file=sys.stderr)
-        data = prepare(dataset, architecture, action_space=checkpoint.action_space)
+        batches = demonstration_batches(policy, dataset)
         jobs = {
             split: [
                 EvalJob(task, domain_of(task, split), plan.evaluation(split, t, episode))
@@ -164,19 +136,15 @@ def main(argv: list[str] | None = None) -> int:
         runs: list[tuple[str, EvalSpec]] = [("base", EvalSpec(None, None, None))]
         for variant in variants:
             started = time.perf_counter()
-            model = train_variant(checkpoint, data, variant, args, seed)
-            timings[variant].append(time.perf_counter() - started)
-            directory = args.out / f"seed{seed}" / variant
-            save_checkpoint(
-                directory,
-                model,
-                checkpoint.action_space,
-                {"status": f"frame adaptation {variant}", "seed": seed, "argv": sys.argv[1:]},
-                execute_steps=checkpoint.execute_steps,
-                state_layout=checkpoint.state_layout,
-                adaptation_defaults=checkpoint.adaptation_defaults,
+            result = adapt(
+                policy,
+                batches,
+                job_config(policy, args.steps, seed),
+                output_dir=args.out / f"seed{seed}" / variant,
+                encoder=encoder_training(variant, args.encoder_lr),
             )
-            runs.append((variant, EvalSpec(str(directory), None, None)))
+            timings[variant].append(time.perf_counter() - started)
+            runs.append((variant, EvalSpec(None, str(result.adapter_dir), None)))
         for name, spec in runs:
             for split, _ in splits:
                 outcome = run_jobs(jobs[split], spec, args.workers)

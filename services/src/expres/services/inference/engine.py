@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from expres.services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
+from expres.services.policy.lora import ADAPTER_ENCODER_FILE, AdapterError
 from expres.services.policy.protocol import Policy
 from expres.services.policy.steering import SteeringPrior
 
@@ -148,6 +149,13 @@ class PolicyEngine:
     def _load(self, adapter_id: str, directory: Path) -> None:
         if adapter_id in self._names:
             return
+        if (directory / ADAPTER_ENCODER_FILE).is_file():
+            # The service embeds each frame once, with the base encoder, for the memory and the trunk
+            # alike; an adapter with its own encoder needs a second encoder pass it does not make.
+            raise AdapterError(
+                f"adapter {adapter_id} adapts the encoder ({ADAPTER_ENCODER_FILE}); the inference service "
+                "serves adapters of the trunk only (evaluate this one in process: expres eval --adapter)"
+            )
         name = _policy_name(adapter_id)
         self.policy.load_adapter(name, directory)
         self._names[adapter_id] = name

@@ -11,6 +11,11 @@ live here:
   no_replay       as full; the caller uses only the current cycle's data   (paper -E)
   naive           plain LoRA BC on the anchor alone, no retrieved records, no THCL
 
+With `EncoderTraining` the encoder learns the site as well: every record that carries its frame is
+embedded by a trainable copy of the base encoder (its frames augmented as in pre-training), the others
+go in with their stored embeddings, and the adapter carries the adapted encoder beside the trunk's
+LoRA. The stored embeddings (memory, retrieval, routing) stay in the frozen encoder's space.
+
 Optimiser: AdamW, lr with linear warm-up then cosine decay, `grad_accumulation` retrieval-augmented
 batches per optimiser step (the paper's batch 1 with accumulation 8; here they go through the trunk in
 one forward, which gives the same gradient), gradient clipping ||grad||_inf <= 1, weight decay on the
@@ -32,7 +37,7 @@ import random
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +45,11 @@ import numpy as np
 import torch
 
 from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationMethod
-from expres.services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
-from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.policy.augment import AugmentConfig, augment
+from expres.services.policy.checkpoint import encoder_id_of, round_to_storage_precision
+from expres.services.policy.encoder import FusedVisionEncoder
+from expres.services.policy.lora import ADAPTER_ENCODER_FILE, ADAPTER_METADATA_FILE, check_adapter_directory
+from expres.services.policy.protocol import AdaptablePolicy, FrameAdaptablePolicy
 from expres.services.policy.records import TrainingBatch, TrainingRecord, check_record
 from expres.services.policy.thcl import THCLConfig, thcl_loss
 from expres.services.policy.trunk import bc_loss, distillation_loss
@@ -169,6 +177,26 @@ class AdaptationConfig:
 
 
 @dataclass(frozen=True)
+class EncoderTraining:
+    """Train the encoder with the trunk's LoRA, from the records' frames (whole-encoder fine-tuning).
+
+    A frozen encoder keeps whatever its features lost under a site's shift; a dozen demonstrations
+    cannot teach the trunk what is no longer in the embedding (docs/adaptation.md, "Adaptation on frames").
+    """
+
+    learning_rate: float = 1e-4  # peak, on the same warm-up and cosine schedule as the LoRA's
+    # The pre-training augmentations on every training frame; None: the frames as stored.
+    augmentation: AugmentConfig | None = field(default_factory=AugmentConfig)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"encoder learning_rate must be a positive number, got {self.learning_rate}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
 class AdaptationResult:
     adapter_dir: Path
     metrics: dict[str, Any]  # losses per batch, per optimiser step, branch counts, wall time
@@ -186,10 +214,12 @@ def adapt(
     should_stop: StopCallback | None = None,
     output_dir: Path | None = None,
     init_adapter_dir: Path | None = None,
+    encoder: EncoderTraining | None = None,
 ) -> AdaptationResult:
     """Train a LoRA adapter on `batches` (Algorithm 1) and save it in PEFT format: a fresh one, or one
     that starts from the adapter in `init_adapter_dir` (a warm start; it must have this config's LoRA
-    rank, alpha and target modules).
+    rank, alpha and target modules). With `encoder`, the encoder learns too, from the records' frames
+    (`policy` must be a `FrameAdaptablePolicy` and some success record must carry a frame).
 
     progress(done, total) is called after every optimiser step; should_stop() is polled before every
     step and a True answer raises AdaptationCancelled. The serving trunk of `policy` is never touched.
@@ -205,6 +235,11 @@ def adapt(
         _load_warm_start(policy, model, Path(init_adapter_dir), config)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=config.learning_rate, weight_decay=config.weight_decay)
+    frames = None if encoder is None else FrameEncoder.for_job(policy, batches, encoder, config.seed)
+    if frames is not None:
+        encoder_parameters = list(frames.encoder.parameters())
+        optimizer.add_param_group({"params": encoder_parameters, "peak_lr": encoder.learning_rate})  # type: ignore[union-attr]
+        trainable += encoder_parameters
     total_steps = config.optimizer_steps(len(batches))
     thcl_config = THCLConfig(config.margin, config.threshold, config.temperature, config.thcl_normalize)
     groups = _step_groups(len(batches), config, total_steps)
@@ -221,7 +256,9 @@ def adapt(
     for step, group in enumerate(groups):
         if should_stop is not None and should_stop():
             raise AdaptationCancelled(f"adaptation stopped after {step} of {total_steps} optimiser steps")
-        losses = _group_losses(policy, model, [batches[i] for i in group], config, thcl_config, log, noise)
+        losses = _group_losses(
+            policy, model, [batches[i] for i in group], config, thcl_config, log, noise, frames
+        )
         loss = torch.stack(losses).sum() / config.grad_accumulation
         if loss.requires_grad:  # batches of failures alone (no BC row, no THCL) teach nothing
             loss.backward()
@@ -238,6 +275,9 @@ def adapt(
     )
     metrics = _metrics(log, total_steps, trainable, time.perf_counter() - started, config)
     save_adapter(model, directory, policy, config, metrics)
+    if frames is not None:
+        assert encoder is not None
+        frames.save(directory, encoder)
     return AdaptationResult(directory, metrics)
 
 
@@ -407,9 +447,10 @@ def _group_losses(
     thcl_config: THCLConfig,
     log: dict[str, list[Any]],
     noise: InputNoise | None = None,
+    frames: FrameEncoder | None = None,
 ) -> list[torch.Tensor]:
     """One loss per batch of the group (L_BC over its successes + lambda * L_THCL), from one forward
-    (of inputs perturbed by `noise`, when given)."""
+    (of inputs perturbed by `noise`, when given; the frames through the learning encoder, with `frames`)."""
     retrieved = config.uses_retrieved_records
     layouts = []  # per batch: (first row, successes, failures, replayed) as used
     records: list[TrainingRecord] = []
@@ -423,7 +464,7 @@ def _group_losses(
     device_type = policy.device.type
     bf16 = config.bf16_autocast if config.bf16_autocast is not None else device_type == "cuda"
     with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
-        logits, h = _forward_records(policy, model, records, noise)
+        logits, h = _forward_records(policy, model, records, noise, frames)
     h = h.float()
     success_rows = [i for i, r in enumerate(records) if r.success]  # failures never enter cloning
     per_row = torch.zeros(len(records), device=h.device)
@@ -556,7 +597,11 @@ class InputNoise:
 
 
 def _forward_records(
-    policy: AdaptablePolicy, trunk: Any, records: Sequence[TrainingRecord], noise: InputNoise | None = None
+    policy: AdaptablePolicy,
+    trunk: Any,
+    records: Sequence[TrainingRecord],
+    noise: InputNoise | None = None,
+    frames: FrameEncoder | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     embeddings = np.stack([r.embedding for r in records])
     present = np.array([r.state is not None for r in records])
@@ -568,7 +613,68 @@ def _forward_records(
     if noise is not None:
         embeddings = noise.embeddings(embeddings)
         states = None if states is None else noise.states(states)
-    return policy.trunk_forward(trunk, embeddings, [r.instruction for r in records], states, present)
+    instructions = [r.instruction for r in records]
+    if frames is not None:
+        return frames.policy.trunk_forward(
+            trunk, frames.embeddings(records, embeddings), instructions, states, present
+        )
+    return policy.trunk_forward(trunk, embeddings, instructions, states, present)
+
+
+class FrameEncoder:
+    """The learning encoder of an `EncoderTraining` job: embeds the records that carry a frame."""
+
+    def __init__(self, policy: FrameAdaptablePolicy, training: EncoderTraining, seed: int) -> None:
+        self.policy = policy
+        self.training = training
+        self.encoder = policy.fresh_base_encoder().train().requires_grad_(True)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @classmethod
+    def for_job(
+        cls, policy: AdaptablePolicy, batches: Sequence[TrainingBatch], training: EncoderTraining, seed: int
+    ) -> FrameEncoder:
+        if not isinstance(policy, FrameAdaptablePolicy):
+            raise ValueError(f"{type(policy).__name__} cannot train its encoder (not a FrameAdaptablePolicy)")
+        if not any(r.frame is not None and r.success for b in batches for r in b.records):
+            raise ValueError("encoder training needs frames: no success record of the batches carries one")
+        return cls(policy, training, seed)
+
+    def embeddings(self, records: Sequence[TrainingRecord], stored: np.ndarray) -> torch.Tensor:
+        """(B, embed_dim): the learning encoder's embedding of each record with a frame, the stored (or
+        noised) embedding of the others; differentiable in the encoder's weights."""
+        device = self.policy.device
+        out = torch.from_numpy(stored).to(device)
+        rows = [i for i, r in enumerate(records) if r.frame is not None]
+        if not rows:
+            return out
+        pixels = self.policy.frame_pixels(np.stack([records[i].frame for i in rows]))  # type: ignore[misc]
+        if self.training.augmentation is not None:
+            pixels = augment(pixels, self.training.augmentation, self.generator)
+        encoded = self.encoder(pixels.to(device))
+        return out.index_put((torch.tensor(rows, device=device),), encoded.to(out.dtype))
+
+    def save(self, directory: Path, training: EncoderTraining) -> None:
+        """The adapted encoder in fp16 beside the LoRA, and what it is in the adapter's metadata."""
+        from safetensors.torch import save_file
+
+        self.encoder.eval()
+        round_to_storage_precision(self.encoder)  # so the id names the weights a load gives back
+        tensors = {
+            name: t.detach().to(torch.float16).contiguous().cpu()
+            for name, t in self.encoder.state_dict().items()
+        }
+        save_file(tensors, str(directory / ADAPTER_ENCODER_FILE))
+        metadata_path = directory / ADAPTER_METADATA_FILE
+        metadata = json.loads(metadata_path.read_text())
+        metadata["encoder"] = {
+            "file": ADAPTER_ENCODER_FILE,
+            "adapted_encoder_id": (
+                encoder_id_of(self.encoder) if isinstance(self.encoder, FusedVisionEncoder) else None
+            ),
+            "training": training.to_dict(),
+        }
+        metadata_path.write_text(json.dumps(metadata, indent=2) + "\n")
 
 
 def _targets(policy: AdaptablePolicy, records: Sequence[TrainingRecord]) -> torch.Tensor:
@@ -608,14 +714,15 @@ def _check_batches(policy: AdaptablePolicy, batches: Sequence[TrainingBatch]) ->
 
 
 def _set_lr(optimizer: torch.optim.Optimizer, config: AdaptationConfig, step: int, total: int) -> None:
+    """Warm-up then cosine decay of each parameter group's peak (`peak_lr`, else the config's)."""
     warmup = min(config.warmup_steps, max(total - 1, 0))
     if step < warmup:
-        lr = config.learning_rate * (step + 1) / (warmup + 1)
+        scale = (step + 1) / (warmup + 1)
     else:
         progress = (step - warmup) / max(total - warmup, 1)
-        lr = config.learning_rate * 0.5 * (1.0 + math.cos(math.pi * progress))
+        scale = 0.5 * (1.0 + math.cos(math.pi * progress))
     for group in optimizer.param_groups:
-        group["lr"] = lr
+        group["lr"] = group.get("peak_lr", config.learning_rate) * scale
 
 
 def _metrics(

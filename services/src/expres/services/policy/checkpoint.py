@@ -91,7 +91,7 @@ def _hash_tensors(digest: Any, tensors: Mapping[str, torch.Tensor]) -> None:
         digest.update(tensors[name].detach().to(torch.float16).contiguous().cpu().numpy().tobytes())
 
 
-def round_to_storage_precision(model: VLAModel) -> None:
+def round_to_storage_precision(model: torch.nn.Module) -> None:
     """Round weights to fp16 in place, so a freshly trained model behaves as its saved checkpoint will."""
     with torch.no_grad():
         for tensor in model.state_dict().values():

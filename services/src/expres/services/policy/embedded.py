@@ -4,6 +4,11 @@ Forward passes share a readers-writer lock and adapter changes take it alone, so
 forward passes at once, an adapter swap waits for the ones in flight, and none sees a half-applied
 adapter. Tensors are created on the policy's device; inputs and
 outputs are numpy.
+
+An adapter that adapts the encoder too (`encoder.safetensors` in its directory) brings its own encoder:
+`embed` stays the base encoder's (the memory's space), `embed_for(adapter, ...)` and `infer` with that
+adapter active embed with the adapter's. The `*_from_embedding` paths take embeddings from the caller,
+so they refuse such an adapter rather than run its trunk on the base encoder's features.
 """
 
 from __future__ import annotations
@@ -18,9 +23,9 @@ import torch
 
 from expres.services.common.rwlock import ReadWriteLock
 from expres.services.policy.checkpoint import Checkpoint, load_checkpoint
-from expres.services.policy.encoder import resize_images, to_unit_float
+from expres.services.policy.encoder import FusedVisionEncoder, resize_images, to_unit_float
 from expres.services.policy.language import InstructionEncoder, shared_instruction_encoder
-from expres.services.policy.lora import AdapterSet
+from expres.services.policy.lora import ADAPTER_ENCODER_FILE, AdapterError, AdapterSet
 from expres.services.policy.steering import SteeringPrior
 from expres.services.policy.traced import TracedForward
 from expres.services.policy.trunk import ActionTrunk
@@ -42,7 +47,11 @@ class EmbeddedPolicy:
         self._language = instruction_encoder or shared_instruction_encoder()
         # The pristine trunk weights, so trainers can build fresh LoRA copies however many adapters are in.
         self._base_trunk_state = {k: v.detach().clone() for k, v in self._model.trunk.state_dict().items()}
+        self._base_encoder_state = {
+            k: v.detach().clone() for k, v in self._model.encoder.state_dict().items()
+        }
         self._adapters = AdapterSet(self._model.trunk, checkpoint.checkpoint_id, checkpoint.encoder_id)
+        self._adapter_encoders: dict[str, FusedVisionEncoder] = {}  # adapters that adapt the encoder
         # `embed` and `act_from_embedding` run traced graphs (see services/src/expres/services/policy/traced.py).
         self.serving = TracedForward(self._model.encoder, self._model.trunk, enabled=traced)
         self._lock = ReadWriteLock()
@@ -65,7 +74,21 @@ class EmbeddedPolicy:
         self, embeddings: np.ndarray, instructions: Sequence[str], states: np.ndarray | None = None
     ) -> np.ndarray:
         with self._lock.reading():
+            self._refuse_own_encoder(self._adapters.active)
             return self._act(embeddings, instructions, states, self._adapters.active)
+
+    def embed_for(self, adapter: str | None, images: np.ndarray) -> np.ndarray:
+        """The embeddings `adapter`'s trunk acts on: its own encoder's when it adapts the encoder, else
+        `embed`'s (the base encoder's; None: the base)."""
+        images = _check_images(images)
+        with self._lock.reading():
+            return self._embed(images, adapter)
+
+    def adapts_encoder(self, adapter: str) -> bool:
+        """Whether the loaded adapter `adapter` brings its own encoder."""
+        if adapter not in self._adapters.names:
+            raise AdapterError(f"unknown adapter {adapter!r}; loaded adapters: {self._adapters.names}")
+        return adapter in self._adapter_encoders
 
     def act_with_adapter(
         self,
@@ -75,6 +98,7 @@ class EmbeddedPolicy:
         states: np.ndarray | None = None,
         priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
+        self._refuse_own_encoder(adapter)
         if self.serving.has_trunk(adapter, states is not None):
             with self._lock.reading():  # the trace computes `adapter`, whichever one is active
                 return self._act(embeddings, instructions, states, adapter, priors)
@@ -103,9 +127,8 @@ class EmbeddedPolicy:
         states = None if state is None else np.asarray(state, dtype=np.float32)[None]
         images = _check_images(image[None])
         with self._lock.reading():  # both steps on one adapter
-            return self._act(
-                self._embed(images), [observation["instruction"]], states, self._adapters.active
-            )[0]
+            adapter = self._adapters.active
+            return self._act(self._embed(images, adapter), [observation["instruction"]], states, adapter)[0]
 
     def tokenize(self, instruction: str) -> list[int]:
         return self._language.tokenize(instruction)
@@ -113,12 +136,23 @@ class EmbeddedPolicy:
     def reset(self) -> None:
         """The embedded policy is stateless between queries; nothing to forget."""
 
-    def _embed(self, images: np.ndarray) -> np.ndarray:
+    def _embed(self, images: np.ndarray, adapter: str | None = None) -> np.ndarray:
+        own = self._adapter_encoders.get(adapter) if adapter is not None else None
         with torch.inference_mode():
-            pixels = resize_images(
-                torch.from_numpy(images).to(self._device), self._checkpoint.config.encoder.image_size
+            pixels = self._pixels(images)
+            encoded = self.serving.encode(pixels) if own is None else own(pixels)
+            return encoded.float().cpu().numpy()
+
+    def _pixels(self, images: np.ndarray) -> torch.Tensor:
+        size = self._checkpoint.config.encoder.image_size
+        return to_unit_float(resize_images(torch.from_numpy(images).to(self._device), size))
+
+    def _refuse_own_encoder(self, adapter: str | None) -> None:
+        if adapter is not None and adapter in self._adapter_encoders:
+            raise AdapterError(
+                f"adapter {adapter!r} adapts the encoder: act on its own embeddings (`embed_for`, `infer`), "
+                "not on embeddings of the base encoder"
             )
-            return self.serving.encode(to_unit_float(pixels)).float().cpu().numpy()
 
     def _act(
         self,
@@ -150,6 +184,24 @@ class EmbeddedPolicy:
         with self._lock.writing():
             self.serving.forget_trunk()  # PEFT rebuilds the trunk's layers on the first load
             self._adapters.load(name, directory)
+            if (Path(directory) / ADAPTER_ENCODER_FILE).is_file():
+                try:
+                    self._adapter_encoders[name] = self._load_encoder(Path(directory) / ADAPTER_ENCODER_FILE)
+                except AdapterError:
+                    self._adapters.delete(name)  # all of the adapter or none of it
+                    raise
+
+    def _load_encoder(self, path: Path) -> FusedVisionEncoder:
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        encoder = FusedVisionEncoder(self._checkpoint.config.encoder)
+        try:
+            tensors = load_file(str(path))
+            encoder.load_state_dict({k: v.float() for k, v in tensors.items()})
+        except (SafetensorError, RuntimeError, OSError) as exc:
+            raise AdapterError(f"{path} is not an encoder of this policy: {exc}") from exc
+        return encoder.to(self._device).eval().requires_grad_(False)
 
     def set_adapter(self, name: str | None) -> None:
         with self._lock.writing():  # traces are per adapter: switching keeps them
@@ -159,6 +211,7 @@ class EmbeddedPolicy:
         with self._lock.writing():
             self.serving.forget_trunk()
             self._adapters.delete(name)
+            self._adapter_encoders.pop(name, None)
 
     # --- what the trainer builds on --------------------------------------------------------------------
     @property
@@ -184,26 +237,46 @@ class EmbeddedPolicy:
         trunk.load_state_dict(copy.deepcopy(self._base_trunk_state))
         return trunk.to(self._device)
 
+    def fresh_base_encoder(self) -> FusedVisionEncoder:
+        """A private copy of the base encoder for training; the serving one is untouched."""
+        encoder = FusedVisionEncoder(self._checkpoint.config.encoder)
+        encoder.load_state_dict(copy.deepcopy(self._base_encoder_state))
+        return encoder.to(self._device)
+
+    def frame_pixels(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> the encoder's float input (B, 3, S, S), resized as `embed` resizes."""
+        return self._pixels(_check_images(frames))
+
     def trunk_forward(
         self,
         trunk: torch.nn.Module,
-        embeddings: np.ndarray,
+        embeddings: np.ndarray | torch.Tensor,
         instructions: Sequence[str],
         states: np.ndarray | None,
         state_present: np.ndarray | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Validate inputs and run `trunk` (serving or a training copy) eagerly -> (logits, h)."""
+        """Validate inputs and run `trunk` (serving or a training copy) eagerly -> (logits, h); a tensor
+        of embeddings is used as it is, its graph kept (an encoder that learns)."""
         return trunk(*self._trunk_inputs(embeddings, instructions, states, state_present))
 
     def _trunk_inputs(
         self,
-        embeddings: np.ndarray,
+        embeddings: np.ndarray | torch.Tensor,
         instructions: Sequence[str],
         states: np.ndarray | None,
         state_present: np.ndarray | None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        embeddings = _check_embeddings(embeddings, self.embed_dim)
-        batch = embeddings.shape[0]
+        if isinstance(embeddings, torch.Tensor):
+            if embeddings.dim() != 2 or embeddings.shape[1] != self.embed_dim:
+                raise ValueError(
+                    f"embeddings must have shape (B, {self.embed_dim}), got {tuple(embeddings.shape)}"
+                )
+            embedding_tensor = embeddings.to(self._device)
+        else:
+            embedding_tensor = torch.from_numpy(_check_embeddings(embeddings, self.embed_dim)).to(
+                self._device
+            )
+        batch = embedding_tensor.shape[0]
         if isinstance(instructions, str) or len(instructions) != batch:
             raise ValueError(f"instructions must be a list of {batch} strings (one per embedding)")
         instruction_vectors = self._language.encode(list(instructions))
@@ -214,7 +287,7 @@ class EmbeddedPolicy:
             None if state_present is None else torch.from_numpy(np.asarray(state_present, bool)).to(device)
         )
         return (
-            torch.from_numpy(embeddings).to(device),
+            embedding_tensor,
             torch.from_numpy(instruction_vectors).to(device),
             state_tensor,
             present,

@@ -3,7 +3,9 @@
 PEFT injects its LoRA layers into the trunk in place, so the policy keeps calling the same module; with
 no adapter active the layers are disabled and the trunk computes exactly the base model.
 An adapter directory is PEFT's format (adapter_config.json + adapter_model.safetensors), optionally with
-`expres_adapter.json` naming the base checkpoint and encoder it was trained on; a mismatch is refused.
+`expres_adapter.json` naming the base checkpoint and encoder it was trained on (a mismatch is refused),
+and `encoder.safetensors` when the adapter adapts the encoder as well (the policy keeps that encoder
+beside the base one; this module handles the trunk's LoRA only).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from torch import nn
 ADAPTER_CONFIG_FILE = "adapter_config.json"
 ADAPTER_WEIGHTS_FILE = "adapter_model.safetensors"
 ADAPTER_METADATA_FILE = "expres_adapter.json"
+# An adapter trained with the encoder learning too carries the whole adapted encoder (fp16) here.
+ADAPTER_ENCODER_FILE = "encoder.safetensors"
 
 
 class AdapterError(ValueError):

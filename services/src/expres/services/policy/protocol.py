@@ -116,3 +116,27 @@ class AdaptablePolicy(Policy, Protocol):
     def target_bins(self, chunks: np.ndarray) -> np.ndarray:
         """float32 (B, H, action_dim) action chunks -> int64 (B, H, action_dim) bins: L_BC's targets."""
         ...
+
+
+@runtime_checkable
+class FrameAdaptablePolicy(AdaptablePolicy, Protocol):
+    """An `AdaptablePolicy` whose encoder an adaptation can train too, from the records' frames."""
+
+    def fresh_base_encoder(self) -> torch.nn.Module:
+        """A private, trainable copy of the base encoder; the serving one is untouched."""
+        ...
+
+    def frame_pixels(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 (B, H, W, 3) frames -> float (B, 3, S, S) in [0, 1]: the encoder's input, as `embed` makes it."""
+        ...
+
+    def trunk_forward(
+        self,
+        trunk: torch.nn.Module,
+        embeddings: np.ndarray | torch.Tensor,
+        instructions: Sequence[str],
+        states: np.ndarray | None,
+        state_present: np.ndarray | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`AdaptablePolicy.trunk_forward`; a tensor of embeddings keeps its graph (the encoder's gradient)."""
+        ...

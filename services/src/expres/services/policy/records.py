@@ -1,4 +1,5 @@
-"""The experience records adaptation learns from: stored embeddings, never pixels (paper 4.1)."""
+"""The experience records adaptation learns from: stored embeddings (paper 4.1), and optionally the
+frame each embedding came from, for an adaptation that lets the encoder learn the site."""
 
 from __future__ import annotations
 
@@ -20,6 +21,9 @@ class TrainingRecord:
     # An expert's step (`source` "demonstration") rather than the robot's own try: `demo_weight` of the
     # adaptation config counts it above a robot-made success, whose luck it does not share.
     demonstration: bool = False
+    # The camera frame the embedding was computed from, uint8 (H, W, 3) like a serving image: only an
+    # adaptation with `EncoderTraining` reads it (the frozen-encoder recipe never does).
+    frame: np.ndarray | None = None
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> TrainingRecord:
@@ -76,6 +80,13 @@ def check_record(
     for name, array in (("embedding", record.embedding), ("action_chunk", record.action_chunk)):
         if not np.all(np.isfinite(array)):
             raise ValueError(f"{where}.{name} contains NaN or infinite values")
+    frame = record.frame
+    if frame is not None and (
+        frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[-1] != 3 or min(frame.shape[:2]) < 8
+    ):
+        raise ValueError(
+            f"{where}.frame must be uint8 with shape (H >= 8, W >= 8, 3), got {frame.dtype} {frame.shape}"
+        )
 
 
 def _array(value: Any, path: str, ndim: int) -> np.ndarray:

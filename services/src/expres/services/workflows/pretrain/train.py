@@ -32,7 +32,7 @@ from expres.services.policy.language import shared_instruction_encoder
 from expres.services.policy.model import ActionSpace, VLAModel
 from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 from expres.services.policy.trunk import bc_loss
-from expres.services.workflows.pretrain.augment import augment
+from expres.services.policy.augment import augment
 from expres.services.workflows.pretrain.config import PretrainConfig
 from expres.services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
 

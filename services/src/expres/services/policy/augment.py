@@ -1,4 +1,5 @@
-"""Strong photometric and geometric augmentation for pre-training the encoder that is frozen afterwards.
+"""Strong photometric and geometric augmentation of training frames for the encoder: in pre-training,
+and in an adaptation that lets the encoder learn a site from a dozen demonstrations.
 
 A frozen encoder has to be robust the way SigLIP/DINOv2 are: the deployment domain changes
 lighting, colours, textures and the camera pose a little, and the embedding must still locate objects.
