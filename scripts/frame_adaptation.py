@@ -14,6 +14,13 @@ plan's layouts (the ones `expres experiment --seed-plan P` evaluates), beside th
 
     python scripts/frame_adaptation.py --plan validation --seeds 2 --eval-in 15 --out runs/frame-adapt
 
+`--online K` runs the loop instead, per variant: each round, `--attempts` episodes per task by the policy
+that serves (the base in round 1, on the seed plan's attempt layouts), the successes kept as training
+data the way the services store a robot's (each query step, its frame and the actions executed from
+there), then a fresh adaptation on the demonstrations plus every success so far, which serves next,
+and the same in-distribution layouts evaluated after every round. Every adaptation is promoted, so the
+curve shows what later adaptations add, without a canary's noise.
+
 Tune on `--plan validation` only. Prints each variant's successes per experiment seed and its paired
 difference from the base and from `lora`, with the standard error over the paired episodes.
 """
@@ -27,6 +34,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,7 +45,7 @@ from expres.services.policy.adaptation import AdaptationConfig, EncoderTraining,
 from expres.services.policy.embedded import EmbeddedPolicy, load_policy
 from expres.services.policy.records import TrainingBatch, TrainingRecord
 from expres.services.workflows.evaluation import EvalJob, EvalSpec, run_jobs
-from expres.services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
+from expres.services.workflows.pretrain.data import EpisodeJob, FrameDataset, chunk_labels, collect
 
 VARIANTS = ("lora", "encoder", "encoder-noaug")
 
@@ -60,6 +68,70 @@ def demonstration_batches(policy: EmbeddedPolicy, dataset: FrameDataset) -> list
         )
         for i in range(len(frames))
     ]
+
+
+def robot_batches(policy: EmbeddedPolicy, outcomes: list[dict[str, Any]]) -> list[TrainingBatch]:
+    """The successful attempts' query steps as anchors: frame, state and the executed actions from there."""
+    batches = []
+    for outcome in outcomes:
+        if not outcome["success"]:
+            continue
+        rollout = outcome["rollout"]
+        chunks = chunk_labels(rollout["executed"], policy.chunk_size)
+        embeddings = policy.embed(rollout["frames"])
+        for q, step in enumerate(rollout["query_steps"]):
+            record = TrainingRecord(
+                embedding=embeddings[q],
+                instruction=rollout["instruction"],
+                action_chunk=chunks[step],
+                success=True,
+                state=rollout["states"][q],
+                frame=rollout["frames"][q],
+            )
+            batches.append(TrainingBatch(record))
+    return batches
+
+
+def online_loop(
+    policy: EmbeddedPolicy,
+    variant: str,
+    demonstrations: list[TrainingBatch],
+    plan: SeedPlan,
+    fixed: list[EvalJob],
+    base_fixed: list[bool],
+    args: argparse.Namespace,
+    seed: int,
+) -> dict[str, list[Any]]:
+    """One variant's loop on one seed: fixed-layout successes per round (0: the base), attempts' successes."""
+    tasks = list(TASKS)
+    curve, attempts_won, robot = [base_fixed], [], []
+    serving: str | None = None
+    for round_index in range(1, args.online + 1):
+        attempts = [
+            EvalJob(task, "target", plan.attempt(t, (round_index - 1) * args.attempts + i), record=True)
+            for t, task in enumerate(tasks)
+            for i in range(args.attempts)
+        ]
+        outcomes = run_jobs(attempts, EvalSpec(None, serving, None), args.workers)
+        attempts_won.append(sum(o["success"] for o in outcomes))
+        robot += robot_batches(policy, outcomes)
+        result = adapt(
+            policy,
+            demonstrations + robot,
+            job_config(policy, args.steps, seed),
+            output_dir=args.out / f"seed{seed}" / variant / f"round{round_index}",
+            encoder=encoder_training(variant, args.encoder_lr),
+        )
+        serving = str(result.adapter_dir)
+        curve.append(
+            [bool(r["success"]) for r in run_jobs(fixed, EvalSpec(None, serving, None), args.workers)]
+        )
+        print(
+            f"seed {seed} {variant:14s} round {round_index}: attempts {attempts_won[-1]}/{len(attempts)}, "
+            f"fixed {sum(curve[-1])}/{len(fixed)}, {len(robot)} robot anchors",
+            flush=True,
+        )
+    return {"fixed": curve, "attempts": attempts_won}
 
 
 def job_config(policy: EmbeddedPolicy, steps: int | None, seed: int) -> AdaptationConfig:
@@ -95,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the checkpoint's)")
     parser.add_argument("--encoder-lr", type=float, default=1e-4)
+    parser.add_argument("--online", type=int, default=0, help="rounds of the loop (0: one adaptation)")
+    parser.add_argument("--attempts", type=int, default=6, help="attempts per task and round (--online)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -112,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     # results[split][model][seed]: each evaluation episode's success, in the seed plan's layout order
     results: dict[str, dict[str, dict[int, list[bool]]]] = {s: {m: {} for m in names} for s, _ in splits}
     timings: dict[str, list[float]] = {name: [] for name in variants}
+    loops: dict[str, dict[int, dict[str, list[Any]]]] = {}  # --online: variant -> seed -> curves
     for seed in range(args.seeds):
         plan = SeedPlan(seed, args.plan)
         demos = [
@@ -133,6 +208,13 @@ def main(argv: list[str] | None = None) -> int:
             ]
             for split, n in splits
         }
+        if args.online:
+            base = [bool(r["success"]) for r in run_jobs(jobs["in_distribution"], EvalSpec(None, None, None))]
+            for variant in variants:
+                loops.setdefault(variant, {})[seed] = online_loop(
+                    policy, variant, batches, plan, jobs["in_distribution"], base, args, seed
+                )
+            continue
         runs: list[tuple[str, EvalSpec]] = [("base", EvalSpec(None, None, None))]
         for variant in variants:
             started = time.perf_counter()
@@ -154,6 +236,20 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.online:
+        (args.out / "results.json").write_text(json.dumps({"argv": sys.argv[1:], "online": loops}) + "\n")
+        print(f"\n{args.plan} plan, online: fixed-layout successes per round (0: base), summed over seeds")
+        for variant, per_seed in loops.items():
+            rounds = range(args.online + 1)
+            fixed = [sum(sum(per_seed[s]["fixed"][r]) for s in per_seed) for r in rounds]
+            last = [x for s in per_seed for x in per_seed[s]["fixed"][-1]]
+            first = [x for s in per_seed for x in per_seed[s]["fixed"][1]]
+            print(
+                f"{variant:14s} "
+                + " ".join(f"{n:4d}" for n in fixed)
+                + f"  of {len(last)}; last - first round {{:+.1f}} ± {{:.1f}}".format(*_paired(last, first))
+            )
+        return 0
     (args.out / "results.json").write_text(
         json.dumps({"argv": sys.argv[1:], "results": results, "train_s": timings}, indent=1) + "\n"
     )

@@ -33,3 +33,26 @@ def test_run_jobs_answers_each_job_in_order_as_evaluate_does():
     summary = evaluate(["knock_over_can"], "target", 2, seed=100_000, workers=1)
     expected = summary["results"]["knock_over_can"]["successes"]
     assert sum(r["success"] for r in results) == expected
+
+
+def test_a_recorded_job_keeps_each_query_step_and_every_executed_action():
+    from expres.services.policy.embedded import load_policy
+    from expres.services.workflows.evaluation import EvalJob, run_jobs
+
+    (result,) = run_jobs(
+        [EvalJob("knock_over_can", "target", 100_000, record=True)], EvalSpec(None, None, None), 1
+    )
+    rollout = result["rollout"]
+    policy = load_policy(None)
+    size = policy.checkpoint.config.encoder.image_size
+    assert rollout["executed"].shape == (result["steps"], 7)
+    assert (
+        rollout["frames"].shape == (result["queries"], size, size, 3)
+        and rollout["frames"].dtype.name == "uint8"
+    )
+    assert rollout["states"].shape == (result["queries"], policy.state_dim)
+    # The receding horizon asks every execute_steps steps, from the first.
+    assert rollout["query_steps"] == list(range(0, result["steps"], policy.execute_steps))
+    assert rollout["instruction"]
+    (plain,) = run_jobs([EvalJob("knock_over_can", "target", 100_000)], EvalSpec(None, None, None), 1)
+    assert "rollout" not in plain and plain["success"] == result["success"]

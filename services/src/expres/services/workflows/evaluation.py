@@ -27,6 +27,9 @@ class EvalJob:
     task: str
     domain: str  # preset name or path of a domain file
     seed: int
+    # Keep the rollout: each query step's frame (at the encoder's input size) and state, and every
+    # executed action, so that an episode can become training data as a robot's own would.
+    record: bool = False
 
 
 @dataclass(frozen=True)
@@ -75,19 +78,31 @@ def _run_eval_job(job: EvalJob) -> dict[str, Any]:
     if key not in envs:
         envs[key] = make_env(task=job.task, domain=job.domain, image_size=CAMERA_SIZE)
     queries = 0
+    steps = 0
+    recorded: dict[str, list[Any]] = {"frames": [], "states": [], "query_steps": []}
 
     def chunk_of(obs: dict[str, Any], info: dict[str, Any]) -> Any:
         nonlocal queries
         queries += 1
+        if job.record:
+            recorded["frames"].append(obs["image"])
+            recorded["states"].append(obs["state"])
+            recorded["query_steps"].append(steps)
         return policy.infer(
             {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
         )
 
+    drive = receding_horizon(chunk_of, _worker_state["execute_steps"])
+
+    def act(obs: dict[str, Any], info: dict[str, Any]) -> Any:
+        nonlocal steps
+        action = drive(obs, info)
+        steps += 1
+        return action
+
     started = time.perf_counter()
-    episode = run_episode(
-        envs[key], job.seed, policy=receding_horizon(chunk_of, _worker_state["execute_steps"]), record=False
-    )
-    return {
+    episode = run_episode(envs[key], job.seed, policy=act, record=False)
+    result: dict[str, Any] = {
         "task": job.task,
         "seed": job.seed,
         "success": bool(episode.success),
@@ -95,6 +110,21 @@ def _run_eval_job(job: EvalJob) -> dict[str, Any]:
         "queries": queries,
         "wall_s": time.perf_counter() - started,
     }
+    if job.record:
+        import torch
+
+        from expres.services.policy.encoder import resize_images
+
+        size = policy.checkpoint.config.encoder.image_size
+        frames = resize_images(torch.from_numpy(np.stack(recorded["frames"])), size)
+        result["rollout"] = {
+            "instruction": envs[key].task.instruction,
+            "frames": frames.permute(0, 2, 3, 1).contiguous().numpy(),  # (Q, S, S, 3) uint8
+            "states": np.stack(recorded["states"]).astype(np.float32),
+            "query_steps": list(recorded["query_steps"]),
+            "executed": np.stack(episode.executed).astype(np.float32),  # (T, 7)
+        }
+    return result
 
 
 def evaluate(
