@@ -118,7 +118,7 @@ def online_loop(
         result = adapt(
             policy,
             demonstrations + robot,
-            job_config(policy, args.steps, seed),
+            job_config(policy, args, seed),
             output_dir=args.out / f"seed{seed}" / variant / f"round{round_index}",
             encoder=encoder_training(variant, args.encoder_lr),
         )
@@ -134,12 +134,13 @@ def online_loop(
     return {"fixed": curve, "attempts": attempts_won}
 
 
-def job_config(policy: EmbeddedPolicy, steps: int | None, seed: int) -> AdaptationConfig:
+def job_config(policy: EmbeddedPolicy, args: argparse.Namespace, seed: int) -> AdaptationConfig:
     """`naive` with the checkpoint's tuned adaptation settings (those that are the core's)."""
     fields = {f.name for f in dataclasses.fields(AdaptationConfig)}
     tuned = {k: v for k, v in policy.adaptation_defaults.items() if k in fields}
-    if steps is not None:
-        tuned["steps"] = steps
+    if args.steps is not None:
+        tuned["steps"] = args.steps
+    tuned["demo_weight"] = args.demo_weight
     return AdaptationConfig(method="naive", seed=seed).with_overrides(tuned)
 
 
@@ -167,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the checkpoint's)")
     parser.add_argument("--encoder-lr", type=float, default=1e-4)
+    parser.add_argument(
+        "--demo-weight", type=float, default=1.0, help="a demonstration's weight against a robot's success"
+    )
     parser.add_argument("--online", type=int, default=0, help="rounds of the loop (0: one adaptation)")
     parser.add_argument("--attempts", type=int, default=6, help="attempts per task and round (--online)")
     parser.add_argument("--workers", type=int, default=2)
@@ -221,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             result = adapt(
                 policy,
                 batches,
-                job_config(policy, args.steps, seed),
+                job_config(policy, args, seed),
                 output_dir=args.out / f"seed{seed}" / variant,
                 encoder=encoder_training(variant, args.encoder_lr),
             )
