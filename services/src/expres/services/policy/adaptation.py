@@ -235,10 +235,11 @@ def adapt(
         _load_warm_start(policy, model, Path(init_adapter_dir), config)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=config.learning_rate, weight_decay=config.weight_decay)
-    frames = None if encoder is None else FrameEncoder.for_job(policy, batches, encoder, config.seed)
-    if frames is not None:
+    frames = None
+    if encoder is not None:
+        frames = FrameEncoder.for_job(policy, batches, encoder, config.seed)
         encoder_parameters = list(frames.encoder.parameters())
-        optimizer.add_param_group({"params": encoder_parameters, "peak_lr": encoder.learning_rate})  # type: ignore[union-attr]
+        optimizer.add_param_group({"params": encoder_parameters, "peak_lr": encoder.learning_rate})
         trainable += encoder_parameters
     total_steps = config.optimizer_steps(len(batches))
     thcl_config = THCLConfig(config.margin, config.threshold, config.temperature, config.thcl_normalize)
@@ -276,8 +277,7 @@ def adapt(
     metrics = _metrics(log, total_steps, trainable, time.perf_counter() - started, config)
     save_adapter(model, directory, policy, config, metrics)
     if frames is not None:
-        assert encoder is not None
-        frames.save(directory, encoder)
+        frames.save(directory)
     return AdaptationResult(directory, metrics)
 
 
@@ -654,7 +654,7 @@ class FrameEncoder:
         encoded = self.encoder(pixels.to(device))
         return out.index_put((torch.tensor(rows, device=device),), encoded.to(out.dtype))
 
-    def save(self, directory: Path, training: EncoderTraining) -> None:
+    def save(self, directory: Path) -> None:
         """The adapted encoder in fp16 beside the LoRA, and what it is in the adapter's metadata."""
         from safetensors.torch import save_file
 
@@ -672,7 +672,7 @@ class FrameEncoder:
             "adapted_encoder_id": (
                 encoder_id_of(self.encoder) if isinstance(self.encoder, FusedVisionEncoder) else None
             ),
-            "training": training.to_dict(),
+            "training": self.training.to_dict(),
         }
         metadata_path.write_text(json.dumps(metadata, indent=2) + "\n")
 
