@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from expres.services.policy.model import VLAModel
 from expres.services.policy.augment import AugmentConfig, augment
+from expres.services.policy.model import VLAModel
 from expres.services.workflows.pretrain.config import PretrainConfig, tiny_pretrain_config
 from expres.services.workflows.pretrain.data import FrameDataset, chunk_labels
 from expres.services.workflows.pretrain.train import ObjectPositionHead, Pretrainer, _with_state_dim, prepare

@@ -11,8 +11,8 @@ from pydantic.dataclasses import dataclass
 
 from expres.clients.sim.domains import CameraRandomization
 from expres.schemas.defaults import EXECUTE_STEPS
-from expres.services.policy.config import PolicyConfig
 from expres.services.policy.augment import AugmentConfig
+from expres.services.policy.config import PolicyConfig
 
 
 # A pydantic dataclass: ranges come from the annotations; `validate` holds the rules across fields. The

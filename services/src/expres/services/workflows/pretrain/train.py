@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from expres.services.policy.action_tokenizer import ActionTokenizer
+from expres.services.policy.augment import augment
 from expres.services.policy.checkpoint import load_checkpoint, save_checkpoint, shipped_adaptation_defaults
 from expres.services.policy.config import PolicyConfig, TrunkConfig
 from expres.services.policy.encoder import to_unit_float
@@ -32,7 +33,6 @@ from expres.services.policy.language import shared_instruction_encoder
 from expres.services.policy.model import ActionSpace, VLAModel
 from expres.services.policy.normalization import ActionNormalizer, StateNormalizer
 from expres.services.policy.trunk import bc_loss
-from expres.services.policy.augment import augment
 from expres.services.workflows.pretrain.config import PretrainConfig
 from expres.services.workflows.pretrain.data import EpisodeJob, FrameDataset, collect
 
