@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 
 from expres.services.common.rwlock import ReadWriteLock
 from expres.services.policy.checkpoint import Checkpoint, load_checkpoint
@@ -192,9 +194,6 @@ class EmbeddedPolicy:
                     raise
 
     def _load_encoder(self, path: Path) -> FusedVisionEncoder:
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         encoder = FusedVisionEncoder(self._checkpoint.config.encoder)
         try:
             tensors = load_file(str(path))

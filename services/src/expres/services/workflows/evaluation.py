@@ -78,8 +78,8 @@ def _run_eval_job(job: EvalJob) -> dict[str, Any]:
     if key not in envs:
         envs[key] = make_env(task=job.task, domain=job.domain, image_size=CAMERA_SIZE)
     queries = 0
-    steps = 0
-    recorded: dict[str, list[Any]] = {"frames": [], "states": [], "query_steps": []}
+    execute_steps = _worker_state["execute_steps"]
+    recorded: dict[str, list[Any]] = {"frames": [], "states": []}
 
     def chunk_of(obs: dict[str, Any], info: dict[str, Any]) -> Any:
         nonlocal queries
@@ -87,21 +87,12 @@ def _run_eval_job(job: EvalJob) -> dict[str, Any]:
         if job.record:
             recorded["frames"].append(obs["image"])
             recorded["states"].append(obs["state"])
-            recorded["query_steps"].append(steps)
         return policy.infer(
             {"image": obs["image"], "instruction": info["instruction"], "state": obs["state"]}
         )
 
-    drive = receding_horizon(chunk_of, _worker_state["execute_steps"])
-
-    def act(obs: dict[str, Any], info: dict[str, Any]) -> Any:
-        nonlocal steps
-        action = drive(obs, info)
-        steps += 1
-        return action
-
     started = time.perf_counter()
-    episode = run_episode(envs[key], job.seed, policy=act, record=False)
+    episode = run_episode(envs[key], job.seed, policy=receding_horizon(chunk_of, execute_steps), record=False)
     result: dict[str, Any] = {
         "task": job.task,
         "seed": job.seed,
@@ -121,7 +112,7 @@ def _run_eval_job(job: EvalJob) -> dict[str, Any]:
             "instruction": envs[key].task.instruction,
             "frames": frames.permute(0, 2, 3, 1).contiguous().numpy(),  # (Q, S, S, 3) uint8
             "states": np.stack(recorded["states"]).astype(np.float32),
-            "query_steps": list(recorded["query_steps"]),
+            "query_steps": [q * execute_steps for q in range(queries)],  # the receding horizon's
             "executed": np.stack(episode.executed).astype(np.float32),  # (T, 7)
         }
     return result
