@@ -27,6 +27,7 @@ MATRIX: dict[tuple[str, str, str], set[str]] = {
     ("memory", "POST", "/v1/experiences"): {SERVICE, OPERATOR},
     ("memory", "GET", "/v1/experiences"): {SERVICE, OPERATOR},
     ("memory", "DELETE", "/v1/experiences"): {OPERATOR},
+    ("memory", "POST", "/v1/experiences/frames"): {SERVICE, OPERATOR},
     ("memory", "GET", "/v1/experiences/{experience_id}"): {SERVICE, OPERATOR},
     ("memory", "DELETE", "/v1/experiences/{experience_id}"): {OPERATOR},
     ("memory", "POST", "/v1/retrieve"): {SERVICE, OPERATOR},

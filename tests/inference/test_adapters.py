@@ -5,11 +5,19 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+from PIL import Image
 
 from expres.clients.sdk import AsyncMemoryClient, RetryPolicy
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.services.policy.embedded import load_policy
-from tests.support.policy import INSTRUCTION, adapter_metadata, png_b64, random_frame, write_lora_adapter
+from tests.support.policy import (
+    INSTRUCTION,
+    adapter_metadata,
+    png_b64,
+    random_frame,
+    write_encoder_adapter,
+    write_lora_adapter,
+)
 
 FRAME = png_b64(random_frame(42))
 
@@ -182,3 +190,35 @@ def test_only_max_loaded_adapters_stay_in_the_policy(make_inference, registry, p
     assert again["adapter_id"] == ids[0] and np.allclose(again["actions"], outputs[ids[0]])
     loaded = {item["id"] for item in inference.get("/v1/adapters").json()["items"] if item["loaded"]}
     assert loaded == {ids[0], ids[-1]}
+
+
+def test_an_adapter_with_its_own_encoder_serves_on_that_encoders_embedding(
+    inference, registry, policy, tmp_path
+):
+    directory = write_encoder_adapter(policy, tmp_path / "encoder-adapter")
+    adapter_id = registry.upload_adapter(directory, adapter_metadata(policy)).id
+    assert inference.post(f"/v1/adapters/{adapter_id}/activate").status_code == 200
+    answer = inference.post(
+        "/v1/act",
+        json={
+            "instruction": INSTRUCTION,
+            "image": FRAME,
+            "site": DEFAULT_SITE,
+            "episode_id": "e",
+            "step_index": 0,
+        },
+    )
+    assert answer.status_code == 200, answer.text
+    assert answer.json()["adapter_id"] == adapter_id
+    name = inference.app.state.service.engine._names[adapter_id]
+    assert policy.adapts_encoder(name)
+    frame = np.asarray(Image.fromarray(random_frame(42)).resize((224, 224), Image.Resampling.BILINEAR))
+    own = policy.act_with_adapter(name, policy.embed_for(name, frame[None]), [INSTRUCTION], None)
+    np.testing.assert_allclose(answer.json()["actions"], own[0], atol=1e-5)
+    # What the memory keeps of the step stays in the base encoder's space.
+    stored = inference.post(
+        "/v1/episodes/e/outcome", json={"success": True, "executed_actions": [[0.0] * 7] * 4, "task": "cube"}
+    )
+    assert stored.status_code == 201, stored.text
+    (experience,) = registry.list_experiences(episode_id="e", include_embedding=True).items
+    np.testing.assert_allclose(experience.embedding, policy.embed(frame[None])[0], atol=1e-5)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from expres.clients.sdk.images import frame_array
 from tests.support.policy import CHUNK, INSTRUCTION, STATE_DIM, actions, png_b64, random_frame
 
 
@@ -167,3 +168,58 @@ def test_bad_demonstrations_are_422(inference, change, field):
     answer = inference.post("/v1/demonstrations", content=body, headers={"content-type": "application/json"})
     assert answer.status_code == 422, answer.text
     assert field in answer.json()["detail"]
+
+
+def _served_frame(seed: int) -> np.ndarray:
+    return np.asarray(Image.fromarray(random_frame(seed)).resize((224, 224), Image.Resampling.BILINEAR))
+
+
+def test_the_memory_keeps_each_experiences_frame_as_the_encoder_took_it(inference, registry, policy):
+    for step in (0, 4):
+        query(inference, "ep-frames", step, seed=step)
+    inference.post(
+        "/v1/episodes/ep-frames/outcome",
+        json={"success": False, "executed_actions": actions(8), "task": "cube"},
+    )
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": [png_b64(random_frame(7))],
+        "actions": actions(4),
+    }
+    demo_ids = inference.post("/v1/demonstrations", json=demo).json()["experience_ids"]
+    stored = registry.list_experiences(episode_id="ep-frames", include_embedding=True).items
+    answer = registry.frames([e.id for e in stored] + demo_ids)
+    assert answer.missing == []
+    kept = {f.id: frame_array(f.frame) for f in answer.frames}
+    for experience in stored:
+        expected = policy.encoder_frames(_served_frame(experience.step_index)[None])[0]
+        np.testing.assert_array_equal(kept[experience.id], expected)
+        # What the encoder makes of the kept frame is the stored embedding: training sees serving's input.
+        np.testing.assert_allclose(
+            policy.embed(kept[experience.id][None])[0], experience.embedding, atol=1e-5
+        )
+    np.testing.assert_array_equal(kept[demo_ids[0]], policy.encoder_frames(_served_frame(7)[None])[0])
+    assert registry.stats().frames == 3
+
+
+@pytest.mark.parametrize(
+    ("keep", "robot", "demonstration"), [("demonstrations", False, True), ("none", False, False)]
+)
+def test_keep_frames_says_whose_frames_the_memory_keeps(make_inference, registry, keep, robot, demonstration):
+    inference = make_inference(keep_frames=keep)
+    query(inference, "ep-kept", 0)
+    inference.post(
+        "/v1/episodes/ep-kept/outcome", json={"success": True, "executed_actions": actions(4), "task": "cube"}
+    )
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": [png_b64(random_frame(1))],
+        "actions": actions(4),
+    }
+    demo_ids = inference.post("/v1/demonstrations", json=demo).json()["experience_ids"]
+    (robot_id,) = [e.id for e in registry.list_experiences(episode_id="ep-kept").items]
+    answer = registry.frames([robot_id, *demo_ids])
+    kept = {f.id for f in answer.frames}
+    assert (robot_id in kept) == robot and (demo_ids[0] in kept) == demonstration

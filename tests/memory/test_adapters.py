@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 import time
@@ -43,6 +44,9 @@ def test_upload_lists_and_reads_back_files(registry):
             "files.adapter_model.safetensors",
         ),
         ({**peft_files(), "../escape": b"x"}, "files.../escape"),
+        ({**peft_files(), "encoder.safetensors": b"\x00" * 4}, "files.encoder.safetensors"),
+        ({**peft_files(), "encoder.safetensors": b"{}" * 8}, "files.encoder.safetensors"),
+        ({**peft_files(), "encoder.pt": b"pickled"}, "files.encoder.pt"),
     ],
 )
 def test_invalid_uploads_name_the_file(registry, files, field):
@@ -50,6 +54,20 @@ def test_invalid_uploads_name_the_file(registry, files, field):
         registry.create(METADATA, files)
     assert raised.value.field == field
     assert registry.list() == []
+
+
+def test_an_adapter_that_trains_the_encoder_carries_it(registry):
+    """`encoder.safetensors`: the adapted frame encoder in fp16, about 1.4 MB, stored and read back as is."""
+    weights = b"\x3c" * 1_500_000
+    header = json.dumps(
+        {"encoder.w": {"dtype": "F16", "shape": [750_000], "data_offsets": [0, len(weights)]}}
+    )
+    encoder = struct.pack("<Q", len(header)) + header.encode() + weights
+    adapter = registry.create(METADATA, {**peft_files(), "encoder.safetensors": encoder})
+    sizes = {f.name: f.size_bytes for f in adapter.files}
+    assert sizes["encoder.safetensors"] == len(encoder)
+    assert registry.file_path(adapter.id, "encoder.safetensors").read_bytes() == encoder
+    assert registry.get(adapter.id).files == adapter.files
 
 
 def test_activation_is_persisted_across_restarts(tmp_path, make_engine):

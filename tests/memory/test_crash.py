@@ -1,7 +1,9 @@
-"""Kill -9 the memory service mid-stream: every acknowledged insert survives and is retrievable."""
+"""Kill -9 the memory service mid-stream: every acknowledged insert survives and is retrievable, with its
+frame; no experience is left without the frame it was sent with."""
 
 from __future__ import annotations
 
+import base64
 import os
 import signal
 import socket
@@ -65,6 +67,7 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
     url = f"http://127.0.0.1:{port}"
     process = start_service(tmp_path, port)
     acknowledged: dict[int, tuple[list[float], bool]] = {}
+    frames: dict[int, str] = {}  # id -> the base64 pixels it was sent with
     lock = threading.Lock()
     stop = threading.Event()
     enough = threading.Event()  # 400 inserts acknowledged: time to kill the service
@@ -79,6 +82,11 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
                         success=bool(rng.random() < 0.5),
                         episode_id=f"w{worker}",
                         encoder_id="crash-encoder",
+                        frame={
+                            "height": 16,
+                            "width": 16,
+                            "data": base64.b64encode(rng.bytes(16 * 16 * 3)).decode(),
+                        },
                     )
                     for _ in range(8)
                 ]
@@ -90,6 +98,7 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
                 with lock:
                     for item, experience_id in zip(items, response.json()["ids"], strict=True):
                         acknowledged[experience_id] = (item["embedding"], item["success"])
+                        frames[experience_id] = item["frame"]["data"]
                     if len(acknowledged) >= 400:
                         enough.set()
 
@@ -121,6 +130,7 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
             # The index (stats counts) is in step with SQLite (listing totals) after the restart.
             assert {b: stats["buffers"][b]["count"] for b in ("success", "failure")} == in_sqlite
             assert stats["total"] >= len(acknowledged)
+            assert stats["frames"] == stats["total"]  # each experience committed with its frame
             ids = sorted(acknowledged)
             for buffer, success in (("success", True), ("failure", False)):
                 wanted = [i for i in ids if acknowledged[i][1] == success]
@@ -139,6 +149,13 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
                     top = [result[buffer]["hits"][0] for result in response.json()["results"]]
                     assert [hit["id"] for hit in top] == chunk
                     assert all(hit["similarity"] == pytest.approx(1.0, abs=1e-5) for hit in top)
+            for start in range(0, len(ids), 256):
+                chunk = ids[start : start + 256]
+                stored = client.post("/v1/experiences/frames", json={"ids": chunk}).json()
+                assert stored["missing"] == []
+                assert {f["id"]: f["frame"]["data"] for f in stored["frames"]} == {
+                    i: frames[i] for i in chunk
+                }
     finally:
         restarted.terminate()
         restarted.wait(15)

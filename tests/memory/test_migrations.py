@@ -10,13 +10,14 @@ import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import insert, select, text
+from sqlalchemy import delete, func, insert, inspect, select, text
 
 from expres.clients.cli import main as expres
 from expres.services.memory.db import (
     SITE_ADAPTERS_KEY,
     adapters,
     create_store_engine,
+    experience_frames,
     experiences,
     metadata,
     store_meta,
@@ -57,7 +58,7 @@ def test_a_fresh_database_is_created_at_head_and_matches_the_code_tables(engine,
 
 def _legacy_store(engine) -> None:
     """A store as `create_all` made it before migrations: revision 0001's tables, no alembic_version."""
-    later = {"experience_changes", "api_keys", "audit_log"}  # made by revisions 0002 and 0004
+    later = {"experience_changes", "api_keys", "audit_log", "experience_frames"}  # 0002, 0004, 0006
     tables = [table for name, table in metadata.tables.items() if name not in later]
     metadata.create_all(engine, tables=tables)
     with engine.begin() as connection:
@@ -89,7 +90,7 @@ def test_a_store_made_before_migrations_is_refused_until_upgraded_and_keeps_its_
 def test_an_older_revision_is_refused_and_the_command_upgrades_it(engine, url, monkeypatch, capsys):
     ensure_schema(engine, url)
     with engine.begin() as connection:  # back to 0001, as a store of the previous release
-        for later in ("experience_changes", "api_keys", "audit_log"):
+        for later in ("experience_frames", "experience_changes", "api_keys", "audit_log"):
             connection.execute(text(f"DROP TABLE {later}"))
         _drop_later_job_columns(connection)
         connection.execute(text("UPDATE alembic_version SET version_num = '0001'"))
@@ -200,3 +201,54 @@ def test_upgrading_to_site_bound_keys_gives_jobs_their_site_and_keeps_every_row(
         with engine.connect() as connection:
             ddl = connection.execute(text("SELECT sql FROM sqlite_master WHERE name = 'api_keys'")).scalar()
         assert "AUTOINCREMENT" in ddl
+
+
+def _experience_row(episode_id: str) -> dict[str, object]:
+    return {
+        "encoder_id": "enc",
+        "embedding": b"\x00" * 4 * DIM,
+        "instruction": "put the mug on the plate",
+        "instruction_tokens": b"",
+        "task": "mug",
+        "domain": "target",
+        "episode_id": episode_id,
+        "step_index": 0,
+        "action_chunk": b"\x00" * 28,
+        "success": True,
+        "source": "policy",
+        "cycle": 0,
+        "created_at": 1.0,
+        "archived": False,
+    }
+
+
+def test_upgrading_to_frames_adds_their_table_and_downgrading_drops_only_it(engine, url):
+    ensure_schema(engine, url)
+    with engine.begin() as connection:
+        command.downgrade(_config(connection), "0005")
+    assert not inspect(engine).has_table("experience_frames")
+    with engine.begin() as connection:  # an experience stored before frames were kept
+        connection.execute(insert(experiences).values(_experience_row("old")))
+    before, after = upgrade(engine)
+    assert (before.current, after.current) == ("0005", head_revision())
+    assert inspect(engine).has_table("experience_frames")
+    with engine.begin() as connection:
+        old = connection.execute(select(experiences.c.id)).scalar_one()
+        new = connection.execute(
+            insert(experiences).values(_experience_row("new")).returning(experiences.c.id)
+        ).scalar_one()
+        for experience_id in (old, new):
+            connection.execute(
+                insert(experience_frames).values(
+                    experience_id=experience_id, height=8, width=8, pixels=bytes(8 * 8 * 3)
+                )
+            )
+    with engine.begin() as connection:  # the database's own guarantee: a frame goes with its experience
+        connection.execute(delete(experiences).where(experiences.c.id == new))
+    with engine.connect() as connection:
+        assert connection.execute(select(experience_frames.c.experience_id)).scalars().all() == [old]
+    with engine.begin() as connection:
+        command.downgrade(_config(connection), "0005")
+    assert not inspect(engine).has_table("experience_frames")
+    with engine.connect() as connection:
+        assert connection.execute(select(func.count()).select_from(experiences)).scalar_one() == 1

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import torch
 
+from expres.schemas.jobs import ADAPTER_ENCODER_FILE
 from expres.services.policy import adaptation
 from expres.services.policy.adaptation import AdaptationConfig, EncoderTraining, adapt
 from expres.services.policy.embedded import EmbeddedPolicy
-from expres.services.policy.lora import ADAPTER_ENCODER_FILE, ADAPTER_METADATA_FILE, AdapterError
+from expres.services.policy.lora import ADAPTER_METADATA_FILE, AdapterError
 from expres.services.policy.records import TrainingBatch, TrainingRecord, check_record
 
 from .conftest import random_record
@@ -108,8 +109,6 @@ def test_acting_from_base_embeddings_with_an_encoder_adapter_is_refused(
 ):
     tiny_policy.load_adapter("site", encoder_adapter)
     embeddings = tiny_policy.embed(_frames(2))
-    with pytest.raises(AdapterError, match="adapts the encoder"):
-        tiny_policy.act_with_adapter("site", embeddings, ["put the mug in the bowl"] * 2, None)
     tiny_policy.set_adapter("site")
     with pytest.raises(AdapterError, match="adapts the encoder"):
         tiny_policy.act_from_embedding(embeddings, ["put the mug in the bowl"] * 2, None)
@@ -117,6 +116,19 @@ def test_acting_from_base_embeddings_with_an_encoder_adapter_is_refused(
     tiny_policy.delete_adapter("site")
     with pytest.raises(AdapterError, match="unknown adapter"):
         tiny_policy.adapts_encoder("site")
+
+
+def test_acting_with_an_encoder_adapter_on_its_own_embeddings_is_infer(
+    encoder_adapter: Path, tiny_policy: EmbeddedPolicy
+):
+    frames = _frames(2, seed=3)
+    tiny_policy.load_adapter("site", encoder_adapter)
+    instructions = ["put the mug in the bowl"] * 2
+    chunks = tiny_policy.act_with_adapter("site", tiny_policy.embed_for("site", frames), instructions, None)
+    tiny_policy.set_adapter("site")
+    expected = [tiny_policy.infer({"image": f, "instruction": instructions[0]}) for f in frames]
+    tiny_policy.set_adapter(None)
+    np.testing.assert_allclose(chunks, np.stack(expected), atol=1e-5)
 
 
 def test_a_trunk_adapter_is_not_an_encoder_adapter(
@@ -169,11 +181,37 @@ def test_each_parameter_group_follows_the_schedule_from_its_own_peak():
     assert optimizer.param_groups[1]["lr"] == pytest.approx(0.5e-4)
 
 
-def test_the_inference_service_refuses_an_encoder_adapter(encoder_adapter: Path, tiny_policy: EmbeddedPolicy):
-    # The service acts on the base encoder's embedding of each frame; this adapter's trunk expects its own.
-    from expres.services.inference.engine import PolicyEngine
+def test_the_inference_engine_serves_an_encoder_adapter_with_its_own_encoder(
+    encoder_adapter: Path, tiny_policy: EmbeddedPolicy, monkeypatch: pytest.MonkeyPatch
+):
+    # The engine's rows keep the base encoder's embedding (the memory's), and the adapter's trunk acts
+    # on its own encoder's; a row of the base in the same batch is left as it was.
+    from expres.services.inference.engine import ActItem, PolicyEngine
 
-    engine = PolicyEngine(tiny_policy, max_batch=1, max_wait_s=0.001)
-    with pytest.raises(AdapterError, match="serves adapters of the trunk only"):
-        engine._load("site-adapter", encoder_adapter)
-    assert tiny_policy.adapter_names == []
+    engine = PolicyEngine(tiny_policy, max_batch=4, max_wait_s=0.001)
+    engine._load("site-adapter", encoder_adapter)
+    name = engine._names["site-adapter"]
+    acted: dict[str | None, np.ndarray] = {}
+    act_with_adapter = tiny_policy.act_with_adapter
+
+    def spy(adapter, embeddings, *args, **kwargs):  # type: ignore[no-untyped-def]
+        acted[adapter] = embeddings
+        return act_with_adapter(adapter, embeddings, *args, **kwargs)
+
+    monkeypatch.setattr(tiny_policy, "act_with_adapter", spy)
+    frames = _frames(3, seed=9)
+    instruction = "put the mug in the bowl"
+    items = [
+        ActItem(frames[0], instruction, None, "site-adapter"),
+        ActItem(frames[1], instruction, None, None),
+        ActItem(frames[2], instruction, None, "site-adapter"),
+    ]
+    results = engine._run_batch(items)
+    base = tiny_policy.embed(frames)
+    np.testing.assert_allclose(np.stack([r.embedding for r in results]), base, atol=1e-6)
+    np.testing.assert_allclose(acted[name], tiny_policy.embed_for(name, frames[[0, 2]]), atol=1e-6)
+    assert not np.allclose(acted[name], base[[0, 2]], atol=1e-4)
+    np.testing.assert_allclose(acted[None], base[1:2], atol=1e-6)
+    own = act_with_adapter(name, acted[name], [instruction] * 2, None)
+    np.testing.assert_allclose(np.stack([results[0].chunk, results[2].chunk]), own, atol=1e-5)
+    assert [r.adapter_id for r in results] == ["site-adapter", None, "site-adapter"]

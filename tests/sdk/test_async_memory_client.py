@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from expres.clients.sdk import AsyncMemoryClient, NotFound, ValidationFailed
+from expres.clients.sdk.images import encoder_frame, frame_array
 from tests.support.memory import ENCODER, SMALL_DIM, experience, memory_app, write_adapter
 
 pytestmark = pytest.mark.anyio
@@ -43,6 +44,16 @@ async def test_async_experiences_retrieval_and_cycles(memory: AsyncMemoryClient)
     assert (await memory.stats()).total == 4
     assert (await memory.delete_episode("f")).deleted == 1
     assert (await memory.readyz()).ready
+
+
+async def test_async_frames(memory: AsyncMemoryClient) -> None:
+    pixels = np.random.default_rng(1).integers(0, 256, size=(16, 24, 3), dtype=np.uint8)
+    ids = (
+        await memory.insert_experiences([experience([1.0, 0, 0, 0]) | {"frame": encoder_frame(pixels)}])
+    ).ids
+    answer = await memory.frames([*ids, 999])
+    assert [stored.id for stored in answer.frames] == ids and answer.missing == [999]
+    np.testing.assert_array_equal(frame_array(answer.frames[0].frame), pixels)
 
 
 async def test_async_errors_name_the_field_and_the_id(memory: AsyncMemoryClient) -> None:

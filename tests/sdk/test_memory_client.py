@@ -4,6 +4,8 @@ endpoint's happy path, and the server's errors arriving as the SDK's exceptions 
 from __future__ import annotations
 
 import hashlib
+import json
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +24,7 @@ from expres.clients.sdk import (
     Unauthorized,
     ValidationFailed,
 )
+from expres.clients.sdk.images import encoder_frame, frame_array
 from expres.clients.sdk.testing import in_process_client
 from expres.schemas.jobs import JobProgress
 from expres.schemas.memory import BatchRequest
@@ -50,6 +53,35 @@ def test_experiences_round_trip(memory: MemoryClient) -> None:
 
     page = memory.list_experiences(success=True)
     assert [item.id for item in page.items] == [inserted.ids[0]] and page.total == 1
+
+
+def test_frames_round_trip(memory: MemoryClient) -> None:
+    pixels = np.random.default_rng(0).integers(0, 256, size=(80, 80, 3), dtype=np.uint8)
+    ids = memory.insert_experiences(
+        [
+            experience([1.0, 0, 0, 0], step=0) | {"frame": encoder_frame(pixels)},
+            experience([0, 1.0, 0, 0], step=1),
+        ]
+    ).ids
+    answer = memory.frames([ids[1], ids[0], 12345])
+    assert [stored.id for stored in answer.frames] == [ids[0]] and answer.missing == [ids[1], 12345]
+    np.testing.assert_array_equal(frame_array(answer.frames[0].frame), pixels)
+    assert memory.stats().frames == 1
+    with pytest.raises(ValidationError):  # 1 to 256 ids, refused before sending
+        memory.frames([])
+    memory.delete_experience(ids[0])
+    assert memory.frames(ids[:1]).missing == ids[:1]
+
+
+def test_the_largest_frames_answer_is_read_whole(memory: MemoryClient) -> None:
+    """256 frames of 80x80: about 6.6 MB of JSON, which the client takes as any other answer."""
+    rng = np.random.default_rng(1)
+    frames = [rng.integers(0, 256, size=(80, 80, 3), dtype=np.uint8) for _ in range(256)]
+    items = [experience([1.0, 0, 0, 0], step=i) | {"frame": encoder_frame(f)} for i, f in enumerate(frames)]
+    ids = memory.insert_experiences(items).ids
+    answer = memory.frames(ids)
+    assert [stored.id for stored in answer.frames] == ids
+    np.testing.assert_array_equal(frame_array(answer.frames[-1].frame), frames[-1])
 
 
 def test_iter_experiences_follows_the_cursors(memory: MemoryClient) -> None:
@@ -202,6 +234,28 @@ def test_adapters_upload_download_activate(memory: MemoryClient, tmp_path: Path)
     memory.delete_adapter(adapter.id)
     with pytest.raises(NotFound):
         memory.get_adapter(adapter.id)
+
+
+def test_an_adapter_with_its_encoder_uploads_and_downloads(memory: MemoryClient, tmp_path: Path) -> None:
+    source = write_adapter(tmp_path / "trained")
+    encoder = safetensors_of(np.arange(700_000, dtype=np.float16))  # about the 1.4 MB of the frame encoder
+    (source / "encoder.safetensors").write_bytes(encoder)
+    adapter = memory.upload_adapter(source, {"base_checkpoint_id": "base-1", "encoder_id": ENCODER})
+    files = {f.name: f.size_bytes for f in adapter.files}
+    assert files["encoder.safetensors"] == len(encoder) > 1_400_000
+    target = memory.download_adapter(adapter.id, tmp_path / "downloaded")
+    assert (target / "encoder.safetensors").read_bytes() == encoder
+    (source / "encoder.pt").write_bytes(b"pickle")  # weights a loader could execute: never an adapter's
+    with pytest.raises(ValidationFailed) as refused:
+        memory.upload_adapter(source, {"base_checkpoint_id": "base-1", "encoder_id": ENCODER})
+    assert refused.value.fields == ["files.encoder.pt"]
+
+
+def safetensors_of(values: np.ndarray) -> bytes:
+    header = json.dumps(
+        {"w": {"dtype": "F16", "shape": list(values.shape), "data_offsets": [0, values.nbytes]}}
+    )
+    return struct.pack("<Q", len(header)) + header.encode() + values.tobytes()
 
 
 def test_an_adapter_directory_without_the_peft_files_is_refused_locally(

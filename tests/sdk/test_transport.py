@@ -31,6 +31,7 @@ STATS = {
     "cycle": 2,
     "buffers": {"success": {"count": 1, "capacity": 50}, "failure": {"count": 0, "capacity": 50}},
     "archived": 0,
+    "frames": 0,
     "total": 1,
     "bytes_on_disk": 4096,
     "bytes_per_experience": 100.0,

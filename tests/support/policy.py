@@ -84,6 +84,27 @@ def write_lora_adapter(policy: EmbeddedPolicy, directory: Path, seed: int = 0, s
     return write_random_adapter(policy, directory, seed, ["q_proj", "v_proj"], scale)
 
 
+def write_encoder_adapter(policy: EmbeddedPolicy, directory: Path, seed: int = 0) -> Path:
+    """`write_lora_adapter` plus an encoder of its own (the base one's weights, perturbed), as an
+    adaptation that trains the encoder leaves it."""
+    import torch
+    from safetensors.torch import save_file
+
+    from expres.schemas.jobs import ADAPTER_ENCODER_FILE
+
+    write_lora_adapter(policy, directory, seed)
+    generator = torch.Generator().manual_seed(seed)
+    encoder = policy.fresh_base_encoder()
+    tensors = {
+        name: (t + 0.2 * t.abs().mean() * torch.randn(t.shape, generator=generator)).half()
+        if t.is_floating_point()
+        else t
+        for name, t in encoder.state_dict().items()
+    }
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(directory / ADAPTER_ENCODER_FILE))
+    return directory
+
+
 def adapter_metadata(
     policy: EmbeddedPolicy, gate_passed: bool | None = True, activate: bool = True
 ) -> dict[str, Any]:

@@ -63,6 +63,17 @@ class PooledPolicy:
         embeddings = pooled @ self._projection + 1e-6
         return (embeddings / embeddings.norm(dim=1, keepdim=True)).numpy().astype(np.float32)
 
+    def encoder_frames(self, images: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(images, dtype=np.uint8)  # it pools frames of any size
+
+    def embed_for(self, adapter: str | None, images: np.ndarray) -> np.ndarray:
+        return self.embed(images)  # its adapters are the trunk's only
+
+    def adapts_encoder(self, adapter: str) -> bool:
+        if adapter not in self._adapters.names:
+            raise KeyError(f"unknown adapter {adapter!r}")
+        return False
+
     def act_from_embedding(
         self,
         embeddings: np.ndarray,

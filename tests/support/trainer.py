@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from expres.clients.sdk import MemoryClient
+from expres.clients.sdk.images import encoder_frame
 from expres.services.policy.embedded import EmbeddedPolicy
 from tests.support.policy import CHUNK, INSTRUCTION, STATE_DIM
 
@@ -23,9 +24,11 @@ def store_episodes(
     seed: int = 0,
     task: str = "cube",
     source: str | None = None,
+    frames: bool = False,
 ) -> list[str]:
     """Episodes of `steps` experiences each, embeddings clustered per episode; returns their ids.
-    Successes are demonstrations and failures the robot's, unless `source` names one for all."""
+    Successes are demonstrations and failures the robot's, unless `source` names one for all. With
+    `frames`, each experience is a random 40x40 frame stored with the policy's embedding of it."""
     rng = np.random.default_rng(seed)
     items: list[dict[str, Any]] = []
     episodes = []
@@ -36,6 +39,9 @@ def store_episodes(
         centre = rng.normal(size=policy.embed_dim)
         for step in range(steps):
             embedding = centre + 0.1 * rng.normal(size=policy.embed_dim)
+            frame = rng.integers(0, 256, size=(40, 40, 3), dtype=np.uint8) if frames else None
+            if frame is not None:
+                embedding = policy.embed(frame[None])[0]
             chunk = rng.uniform(-0.05, 0.05, size=(CHUNK, 7))
             chunk[:, 6] = 1.0
             items.append(
@@ -52,6 +58,7 @@ def store_episodes(
                     "state": rng.normal(size=STATE_DIM).tolist(),
                     "success": success,
                     "source": source or ("demonstration" if success else "policy"),
+                    **({} if frame is None else {"frame": encoder_frame(frame).model_dump()}),
                 }
             )
     memory.insert_experiences(items)

@@ -3,14 +3,22 @@ gate, publication and cycle."""
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 
+import numpy as np
 import pytest
 
 from expres.clients.sdk import Conflict
-from expres.schemas.jobs import AdapterMetadata, JobCreate
-from expres.services.policy.adaptation import AdaptationCancelled, score_bc
-from expres.services.trainer import gate
+from expres.schemas.jobs import AdaptationSpec, AdapterMetadata, JobCreate
+from expres.services.policy.adaptation import (
+    AdaptationCancelled,
+    EncoderTraining,
+    score_bc,
+    score_bc_per_record,
+)
+from expres.services.policy.job_config import job_config
+from expres.services.trainer import data, gate
 from expres.services.trainer.data import NoTrainingData
 from expres.services.trainer.runner import run_job
 from tests.support.policy import write_lora_adapter
@@ -296,3 +304,67 @@ def test_bad_overrides_and_another_checkpoint_are_refused(memory, policy, report
     job = memory.create_job(JobCreate.model_validate({"spec": {"base_checkpoint_id": "other"}}))
     with pytest.raises(ValueError, match="adapts checkpoint other"):
         run_job(policy, memory, memory.claim_job("w2") or job, reporter, tmp_path)
+
+
+def test_an_encoder_job_learns_from_the_stored_frames_and_is_gated_on_them(
+    memory, policy, reporter, tmp_path
+):
+    store_episodes(memory, policy, successes=6, failures=2, frames=True)
+    job = queued(memory, encoder_lr=1e-3)
+    result = run_job(policy, memory, job, reporter, tmp_path).result
+    adapter = memory.get_adapter(result["adapter_id"])
+    assert "encoder.safetensors" in {f.name for f in adapter.files}
+    assert reporter.values["records_with_frames"] > 0
+    assert reporter.values["config"]["trainer"]["encoder_lr"] == 1e-3
+    # The gate scored the candidate as it serves: the held-out successes through its own encoder.
+    directory = memory.download_adapter(adapter.id, tmp_path / "published")
+    held_out = data.collect(
+        memory, job.spec, job_config(job.spec, None, policy.adaptation_defaults), 0
+    ).held_out
+    frames: dict[int, np.ndarray] = {}
+    data.fetch_frames(memory, held_out, frames)
+    scored = data.records(held_out, frames)
+    assert len(scored) == 3 and all(r.frame is not None for r in scored)
+    own = score_bc_per_record(policy, scored, directory)
+    stored = score_bc_per_record(policy, [dataclasses.replace(r, frame=None) for r in scored], directory)
+    assert not np.allclose(own, stored, atol=1e-4)  # the adapter's encoder changes what it scores
+    assert result["gate"]["sets"]["held_out"]["candidate_bc"] == pytest.approx(own.mean(), rel=1e-5)
+
+
+def test_an_encoder_job_without_stored_frames_adapts_the_trunk_and_says_why(
+    memory, policy, reporter, tmp_path
+):
+    store_episodes(memory, policy, successes=3, failures=1)
+    result = run_job(policy, memory, queued(memory, encoder_lr=1e-3), reporter, tmp_path).result
+    assert (
+        "no success of the batches was stored with its frame" in reporter.values["encoder_training_skipped"]
+    )
+    files = {f.name for f in memory.get_adapter(result["adapter_id"]).files}
+    assert "encoder.safetensors" not in files
+
+
+@pytest.mark.parametrize("method", ["naive", "full"])
+def test_a_warm_start_from_an_encoder_adapter_needs_an_encoder_job(
+    memory, policy, reporter, tmp_path, method
+):
+    store_episodes(memory, policy, successes=3, failures=1, frames=True, seed=1)
+    first = run_job(policy, memory, queued(memory, method, encoder_lr=1e-3), reporter, tmp_path)
+    memory.activate_adapter(first.result["adapter_id"])
+    store_episodes(memory, policy, successes=3, failures=1, frames=True, seed=2)
+    frozen = RecordingReporter()
+    run_job(policy, memory, queued(memory, method, warm_start=True), frozen, tmp_path)
+    assert frozen.values["warm_start_from"] is None
+    assert "adapts the encoder" in frozen.values["warm_start_skipped"]
+    store_episodes(memory, policy, successes=3, failures=1, frames=True, seed=3)
+    learning = RecordingReporter()
+    run_job(policy, memory, queued(memory, method, warm_start=True, encoder_lr=1e-3), learning, tmp_path)
+    assert learning.values["warm_start_from"] == first.result["adapter_id"]
+
+
+def test_the_encoder_learning_rate_is_checked():
+    for bad in (0, -1e-4, 2.0, True, "fast"):
+        with pytest.raises(ValueError, match="encoder_lr"):
+            job_config(AdaptationSpec(overrides={"encoder_lr": bad}))
+    config = job_config(AdaptationSpec(overrides={"encoder_lr": 3e-5, "encoder_augment": False}))
+    assert config.encoder_training == EncoderTraining(3e-5, augmentation=None)
+    assert job_config(AdaptationSpec()).encoder_training is None

@@ -31,9 +31,11 @@ ADAPTATION_METHODS: tuple[AdaptationMethod, ...] = get_args(AdaptationMethod)  #
 AdaptationPreset = Literal["default", "paper"]
 
 REQUIRED_ADAPTER_FILES = ("adapter_config.json", "adapter_model.safetensors")
-# Everything an adapter may hold: PEFT's two files, the project's metadata and PEFT's model card. Nothing
-# else (no pickled `.bin`/`.pt` weights a loader could execute).
-ALLOWED_ADAPTER_FILES = (*REQUIRED_ADAPTER_FILES, "expres_adapter.json", "README.md")
+# Everything an adapter may hold: PEFT's two files, the project's metadata, PEFT's model card and the
+# adapted frame encoder of an adapter that trained it (`encoder.safetensors`, named in its metadata).
+# Nothing else (no pickled `.bin`/`.pt` weights a loader could execute).
+ADAPTER_ENCODER_FILE = "encoder.safetensors"
+ALLOWED_ADAPTER_FILES = (*REQUIRED_ADAPTER_FILES, "expres_adapter.json", "README.md", ADAPTER_ENCODER_FILE)
 ADAPTER_FILE_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 
 

@@ -8,11 +8,13 @@ live in the success buffer, failures in the failure buffer; an experience pushed
 
 from __future__ import annotations
 
+import base64
+import binascii
 import math
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, Field, StrictBool, field_validator
+from pydantic import BaseModel, Field, StrictBool, field_validator, model_validator
 
 from expres.schemas.common import CYCLE_MAX, SQLITE_INT_MAX, StoredId, StrictModel
 
@@ -94,6 +96,47 @@ class ExperienceLabels(StrictModel):
         return None if state is None else _check_finite(state, "value")
 
 
+FRAME_MIN_SIDE = 8
+FRAME_MAX_SIDE = 512
+
+
+class EncoderFrame(StrictModel):
+    """The frame an embedding was computed from, as the encoder took it: uint8 RGB, row-major H x W x 3.
+
+    Kept beside the embedding so that an adaptation can train the encoder on the site's own frames
+    (the trainer's `encoder_lr`); retrieval and batches never read it.
+    """
+
+    height: int = Field(ge=FRAME_MIN_SIDE, le=FRAME_MAX_SIDE)
+    width: int = Field(ge=FRAME_MIN_SIDE, le=FRAME_MAX_SIDE)
+    data: str = Field(
+        max_length=4 * (FRAME_MAX_SIDE * FRAME_MAX_SIDE * 3 + 2) // 3,
+        description="Base64 of the height * width * 3 pixel bytes.",
+    )
+
+    @field_validator("data")
+    @classmethod
+    def _base64(cls, data: str) -> str:
+        try:
+            base64.b64decode(data, validate=True)
+        except (binascii.Error, ValueError) as exc:
+            raise ValueError(f"expected standard base64 of the pixel bytes: {exc}") from exc
+        return data
+
+    @model_validator(mode="after")
+    def _size(self) -> EncoderFrame:
+        size = len(self.data) * 3 // 4 - self.data[-2:].count("=")
+        expected = self.height * self.width * 3
+        if size != expected:
+            raise ValueError(
+                f"data holds {size} bytes; a {self.height} x {self.width} x 3 uint8 frame has {expected}"
+            )
+        return self
+
+    def pixel_bytes(self) -> bytes:
+        return base64.b64decode(self.data)
+
+
 class ExperienceIn(ExperienceLabels):
     """One experience to store. The embedding is normalised to unit norm on ingest (paper 4.1)."""
 
@@ -105,6 +148,11 @@ class ExperienceIn(ExperienceLabels):
         min_length=1,
         max_length=200,
         description="Which frozen encoder produced the embedding; one per store.",
+    )
+    frame: EncoderFrame | None = Field(
+        default=None,
+        description="The frame the embedding was computed from (optional): what an adaptation that "
+        "trains the encoder learns from. Stored apart from the embedding, deleted with it.",
     )
 
 
@@ -288,6 +336,27 @@ class BatchResponse(BaseModel):
     seed: int = Field(description="The seed used (drawn at random when not given).")
 
 
+FRAMES_PER_REQUEST = 256
+
+
+class FramesRequest(StrictModel):
+    """The stored frames of some experiences (the trainer's input when the encoder learns)."""
+
+    ids: list[StoredId] = Field(min_length=1, max_length=FRAMES_PER_REQUEST)
+
+
+class StoredFrame(BaseModel):
+    id: int
+    frame: EncoderFrame
+
+
+class FramesResponse(BaseModel):
+    frames: list[StoredFrame] = Field(description="The requested ids that have a frame, in request order.")
+    missing: list[int] = Field(
+        description="Requested ids with no frame: not stored, or stored without one (request order)."
+    )
+
+
 class AdvanceCycleRequest(StrictModel):
     expected_cycle: int | None = Field(
         default=None,
@@ -314,6 +383,11 @@ class StatsResponse(BaseModel):
     cycle: int
     buffers: dict[BufferName, BufferStats]
     archived: int
+    frames: int = Field(
+        default=0,
+        description="Experiences stored with their frame (`ExperienceIn.frame`); 0 from a memory service "
+        "that keeps none.",
+    )
     total: int
     bytes_on_disk: int = Field(description="Database files (main + WAL) on disk.")
     bytes_per_experience: float = Field(

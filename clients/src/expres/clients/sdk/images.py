@@ -14,6 +14,7 @@ from typing import Literal
 import numpy as np
 
 from expres.schemas.inference import ImageIn
+from expres.schemas.memory import EncoderFrame
 
 Frame = np.ndarray | bytes | str | ImageIn
 WireFormat = Literal["png", "raw"]
@@ -51,6 +52,18 @@ def encode_frame(frame: Frame, wire_format: WireFormat = "png", what: str = "ima
     return ImageIn(
         data=base64.b64encode(pixels.tobytes()).decode("ascii"), format="raw", shape=list(pixels.shape)
     )
+
+
+def encoder_frame(pixels: np.ndarray) -> EncoderFrame:
+    """The memory's record of the frame an embedding was computed from (uint8 (H, W, 3))."""
+    array = check_frame(pixels, "frame")
+    height, width, _ = array.shape
+    return EncoderFrame(height=height, width=width, data=base64.b64encode(array.tobytes()).decode("ascii"))
+
+
+def frame_array(frame: EncoderFrame) -> np.ndarray:
+    """uint8 (H, W, 3) of a stored frame."""
+    return np.frombuffer(frame.pixel_bytes(), np.uint8).reshape(frame.height, frame.width, 3)
 
 
 def _png(pixels: np.ndarray) -> bytes:

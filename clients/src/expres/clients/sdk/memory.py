@@ -51,6 +51,7 @@ from expres.schemas.memory import (
     DeleteResponse,
     Experience,
     ExperienceIn,
+    FramesResponse,
     InsertExperiencesResponse,
     RetrieveRequest,
     RetrieveResponse,
@@ -102,6 +103,11 @@ class MemoryClient(SyncClientBase):
 
     def delete_episode(self, episode_id: str) -> DeleteResponse:
         return self._send(memory_api.delete_episode(episode_id))
+
+    def frames(self, ids: Sequence[int]) -> FramesResponse:
+        """The stored frames of up to 256 experiences (`expres.clients.sdk.images.frame_array` makes each an array); the ids
+        stored without one, or not stored, come back in `missing`."""
+        return self._send(memory_api.frames(ids))
 
     # Retrieval, batches, cycles
     def retrieve(self, request: RetrieveRequest | None = None, **fields: Any) -> RetrieveResponse:
@@ -294,6 +300,9 @@ class AsyncMemoryClient(AsyncClientBase):
 
     async def delete_episode(self, episode_id: str) -> DeleteResponse:
         return await self._send(memory_api.delete_episode(episode_id))
+
+    async def frames(self, ids: Sequence[int]) -> FramesResponse:
+        return await self._send(memory_api.frames(ids))
 
     async def retrieve(self, request: RetrieveRequest | None = None, **fields: Any) -> RetrieveResponse:
         return await self._send(memory_api.retrieve(request, **fields))

@@ -1,7 +1,7 @@
-"""Call builders of the memory service's experience, retrieval, cycle, stats and health endpoints.
+"""Call builders of the memory service's experience, frame, retrieval, cycle, stats and health endpoints.
 
 Pure functions: each returns the `Call` that `MemoryClient` / `AsyncMemoryClient` send. Read-only
-POSTs (retrieve, batches) are marked idempotent so that they are retried; inserts are not.
+POSTs (frames, retrieve, batches) are marked idempotent so that they are retried; inserts are not.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from expres.schemas.memory import (
     DeleteResponse,
     Experience,
     ExperienceIn,
+    FramesRequest,
+    FramesResponse,
     InsertExperiencesRequest,
     InsertExperiencesResponse,
     Placement,
@@ -77,6 +79,13 @@ def delete_episode(episode_id: str) -> Call[DeleteResponse]:
     if not episode_id:
         raise ValueError("episode_id must not be empty (that would name no episode)")
     return Call("DELETE", "/v1/experiences", parse_as(DeleteResponse), params={"episode_id": episode_id})
+
+
+def frames(ids: Sequence[int]) -> Call[FramesResponse]:
+    body = FramesRequest(ids=[int(i) for i in ids])
+    return Call(
+        "POST", "/v1/experiences/frames", parse_as(FramesResponse), content=json_body(body), idempotent=True
+    )
 
 
 def retrieve(request: RetrieveRequest | None = None, **fields: Any) -> Call[RetrieveResponse]:

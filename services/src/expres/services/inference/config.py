@@ -48,6 +48,12 @@ class InferenceSettings(MemoryCallerSettings):
         ge=1024,
         description="Memory bound of the frame-embedding cache of running episodes.",
     )
+    keep_frames: Literal["all", "demonstrations", "none"] = Field(
+        "all",
+        description="Whose frames the memory keeps beside their embeddings (as the encoder took them, "
+        "e.g. 80x80x3 = 19.2 kB each): what an adaptation that trains the encoder (`encoder_lr`) learns "
+        "from. `demonstrations`: the experts' only; `none`: embeddings only, as the paper's memory.",
+    )
     episode_ttl_s: float = Field(
         3600.0, gt=0, description="An episode idle for longer is forgotten (its outcome then answers 404)."
     )

@@ -3,8 +3,10 @@
 Every use of the policy goes through the batcher's worker threads, so torch never runs on the event
 loop. Each request names the adapter it wants (None: the base); a batch embeds all its frames in one
 encoder pass and runs the trunk once per adapter among its rows (the policy keeps one trace per adapter,
-so rows of different sites share a batch). Loading and unloading adapters are control calls that run
-alone, between batches.
+so rows of different sites share a batch). That pass is the base encoder's, whose embedding the memory
+stores and retrieval, routing and steering compare; the rows of an adapter that brings its own encoder
+are embedded a second time, by that encoder, for its trunk. Loading and unloading adapters are control
+calls that run alone, between batches.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from expres.services.inference.batcher import BatchInfo, DynamicBatcher, Ticket
-from expres.services.policy.lora import ADAPTER_ENCODER_FILE, AdapterError
 from expres.services.policy.protocol import Policy
 from expres.services.policy.steering import SteeringPrior
 
@@ -36,6 +37,7 @@ class ActItem:
     adapter_id: str | None = None  # the loaded adapter that computes this row; None: the base
     embedding: np.ndarray | None = None  # float32 (D,): already embedded (a routed first query)
     prior: SteeringPrior | None = None  # stored successes that steer this row's chunk
+    keep_frame: bool = False  # answer the frame as the encoder took it (the memory keeps it)
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,7 @@ class ActResult:
     chunk: np.ndarray  # float32 (H, 7)
     embedding: np.ndarray  # float32 (D,)
     adapter_id: str | None
+    frame: np.ndarray | None = None  # uint8 (S, S, 3): the encoder's input, when the item asked for it
 
 
 class PolicyEngine:
@@ -83,6 +86,17 @@ class PolicyEngine:
                 await self.batcher.call(partial(self.policy.embed, frames[start : start + EMBED_CHUNK]))
             )
         return np.concatenate(parts).astype(np.float32, copy=False)
+
+    async def encoder_frames(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 (N, H, W, 3) -> uint8 (N, S, S, 3) as the encoder takes them, in chunks like `embed`."""
+        parts = []
+        for start in range(0, len(frames), EMBED_CHUNK):
+            parts.append(
+                await self.batcher.call(
+                    partial(self.policy.encoder_frames, frames[start : start + EMBED_CHUNK])
+                )
+            )
+        return np.concatenate(parts)
 
     async def tokenize(self, instruction: str) -> list[int]:
         return await self.batcher.call(lambda: self.policy.tokenize(instruction))
@@ -129,19 +143,33 @@ class PolicyEngine:
             states = np.stack([items[i].state for i in rows]) if with_state else None  # type: ignore[misc]
             name = None if adapter_id is None else self._names[adapter_id]
             priors = [items[i].prior for i in rows]
+            own_encoder = name is not None and self.policy.adapts_encoder(name)
             out = self.policy.act_with_adapter(
                 name,
-                embeddings[rows],
+                (
+                    self.policy.embed_for(name, np.stack([items[i].pixels for i in rows]))
+                    if own_encoder
+                    else embeddings[rows]
+                ),
                 [items[i].instruction for i in rows],
                 states,
                 priors if any(prior is not None for prior in priors) else None,
             )
             for row, chunk in zip(rows, out, strict=True):
                 chunks[row] = chunk
+        frames: list[np.ndarray | None] = [None] * len(items)
+        to_keep = [i for i, item in enumerate(items) if item.keep_frame]
+        if to_keep:
+            for i, frame in zip(
+                to_keep, self.policy.encoder_frames(np.stack([items[i].pixels for i in to_keep])), strict=True
+            ):
+                frames[i] = frame
         results = []
         for i, chunk in enumerate(chunks):
             assert chunk is not None  # every row is in exactly one group
-            results.append(ActResult(np.asarray(chunk, dtype=np.float32), embeddings[i], items[i].adapter_id))
+            results.append(
+                ActResult(np.asarray(chunk, dtype=np.float32), embeddings[i], items[i].adapter_id, frames[i])
+            )
         return results
 
     # Loading or deleting an adapter drops every trace of the trunk; each ends by tracing the base and
@@ -149,13 +177,6 @@ class PolicyEngine:
     def _load(self, adapter_id: str, directory: Path) -> None:
         if adapter_id in self._names:
             return
-        if (directory / ADAPTER_ENCODER_FILE).is_file():
-            # The service embeds each frame once, with the base encoder, for the memory and the trunk
-            # alike; an adapter with its own encoder needs a second encoder pass it does not make.
-            raise AdapterError(
-                f"adapter {adapter_id} adapts the encoder ({ADAPTER_ENCODER_FILE}); the inference service "
-                "serves adapters of the trunk only (evaluate this one in process: expres eval --adapter)"
-            )
         name = _policy_name(adapter_id)
         self.policy.load_adapter(name, directory)
         self._names[adapter_id] = name

@@ -1,4 +1,5 @@
-"""Frame embeddings of running episodes, kept so an outcome report needs no pixels.
+"""Frame embeddings of running episodes, kept so an outcome report needs no pixels (and, where the
+service keeps frames for the memory, each query's frame as the encoder took it).
 
 Bounded two ways: an episode idle for longer than the time-to-live is dropped, and when the total
 exceeds the byte budget the least recently used episodes go first. Finished episodes are remembered
@@ -27,11 +28,15 @@ class CachedStep:
     embedding: np.ndarray  # float32 (D,), unit norm
     instruction: str
     state: np.ndarray | None
+    frame: np.ndarray | None = None  # uint8 (S, S, 3), the encoder's input
 
     @property
     def nbytes(self) -> int:
         state_bytes = 0 if self.state is None else self.state.nbytes
-        return self.embedding.nbytes + state_bytes + len(self.instruction) + _STEP_OVERHEAD_BYTES
+        frame_bytes = 0 if self.frame is None else self.frame.nbytes
+        return (
+            self.embedding.nbytes + state_bytes + frame_bytes + len(self.instruction) + _STEP_OVERHEAD_BYTES
+        )
 
 
 @dataclass

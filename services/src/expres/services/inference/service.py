@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
+from expres.clients.sdk.images import encoder_frame
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.inference import (
     ActQuery,
@@ -111,6 +112,8 @@ class InferenceService:
         if route is not None and request.site is not None and route.choice.site != request.site:
             route = None  # the robot says it moved: choose again
         steering: Steering | None = None
+        recorded = episode_id is not None and request.record and request.step_index is not None
+        keep_frame = recorded and self.settings.keep_frames == "all"
         if (
             route is not None
             and self.steerer.mode(request.steer, route.choice.site, route.adapter_id is not None) == "off"
@@ -119,7 +122,9 @@ class InferenceService:
             with self.engine.expect() as ticket:
                 pixels = await self._decode(image, "image")
                 decoded = routed = steered = time.perf_counter()
-                result, info, route = await self._act_routed(pixels, instruction, state, route, None, ticket)
+                result, info, route = await self._act_routed(
+                    pixels, instruction, state, route, None, ticket, keep_frame=keep_frame
+                )
         else:
             pixels = await self._decode(image, "image")
             decoded = time.perf_counter()
@@ -131,14 +136,15 @@ class InferenceService:
             steered = time.perf_counter()
             with self.engine.expect() as ticket:
                 result, info, route = await self._act_routed(
-                    pixels, instruction, state, route, embedding, ticket, steering
+                    pixels, instruction, state, route, embedding, ticket, steering, keep_frame
                 )
         if episode_id is not None:
             self.routes.put(episode_id, route)
-            if request.record and request.step_index is not None:
+            if recorded:
+                assert request.step_index is not None  # `recorded` says so
                 self.episodes.add(
                     episode_id,
-                    CachedStep(request.step_index, result.embedding, instruction, state),
+                    CachedStep(request.step_index, result.embedding, instruction, state, result.frame),
                     owner=bound_site,
                 )
         finished = time.perf_counter()
@@ -250,10 +256,11 @@ class InferenceService:
         embedding: np.ndarray | None,
         ticket: object,
         steering: Steering | None = None,
+        keep_frame: bool = False,
     ) -> tuple[Any, Any, EpisodeRoute]:
         prior = None if steering is None else steering.prior
         async with self.adapters.using(route.adapter_id) as served:
-            item = ActItem(pixels, instruction, state, served, embedding, prior)
+            item = ActItem(pixels, instruction, state, served, embedding, prior, keep_frame)
             result, info = await self.engine.act(item, ticket)  # type: ignore[arg-type]
         if served != route.adapter_id:  # its adapter could not be loaded: the base, said as such
             route = EpisodeRoute(RouteChoice(route.choice.site, "fallback"), None, None)
@@ -288,6 +295,7 @@ class InferenceService:
                     episode_id,
                     request.success,
                     "policy",
+                    step.frame,
                 )
                 for step in stored
             ]
@@ -364,6 +372,7 @@ class InferenceService:
             [await self._decode(frame, f"frames.{i}") for i, frame in enumerate(request.frames)]
         )
         embeddings = await self.engine.embed(frames)
+        kept = await self.engine.encoder_frames(frames) if self.settings.keep_frames != "none" else None
         actions = np.asarray(request.actions, dtype=np.float32)
         steps = request.step_indices or list(range(len(frames)))
         items = [
@@ -378,6 +387,7 @@ class InferenceService:
                 episode_id,
                 True,
                 "demonstration",
+                None if kept is None else kept[i],
             )
             for i, step in enumerate(steps)
         ]
@@ -515,6 +525,7 @@ class InferenceService:
         episode_id: str,
         success: bool,
         source: Source,
+        frame: np.ndarray | None = None,
     ) -> ExperienceIn:
         tokens = self._tokens.get(instruction)
         if tokens is None:
@@ -533,6 +544,7 @@ class InferenceService:
             state=None if state is None else state.tolist(),
             success=success,
             source=source,
+            frame=None if frame is None else encoder_frame(frame),
         )
 
 

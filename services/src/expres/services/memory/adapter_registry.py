@@ -28,6 +28,7 @@ from sqlalchemy import Connection, Engine, delete, insert, select, update
 
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import (
+    ADAPTER_ENCODER_FILE,
     ADAPTER_FILE_NAME_PATTERN,
     ALLOWED_ADAPTER_FILES,
     REQUIRED_ADAPTER_FILES,
@@ -91,7 +92,7 @@ def _canary_view(canary: dict[str, Any]) -> Canary:
 
 
 def validate_adapter_files(files: Mapping[str, bytes]) -> None:
-    """PEFT format: both required files, a JSON object config, a well-formed safetensors header."""
+    """PEFT format: both required files, a JSON object config, well-formed safetensors headers."""
     if len(files) > MAX_ADAPTER_FILES:
         raise InvalidInputError("files", f"at most {MAX_ADAPTER_FILES} files, got {len(files)}")
     for name in files:
@@ -112,7 +113,9 @@ def validate_adapter_files(files: Mapping[str, bytes]) -> None:
         raise InvalidInputError("files.adapter_config.json", f"not valid JSON ({exc})") from exc
     if not isinstance(config, dict):
         raise InvalidInputError("files.adapter_config.json", "expected a JSON object")
-    _check_safetensors(files["adapter_model.safetensors"])
+    for weights in ("adapter_model.safetensors", ADAPTER_ENCODER_FILE):
+        if weights in files:
+            _check_safetensors(files[weights], f"files.{weights}")
     if "expres_adapter.json" in files:
         try:
             if not isinstance(json.loads(files["expres_adapter.json"]), dict):
@@ -126,8 +129,7 @@ def validate_adapter_files(files: Mapping[str, bytes]) -> None:
             raise InvalidInputError("files.README.md", "expected UTF-8 text") from exc
 
 
-def _check_safetensors(content: bytes) -> None:
-    field = "files.adapter_model.safetensors"
+def _check_safetensors(content: bytes, field: str) -> None:
     if len(content) < 8:
         raise InvalidInputError(field, "too short to be a safetensors file")
     (header_length,) = struct.unpack("<Q", content[:8])

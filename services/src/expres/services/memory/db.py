@@ -20,6 +20,7 @@ from sqlalchemy import (
     Connection,
     Engine,
     Float,
+    ForeignKey,
     Index,
     Integer,
     LargeBinary,
@@ -64,6 +65,27 @@ experiences = Table(
     Index("ix_experiences_task", "task"),
     Index("ix_experiences_cycle", "cycle"),
     sqlite_autoincrement=True,
+)
+
+# Each experience's encoder-input frame, when it was stored with one (migration 0006): uint8 RGB,
+# row-major height x width x 3. A table of its own so that the rows the index, retrieval, listing and
+# the change feed read stay as small as they are; only `ExperienceStore.frames` reads it. The store
+# deletes an experience's frame in the transaction that deletes the experience; the cascade is the
+# database's own guarantee of the same. A later migration that rebuilds `experiences` on SQLite (batch
+# mode: copy, drop, rename) must keep these rows aside: with foreign keys on, the drop cascades here.
+experience_frames = Table(
+    "experience_frames",
+    metadata,
+    Column(
+        "experience_id",
+        _ROW_ID,
+        ForeignKey("experiences.id", ondelete="CASCADE"),
+        primary_key=True,
+        autoincrement=False,
+    ),
+    Column("height", Integer, nullable=False),
+    Column("width", Integer, nullable=False),
+    Column("pixels", LargeBinary, nullable=False),
 )
 
 # The change feed of the buffers (PostgreSQL only; migration 0002): one row per experience inserted,

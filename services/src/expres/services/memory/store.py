@@ -13,11 +13,13 @@ feed holds, how it is written and read, and the thread that listens: `expres.ser
 
 The tables are `expres.services.memory.db`'s, the indexes `expres.services.memory.index`'s and retrieval
 `expres.services.memory.retrieval`'s; what stays here is one invariant, kept in one class on purpose:
-rows commit before any index changes, under the write lock, and readers see the indexes whole.
+rows commit before any index changes, under the write lock, and readers see the indexes whole. Frames
+(`experience_frames`) are written and deleted with their experiences and read by `frames` alone.
 """
 
 from __future__ import annotations
 
+import base64
 import logging
 import threading
 import time
@@ -37,11 +39,14 @@ from expres.schemas.memory import (
     RAW_IMAGE_BYTES,
     BufferName,
     BufferStats,
+    EncoderFrame,
     Experience,
     ExperienceIn,
+    FramesResponse,
     InsertExperiencesResponse,
     Placement,
     StatsResponse,
+    StoredFrame,
 )
 from expres.services.common.encoding import decimal
 from expres.services.common.exceptions import ConflictError, InvalidInputError, NotFoundError
@@ -54,6 +59,7 @@ from expres.services.memory.db import (
     WRITE_LOCK,
     create_store_engine,
     experience_changes,
+    experience_frames,
     experiences,
     is_postgresql,
     lock_transaction,
@@ -353,10 +359,24 @@ class ExperienceStore:
         archived = experiences.c.archived.is_(True)
         count = connection.execute(select(func.count()).select_from(experiences).where(archived)).scalar_one()
         if count > retention:
-            oldest = (
-                select(experiences.c.id).where(archived).order_by(experiences.c.id).limit(count - retention)
+            oldest = list(
+                connection.execute(
+                    select(experiences.c.id)
+                    .where(archived)
+                    .order_by(experiences.c.id)
+                    .limit(count - retention)
+                ).scalars()
             )
-            connection.execute(delete(experiences).where(experiences.c.id.in_(oldest.scalar_subquery())))
+            self._delete_rows(connection, oldest)
+
+    @staticmethod
+    def _delete_rows(connection: Connection, ids: Sequence[int]) -> None:
+        """Deletes experiences and their frames. The frames go first and explicitly: the foreign key's
+        cascade would take them too, but only where SQLite's connection enforces foreign keys."""
+        for start in range(0, len(ids), ID_CHUNK):
+            chunk = ids[start : start + ID_CHUNK]
+            connection.execute(delete(experience_frames).where(experience_frames.c.experience_id.in_(chunk)))
+            connection.execute(delete(experiences).where(experiences.c.id.in_(chunk)))
 
     def check_encoder(self, encoder_ids: Sequence[str], field: str) -> str:
         """The one encoder of the request, which must be the store's (409 otherwise)."""
@@ -372,8 +392,9 @@ class ExperienceStore:
         return requested
 
     def insert(self, items: Sequence[ExperienceIn], new_episodes: bool = False) -> InsertExperiencesResponse:
-        """Stores the experiences durably (one transaction), then makes them retrievable; with
-        `new_episodes`, nothing is stored (409) if one of their episode ids already is."""
+        """Stores the experiences durably, with the frames of those that carry one (one transaction),
+        then makes them retrievable; with `new_episodes`, nothing is stored (409) if one of their
+        episode ids already is."""
         if not items:
             raise InvalidInputError("items", "expected at least one experience")
         vectors = unit_embeddings([item.embedding for item in items], self.dim, "items.{index}.embedding")
@@ -382,6 +403,8 @@ class ExperienceStore:
         # same answers before and after a restart rebuilds the index from the database.
         blobs = [encode_embedding(vector, dtype) for vector in vectors]
         vectors = decode_embeddings(blobs, self.dim)
+        framed = [(position, item.frame) for position, item in enumerate(items) if item.frame is not None]
+        pixels = [frame.pixel_bytes() for _, frame in framed]
         with self._write_lock:
             with self._writing() as connection:
                 if self.replicated:
@@ -416,6 +439,19 @@ class ExperienceStore:
                     insert(experiences).returning(experiences.c.id, sort_by_parameter_order=True), rows
                 )
                 ids = [row.id for row in returned]
+                if framed:  # before the archive purge, which may delete some of these experiences again
+                    connection.execute(
+                        insert(experience_frames),
+                        [
+                            {
+                                "experience_id": ids[position],
+                                "height": frame.height,
+                                "width": frame.width,
+                                "pixels": data,
+                            }
+                            for (position, frame), data in zip(framed, pixels, strict=True)
+                        ],
+                    )
                 archived = {buffer: self._archive_overflow(connection, buffer, now) for buffer in BUFFERS}
                 self._purge_archive(connection)
                 archived_ids = {i for buffer_ids in archived.values() for i in buffer_ids}
@@ -458,7 +494,7 @@ class ExperienceStore:
             with self._writing() as connection:
                 doomed = list(connection.execute(select(experiences.c.id).where(condition)).scalars())
                 if doomed:
-                    connection.execute(delete(experiences).where(experiences.c.id.in_(doomed)))
+                    self._delete_rows(connection, doomed)
                     self._log_changes(connection, doomed)
             if self.replicated:
                 self._catch_up_after_commit()
@@ -536,6 +572,26 @@ class ExperienceStore:
 
     def get(self, experience_id: int, include_embedding: bool = True) -> Experience:
         return self.get_many([experience_id], include_embedding, field="id")[0]
+
+    def frames(self, ids: Sequence[int]) -> FramesResponse:
+        """The stored frames of `ids`, in their order (each id once); `missing`: the ids without one
+        (not stored, or stored without a frame), in their order too. Archived experiences keep theirs."""
+        wanted = list(dict.fromkeys(int(i) for i in ids))
+        found: dict[int, EncoderFrame] = {}
+        with self.engine.connect() as connection:
+            for start in range(0, len(wanted), ID_CHUNK):
+                query = select(experience_frames).where(
+                    experience_frames.c.experience_id.in_(wanted[start : start + ID_CHUNK])
+                )
+                for row in connection.execute(query):
+                    # Validated on insert: built as stored, not decoded and checked again.
+                    found[row.experience_id] = EncoderFrame.model_construct(
+                        height=row.height, width=row.width, data=base64.b64encode(row.pixels).decode("ascii")
+                    )
+        return FramesResponse(
+            frames=[StoredFrame(id=i, frame=found[i]) for i in wanted if i in found],
+            missing=[i for i in wanted if i not in found],
+        )
 
     def list(
         self,
@@ -696,6 +752,7 @@ class ExperienceStore:
             embedding_sum = connection.execute(
                 select(func.coalesce(func.sum(func.length(experiences.c.embedding)), 0))
             ).scalar_one()
+            frames = connection.execute(select(func.count()).select_from(experience_frames)).scalar_one()
         per_experience = payload_sum / total if total else 0.0
         labels_per_experience = (payload_sum - embedding_sum) / total if total else 0.0
         raw = RAW_IMAGE_BYTES + labels_per_experience
@@ -711,6 +768,7 @@ class ExperienceStore:
                 for buffer in BUFFERS
             },
             archived=int(archived),
+            frames=int(frames),
             total=int(total),
             bytes_on_disk=self.bytes_on_disk(),
             bytes_per_experience=per_experience,

@@ -44,11 +44,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from expres.schemas.jobs import ADAPTATION_METHODS, AdaptationMethod
+from expres.schemas.jobs import ADAPTATION_METHODS, ADAPTER_ENCODER_FILE, AdaptationMethod
 from expres.services.policy.augment import AugmentConfig, augment
 from expres.services.policy.checkpoint import encoder_id_of, round_to_storage_precision
 from expres.services.policy.encoder import FusedVisionEncoder
-from expres.services.policy.lora import ADAPTER_ENCODER_FILE, ADAPTER_METADATA_FILE, check_adapter_directory
+from expres.services.policy.lora import ADAPTER_METADATA_FILE, check_adapter_directory
 from expres.services.policy.protocol import AdaptablePolicy, FrameAdaptablePolicy
 from expres.services.policy.records import TrainingBatch, TrainingRecord, check_record
 from expres.services.policy.thcl import THCLConfig, thcl_loss
@@ -232,12 +232,17 @@ def adapt(
     torch.manual_seed(config.seed)
     model = _fresh_lora_trunk(policy, config)
     if init_adapter_dir is not None:
-        _load_warm_start(policy, model, Path(init_adapter_dir), config)
+        _load_warm_start(policy, model, Path(init_adapter_dir), config, encoder is not None)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=config.learning_rate, weight_decay=config.weight_decay)
     frames = None
     if encoder is not None:
-        frames = FrameEncoder.for_job(policy, batches, encoder, config.seed)
+        warm_encoder = (
+            init_adapter_dir
+            if init_adapter_dir is not None and adapts_encoder(Path(init_adapter_dir))
+            else None
+        )
+        frames = FrameEncoder.for_job(policy, batches, encoder, config.seed, warm_encoder)
         encoder_parameters = list(frames.encoder.parameters())
         optimizer.add_param_group({"params": encoder_parameters, "peak_lr": encoder.learning_rate})
         trainable += encoder_parameters
@@ -327,17 +332,21 @@ def score_bc_per_record(
     for i, record in enumerate(successes):
         check_record(record, policy.embed_dim, policy.chunk_size, policy.action_dim, f"records[{i}]")
     trunk: torch.nn.Module = policy.fresh_base_trunk()
+    frames = None
     if adapter_dir is not None:
         from peft import PeftModel
 
         check_adapter_directory(Path(adapter_dir), policy.checkpoint_id, policy.encoder_id)
         trunk = PeftModel.from_pretrained(trunk, str(adapter_dir))
+        if adapts_encoder(Path(adapter_dir)):
+            # As it serves: the records that carry their frame are embedded by the adapter's encoder.
+            frames = FrameEncoder.of_adapter(policy, Path(adapter_dir))
     trunk.eval()
     losses = []
     with torch.inference_mode():
         for start in range(0, len(successes), batch_size):
             chunk = successes[start : start + batch_size]
-            logits, _ = _forward_records(policy, trunk, chunk)
+            logits, _ = _forward_records(policy, trunk, chunk, frames=frames)
             losses.append(bc_loss(logits, _targets(policy, chunk), reduction="none").cpu().numpy())
     return np.concatenate(losses).astype(np.float64)
 
@@ -402,8 +411,15 @@ def _fresh_lora_trunk(policy: AdaptablePolicy, config: AdaptationConfig) -> Any:
     return get_peft_model(trunk, lora)
 
 
-def warm_start_mismatch(adapter_dir: Path, config: AdaptationConfig) -> str | None:
-    """Why the adapter in `adapter_dir` cannot be a warm start for `config` (None: it can)."""
+def warm_start_mismatch(
+    adapter_dir: Path, config: AdaptationConfig, trains_encoder: bool = False
+) -> str | None:
+    """Why the adapter in `adapter_dir` cannot be a warm start for `config` (None: it can). An adapter
+    with its own encoder starts only a job that trains the encoder too (its trunk learned that
+    encoder's features); a trunk adapter starts either kind (its features are the base encoder's, where
+    a learning encoder starts)."""
+    if adapts_encoder(adapter_dir) and not trains_encoder:
+        return "it adapts the encoder and this job does not (set encoder_lr)"
     try:
         saved = json.loads((Path(adapter_dir) / "adapter_config.json").read_text())
     except (OSError, ValueError) as exc:
@@ -423,13 +439,13 @@ def warm_start_mismatch(adapter_dir: Path, config: AdaptationConfig) -> str | No
 
 
 def _load_warm_start(
-    policy: AdaptablePolicy, model: Any, adapter_dir: Path, config: AdaptationConfig
+    policy: AdaptablePolicy, model: Any, adapter_dir: Path, config: AdaptationConfig, trains_encoder: bool
 ) -> None:
     from peft import set_peft_model_state_dict
     from safetensors.torch import load_file
 
     check_adapter_directory(adapter_dir, policy.checkpoint_id, policy.encoder_id)
-    reason = warm_start_mismatch(adapter_dir, config)
+    reason = warm_start_mismatch(adapter_dir, config, trains_encoder)
     if reason is not None:
         raise ValueError(f"cannot warm-start from {adapter_dir.name}: {reason}")
     weights = load_file(str(adapter_dir / "adapter_model.safetensors"), device=str(policy.device))
@@ -624,21 +640,48 @@ def _forward_records(
 class FrameEncoder:
     """The learning encoder of an `EncoderTraining` job: embeds the records that carry a frame."""
 
-    def __init__(self, policy: FrameAdaptablePolicy, training: EncoderTraining, seed: int) -> None:
+    def __init__(
+        self,
+        policy: FrameAdaptablePolicy,
+        training: EncoderTraining,
+        seed: int,
+        start_from: Path | None = None,
+    ) -> None:
+        """`start_from`: an adapter directory whose encoder this one starts from (a warm start)."""
         self.policy = policy
         self.training = training
-        self.encoder = policy.fresh_base_encoder().train().requires_grad_(True)
+        self.encoder = policy.fresh_base_encoder()
+        if start_from is not None:
+            self.encoder.load_state_dict(_adapter_encoder_state(Path(start_from)))
+        self.encoder.train().requires_grad_(True)
         self.generator = torch.Generator().manual_seed(seed)
 
     @classmethod
     def for_job(
-        cls, policy: AdaptablePolicy, batches: Sequence[TrainingBatch], training: EncoderTraining, seed: int
+        cls,
+        policy: AdaptablePolicy,
+        batches: Sequence[TrainingBatch],
+        training: EncoderTraining,
+        seed: int,
+        start_from: Path | None = None,
     ) -> FrameEncoder:
         if not isinstance(policy, FrameAdaptablePolicy):
             raise ValueError(f"{type(policy).__name__} cannot train its encoder (not a FrameAdaptablePolicy)")
         if not any(r.frame is not None and r.success for b in batches for r in b.records):
             raise ValueError("encoder training needs frames: no success record of the batches carries one")
-        return cls(policy, training, seed)
+        return cls(policy, training, seed, start_from)
+
+    @classmethod
+    def of_adapter(cls, policy: AdaptablePolicy, adapter_dir: Path) -> FrameEncoder:
+        """The encoder an adapter carries, frozen, embedding frames as it serves them (no augmentation):
+        what scoring that adapter on records with frames runs."""
+        if not isinstance(policy, FrameAdaptablePolicy):
+            raise ValueError(
+                f"adapter {Path(adapter_dir).name} adapts the encoder, which {type(policy).__name__} cannot run"
+            )
+        frames = cls(policy, EncoderTraining(augmentation=None), 0, adapter_dir)
+        frames.encoder.eval().requires_grad_(False)
+        return frames
 
     def embeddings(self, records: Sequence[TrainingRecord], stored: np.ndarray) -> torch.Tensor:
         """(B, embed_dim): the learning encoder's embedding of each record with a frame, the stored (or
@@ -675,6 +718,17 @@ class FrameEncoder:
             "training": self.training.to_dict(),
         }
         metadata_path.write_text(json.dumps(metadata, indent=2) + "\n")
+
+
+def adapts_encoder(adapter_dir: Path) -> bool:
+    """Whether the adapter in `adapter_dir` carries its own encoder."""
+    return (Path(adapter_dir) / ADAPTER_ENCODER_FILE).is_file()
+
+
+def _adapter_encoder_state(adapter_dir: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return {k: v.float() for k, v in load_file(str(adapter_dir / ADAPTER_ENCODER_FILE)).items()}
 
 
 def _targets(policy: AdaptablePolicy, records: Sequence[TrainingRecord]) -> torch.Tensor:

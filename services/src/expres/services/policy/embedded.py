@@ -7,8 +7,9 @@ outputs are numpy.
 
 An adapter that adapts the encoder too (`encoder.safetensors` in its directory) brings its own encoder:
 `embed` stays the base encoder's (the memory's space), `embed_for(adapter, ...)` and `infer` with that
-adapter active embed with the adapter's. The `*_from_embedding` paths take embeddings from the caller,
-so they refuse such an adapter rather than run its trunk on the base encoder's features.
+adapter active embed with the adapter's, and `act_with_adapter` takes `embed_for`'s embeddings for it.
+`act_from_embedding` acts with whichever adapter is active on embeddings its caller made with `embed`,
+so it refuses such an adapter rather than run its trunk on the base encoder's features.
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+from expres.schemas.jobs import ADAPTER_ENCODER_FILE
 from expres.services.common.rwlock import ReadWriteLock
 from expres.services.policy.checkpoint import Checkpoint, load_checkpoint
 from expres.services.policy.encoder import FusedVisionEncoder, resize_images, to_unit_float
 from expres.services.policy.language import InstructionEncoder, shared_instruction_encoder
-from expres.services.policy.lora import ADAPTER_ENCODER_FILE, AdapterError, AdapterSet
+from expres.services.policy.lora import AdapterError, AdapterSet
 from expres.services.policy.steering import SteeringPrior
 from expres.services.policy.traced import TracedForward
 from expres.services.policy.trunk import ActionTrunk
@@ -79,6 +81,14 @@ class EmbeddedPolicy:
             self._refuse_own_encoder(self._adapters.active)
             return self._act(embeddings, instructions, states, self._adapters.active)
 
+    def encoder_frames(self, images: np.ndarray) -> np.ndarray:
+        """uint8 (B, H, W, 3) -> uint8 (B, S, S, 3), resized as `embed` resizes: `frame_pixels` of these
+        is exactly the encoder input `embed` made of the originals."""
+        images = _check_images(images)
+        size = self._checkpoint.config.encoder.image_size
+        resized = resize_images(torch.from_numpy(images), size)  # (B, 3, S, S)
+        return np.ascontiguousarray(resized.permute(0, 2, 3, 1).numpy())
+
     def embed_for(self, adapter: str | None, images: np.ndarray) -> np.ndarray:
         """The embeddings `adapter`'s trunk acts on: its own encoder's when it adapts the encoder, else
         `embed`'s (the base encoder's; None: the base)."""
@@ -100,7 +110,8 @@ class EmbeddedPolicy:
         states: np.ndarray | None = None,
         priors: Sequence[SteeringPrior | None] | None = None,
     ) -> np.ndarray:
-        self._refuse_own_encoder(adapter)
+        """`embeddings`: `embed_for(adapter, ...)`'s, which are `embed`'s unless `adapter` adapts the
+        encoder."""
         if self.serving.has_trunk(adapter, states is not None):
             with self._lock.reading():  # the trace computes `adapter`, whichever one is active
                 return self._act(embeddings, instructions, states, adapter, priors)
@@ -152,8 +163,8 @@ class EmbeddedPolicy:
     def _refuse_own_encoder(self, adapter: str | None) -> None:
         if adapter is not None and adapter in self._adapter_encoders:
             raise AdapterError(
-                f"adapter {adapter!r} adapts the encoder: act on its own embeddings (`embed_for`, `infer`), "
-                "not on embeddings of the base encoder"
+                f"adapter {adapter!r} adapts the encoder: act on its own embeddings (`embed_for` then "
+                "`act_with_adapter`, or `infer`), not on embeddings of the base encoder"
             )
 
     def _act(

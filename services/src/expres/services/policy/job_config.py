@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from expres.schemas.jobs import AdaptationSpec
-from expres.services.policy.adaptation import AdaptationConfig
+from expres.services.policy.adaptation import AdaptationConfig, EncoderTraining
+from expres.services.policy.augment import AugmentConfig
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,11 @@ class TrainerKnobs:
     # Start from the site's serving adapter (when its LoRA shape matches) instead of a fresh LoRA: a
     # later cycle refines what serves rather than relearning it from the round's data alone.
     warm_start: bool = False
+    # The encoder learns the site too, at this peak learning rate (null: it stays frozen, the paper's
+    # recipe), from the frames the memory keeps beside the embeddings (the inference service's
+    # `keep_frames`); experiences stored without a frame go in with their embedding.
+    encoder_lr: float | None = None
+    encoder_augment: bool = True  # the pre-training's augmentations on each frame the encoder learns from
     gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
     gate_z: float = (
         2.0  # ... or z standard errors of the per-episode rise, if larger (expres.services.trainer.gate)
@@ -61,6 +67,12 @@ class TrainerKnobs:
         for name in ("n_success", "n_failure", "n_replay"):
             if not 0 <= getattr(self, name) <= 100:
                 raise ValueError(f"{name} must be in [0, 100], got {getattr(self, name)!r}")
+        if self.encoder_lr is not None and not (
+            isinstance(self.encoder_lr, int | float)
+            and not isinstance(self.encoder_lr, bool)
+            and 0 < self.encoder_lr <= 1
+        ):
+            raise ValueError(f"encoder_lr must be in (0, 1] or null, got {self.encoder_lr!r}")
         if self.k is not None and not 1 <= self.k <= 1000:
             raise ValueError(f"k must be in [1, 1000] or null, got {self.k!r}")
         if not self.gate_epsilon >= 0:
@@ -94,6 +106,14 @@ class JobConfig:
     @property
     def uses_memory(self) -> bool:
         return self.method != "naive"
+
+    @property
+    def encoder_training(self) -> EncoderTraining | None:
+        """What `adapt` trains the encoder with (None: the encoder stays frozen)."""
+        if self.knobs.encoder_lr is None:
+            return None
+        augmentation = AugmentConfig() if self.knobs.encoder_augment else None
+        return EncoderTraining(float(self.knobs.encoder_lr), augmentation)
 
     def to_dict(self) -> dict[str, Any]:
         return {"adaptation": self.adaptation.to_dict(), "trainer": dataclasses.asdict(self.knobs)}

@@ -20,8 +20,6 @@ from torch import nn
 ADAPTER_CONFIG_FILE = "adapter_config.json"
 ADAPTER_WEIGHTS_FILE = "adapter_model.safetensors"
 ADAPTER_METADATA_FILE = "expres_adapter.json"
-# An adapter trained with the encoder learning too carries the whole adapted encoder (fp16) here.
-ADAPTER_ENCODER_FILE = "encoder.safetensors"
 
 
 class AdapterError(ValueError):

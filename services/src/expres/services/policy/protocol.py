@@ -41,6 +41,20 @@ class Policy(Protocol):
         """uint8 (B, H, W, 3) of any size -> float32 (B, embed_dim), unit norm."""
         ...
 
+    def encoder_frames(self, images: np.ndarray) -> np.ndarray:
+        """uint8 (B, H, W, 3) of any size -> uint8 (B, S, S, 3): the frames as the encoder takes them,
+        which the memory keeps beside their embeddings for an adaptation that trains the encoder."""
+        ...
+
+    def embed_for(self, adapter: str | None, images: np.ndarray) -> np.ndarray:
+        """The embeddings the loaded adapter `adapter` acts on: its own encoder's when it adapts the
+        encoder (`adapts_encoder`), `embed`'s otherwise (None: the base)."""
+        ...
+
+    def adapts_encoder(self, adapter: str) -> bool:
+        """Whether the loaded adapter `adapter` brings its own encoder (the memory stays in `embed`'s)."""
+        ...
+
     def act_from_embedding(
         self, embeddings: np.ndarray, instructions: list[str], states: np.ndarray | None
     ) -> np.ndarray:
@@ -57,6 +71,7 @@ class Policy(Protocol):
     ) -> np.ndarray:
         """`act_from_embedding` computed with the loaded adapter `adapter` (None: the base), whichever
         one is active: threads may act with different adapters at once (a batch of several sites).
+        `embeddings` are `embed_for(adapter, ...)`'s.
         `priors` (one per row, None for a row left alone) steer rows towards neighbours' chunks
         (`expres.services.policy.steering`)."""
         ...

@@ -1,18 +1,29 @@
 """The training data of one job, from the memory service: anchors, the held-out successes of the
 forgetting gate, and the retrieval-augmented batches (paper 4.3) turned into `TrainingBatch`es.
 
-Only stored embeddings travel: no pixels, no encoder pass (paper 4.1).
+Only stored embeddings travel (paper 4.1), unless the job trains the encoder: then the frames the
+memory keeps beside them come too (`frames`), fetched once per experience.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import random
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from expres.clients.sdk import MemoryClient
+from expres.clients.sdk.images import frame_array
 from expres.schemas.jobs import AdaptationSpec
-from expres.schemas.memory import BatchRequest, Experience, RetrievalFilters
+from expres.schemas.memory import (
+    FRAMES_PER_REQUEST,
+    AnchorBatch,
+    BatchRequest,
+    Experience,
+    RetrievalFilters,
+)
 from expres.services.policy.job_config import JobConfig
 from expres.services.policy.records import TrainingBatch, TrainingRecord
 
@@ -106,18 +117,27 @@ def _held_out_episodes(episodes: set[str], fraction: float, minimum: int, seed: 
 
 
 def training_batches(
-    memory: MemoryClient, data: JobData, config: JobConfig, encoder_id: str, cycle: int
+    memory: MemoryClient,
+    data: JobData,
+    config: JobConfig,
+    encoder_id: str,
+    cycle: int,
+    frames: dict[int, np.ndarray] | None = None,
 ) -> list[TrainingBatch]:
+    """`frames`: when given, the records carry their experience's frame, fetched into it as needed."""
     if not config.uses_memory:
         # naive: plain behaviour cloning on the new successes, nothing retrieved.
-        return [TrainingBatch(anchor=record(e)) for e in data.anchors if e.success]
+        anchors = [e for e in data.anchors if e.success]
+        if frames is not None:
+            fetch_frames(memory, anchors, frames)
+        return [TrainingBatch(anchor=record(e, frames)) for e in anchors]
     knobs = config.knobs
     held = sorted(data.gate_episodes)
     # The job's data starts in the first cycle its anchors were stored in (not the store's counter: every
     # job advances it). -E draws from that cycle on; replay draws what came before it, so when a job
     # trains on a site's accumulated episodes (several cycles) they are anchors, never replay.
     data_cycle = min((e.cycle for e in data.anchors), default=cycle)
-    batches: list[TrainingBatch] = []
+    drawn: list[AnchorBatch] = []
     for start in range(0, len(data.anchors), MAX_ANCHORS_PER_REQUEST):
         chunk = data.anchors[start : start + MAX_ANCHORS_PER_REQUEST]
         answer = memory.batches(
@@ -137,28 +157,60 @@ def training_batches(
                 seed=config.adaptation.seed + start,
             )
         )
-        for batch in answer.batches:
-            assert batch.anchor is not None  # stored anchors always come back with their record
-            batches.append(
-                TrainingBatch(
-                    anchor=record(batch.anchor),
-                    successes=[record(s.record) for s in batch.successes],
-                    failures=[record(s.record) for s in batch.failures],
-                    replayed=[record(s.record) for s in batch.replayed],
+        drawn += answer.batches
+    if frames is not None:
+        fetch_frames(
+            memory,
+            [
+                e
+                for batch in drawn
+                for e in (
+                    batch.anchor,
+                    *(s.record for s in (*batch.successes, *batch.failures, *batch.replayed)),
                 )
+                if e is not None
+            ],
+            frames,
+        )
+    batches: list[TrainingBatch] = []
+    for batch in drawn:
+        assert batch.anchor is not None  # stored anchors always come back with their record
+        batches.append(
+            TrainingBatch(
+                anchor=record(batch.anchor, frames),
+                successes=[record(s.record, frames) for s in batch.successes],
+                failures=[record(s.record, frames) for s in batch.failures],
+                replayed=[record(s.record, frames) for s in batch.replayed],
             )
+        )
     # A failure anchor that retrieved no success has nothing to imitate (failures never enter L_BC).
     return [b for b in batches if any(r.success for r in b.records)]
 
 
-def record(experience: Experience) -> TrainingRecord:
+def fetch_frames(
+    memory: MemoryClient, experiences: Iterable[Experience], frames: dict[int, np.ndarray]
+) -> None:
+    """Adds to `frames` (experience id -> uint8 (H, W, 3)) the stored frames of `experiences` it lacks;
+    an experience stored without one stays absent (it goes in with its embedding)."""
+    wanted = sorted({e.id for e in experiences} - set(frames))
+    for start in range(0, len(wanted), FRAMES_PER_REQUEST):
+        answer = memory.frames(wanted[start : start + FRAMES_PER_REQUEST])
+        for stored in answer.frames:
+            frames[stored.id] = frame_array(stored.frame)
+
+
+def record(experience: Experience, frames: Mapping[int, np.ndarray] | None = None) -> TrainingRecord:
     if experience.embedding is None:
         raise ValueError(f"experience {experience.id} came without its embedding")
-    return TrainingRecord.from_mapping(experience.model_dump())
+    built = TrainingRecord.from_mapping(experience.model_dump())
+    frame = None if frames is None else frames.get(experience.id)
+    return built if frame is None else dataclasses.replace(built, frame=frame)
 
 
-def records(experiences: Sequence[Experience]) -> list[TrainingRecord]:
-    return [record(e) for e in experiences]
+def records(
+    experiences: Sequence[Experience], frames: Mapping[int, np.ndarray] | None = None
+) -> list[TrainingRecord]:
+    return [record(e, frames) for e in experiences]
 
 
 def _sample(items: Iterable[Experience], size: int, seed: int) -> list[Experience]:

@@ -16,10 +16,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
+
 from expres.clients.sdk import Conflict, MemoryClient
 from expres.schemas.defaults import DEFAULT_SITE
 from expres.schemas.jobs import Adapter, AdapterMetadata, Job
-from expres.services.policy.adaptation import AdaptationCancelled, adapt, warm_start_mismatch
+from expres.services.policy.adaptation import (
+    AdaptationCancelled,
+    adapt,
+    adapts_encoder,
+    warm_start_mismatch,
+)
 from expres.services.policy.job_config import JobConfig, job_config
 from expres.services.policy.protocol import AdaptablePolicy
 from expres.services.trainer import data, gate
@@ -70,11 +77,21 @@ def run_job(
     reporter.stage("collecting experiences")
     job_data = data.collect(memory, spec, config, cycle)
     reporter.stage("building retrieval-augmented batches")
-    batches = data.training_batches(memory, job_data, config, policy.encoder_id, cycle)
+    encoder = config.encoder_training
+    frames: dict[int, np.ndarray] | None = {} if encoder is not None else None
+    batches = data.training_batches(memory, job_data, config, policy.encoder_id, cycle, frames)
     if not batches:
         raise data.NoTrainingData(
             "no success to imitate: the selection and the success buffer hold failures only"
         )
+    if encoder is not None and not any(r.frame is not None and r.success for b in batches for r in b.records):
+        # The memory kept no frame of these experiences (the inference service's `keep_frames`): the
+        # job still adapts the trunk, and says why the encoder stayed frozen.
+        reporter.metrics({"encoder_training_skipped": "no success of the batches was stored with its frame"})
+        encoder = frames = None
+    elif encoder is not None:
+        with_frames = sum(r.frame is not None for b in batches for r in b.records)
+        reporter.metrics({"records_with_frames": with_frames})
     reporter.metrics(
         {
             "anchors": len(job_data.anchors),
@@ -88,7 +105,7 @@ def run_job(
     site = spec.site or DEFAULT_SITE
     with tempfile.TemporaryDirectory(prefix="expres-warm-") as scratch:
         start_from = (
-            _warm_start(policy, memory, site, config, Path(scratch), reporter)
+            _warm_start(policy, memory, site, config, Path(scratch), reporter, encoder is not None)
             if config.knobs.warm_start
             else None
         )
@@ -101,12 +118,20 @@ def run_job(
             should_stop=reporter.should_stop,
             output_dir=output,
             init_adapter_dir=start_from,
+            encoder=encoder,
         )
     summary = {k: v for k, v in result.metrics.items() if k not in _PER_BATCH_METRICS}
     reporter.metrics(summary)
     reporter.stage("gating against the serving adapter", total, total)
     verdict = _gate(
-        policy, memory, site, result.adapter_dir, job_data, config.knobs.gate_epsilon, config.knobs.gate_z
+        policy,
+        memory,
+        site,
+        result.adapter_dir,
+        job_data,
+        config.knobs.gate_epsilon,
+        config.knobs.gate_z,
+        frames,
     )
     if reporter.should_stop():
         raise AdaptationCancelled("stopped before publishing")
@@ -141,6 +166,7 @@ def _warm_start(
     config: JobConfig,
     scratch: Path,
     reporter: Reporter,
+    trains_encoder: bool,
 ) -> Path | None:
     """The site's serving adapter, downloaded, when it can start this job; None (a fresh LoRA) when the
     site serves the base or an adapter of another checkpoint or LoRA shape (the reason is reported)."""
@@ -153,7 +179,7 @@ def _warm_start(
     directory = None
     if reason is None and active is not None:
         directory = memory.download_adapter(active.id, scratch / active.id)
-        reason = warm_start_mismatch(directory, config.adaptation)
+        reason = warm_start_mismatch(directory, config.adaptation, trains_encoder)
     if reason is not None:
         reporter.metrics({"warm_start_from": None, "warm_start_skipped": reason})
         return None
@@ -202,18 +228,24 @@ def _gate(
     job_data: data.JobData,
     epsilon: float,
     z: float,
+    frames: dict[int, np.ndarray] | None,
 ) -> dict[str, Any]:
-    """Against what serves the job's site now (its active adapter, or the base)."""
+    """Against what serves the job's site now (its active adapter, or the base), each scored as it
+    serves: an adapter with its own encoder on the records' frames (`frames`, fetched as needed)."""
     active = memory.active_adapter(site).adapter
     compatible = (
         active is not None
         and active.base_checkpoint_id == policy.checkpoint_id
         and active.encoder_id == policy.encoder_id
     )
-    held_out, earlier = data.records(job_data.held_out), data.records(job_data.earlier)
     with tempfile.TemporaryDirectory(prefix="expres-current-") as scratch:
         current_id = active.id if active is not None and compatible else None
         current_dir = memory.download_adapter(current_id, Path(scratch) / current_id) if current_id else None
+        if any(d is not None and adapts_encoder(d) for d in (candidate, current_dir)):
+            frames = {} if frames is None else frames
+            data.fetch_frames(memory, [*job_data.held_out, *job_data.earlier], frames)
+        held_out = data.records(job_data.held_out, frames)
+        earlier = data.records(job_data.earlier, frames)
         episodes = {
             "held_out": [e.episode_id for e in job_data.held_out if e.success],
             "earlier": [e.episode_id for e in job_data.earlier if e.success],

@@ -1,4 +1,5 @@
-"""Experiences: batch insert, get, list with filters and pagination, delete by id or by episode.
+"""Experiences: batch insert, get, list with filters and pagination, their stored frames, delete by id
+or by episode.
 
 Routes are plain `def`: FastAPI runs them in its thread pool, so SQLite and numpy never block the
 event loop.
@@ -14,6 +15,8 @@ from expres.schemas.common import CYCLE_MAX, SQLITE_INT_MAX, Page
 from expres.schemas.memory import (
     DeleteResponse,
     Experience,
+    FramesRequest,
+    FramesResponse,
     InsertExperiencesRequest,
     InsertExperiencesResponse,
     Placement,
@@ -75,6 +78,17 @@ def list_experiences(
         limit=limit,
         cursor=cursor,
     )
+
+
+# Ahead of the `/{experience_id}` routes, so that a method added there later cannot capture `frames`.
+@router.post(
+    "/frames",
+    response_model=FramesResponse,
+    summary="The stored frames of up to 256 experiences (ids without one are listed as missing).",
+)
+@admits("service", "operator")
+def experience_frames(request: FramesRequest, store: Store) -> FramesResponse:
+    return store.frames(request.ids)
 
 
 @router.get(
