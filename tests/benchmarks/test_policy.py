@@ -17,5 +17,8 @@ def test_bench_policy_prints_json_figures(capsys, tiny_checkpoint: Path):
         "batch_32_samples_per_s",
         "rotation_traced_p50_ms",
         "rotation_eager_p50_ms",
+        "rotation_base_adapter_p50_ms",
+        "rotation_trunk_adapter_p50_ms",
+        "rotation_encoder_adapter_p50_ms",
     ):
         assert result[key] > 0

@@ -170,6 +170,18 @@ def test_bad_demonstrations_are_422(inference, change, field):
     assert field in answer.json()["detail"]
 
 
+def _one_frame_demonstration(inference, seed: int) -> list[int]:
+    demo = {
+        "instruction": INSTRUCTION,
+        "task": "cube",
+        "frames": [png_b64(random_frame(seed))],
+        "actions": actions(4),
+    }
+    answer = inference.post("/v1/demonstrations", json=demo)
+    assert answer.status_code == 201, answer.text
+    return answer.json()["experience_ids"]
+
+
 def _served_frame(seed: int) -> np.ndarray:
     return np.asarray(Image.fromarray(random_frame(seed)).resize((224, 224), Image.Resampling.BILINEAR))
 
@@ -181,13 +193,7 @@ def test_the_memory_keeps_each_experiences_frame_as_the_encoder_took_it(inferenc
         "/v1/episodes/ep-frames/outcome",
         json={"success": False, "executed_actions": actions(8), "task": "cube"},
     )
-    demo = {
-        "instruction": INSTRUCTION,
-        "task": "cube",
-        "frames": [png_b64(random_frame(7))],
-        "actions": actions(4),
-    }
-    demo_ids = inference.post("/v1/demonstrations", json=demo).json()["experience_ids"]
+    demo_ids = _one_frame_demonstration(inference, seed=7)
     stored = registry.list_experiences(episode_id="ep-frames", include_embedding=True).items
     answer = registry.frames([e.id for e in stored] + demo_ids)
     assert answer.missing == []
@@ -212,13 +218,7 @@ def test_keep_frames_says_whose_frames_the_memory_keeps(make_inference, registry
     inference.post(
         "/v1/episodes/ep-kept/outcome", json={"success": True, "executed_actions": actions(4), "task": "cube"}
     )
-    demo = {
-        "instruction": INSTRUCTION,
-        "task": "cube",
-        "frames": [png_b64(random_frame(1))],
-        "actions": actions(4),
-    }
-    demo_ids = inference.post("/v1/demonstrations", json=demo).json()["experience_ids"]
+    demo_ids = _one_frame_demonstration(inference, seed=1)
     (robot_id,) = [e.id for e in registry.list_experiences(episode_id="ep-kept").items]
     answer = registry.frames([robot_id, *demo_ids])
     kept = {f.id for f in answer.frames}

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from expres.schemas.jobs import JobCreate
-from expres.services.policy.protocol import AdaptablePolicy, Policy
+from expres.services.policy.protocol import AdaptablePolicy, FrameAdaptablePolicy, Policy
 from expres.services.trainer.runner import run_job
 from tests.support.policy import CHUNK, EMBED_DIM, INSTRUCTION, STATE_DIM, png_b64, random_frame
 from tests.support.pooled_policy import PooledPolicy
@@ -57,3 +57,18 @@ def test_a_second_backend_is_served_adapted_and_hot_swapped(make_inference, regi
     assert not np.allclose(adapted["actions"], base["actions"])
     assert inference.post("/v1/adapters/deactivate").status_code == 200
     assert np.allclose(act()["actions"], base["actions"])
+
+
+def test_a_backend_that_cannot_train_its_encoder_adapts_the_trunk_and_says_why(registry, tmp_path):
+    pooled = PooledPolicy(EMBED_DIM, CHUNK, STATE_DIM)
+    assert not isinstance(pooled, FrameAdaptablePolicy)
+    store_episodes(registry, pooled, successes=3, failures=1, frames=True)  # type: ignore[arg-type]
+    spec = {"method": "naive", "overrides": {"encoder_lr": 1e-4}}
+    registry.create_job(JobCreate.model_validate({"spec": spec}))
+    job = registry.claim_job("w", lease_s=60)
+    assert job is not None
+    reporter = RecordingReporter()
+    outcome = run_job(pooled, registry, job, reporter, tmp_path / "work")
+    assert reporter.values["encoder_training_skipped"] == "PooledPolicy cannot train its encoder"
+    files = {f.name for f in registry.get_adapter(outcome.result["adapter_id"]).files}
+    assert "encoder.safetensors" not in files

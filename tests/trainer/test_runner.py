@@ -368,3 +368,22 @@ def test_the_encoder_learning_rate_is_checked():
     config = job_config(AdaptationSpec(overrides={"encoder_lr": 3e-5, "encoder_augment": False}))
     assert config.encoder_training == EncoderTraining(3e-5, augmentation=None)
     assert job_config(AdaptationSpec()).encoder_training is None
+
+
+@pytest.mark.parametrize("whose", ["all", "anchors"])
+def test_encoder_frames_says_whose_frames_a_retrieval_job_fetches(memory, policy, whose):
+    store_episodes(memory, policy, successes=4, failures=3, frames=True)
+    overrides = {"encoder_lr": 1e-3, "encoder_frames": whose, "failure_anchors": False}
+    spec = AdaptationSpec(method="full", overrides=overrides)
+    config = job_config(spec, None, policy.adaptation_defaults)
+    job_data = data.collect(memory, spec, config, 0)
+    frames: dict[int, np.ndarray] = {}
+    batches = data.training_batches(memory, job_data, config, policy.encoder_id, 0, frames)
+    anchors = {e.id for e in job_data.anchors}
+    with_frames = sum(r.frame is not None for b in batches for r in b.records)
+    if whose == "anchors":
+        assert set(frames) == anchors
+        assert with_frames < sum(len(b.records) for b in batches)
+    else:
+        assert set(frames) > anchors  # the retrieved failures too
+        assert with_frames == sum(len(b.records) for b in batches)

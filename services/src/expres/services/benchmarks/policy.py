@@ -1,4 +1,7 @@
-"""`expres bench policy`: latency of embed + act_from_embedding at batch 1 and throughput at 8 and 32."""
+"""`expres bench policy`: latency of embed + act_from_embedding at batch 1 and throughput at 8 and 32,
+and, in rotation, what an adapter costs the serving path: one of the trunk against one that brings its
+own encoder (the engine embeds such a row twice: the base encoder's embedding for the memory, the
+adapter's for its trunk)."""
 
 from __future__ import annotations
 
@@ -66,6 +69,7 @@ def run_policy_benchmark(
         eager_ms.append(
             _timings(lambda: eager.act_from_embedding(eager.embed(images), instructions, states), 1, 0)[0]
         )
+    adapters = _adapter_costs(policy, images, instructions, states, max(20, iterations // 2))
     p50 = float(np.median(both_ms))
     return {
         "checkpoint_id": policy.checkpoint_id,
@@ -80,9 +84,47 @@ def run_policy_benchmark(
         "rotation_traced_p50_ms": float(np.median(traced_ms)),
         "rotation_eager_p50_ms": float(np.median(eager_ms)),
         **throughput,
+        **adapters,
         "target_p50_ms": LATENCY_TARGET_MS,
         "meets_target": p50 <= LATENCY_TARGET_MS,
     }
+
+
+def _adapter_costs(
+    policy: Any, images: np.ndarray, instructions: list[str], states: np.ndarray | None, rounds: int
+) -> dict[str, float]:
+    """Batch-1 image -> chunk p50 in rotation: the base, a trunk adapter, and an adapter with its own
+    encoder (the base encoder's weights, copied: the cost, not the quality)."""
+    import tempfile
+
+    from expres.services.policy.adaptation import EncoderTraining, FrameEncoder, write_random_adapter
+
+    with tempfile.TemporaryDirectory(prefix="expres-bench-adapters-") as scratch:
+        targets = list(policy.adaptation_defaults.get("target_modules") or ["q_proj", "v_proj"])
+        write_random_adapter(policy, Path(scratch) / "trunk", 0, targets)
+        write_random_adapter(policy, Path(scratch) / "encoder", 1, targets)
+        FrameEncoder(policy, EncoderTraining(), 0).save(Path(scratch) / "encoder")
+        policy.load_adapter("bench_trunk", Path(scratch) / "trunk")
+        policy.load_adapter("bench_encoder", Path(scratch) / "encoder")
+    calls = {
+        "base": lambda: policy.act_with_adapter(None, policy.embed(images), instructions, states),
+        "trunk": lambda: policy.act_with_adapter("bench_trunk", policy.embed(images), instructions, states),
+        "encoder": lambda: (
+            policy.embed(images),
+            policy.act_with_adapter(
+                "bench_encoder", policy.embed_for("bench_encoder", images), instructions, states
+            ),
+        ),
+    }
+    samples: dict[str, list[float]] = {name: [] for name in calls}
+    for call in calls.values():
+        _timings(call, 1, 3)  # traces each adapter's trunk before it is timed
+    for _ in range(rounds):
+        for name, call in calls.items():
+            samples[name].append(_timings(call, 1, 0)[0])
+    for name in ("bench_trunk", "bench_encoder"):
+        policy.delete_adapter(name)
+    return {f"rotation_{name}_adapter_p50_ms": float(np.median(v)) for name, v in samples.items()}
 
 
 def format_policy_benchmark(result: dict[str, Any]) -> str:
@@ -95,6 +137,13 @@ def format_policy_benchmark(result: dict[str, Any]) -> str:
             "traced / eager modules, in rotation",
             f"{result['rotation_traced_p50_ms']:.2f} / {result['rotation_eager_p50_ms']:.2f} ms "
             f"({result['rotation_eager_p50_ms'] / result['rotation_traced_p50_ms']:.2f}x)",
+        ),
+        (
+            "base / trunk adapter / own-encoder adapter, in rotation",
+            f"{result['rotation_base_adapter_p50_ms']:.2f} / {result['rotation_trunk_adapter_p50_ms']:.2f} / "
+            f"{result['rotation_encoder_adapter_p50_ms']:.2f} ms "
+            f"({result['rotation_encoder_adapter_p50_ms'] / result['rotation_trunk_adapter_p50_ms']:.2f}x "
+            "of the trunk adapter)",
         ),
         ("throughput batch 1", f"{result['batch_1_samples_per_s']:.0f} samples/s"),
         ("throughput batch 8", f"{result['batch_8_samples_per_s']:.0f} samples/s"),

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from expres.schemas.jobs import AdaptationSpec
 from expres.services.policy.adaptation import AdaptationConfig, EncoderTraining
@@ -54,6 +54,10 @@ class TrainerKnobs:
     # `keep_frames`); experiences stored without a frame go in with their embedding.
     encoder_lr: float | None = None
     encoder_augment: bool = True  # the pre-training's augmentations on each frame the encoder learns from
+    # Whose frames the encoder learns from: `all` the records of the batches (anchors, retrieved and
+    # replayed), `anchors` the job's anchors only (the others go in with their embedding): a retrieval
+    # batch's encoder passes then cost what a naive job's do.
+    encoder_frames: Literal["all", "anchors"] = "all"
     gate_epsilon: float = 0.05  # allowed rise of mean L_BC (nats) on held-out successes: F(T) <= epsilon
     gate_z: float = (
         2.0  # ... or z standard errors of the per-episode rise, if larger (expres.services.trainer.gate)
@@ -73,6 +77,8 @@ class TrainerKnobs:
             and 0 < self.encoder_lr <= 1
         ):
             raise ValueError(f"encoder_lr must be in (0, 1] or null, got {self.encoder_lr!r}")
+        if self.encoder_frames not in ("all", "anchors"):
+            raise ValueError(f"encoder_frames must be 'all' or 'anchors', got {self.encoder_frames!r}")
         if self.k is not None and not 1 <= self.k <= 1000:
             raise ValueError(f"k must be in [1, 1000] or null, got {self.k!r}")
         if not self.gate_epsilon >= 0:

@@ -124,7 +124,8 @@ def training_batches(
     cycle: int,
     frames: dict[int, np.ndarray] | None = None,
 ) -> list[TrainingBatch]:
-    """`frames`: when given, the records carry their experience's frame, fetched into it as needed."""
+    """`frames`: when given, the records carry their experience's frame, fetched into it as needed
+    (the anchors' only, with `encoder_frames` "anchors")."""
     if not config.uses_memory:
         # naive: plain behaviour cloning on the new successes, nothing retrieved.
         anchors = [e for e in data.anchors if e.success]
@@ -159,9 +160,10 @@ def training_batches(
         )
         drawn += answer.batches
     if frames is not None:
-        fetch_frames(
-            memory,
-            [
+        framed = (
+            data.anchors
+            if knobs.encoder_frames == "anchors"
+            else [
                 e
                 for batch in drawn
                 for e in (
@@ -169,9 +171,9 @@ def training_batches(
                     *(s.record for s in (*batch.successes, *batch.failures, *batch.replayed)),
                 )
                 if e is not None
-            ],
-            frames,
+            ]
         )
+        fetch_frames(memory, framed, frames)
     batches: list[TrainingBatch] = []
     for batch in drawn:
         assert batch.anchor is not None  # stored anchors always come back with their record

@@ -28,7 +28,7 @@ from expres.services.policy.adaptation import (
     warm_start_mismatch,
 )
 from expres.services.policy.job_config import JobConfig, job_config
-from expres.services.policy.protocol import AdaptablePolicy
+from expres.services.policy.protocol import AdaptablePolicy, FrameAdaptablePolicy
 from expres.services.trainer import data, gate
 
 logger = logging.getLogger("expres.trainer")
@@ -78,6 +78,9 @@ def run_job(
     job_data = data.collect(memory, spec, config, cycle)
     reporter.stage("building retrieval-augmented batches")
     encoder = config.encoder_training
+    if encoder is not None and not isinstance(policy, FrameAdaptablePolicy):
+        reporter.metrics({"encoder_training_skipped": f"{type(policy).__name__} cannot train its encoder"})
+        encoder = None
     frames: dict[int, np.ndarray] | None = {} if encoder is not None else None
     batches = data.training_batches(memory, job_data, config, policy.encoder_id, cycle, frames)
     if not batches:
