@@ -20,6 +20,7 @@ def client(tmp_path):
         success_capacity=10,
         failure_capacity=10,
         max_request_bytes=200_000,
+        max_experience_bytes=200_000,
     )
     with TestClient(create_app(settings)) as test_client:
         yield test_client

@@ -5,6 +5,7 @@ rebuild or replication; the endpoint and its validation."""
 from __future__ import annotations
 
 import base64
+import json
 
 import numpy as np
 import pytest
@@ -181,13 +182,13 @@ BAD_FRAMES = [
     (_frame(8, 8, "not base64!" * 4), "items.0.frame.data", "base64"),
     (_frame(8, 8, _base64(192)[:-1]), "items.0.frame.data", "base64"),
     (_frame(4, 8, _base64(4 * 8 * 3)), "items.0.frame.height", "greater than or equal to 8"),
-    (_frame(8, 513, ""), "items.0.frame.width", "less than or equal to 512"),
+    (_frame(8, 257, ""), "items.0.frame.width", "less than or equal to 256"),
     ({**_frame(8, 8, _base64(192)), "channels": 3}, "items.0.frame.channels", "not permitted"),
     ("AAAA", "items.0.frame", "valid dictionary"),
 ]
 BAD_FRAME_REQUESTS = [
     ({"ids": []}, "ids"),
-    ({"ids": list(range(257))}, "ids"),
+    ({"ids": list(range(65))}, "ids"),
     ({"ids": [2**64]}, "ids.0"),
     ({"ids": [-1]}, "ids.0"),
     ({}, "ids"),
@@ -211,20 +212,49 @@ def test_the_frames_request_is_validated_naming_the_field(client):
         assert response.json()["errors"][0]["field"] == field, (body, response.text)
 
 
-def test_a_full_frames_answer_holds_256_frames(client):
-    """256 frames of 80x80 are about 6.6 MB each way: under the default EXPRES_MAX_REQUEST_BYTES."""
+def test_the_largest_frames_answer_holds_64_frames_of_the_largest_size(client):
+    """64 frames of 256x256 are about 17 MB each way: the insert's own body limit takes them."""
     items = [
-        experience_payload(basis(i % DIM), step_index=i, frame=frame_payload(pixels(i, 80, 80)))
-        for i in range(256)
+        experience_payload(basis(i % DIM), step_index=i, frame=frame_payload(pixels(i, 256, 256)))
+        for i in range(64)
     ]
     response = client.post("/v1/experiences", json={"items": items})
     assert response.status_code == 201, response.text
     ids = response.json()["ids"]
     answer = client.post("/v1/experiences/frames", json={"ids": ids})
-    assert len(answer.content) > 6_500_000
+    assert 16_000_000 < len(answer.content) < 18_000_000
     body = answer.json()
-    assert len(body["frames"]) == 256 and body["missing"] == []
+    assert len(body["frames"]) == 64 and body["missing"] == []
     last = EncoderFrame.model_validate(body["frames"][-1]["frame"])
-    np.testing.assert_array_equal(frame_array(last), pixels(255, 80, 80))
+    np.testing.assert_array_equal(frame_array(last), pixels(63, 256, 256))
     with client.app.state.store.engine.connect() as connection:
-        assert connection.execute(select(func.count()).select_from(experience_frames)).scalar_one() == 256
+        assert connection.execute(select(func.count()).select_from(experience_frames)).scalar_one() == 64
+
+
+def test_experience_inserts_have_a_body_limit_of_their_own(tmp_path):
+    """An episode with its frames (~26 kB an experience here) may pass the other routes' limit
+    (EXPRES_MAX_REQUEST_BYTES) up to EXPRES_MAX_EXPERIENCE_BYTES, so a long demonstration is stored whole."""
+    settings = MemorySettings(
+        data_dir=tmp_path,
+        embedding_dim=DIM,
+        success_capacity=200,
+        failure_capacity=10,
+        max_request_bytes=1_000_000,
+        max_experience_bytes=4_000_000,
+    )
+    frame = frame_payload(pixels(0, 80, 80))
+    with TestClient(create_app(settings)) as client:
+        items = [experience_payload(basis(i % DIM), step_index=i, frame=frame) for i in range(100)]
+        assert 1_000_000 < len(json.dumps({"items": items})) < 4_000_000
+        response = client.post("/v1/experiences", json={"items": items})
+        assert response.status_code == 201, response.text[:300]
+        assert client.get("/v1/stats").json()["frames"] == 100
+        assert client.post("/v1/experiences", json={"items": items * 2}).status_code == 413
+        # Every other route keeps the service's limit.
+        big = {
+            "queries": [basis(0)],
+            "encoder_id": "x",
+            "filters": {"exclude_episode_ids": ["e" * 150] * 10_000},
+        }
+        assert len(json.dumps(big)) > 1_000_000
+        assert client.post("/v1/retrieve", json=big).status_code == 413

@@ -202,7 +202,8 @@ def test_the_inference_engine_serves_an_encoder_adapter_with_its_own_encoder(
     frames = _frames(3, seed=9)
     instruction = "put the mug in the bowl"
     items = [
-        ActItem(frames[0], instruction, None, "site-adapter"),
+        # Embedded already (a routed first query): its trunk still gets the adapter's own embedding.
+        ActItem(frames[0], instruction, None, "site-adapter", tiny_policy.embed(frames[:1])[0]),
         ActItem(frames[1], instruction, None, None),
         ActItem(frames[2], instruction, None, "site-adapter"),
     ]

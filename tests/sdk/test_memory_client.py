@@ -67,16 +67,16 @@ def test_frames_round_trip(memory: MemoryClient) -> None:
     assert [stored.id for stored in answer.frames] == [ids[0]] and answer.missing == [ids[1], 12345]
     np.testing.assert_array_equal(frame_array(answer.frames[0].frame), pixels)
     assert memory.stats().frames == 1
-    with pytest.raises(ValidationError):  # 1 to 256 ids, refused before sending
+    with pytest.raises(ValidationError):  # 1 to 64 ids, refused before sending
         memory.frames([])
     memory.delete_experience(ids[0])
     assert memory.frames(ids[:1]).missing == ids[:1]
 
 
 def test_the_largest_frames_answer_is_read_whole(memory: MemoryClient) -> None:
-    """256 frames of 80x80: about 6.6 MB of JSON, which the client takes as any other answer."""
+    """64 frames of 256x256: about 17 MB of JSON, which the client takes as any other answer."""
     rng = np.random.default_rng(1)
-    frames = [rng.integers(0, 256, size=(80, 80, 3), dtype=np.uint8) for _ in range(256)]
+    frames = [rng.integers(0, 256, size=(256, 256, 3), dtype=np.uint8) for _ in range(64)]
     items = [experience([1.0, 0, 0, 0], step=i) | {"frame": encoder_frame(f)} for i, f in enumerate(frames)]
     ids = memory.insert_experiences(items).ids
     answer = memory.frames(ids)
@@ -292,7 +292,9 @@ def test_api_key(tmp_path: Path) -> None:
 
 
 def test_an_oversized_body_is_payload_too_large(tmp_path: Path) -> None:
-    with TestClient(memory_app(tmp_path, embedding_dim=SMALL_DIM, max_request_bytes=4096)) as app:
+    with TestClient(
+        memory_app(tmp_path, embedding_dim=SMALL_DIM, max_request_bytes=4096, max_experience_bytes=4096)
+    ) as app:
         memory = MemoryClient(http_client=in_process_client(app))
         with pytest.raises(PayloadTooLarge, match="4096"):
             memory.insert_experiences([experience([1.0, 0, 0, 0], step=i) for i in range(50)])

@@ -9,7 +9,7 @@ import inspect
 import numpy as np
 import pytest
 
-from expres.clients.sdk import Conflict
+from expres.clients.sdk import APIError, Conflict
 from expres.schemas.jobs import AdaptationSpec, AdapterMetadata, JobCreate
 from expres.services.policy.adaptation import (
     AdaptationCancelled,
@@ -387,3 +387,47 @@ def test_encoder_frames_says_whose_frames_a_retrieval_job_fetches(memory, policy
     else:
         assert set(frames) > anchors  # the retrieved failures too
         assert with_frames == sum(len(b.records) for b in batches)
+
+
+def test_an_encoder_adapter_is_gated_on_the_successes_stored_with_their_frame(
+    memory, policy, reporter, tmp_path
+):
+    store_episodes(memory, policy, successes=6, failures=1, frames=True, seed=0)
+    store_episodes(memory, policy, successes=6, failures=1, frames=False, seed=1)
+    job = queued(memory, encoder_lr=1e-3, seed=1)  # seed 1 holds out one episode of each kind
+    held_out = data.collect(
+        memory, job.spec, job_config(job.spec, None, policy.adaptation_defaults), 0
+    ).held_out
+    verdict = run_job(policy, memory, job, reporter, tmp_path).result["gate"]
+    assert verdict["scored_on_frames"] is True
+    framed = [e for e in held_out if e.episode_id.startswith("cube-0-")]
+    assert 0 < len(framed) < len(held_out)  # a held-out episode of each kind
+    assert verdict["left_out_without_frame"] == len(held_out) - len(framed)
+    assert verdict["sets"].get("held_out", {}).get("records", 0) == len(framed)
+
+
+def test_a_frozen_encoder_candidate_is_gated_on_frames_against_an_encoder_adapter(
+    memory, policy, reporter, tmp_path
+):
+    store_episodes(memory, policy, successes=6, failures=1, frames=True, seed=0)
+    first = run_job(policy, memory, queued(memory, encoder_lr=1e-3), reporter, tmp_path).result
+    memory.activate_adapter(first["adapter_id"])
+    store_episodes(memory, policy, successes=6, failures=1, frames=True, seed=1)
+    verdict = run_job(policy, memory, queued(memory), RecordingReporter(), tmp_path).result["gate"]
+    assert verdict["current_adapter_id"] == first["adapter_id"] and verdict["scored_on_frames"] is True
+    assert verdict["left_out_without_frame"] == 0
+
+
+def test_a_memory_service_without_frames_leaves_the_encoder_frozen(
+    memory, policy, reporter, tmp_path, monkeypatch
+):
+    store_episodes(memory, policy, successes=3, failures=1, frames=True)
+
+    def before_frames(ids):  # type: ignore[no-untyped-def]
+        raise APIError(status_code=405, detail="Method Not Allowed")
+
+    monkeypatch.setattr(memory, "frames", before_frames)
+    run_job(policy, memory, queued(memory, encoder_lr=1e-3), reporter, tmp_path)
+    assert (
+        "no success of the batches was stored with its frame" in reporter.values["encoder_training_skipped"]
+    )

@@ -97,7 +97,7 @@ class ExperienceLabels(StrictModel):
 
 
 FRAME_MIN_SIDE = 8
-FRAME_MAX_SIDE = 512
+FRAME_MAX_SIDE = 256
 
 
 class EncoderFrame(StrictModel):
@@ -336,7 +336,8 @@ class BatchResponse(BaseModel):
     seed: int = Field(description="The seed used (drawn at random when not given).")
 
 
-FRAMES_PER_REQUEST = 256
+# With frames of at most 256 x 256 an answer stays under ~17 MB of JSON (80 x 80: 1.6 MB).
+FRAMES_PER_REQUEST = 64
 
 
 class FramesRequest(StrictModel):

@@ -46,7 +46,8 @@ class InferenceSettings(MemoryCallerSettings):
     episode_cache_bytes: int = Field(
         256 * 1024 * 1024,
         ge=1024,
-        description="Memory bound of the frame-embedding cache of running episodes.",
+        description="Memory bound of the cache of running episodes' steps (each a 4 kB embedding, and "
+        "with `keep_frames` all its 19.2 kB frame: about 11,000 steps in the default).",
     )
     keep_frames: Literal["all", "demonstrations", "none"] = Field(
         "all",

@@ -163,7 +163,7 @@ class PolicyEngine:
             for i, frame in zip(
                 to_keep, self.policy.encoder_frames(np.stack([items[i].pixels for i in to_keep])), strict=True
             ):
-                frames[i] = frame
+                frames[i] = frame.copy()  # a view would keep the whole batch's array alive in the cache
         results = []
         for i, chunk in enumerate(chunks):
             assert chunk is not None  # every row is in exactly one group

@@ -101,6 +101,12 @@ class MemorySettings(ServiceSettings):
         ge=1024,
         description="Body-size limit of adapter uploads (other routes: max_request_bytes).",
     )
+    max_experience_bytes: int = Field(
+        default=128 * 1024 * 1024,
+        ge=1024,
+        description="Body-size limit of experience inserts: one episode or demonstration is one insert, "
+        "and with its frames kept (about 49 kB an experience as JSON) 2,000 steps take about 100 MB.",
+    )
     job_max_attempts: int = Field(
         default=3, ge=1, description="Claims (lease expiries) tolerated before a job fails."
     )

@@ -167,7 +167,10 @@ def create_app(settings: MemorySettings | None = None) -> FastAPI:
         lifespan=lifespan,
         readiness=_readiness,
         description=DESCRIPTION,
-        body_limit_overrides={"/v1/adapters": settings.max_adapter_bytes},
+        body_limit_overrides={
+            "/v1/adapters": settings.max_adapter_bytes,
+            "/v1/experiences": settings.max_experience_bytes,
+        },
     )
     app_ref.append(app)
     app.add_exception_handler(OperationalError, _on_storage_error)

@@ -691,11 +691,22 @@ class FrameEncoder:
         rows = [i for i, r in enumerate(records) if r.frame is not None]
         if not rows:
             return out
-        pixels = self.policy.frame_pixels(np.stack([records[i].frame for i in rows]))  # type: ignore[misc]
+        # Frames of one size go through the encoder's resize together; `frame_pixels` brings every
+        # size to the encoder's input, so the groups join in one encoder pass.
+        by_shape: dict[tuple[int, ...], list[int]] = {}
+        for i in rows:
+            by_shape.setdefault(records[i].frame.shape, []).append(i)  # type: ignore[union-attr]
+        order = [i for group in by_shape.values() for i in group]
+        pixels = torch.cat(
+            [
+                self.policy.frame_pixels(np.stack([records[i].frame for i in group]))  # type: ignore[misc]
+                for group in by_shape.values()
+            ]
+        )
         if self.training.augmentation is not None:
             pixels = augment(pixels, self.training.augmentation, self.generator)
         encoded = self.encoder(pixels.to(device))
-        return out.index_put((torch.tensor(rows, device=device),), encoded.to(out.dtype))
+        return out.index_put((torch.tensor(order, device=device),), encoded.to(out.dtype))
 
     def save(self, directory: Path) -> None:
         """The adapted encoder in fp16 beside the LoRA, and what it is in the adapter's metadata."""

@@ -86,8 +86,8 @@ class EmbeddedPolicy:
         is exactly the encoder input `embed` made of the originals."""
         images = _check_images(images)
         size = self._checkpoint.config.encoder.image_size
-        resized = resize_images(torch.from_numpy(images), size)  # (B, 3, S, S)
-        return np.ascontiguousarray(resized.permute(0, 2, 3, 1).numpy())
+        resized = resize_images(torch.from_numpy(images).to(self._device), size)  # (B, 3, S, S), as `_pixels`
+        return np.ascontiguousarray(resized.permute(0, 2, 3, 1).cpu().numpy())
 
     def embed_for(self, adapter: str | None, images: np.ndarray) -> np.ndarray:
         """The embeddings `adapter`'s trunk acts on: its own encoder's when it adapts the encoder, else

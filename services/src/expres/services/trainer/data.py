@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from expres.clients.sdk import MemoryClient
+from expres.clients.sdk import APIError, MemoryClient
 from expres.clients.sdk.images import frame_array
 from expres.schemas.jobs import AdaptationSpec
 from expres.schemas.memory import (
@@ -196,7 +196,12 @@ def fetch_frames(
     an experience stored without one stays absent (it goes in with its embedding)."""
     wanted = sorted({e.id for e in experiences} - set(frames))
     for start in range(0, len(wanted), FRAMES_PER_REQUEST):
-        answer = memory.frames(wanted[start : start + FRAMES_PER_REQUEST])
+        try:
+            answer = memory.frames(wanted[start : start + FRAMES_PER_REQUEST])
+        except APIError as exc:
+            if exc.status_code in (404, 405):  # a memory service from before frames: it keeps none
+                return
+            raise
         for stored in answer.frames:
             frames[stored.id] = frame_array(stored.frame)
 

@@ -93,8 +93,16 @@ def run_job(
         reporter.metrics({"encoder_training_skipped": "no success of the batches was stored with its frame"})
         encoder = frames = None
     elif encoder is not None:
-        with_frames = sum(r.frame is not None for b in batches for r in b.records)
-        reporter.metrics({"records_with_frames": with_frames})
+        # Rows without a frame enter the trunk with the base encoder's embedding, another space than
+        # the one it serves on: how many cloned rows that is, is worth seeing.
+        successes = [r for b in batches for r in b.records if r.success]
+        reporter.metrics(
+            {
+                "records_with_frames": sum(r.frame is not None for b in batches for r in b.records),
+                "success_records": len(successes),
+                "success_records_with_frames": sum(r.frame is not None for r in successes),
+            }
+        )
     reporter.metrics(
         {
             "anchors": len(job_data.anchors),
@@ -244,15 +252,33 @@ def _gate(
     with tempfile.TemporaryDirectory(prefix="expres-current-") as scratch:
         current_id = active.id if active is not None and compatible else None
         current_dir = memory.download_adapter(current_id, Path(scratch) / current_id) if current_id else None
-        if any(d is not None and adapts_encoder(d) for d in (candidate, current_dir)):
+        held, before = job_data.held_out, job_data.earlier
+        on_frames = any(d is not None and adapts_encoder(d) for d in (candidate, current_dir))
+        if on_frames:
+            # An adapter with its own encoder never serves on the base encoder's features: both sides are
+            # scored, paired, on the successes stored with their frame only.
             frames = {} if frames is None else frames
-            data.fetch_frames(memory, [*job_data.held_out, *job_data.earlier], frames)
-        held_out = data.records(job_data.held_out, frames)
-        earlier = data.records(job_data.earlier, frames)
+            data.fetch_frames(memory, [*held, *before], frames)
+            held = [e for e in held if e.id in frames]
+            before = [e for e in before if e.id in frames]
         episodes = {
-            "held_out": [e.episode_id for e in job_data.held_out if e.success],
-            "earlier": [e.episode_id for e in job_data.earlier if e.success],
+            "held_out": [e.episode_id for e in held if e.success],
+            "earlier": [e.episode_id for e in before if e.success],
         }
-        return gate.evaluate(
-            policy, candidate, current_dir, current_id, held_out, earlier, epsilon, episodes, z
+        verdict = gate.evaluate(
+            policy,
+            candidate,
+            current_dir,
+            current_id,
+            data.records(held, frames),
+            data.records(before, frames),
+            epsilon,
+            episodes,
+            z,
         )
+        if on_frames:
+            verdict["scored_on_frames"] = True
+            verdict["left_out_without_frame"] = (
+                len(job_data.held_out) - len(held) + len(job_data.earlier) - len(before)
+            )
+        return verdict

@@ -84,7 +84,7 @@ def list_experiences(
 @router.post(
     "/frames",
     response_model=FramesResponse,
-    summary="The stored frames of up to 256 experiences (ids without one are listed as missing).",
+    summary="The stored frames of up to 64 experiences (ids without one are listed as missing).",
 )
 @admits("service", "operator")
 def experience_frames(request: FramesRequest, store: Store) -> FramesResponse:
