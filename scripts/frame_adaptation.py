@@ -1,8 +1,8 @@
 """Adaptation on frames: does letting the encoder learn the site beat adapting the trunk alone?
 
-The service adapts a LoRA on the trunk from stored embeddings of the frozen encoder, so whatever the
-encoder's features lost under the site's shift stays lost. This research workflow measures how much
-that costs, outside the services: from the same 12 expert demonstrations of `target` (the experiment's
+A LoRA on the trunk from stored embeddings of a frozen encoder keeps whatever the encoder's features
+lost under the site's shift (the services' `encoder_lr` now lets the encoder learn too). This research
+workflow measures how much that costs, outside the services: from the same 12 expert demonstrations of `target` (the experiment's
 own, from its seed plan), each variant below is one `adapt` job of the policy core on those
 demonstrations alone (method `naive`, the checkpoint's tuned settings: one anchor per batch, 8 per
 optimiser step, 300 steps), and is evaluated in process (`expres eval --adapter`'s path) on the seed

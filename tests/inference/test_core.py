@@ -183,6 +183,17 @@ def test_episode_cache_ttl_and_memory_bound():
     assert cache.sweep() == 1 and cache.nbytes == 0
 
 
+def test_a_kept_frame_counts_against_the_cache_bound():
+    framed = CachedStep(0, np.zeros(256, np.float32), "do it", None, np.zeros((80, 80, 3), np.uint8))
+    assert framed.nbytes == step(0).nbytes + 80 * 80 * 3
+    cache = EpisodeCache(max_bytes=2 * framed.nbytes, ttl_s=10)
+    cache.add("a", framed)
+    cache.add("b", framed)
+    cache.add("c", framed)  # over the bound: the least recently used episode goes
+    assert len(cache) == 2 and cache.nbytes == 2 * framed.nbytes
+    assert [s.frame is not None for s in cache.begin_outcome("c")] == [True]
+
+
 def test_chunk_label_pads_with_the_last_action():
     rows = np.arange(5 * 7, dtype=np.float32).reshape(5, 7)
     np.testing.assert_array_equal(chunk_label(rows, 1, 3), rows[1:4])
