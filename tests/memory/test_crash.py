@@ -17,6 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
+from expres.schemas.memory import FRAMES_PER_REQUEST
 from tests.support.memory import experience_payload
 
 pytestmark = pytest.mark.integration
@@ -149,8 +150,8 @@ def test_acknowledged_inserts_survive_sigkill(tmp_path):
                     top = [result[buffer]["hits"][0] for result in response.json()["results"]]
                     assert [hit["id"] for hit in top] == chunk
                     assert all(hit["similarity"] == pytest.approx(1.0, abs=1e-5) for hit in top)
-            for start in range(0, len(ids), 256):
-                chunk = ids[start : start + 256]
+            for start in range(0, len(ids), FRAMES_PER_REQUEST):
+                chunk = ids[start : start + FRAMES_PER_REQUEST]
                 stored = client.post("/v1/experiences/frames", json={"ids": chunk}).json()
                 assert stored["missing"] == []
                 assert {f["id"]: f["frame"]["data"] for f in stored["frames"]} == {
