@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -80,22 +80,16 @@ class PolicyEngine:
     async def embed(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, S, S, 3) -> float32 (N, D), in encoder passes of at most EMBED_CHUNK frames that
         interleave with serving batches (a long demonstration does not stall `/v1/act`)."""
-        parts = []
-        for start in range(0, len(frames), EMBED_CHUNK):
-            parts.append(
-                await self.batcher.call(partial(self.policy.embed, frames[start : start + EMBED_CHUNK]))
-            )
-        return np.concatenate(parts).astype(np.float32, copy=False)
+        return (await self._in_chunks(self.policy.embed, frames)).astype(np.float32, copy=False)
 
     async def encoder_frames(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> uint8 (N, S, S, 3) as the encoder takes them, in chunks like `embed`."""
+        return await self._in_chunks(self.policy.encoder_frames, frames)
+
+    async def _in_chunks(self, call: Callable[[np.ndarray], np.ndarray], frames: np.ndarray) -> np.ndarray:
         parts = []
         for start in range(0, len(frames), EMBED_CHUNK):
-            parts.append(
-                await self.batcher.call(
-                    partial(self.policy.encoder_frames, frames[start : start + EMBED_CHUNK])
-                )
-            )
+            parts.append(await self.batcher.call(partial(call, frames[start : start + EMBED_CHUNK])))
         return np.concatenate(parts)
 
     async def tokenize(self, instruction: str) -> list[int]:
